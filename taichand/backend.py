@@ -1,0 +1,101 @@
+"""Backend selection: the only place that calls ``ti.init``.
+
+Library code never initializes Taichi at import; apps and tests call :func:`init` once.
+"""
+from __future__ import annotations
+
+import os
+
+import taichi as ti
+
+VALID_ARCHS = ("auto", "cpu", "vulkan", "cuda", "metal")
+_AUTO_ORDER = ("cuda", "vulkan", "cpu")
+
+_current: str | None = None
+
+
+def _ti_arch(name: str):
+    return {"cpu": ti.cpu, "vulkan": ti.vulkan, "cuda": ti.cuda, "metal": ti.metal}[name]
+
+
+def _arch_name(arch) -> str:
+    if arch in (ti.x64, ti.arm64):
+        return "cpu"
+    return {ti.vulkan: "vulkan", ti.cuda: "cuda", ti.metal: "metal"}.get(arch, str(arch))
+
+
+class BackendUnavailable(RuntimeError):
+    """The requested Taichi backend does not exist on this machine."""
+
+
+def current() -> str | None:
+    """The arch in use ("cpu", "vulkan", ...), or None before :func:`init`."""
+    return _current
+
+
+def _try_init(name: str, **kwargs) -> bool:
+    global _current
+    ti.init(arch=_ti_arch(name), log_level=ti.ERROR, **kwargs)
+    got = _arch_name(ti.lang.impl.current_cfg().arch)
+    if got != name:
+        # Taichi falls back to the CPU silently; we do not.
+        ti.reset()
+        _current = None
+        return False
+    _current = name
+    return True
+
+
+def init(arch: str | None = None, **kwargs) -> str:
+    """Initialize Taichi on ``arch`` and return the arch actually in use.
+
+    ``arch`` is one of "auto", "cpu", "vulkan", "cuda", "metal"; None means the environment
+    variable ``TAICHAND_ARCH`` or else "auto". "auto" prefers CUDA, then Vulkan, then CPU.
+    Calling it again with the arch in use is a no-op (fields stay valid); another arch resets
+    Taichi, which invalidates every field made before.
+
+    Raises ValueError for an unknown name and BackendUnavailable when a named backend is missing.
+    """
+    if arch is None:
+        arch = os.environ.get("TAICHAND_ARCH", "auto")
+    if not isinstance(arch, str) or arch.lower() not in VALID_ARCHS:
+        raise ValueError(f"unknown arch {arch!r}; valid names are {', '.join(VALID_ARCHS)}")
+    arch = arch.lower()
+    if arch == "auto":
+        if _current is not None and not kwargs:
+            return _current
+        for name in _AUTO_ORDER:
+            if available(name) and _try_init(name, **kwargs):
+                return name
+        raise BackendUnavailable("no Taichi backend could be initialized (tried cuda, vulkan, cpu)")
+    if _current == arch and not kwargs:
+        return arch
+    if not available(arch) or not _try_init(arch, **kwargs):
+        raise BackendUnavailable(
+            f"the Taichi {arch!r} backend is not available on this machine"
+            + (" (no Vulkan driver found; on Debian install mesa-vulkan-drivers libvulkan1)"
+               if arch == "vulkan" else "")
+        )
+    return arch
+
+
+def available(arch: str) -> bool:
+    """Whether this Taichi build was compiled with ``arch`` (a cheap check; a device may still be
+    missing, which :func:`init` detects)."""
+    core = ti._lib.core
+    checks = {
+        "cpu": lambda: True,
+        "vulkan": lambda: core.with_vulkan(),
+        "cuda": lambda: core.with_cuda(),
+        "metal": lambda: core.with_metal(),
+    }
+    if arch not in checks:
+        raise ValueError(f"unknown arch {arch!r}; valid names are {', '.join(VALID_ARCHS)}")
+    try:
+        return bool(checks[arch]())
+    except Exception:  # pragma: no cover - depends on the Taichi build
+        return False
+
+
+def sync() -> None:
+    ti.sync()

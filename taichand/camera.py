@@ -1,0 +1,273 @@
+"""Pinhole cameras in OpenCV conventions: x right, y down, z forward, millimetres.
+
+``R, t`` map world to camera: ``p_camera = R p_world + t``. Pixel centres sit at integer
+coordinates, as in ``cv2.projectPoints``. Distortion is OpenCV's (k1, k2, p1, p2[, k3]); zoomed
+tile cameras are ideal pinholes, so observation maps are undistorted before they are cropped.
+"""
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from typing import Iterable, Sequence
+
+import numpy as np
+
+from .pose import check_finite
+
+
+def _as_array(value, shape, what: str) -> np.ndarray:
+    try:
+        a = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{what} must be numeric with shape {shape}, got {value!r}") from None
+    if a.shape != shape:
+        raise ValueError(f"{what} must have shape {shape}, got {a.shape}")
+    return check_finite(a, what)
+
+
+@dataclass
+class Camera:
+    """One calibrated camera.
+
+    Attributes:
+        name: camera name (also its folder in a dataset).
+        width, height: image size in pixels.
+        K: (3, 3) intrinsics. dist: (5,) distortion (k1, k2, p1, p2, k3).
+        R: (3, 3) rotation world -> camera. t: (3,) translation world -> camera, mm.
+    """
+
+    name: str
+    width: int
+    height: int
+    K: np.ndarray
+    R: np.ndarray = field(default_factory=lambda: np.eye(3))
+    t: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    dist: np.ndarray = field(default_factory=lambda: np.zeros(5))
+
+    def __post_init__(self):
+        if not isinstance(self.name, str) or not self.name:
+            raise ValueError(f"camera name must be a non-empty string, got {self.name!r}")
+        for what in ("width", "height"):
+            v = getattr(self, what)
+            if isinstance(v, bool) or not float(v).is_integer() or int(v) <= 0:
+                raise ValueError(f"camera {self.name!r}: {what} must be a positive integer, got {v!r}")
+            setattr(self, what, int(v))
+        self.K = _as_array(self.K, (3, 3), f"camera {self.name!r}: K")
+        if self.K[0, 0] <= 0 or self.K[1, 1] <= 0 or np.any(self.K[2] != [0, 0, 1]) or self.K[1, 0] != 0 or self.K[0, 1] != 0:
+            raise ValueError(f"camera {self.name!r}: K must be [[fx,0,cx],[0,fy,cy],[0,0,1]] with fx, fy > 0")
+        self.R = _as_array(self.R, (3, 3), f"camera {self.name!r}: R")
+        if not np.allclose(self.R @ self.R.T, np.eye(3), atol=1e-6) or np.linalg.det(self.R) < 0:
+            raise ValueError(f"camera {self.name!r}: R is not a rotation matrix (R R^T != I or det(R) < 0)")
+        self.t = _as_array(self.t, (3,), f"camera {self.name!r}: t")
+        d = np.asarray(self.dist, dtype=np.float64).ravel()
+        if d.size not in (4, 5):
+            raise ValueError(f"camera {self.name!r}: dist must have 4 or 5 coefficients (k1,k2,p1,p2[,k3]), got {d.size}")
+        self.dist = check_finite(np.pad(d, (0, 5 - d.size)), f"camera {self.name!r}: dist")
+
+    # ------------------------------------------------------------------ geometry
+    @property
+    def size(self) -> tuple[int, int]:
+        return (self.width, self.height)
+
+    @property
+    def has_distortion(self) -> bool:
+        return bool(np.any(self.dist != 0))
+
+    @property
+    def camera_from_world(self) -> np.ndarray:
+        M = np.eye(4)
+        M[:3, :3], M[:3, 3] = self.R, self.t
+        return M
+
+    @property
+    def world_from_camera(self) -> np.ndarray:
+        M = np.eye(4)
+        M[:3, :3], M[:3, 3] = self.R.T, -self.R.T @ self.t
+        return M
+
+    @property
+    def centre(self) -> np.ndarray:
+        """Camera centre in world coordinates (mm)."""
+        return -self.R.T @ self.t
+
+    def points_in_camera(self, points_in_world) -> np.ndarray:
+        p = np.asarray(points_in_world, dtype=np.float64)
+        if p.shape[-1:] != (3,):
+            raise ValueError(f"points must have shape (..., 3), got {p.shape}")
+        return p @ self.R.T + self.t
+
+    def project(self, points_in_world) -> np.ndarray:
+        """(..., 3) world points (mm) -> (..., 2) pixels, with distortion, as ``cv2.projectPoints``.
+
+        Points at or behind the camera plane project to NaN."""
+        pc = self.points_in_camera(points_in_world)
+        z = pc[..., 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            x, y = pc[..., 0] / z, pc[..., 1] / z
+        x = np.where(z > 0, x, np.nan)
+        y = np.where(z > 0, y, np.nan)
+        k1, k2, p1, p2, k3 = self.dist
+        if self.has_distortion:
+            r2 = x * x + y * y
+            radial = 1 + k1 * r2 + k2 * r2 * r2 + k3 * r2 * r2 * r2
+            xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+            yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+            x, y = xd, yd
+        K = self.K
+        u = K[0, 0] * x + K[0, 1] * y + K[0, 2]
+        v = K[1, 1] * y + K[1, 2]
+        return np.stack([u, v], axis=-1)
+
+    def zoom(self, box: Sequence[float], tile: int) -> "Camera":
+        """The ideal-pinhole camera whose ``tile x tile`` image is ``box`` of this one resampled.
+
+        ``box = (x0, y0, size)``: a square of ``size`` pixels whose top-left pixel edge is at
+        (x0, y0). A point at pixel u here lands at ``(u + 0.5 - x0) * tile / size - 0.5`` there.
+        """
+        x0, y0, size = (float(b) for b in box)
+        if not np.isfinite([x0, y0, size]).all() or size <= 0:
+            raise ValueError(f"zoom box must be finite with positive size, got {box!r}")
+        if int(tile) <= 0:
+            raise ValueError(f"tile must be a positive integer, got {tile!r}")
+        s = tile / size
+        A = self.zoom_affine(box, tile)
+        K = self.K.copy()
+        K[0, 0] *= s
+        K[1, 1] *= s
+        K[0, 1] *= s
+        K[0, 2] = A[0, 0] * self.K[0, 2] + A[0, 2]
+        K[1, 2] = A[1, 1] * self.K[1, 2] + A[1, 2]
+        return Camera(f"{self.name}_tile", int(tile), int(tile), K, self.R, self.t)
+
+    @staticmethod
+    def zoom_affine(box: Sequence[float], tile: int) -> np.ndarray:
+        """(2, 3) affine map from this camera's pixels to the tile's (for ``cv2.warpAffine``)."""
+        x0, y0, size = (float(b) for b in box)
+        s = tile / size
+        return np.array([[s, 0.0, s * (0.5 - x0) - 0.5], [0.0, s, s * (0.5 - y0) - 0.5]])
+
+    def scaled(self, factor: float, name: str | None = None) -> "Camera":
+        """The same camera at ``factor`` times the resolution."""
+        A = np.array([[factor, 0, 0.5 * factor - 0.5], [0, factor, 0.5 * factor - 0.5], [0, 0, 1]])
+        return Camera(name or self.name, round(self.width * factor), round(self.height * factor),
+                      A @ self.K, self.R, self.t, self.dist)
+
+    # ------------------------------------------------------------------ files
+    def to_dict(self) -> dict:
+        return {"name": self.name, "width": self.width, "height": self.height, "K": self.K.tolist(),
+                "dist": self.dist.tolist(), "R": self.R.tolist(), "t": self.t.tolist()}
+
+    @classmethod
+    def from_dict(cls, d: dict, where: str = "camera") -> "Camera":
+        if not isinstance(d, dict):
+            raise ValueError(f"{where}: expected an object, got {type(d).__name__}")
+        missing = [k for k in ("name", "width", "height", "K", "dist", "R", "t") if k not in d]
+        if missing:
+            raise ValueError(f"{where}: missing key(s) {', '.join(missing)}")
+        return cls(d["name"], d["width"], d["height"], d["K"], d["R"], d["t"], d["dist"])
+
+    @classmethod
+    def look_at(cls, name: str, position, target, width: int, height: int, fov_deg: float = 40.0,
+                up=(0.0, 0.0, 1.0)) -> "Camera":
+        """A camera at ``position`` looking at ``target`` (world, mm) with a horizontal field of view."""
+        c = np.asarray(position, dtype=np.float64)
+        f = np.asarray(target, dtype=np.float64) - c
+        f /= np.linalg.norm(f)
+        right = np.cross(f, np.asarray(up, dtype=np.float64))
+        if np.linalg.norm(right) < 1e-9:
+            right = np.cross(f, [0.0, 1.0, 0.0])
+        right /= np.linalg.norm(right)
+        down = np.cross(f, right)
+        R = np.stack([right, down, f])
+        fx = 0.5 * width / np.tan(np.radians(fov_deg) / 2)
+        K = np.array([[fx, 0, (width - 1) / 2], [0, fx, (height - 1) / 2], [0, 0, 1]])
+        return cls(name, width, height, K, R, -R @ c)
+
+
+@dataclass
+class CameraRig:
+    """A set of synchronized, calibrated cameras (one multiframe = one image from each)."""
+
+    cameras: list[Camera]
+
+    def __post_init__(self):
+        if not self.cameras:
+            raise ValueError("a camera rig needs at least one camera")
+        names = [c.name for c in self.cameras]
+        if len(set(names)) != len(names):
+            raise ValueError(f"camera names must be unique, got {names}")
+
+    def __len__(self) -> int:
+        return len(self.cameras)
+
+    def __iter__(self):
+        return iter(self.cameras)
+
+    def __getitem__(self, i) -> Camera:
+        return self.cameras[i]
+
+    @property
+    def names(self) -> list[str]:
+        return [c.name for c in self.cameras]
+
+    def subset(self, indices: Iterable[int]) -> "CameraRig":
+        return CameraRig([self.cameras[i] for i in indices])
+
+    def to_dict(self) -> dict:
+        return {"units": "mm", "cameras": [c.to_dict() for c in self.cameras]}
+
+    @classmethod
+    def from_dict(cls, d: dict, where: str = "calibration") -> "CameraRig":
+        if not isinstance(d, dict) or "cameras" not in d:
+            raise ValueError(f"{where}: missing key 'cameras'")
+        if d.get("units", "mm") != "mm":
+            raise ValueError(f"{where}: units must be 'mm', got {d.get('units')!r}")
+        if not isinstance(d["cameras"], list) or not d["cameras"]:
+            raise ValueError(f"{where}: 'cameras' must be a non-empty list")
+        return cls([Camera.from_dict(c, f"{where}: cameras[{i}]") for i, c in enumerate(d["cameras"])])
+
+    def save(self, path: str | os.PathLike) -> None:
+        """Write ``calibration.json`` (floats written with full precision: loading is lossless)."""
+        with open(path, "w") as f:
+            json.dump(self.to_dict(), f, indent=1)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> "CameraRig":
+        try:
+            with open(path) as f:
+                d = json.load(f)
+        except FileNotFoundError:
+            raise FileNotFoundError(f"calibration file not found: {path}") from None
+        except json.JSONDecodeError as e:
+            raise ValueError(f"{path}: not valid JSON ({e})") from None
+        return cls.from_dict(d, str(path))
+
+    @classmethod
+    def ring(cls, n: int = 8, radius: float = 650.0, target=(0.0, 0.0, 0.0), width: int = 320,
+             height: int = 240, fov_deg: float = 40.0, elevations_deg: Sequence[float] = (25.0, 55.0, -20.0)) -> "CameraRig":
+        """``n`` cameras evenly spaced in azimuth around ``target`` at distance ``radius`` (mm),
+        cycling through ``elevations_deg`` so that no two neighbours share a plane (the paper's
+        eight surrounding views)."""
+        if int(n) < 1:
+            raise ValueError(f"a ring needs at least one camera, got n={n}")
+        target = np.asarray(target, dtype=np.float64)
+        cams = []
+        for i in range(int(n)):
+            az = 2 * np.pi * i / n
+            el = np.radians(elevations_deg[i % len(elevations_deg)])
+            pos = target + radius * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+            cams.append(Camera.look_at(f"cam{i}", pos, target, width, height, fov_deg))
+        return cls(cams)
+
+
+def square_box(points_px: np.ndarray, margin: float = 0.1, min_size: float = 16.0) -> tuple[float, float, float]:
+    """The square (x0, y0, size) around 2D points (N, 2), grown by ``margin`` of its size."""
+    pts = np.asarray(points_px, dtype=np.float64).reshape(-1, 2)
+    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    if len(pts) == 0:
+        raise ValueError("no finite points to bound")
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    centre = 0.5 * (lo + hi)
+    size = max(float((hi - lo).max()) * (1.0 + 2.0 * margin), min_size)
+    return (float(centre[0] - size / 2 + 0.5), float(centre[1] - size / 2 + 0.5), size)

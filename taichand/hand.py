@@ -1,0 +1,314 @@
+"""The paper's quadric hand model (Sec. 2.2) and its forward kinematics.
+
+Two base primitives exist: the unit sphere (x^2 + y^2 + z^2 <= 1) and the unit truncated cylinder
+(x^2 + y^2 <= 1, 0 <= z <= 1, both caps closed). Every part is ``T = Tk . Ts`` (Eq. 2) with Ts of
+Eq. 1, whose ``e`` turns the cylinder into a cone of radius ratio e.
+
+Hand frame: origin at the palm centre, +y from the wrist toward the middle finger, +z out of the
+back of the hand, x = y cross z (a right hand's thumb lies toward -x). Rest pose = flat open hand.
+Flexion turns a finger about its local -x (toward the palm, -z); abduction about its local +z
+(toward the thumb).
+
+The kinematics is a table: 16 joints (root + 3 per finger), each ``M_j = M_parent . F_j .
+Rz(abduction) . Rx(-flexion)``; each primitive is ``T = M_joint . C`` with a constant ``C =
+T_local . Ts``. The numpy functions here and the Taichi kernel in :mod:`taichand.fk` read the same
+tables.
+
+Dimensions: an average adult right hand (hand length wrist-crease to middle tip about 190 mm,
+palm breadth about 84 mm), phalanx lengths rounded from the proportions reported in anthropometric
+studies of the hand (e.g. Buryanov & Kotiuk 2010; ANSUR-style hand length / breadth averages). They
+are model settings, not pose parameters: see ``HandModel(scale=..., finger_lengths=...)``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import numpy as np
+
+from . import pose as P
+
+SPHERE, CYLINDER = 0, 1
+NUM_PRIMITIVES = 36
+NUM_JOINTS = 16
+NUM_KEYPOINTS = 21
+
+KEYPOINT_NAMES = (
+    "wrist",
+    "thumb_cmc", "thumb_mcp", "thumb_ip", "thumb_tip",
+    "index_mcp", "index_pip", "index_dip", "index_tip",
+    "middle_mcp", "middle_pip", "middle_dip", "middle_tip",
+    "ring_mcp", "ring_pip", "ring_dip", "ring_tip",
+    "little_mcp", "little_pip", "little_dip", "little_tip",
+)
+#: The paper's error points: five fingertips (thumb..little) and the palm centre.
+REFERENCE_POINT_NAMES = ("thumb_tip", "index_tip", "middle_tip", "ring_tip", "little_tip", "palm_centre")
+
+
+# ----------------------------------------------------------------------------- small transforms
+def translation(t) -> np.ndarray:
+    M = np.eye(4)
+    M[:3, 3] = t
+    return M
+
+
+def rot_x(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    M = np.eye(4)
+    M[1, 1], M[1, 2], M[2, 1], M[2, 2] = c, -s, s, c
+    return M
+
+
+def rot_y(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    M = np.eye(4)
+    M[0, 0], M[0, 2], M[2, 0], M[2, 2] = c, s, -s, c
+    return M
+
+
+def rot_z(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    M = np.eye(4)
+    M[0, 0], M[0, 1], M[1, 0], M[1, 1] = c, -s, s, c
+    return M
+
+
+def shape_matrix(sx: float, sy: float, sz: float, e: float = 1.0) -> np.ndarray:
+    """Eq. 1: scales a unit primitive; e < 1 makes the unit cylinder a cone (radius e * s at z=1)."""
+    return np.array([
+        [e * sx, 0.0, 0.0, 0.0],
+        [0.0, e * sy, 0.0, 0.0],
+        [0.0, 0.0, sz, 0.0],
+        [0.0, 0.0, 1.0 - e, e],
+    ])
+
+
+# Rotates the primitive's axis (local +z) onto the bone direction (+y); local y goes to -z.
+_Z_TO_Y = rot_x(-np.pi / 2)
+
+
+# ----------------------------------------------------------------------------- model geometry
+@dataclass(frozen=True)
+class FingerGeometry:
+    base: tuple[float, float, float]  # base joint position in the hand frame (mm)
+    base_rotation: tuple[float, float, float]  # fixed Rz, Ry, Rx angles of the base frame (rad)
+    lengths: tuple[float, float, float]  # bone lengths (mm): base->middle, middle->distal, distal->tip
+    radii: tuple[float, float, float, float]  # radii (mm) at base, middle, distal joints and the tip
+    visible_first_bone: bool = True  # False for the thumb: its metacarpal lies inside the palm
+
+
+#: Average adult right hand, mm. The thumb's base joint is the CMC; its first bone (metacarpal)
+#: carries no primitive (the paper's thumb: 2 cones + 3 spheres), the others' base joint is the MCP.
+DEFAULT_FINGERS: dict[str, FingerGeometry] = {
+    "thumb": FingerGeometry((-24.0, -28.0, -6.0), (0.62, -0.8, 0.0), (44.0, 31.0, 27.0),
+                            (11.5, 10.5, 9.5, 8.5), visible_first_bone=False),
+    "index": FingerGeometry((-27.0, 46.0, 0.0), (0.10, 0.0, 0.0), (41.0, 24.0, 20.0), (9.5, 8.6, 7.8, 7.0)),
+    "middle": FingerGeometry((-8.0, 49.0, 0.0), (0.0, 0.0, 0.0), (45.0, 28.0, 21.0), (10.0, 9.0, 8.2, 7.2)),
+    "ring": FingerGeometry((11.0, 46.0, 0.0), (-0.08, 0.0, 0.0), (42.0, 27.0, 20.0), (9.5, 8.6, 7.8, 7.0)),
+    "little": FingerGeometry((28.0, 39.0, 0.0), (-0.18, 0.0, 0.0), (33.0, 19.0, 18.0), (8.5, 7.6, 7.0, 6.2)),
+}
+#: Palm: elliptic cylinder along y from PALM_Y[0] to PALM_Y[1], semi-axes (x, z), ellipsoid caps.
+PALM_HALF_WIDTH, PALM_HALF_THICKNESS = 42.0, 15.0
+PALM_Y = (-36.0, 36.0)
+PALM_CAP_HALF_LENGTH = 12.0
+WRIST_Y = -52.0
+
+
+class Primitive(NamedTuple):
+    """One primitive of a posed hand: kind (SPHERE or CYLINDER) and T (4x4, unit primitive -> world)."""
+    name: str
+    kind: int
+    transform: np.ndarray
+
+
+@dataclass
+class HandModel:
+    """The 36-primitive hand of the paper, with user-set size.
+
+    Args:
+        scale: global size factor (1 = the average adult hand above).
+        finger_lengths: per-finger length factors (thumb..little), multiplying bone lengths.
+    """
+
+    scale: float = 1.0
+    finger_lengths: tuple[float, float, float, float, float] = (1.0, 1.0, 1.0, 1.0, 1.0)
+    fingers: dict = field(default_factory=lambda: dict(DEFAULT_FINGERS))
+
+    def __post_init__(self):
+        s = float(self.scale)
+        if not np.isfinite(s) or s <= 0:
+            raise ValueError(f"HandModel.scale must be a positive finite number, got {self.scale!r}")
+        fl = np.asarray(self.finger_lengths, dtype=np.float64)
+        if fl.shape != (5,) or not np.all(np.isfinite(fl)) or np.any(fl <= 0):
+            raise ValueError(f"HandModel.finger_lengths must be 5 positive numbers, got {self.finger_lengths!r}")
+        self._build_tables()
+
+    # ------------------------------------------------------------------ tables
+    def _build_tables(self):
+        s = float(self.scale)
+        fl = np.asarray(self.finger_lengths, dtype=np.float64)
+        joint_parent, joint_fixed, joint_abd, joint_flex = [-1], [np.eye(4)], [-1], [-1]
+        prim_names, prim_kind, prim_joint, prim_C = [], [], [], []
+        kp_joint, kp_local = [0], [np.array([0.0, WRIST_Y * s, 0.0])]
+
+        def add_prim(name, kind, joint, C):
+            prim_names.append(name)
+            prim_kind.append(kind)
+            prim_joint.append(joint)
+            prim_C.append(C)
+
+        # Palm on the root joint.
+        y0, y1 = PALM_Y[0] * s, PALM_Y[1] * s
+        hw, ht, cap = PALM_HALF_WIDTH * s, PALM_HALF_THICKNESS * s, PALM_CAP_HALF_LENGTH * s
+        add_prim("palm", CYLINDER, 0, translation([0, y0, 0]) @ _Z_TO_Y @ shape_matrix(hw, ht, y1 - y0))
+        add_prim("palm_cap_wrist", SPHERE, 0, translation([0, y0, 0]) @ _Z_TO_Y @ shape_matrix(hw, ht, cap))
+        add_prim("palm_cap_knuckles", SPHERE, 0, translation([0, y1, 0]) @ _Z_TO_Y @ shape_matrix(hw, ht, cap))
+
+        for fi, fname in enumerate(P.FINGERS):
+            g = self.fingers[fname]
+            L = np.asarray(g.lengths) * s * fl[fi]
+            r = np.asarray(g.radii) * s
+            params = P.finger_slice(fname).start  # base flexion, base abduction, middle, distal
+            rz, ry, rx = g.base_rotation
+            base_fixed = translation(np.asarray(g.base) * s) @ rot_z(rz) @ rot_y(ry) @ rot_x(rx)
+            j0 = len(joint_parent)
+            joint_parent += [0, j0, j0 + 1]
+            joint_fixed += [base_fixed, translation([0, L[0], 0]), translation([0, L[1], 0])]
+            joint_abd += [params + 1, -1, -1]
+            joint_flex += [params, params + 2, params + 3]
+            kp_joint += [j0, j0 + 1, j0 + 2, j0 + 2]  # thumb: CMC, MCP, IP, tip; others: MCP, PIP, DIP, tip
+            kp_local += [np.zeros(3), np.zeros(3), np.zeros(3), np.array([0.0, L[2], 0.0])]
+
+            # Bones: (joint, length, radius at start, radius at end); the tip sphere sits one tip
+            # radius short of the bone end so the finger ends at the tip keypoint.
+            tip_len = max(L[2] - r[3], 1e-3)
+            bones = [(j0, L[0], r[0], r[1]), (j0 + 1, L[1], r[1], r[2]), (j0 + 2, tip_len, r[2], r[3])]
+            sphere_at = [(j0, 0.0, r[0]), (j0 + 1, 0.0, r[1]), (j0 + 2, 0.0, r[2]), (j0 + 2, tip_len, r[3])]
+            if not g.visible_first_bone:
+                bones = bones[1:]
+                sphere_at = sphere_at[1:]
+            for k, (sj, off, rad) in enumerate(sphere_at):
+                add_prim(f"{fname}_sphere{k}", SPHERE, sj,
+                         translation([0, off, 0]) @ shape_matrix(rad, rad, rad))
+            for k, (bj, length, ra, rb) in enumerate(bones):
+                add_prim(f"{fname}_cone{k}", CYLINDER, bj, _Z_TO_Y @ shape_matrix(ra, ra, length, rb / ra))
+
+        assert len(joint_parent) == NUM_JOINTS and len(prim_C) == NUM_PRIMITIVES
+        self.joint_parent = np.array(joint_parent, dtype=np.int32)
+        self.joint_fixed = np.array(joint_fixed)
+        self.joint_abduction_param = np.array(joint_abd, dtype=np.int32)
+        self.joint_flexion_param = np.array(joint_flex, dtype=np.int32)
+        self.primitive_names = tuple(prim_names)
+        self.primitive_kind = np.array(prim_kind, dtype=np.int32)
+        self.primitive_joint = np.array(prim_joint, dtype=np.int32)
+        self.primitive_shape = np.array(prim_C)  # C = T_local . Ts, (36, 4, 4)
+        self.primitive_shape_inv = np.linalg.inv(self.primitive_shape)
+        self.keypoint_joint = np.array(kp_joint, dtype=np.int32)
+        self.keypoint_local = np.array(kp_local)
+        self._bounding_spheres()
+
+    def _bounding_spheres(self):
+        self.primitive_bound_centre, self.primitive_bound_radius = bounding_spheres_local(
+            self.primitive_kind, self.primitive_shape)
+
+    # ------------------------------------------------------------------ numpy kinematics (reference)
+    def joint_transforms(self, poses) -> np.ndarray:
+        """(..., 27) poses -> (..., 16, 4, 4) joint frames (joint -> world)."""
+        x = P.check_poses(poses)
+        batch = x.shape[:-1]
+        root = np.broadcast_to(np.eye(4), batch + (4, 4)).copy()
+        root[..., :3, :3] = P.quat_to_matrix(x[..., 3:7])
+        root[..., :3, 3] = x[..., :3]
+        M = np.empty(batch + (NUM_JOINTS, 4, 4))
+        M[..., 0, :, :] = root
+        for j in range(1, NUM_JOINTS):
+            local = np.broadcast_to(self.joint_fixed[j], batch + (4, 4))
+            ia, iff = self.joint_abduction_param[j], self.joint_flexion_param[j]
+            if ia >= 0:
+                local = local @ _batched_rot(x[..., ia], "z")
+            if iff >= 0:
+                local = local @ _batched_rot(-x[..., iff], "x")
+            M[..., j, :, :] = M[..., self.joint_parent[j], :, :] @ local
+        return M
+
+    def primitive_transforms(self, poses) -> np.ndarray:
+        """(..., 27) -> (..., 36, 4, 4): T = Tk . Ts of every primitive (unit primitive -> world)."""
+        M = self.joint_transforms(poses)
+        return M[..., self.primitive_joint, :, :] @ self.primitive_shape
+
+    def primitives(self, pose) -> list[Primitive]:
+        """Each primitive's name, kind and 4x4 transform for one pose."""
+        x = P.check_poses(pose, "pose")
+        if x.ndim != 1:
+            raise ValueError(f"pose must have shape (27,), got {x.shape}")
+        T = self.primitive_transforms(x)
+        return [Primitive(n, int(k), T[i]) for i, (n, k) in enumerate(zip(self.primitive_names, self.primitive_kind))]
+
+    def keypoints(self, poses) -> np.ndarray:
+        """(..., 27) -> (..., 21, 3) keypoints in MediaPipe Hands order, mm, world."""
+        M = self.joint_transforms(poses)
+        Mk = M[..., self.keypoint_joint, :, :]
+        return np.einsum("...kij,kj->...ki", Mk[..., :3, :3], self.keypoint_local) + Mk[..., :3, 3]
+
+    def reference_points(self, poses) -> np.ndarray:
+        """(..., 27) -> (..., 6, 3): five fingertips (thumb..little) and the palm centre (mm)."""
+        kp = self.keypoints(poses)
+        tips = kp[..., [4, 8, 12, 16, 20], :]
+        palm = np.asarray(poses, dtype=np.float64)[..., None, :3]
+        return np.concatenate([tips, palm], axis=-2)
+
+    def bounding_spheres(self, poses) -> tuple[np.ndarray, np.ndarray]:
+        """World centres (..., 36, 3) and radii (36,) of spheres enclosing each primitive."""
+        M = self.joint_transforms(poses)[..., self.primitive_joint, :, :]
+        c = np.einsum("...kij,kj->...ki", M[..., :3, :3], self.primitive_bound_centre) + M[..., :3, 3]
+        return c, self.primitive_bound_radius
+
+    def surface_points(self, poses) -> np.ndarray:
+        """Points bounding the hand (sphere centres +- radii along axes) for ROI boxes: (..., 36*7, 3)."""
+        c, r = self.bounding_spheres(poses)
+        offs = np.concatenate([np.zeros((1, 3)), np.eye(3), -np.eye(3)])
+        pts = c[..., :, None, :] + r[:, None, None] * offs[None, :, :]
+        return pts.reshape(pts.shape[:-3] + (-1, 3))
+
+
+def bounding_spheres_local(kinds, shapes) -> tuple[np.ndarray, np.ndarray]:
+    """Spheres enclosing each primitive ``C . unit`` in its joint frame: centres (K, 3), radii (K,).
+
+    Used for conservative culling, so radii err on the large side."""
+    centres, radii = [], []
+    for kind, C in zip(kinds, shapes):
+        if kind == SPHERE:
+            c = C @ np.array([0, 0, 0, 1.0])
+            c = c[:3] / c[3]
+            radius = np.linalg.svd(C[:3, :3], compute_uv=False).max()
+        else:
+            pts = []
+            for z in (0.0, 1.0):
+                for a in np.linspace(0, 2 * np.pi, 16, endpoint=False):
+                    h = C @ np.array([np.cos(a), np.sin(a), z, 1.0])
+                    pts.append(h[:3] / h[3])
+            pts = np.array(pts)
+            c0, c1 = C @ np.array([0, 0, 0, 1.0]), C @ np.array([0, 0, 1, 1.0])
+            c = 0.5 * (c0[:3] / c0[3] + c1[:3] / c1[3])
+            # 16 rim samples miss the true rim by at most a factor 1/cos(pi/16); pad for it.
+            radius = np.linalg.norm(pts - c, axis=1).max() / np.cos(np.pi / 16)
+        centres.append(c)
+        radii.append(radius * 1.0001 + 1e-3)
+    return np.array(centres), np.array(radii)
+
+
+def _batched_rot(angle: np.ndarray, axis: str) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    M = np.broadcast_to(np.eye(4), angle.shape + (4, 4)).copy()
+    if axis == "x":
+        M[..., 1, 1], M[..., 1, 2], M[..., 2, 1], M[..., 2, 2] = c, -s, s, c
+    else:
+        M[..., 0, 0], M[..., 0, 1], M[..., 1, 0], M[..., 1, 1] = c, -s, s, c
+    return M
+
+
+def transform_normals(T: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """Normals of a primitive under T: (T^-T)_3x3 . n (the paper, after Turkowski), renormalized."""
+    A = np.linalg.inv(T).T[..., :3, :3]
+    n = np.einsum("...ij,...j->...i", A, normals)
+    return n / np.linalg.norm(n, axis=-1, keepdims=True)

@@ -1,0 +1,288 @@
+"""The tiled batch ray caster (paper Sec. 2.5, "geometry rendering").
+
+P hand hypotheses x V views are rendered in one launch into an atlas of P x V tiles of H x W
+pixels. Each pixel casts the ray of its tile camera and intersects it with every primitive that
+can cover it, as a quadric: with ``Tinv`` the inverse of ``camera_from_world . T`` (T = Tk . Ts,
+Eq. 2), the surface is ``X^T Q X = 0`` with ``Q = Tinv^T Q0 Tinv`` (Q0 = diag(1,1,1,-1) for the
+unit sphere, diag(1,1,0,-1) for the unit cylinder's side). Rays start at the camera centre, so in
+camera coordinates ``X = (s d, 1)`` and ``X^T Q X = a s^2 + 2 b s + c`` with c per primitive.
+Cylinders are clipped to ``0 <= z/w <= 1`` in their unit frame (the projective Ts of Eq. 1 keeps
+this exact, so a cone renders as a cone) and both caps are closed: the finger cones end inside the
+joint spheres either way, and the palm's closed ends are what its ellipsoid caps overlap.
+
+Culling: per (pose, view, primitive) the screen box of the primitive's bounding sphere (exact
+tangent planes through the camera centre, plus a pixel) is computed once per generation, then per
+8 x 8 pixel bin the list of primitives whose box meets it. A pixel tests only its bin's list,
+in primitive order, with the same arithmetic as the unculled path: the images are bit-identical.
+
+Multi-viewport clipping is implicit: each tile is its own field slice, so nothing bleeds.
+"""
+
+import math
+from dataclasses import dataclass
+from typing import NamedTuple, Sequence
+
+import numpy as np
+import taichi as ti
+
+from .camera import Camera
+from .fk import BatchedKinematics, rigid_inverse
+from .hand import CYLINDER, NUM_PRIMITIVES, HandModel
+
+K_PRIM = NUM_PRIMITIVES
+INF = 1e30
+
+
+@dataclass(frozen=True)
+class RenderSettings:
+    """Renderer settings. ``bin_size``: culling bin edge in pixels; ``near``: nearest hit (mm)."""
+
+    bin_size: int = 8
+    near: float = 1.0
+    cull: bool = True
+
+
+class RenderBuffers(NamedTuple):
+    """Host copies of an atlas (for tests, overlays and logging only).
+
+    depth: (P, V, H, W) mm along the ray, +inf where empty. normal: (P, V, H, W, 3) unit world
+    normals (zero where empty). primitive: (P, V, H, W) int32 front primitive id, -1 where empty.
+    silhouette: (P, V, H, W) bool.
+    """
+
+    depth: np.ndarray
+    normal: np.ndarray
+    primitive: np.ndarray
+    silhouette: np.ndarray
+
+
+@ti.data_oriented
+class TileRenderer:
+    """Renders P poses (``self.kin.poses``, filled in place) from V cameras into P x V tiles.
+
+    Args:
+        model: the hand model.
+        num_poses: P.
+        num_views: V.
+        height, width: tile size in pixels (a full-frame render is a single large tile).
+    """
+
+    def __init__(self, model: HandModel, num_poses: int, num_views: int, height: int, width: int | None = None,
+                 settings: RenderSettings = RenderSettings(), kinematics: BatchedKinematics | None = None):
+        width = height if width is None else width
+        if int(num_views) < 1 or int(height) < 1 or int(width) < 1:
+            raise ValueError(f"need num_views, height, width >= 1, got {num_views}, {height}, {width}")
+        self.settings = settings
+        self.kin = kinematics if kinematics is not None else BatchedKinematics(model, num_poses)
+        if self.kin.num_poses != int(num_poses):
+            raise ValueError("kinematics batch size does not match num_poses")
+        self.P, self.V, self.H, self.W = int(num_poses), int(num_views), int(height), int(width)
+        b = int(settings.bin_size)
+        self.bin = b
+        self.BY, self.BX = -(-self.H // b), -(-self.W // b)
+        P, V, H, W = self.P, self.V, self.H, self.W
+        # Views: camera_from_world and (fx, fy, cx, cy) of each tile camera.
+        self.view_from_world = ti.Matrix.field(4, 4, ti.f32, shape=V)
+        self.intrinsics = ti.Vector.field(4, ti.f32, shape=V)
+        # Per (pose, view, primitive): camera-frame quadric, the unit-frame z and w rows, screen box.
+        self.quadric = ti.Matrix.field(4, 4, ti.f32, shape=(P, V, K_PRIM))
+        self.zw_rows = ti.Vector.field(8, ti.f32, shape=(P, V, K_PRIM))
+        self.rect = ti.Vector.field(4, ti.i32, shape=(P, V, K_PRIM))  # i0, i1, j0, j1 inclusive
+        self.bin_count = ti.field(ti.i32, shape=(P, V, self.BY, self.BX))
+        self.bin_list = ti.field(ti.i32, shape=(P, V, self.BY, self.BX, K_PRIM))
+        # The atlas.
+        self.depth = ti.field(ti.f32, shape=(P, V, H, W))
+        self.normal = ti.Vector.field(3, ti.f32, shape=(P, V, H, W))
+        self.prim_id = ti.field(ti.i32, shape=(P, V, H, W))
+        self.cameras: list[Camera] = []
+
+    # ------------------------------------------------------------------ host-side set-up
+    def set_views(self, cameras: Sequence[Camera]) -> None:
+        """Upload V ideal-pinhole cameras whose image size is the tile size."""
+        if len(cameras) != self.V:
+            raise ValueError(f"expected {self.V} cameras, got {len(cameras)}")
+        for c in cameras:
+            if (c.width, c.height) != (self.W, self.H):
+                raise ValueError(f"camera {c.name!r} is {c.width}x{c.height}, the tiles are {self.W}x{self.H}")
+            if c.has_distortion:
+                raise ValueError(f"camera {c.name!r} has lens distortion; render with its undistorted (zoomed) camera")
+        self.cameras = list(cameras)
+        self.view_from_world.from_numpy(np.stack([c.camera_from_world for c in cameras]).astype(np.float32))
+        self.intrinsics.from_numpy(np.array([[c.K[0, 0], c.K[1, 1], c.K[0, 2], c.K[1, 2]] for c in cameras], np.float32))
+
+    def set_poses(self, poses) -> None:
+        self.kin.set_poses(poses)
+
+    # ------------------------------------------------------------------ kernels
+    @ti.kernel
+    def _setup(self):
+        for p, v, k in self.quadric:
+            G = self.view_from_world[v] @ self.kin.joints[p, self.kin.prim_joint[k]]
+            Tinv = self.kin.prim_shape_inv[k] @ rigid_inverse(G)
+            Q0 = ti.Matrix([[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, -1.0]], ti.f32)
+            if self.kin.prim_kind[k] == CYLINDER:
+                Q0[2, 2] = 0.0
+            self.quadric[p, v, k] = Tinv.transpose() @ Q0 @ Tinv
+            self.zw_rows[p, v, k] = ti.Vector([Tinv[2, 0], Tinv[2, 1], Tinv[2, 2], Tinv[2, 3],
+                                               Tinv[3, 0], Tinv[3, 1], Tinv[3, 2], Tinv[3, 3]], ti.f32)
+            # Screen box of the bounding sphere.
+            c4 = G @ ti.Vector([self.kin.bound_centre[k][0], self.kin.bound_centre[k][1], self.kin.bound_centre[k][2], 1.0], ti.f32)
+            r = self.kin.bound_radius[k]
+            fx, fy, cx, cy = self.intrinsics[v][0], self.intrinsics[v][1], self.intrinsics[v][2], self.intrinsics[v][3]
+            i0, i1, j0, j1 = 0, self.H - 1, 0, self.W - 1
+            if c4[2] + r < self.settings.near:
+                i0, i1, j0, j1 = 1, 0, 1, 0  # wholly behind the camera
+            elif c4[2] - r > self.settings.near:
+                z2r2 = c4[2] * c4[2] - r * r
+                sx = r * ti.sqrt(c4[0] * c4[0] + z2r2)
+                sy = r * ti.sqrt(c4[1] * c4[1] + z2r2)
+                u0 = fx * (c4[0] * c4[2] - sx) / z2r2 + cx
+                u1 = fx * (c4[0] * c4[2] + sx) / z2r2 + cx
+                w0 = fy * (c4[1] * c4[2] - sy) / z2r2 + cy
+                w1 = fy * (c4[1] * c4[2] + sy) / z2r2 + cy
+                if u1 < -2.0 or u0 > self.W + 1.0 or w1 < -2.0 or w0 > self.H + 1.0:
+                    i0, i1, j0, j1 = 1, 0, 1, 0
+                else:
+                    # Clamp before the integer cast so far-off boxes cannot overflow it.
+                    j0 = ti.max(ti.i32(ti.floor(ti.max(u0, -4.0))) - 1, 0)
+                    j1 = ti.min(ti.i32(ti.ceil(ti.min(u1, self.W + 4.0))) + 1, self.W - 1)
+                    i0 = ti.max(ti.i32(ti.floor(ti.max(w0, -4.0))) - 1, 0)
+                    i1 = ti.min(ti.i32(ti.ceil(ti.min(w1, self.H + 4.0))) + 1, self.H - 1)
+            self.rect[p, v, k] = ti.Vector([i0, i1, j0, j1])
+        for p, v, by, bx in self.bin_count:
+            n = 0
+            y0, y1 = by * self.bin, by * self.bin + self.bin - 1
+            x0, x1 = bx * self.bin, bx * self.bin + self.bin - 1
+            for k in range(K_PRIM):
+                rc = self.rect[p, v, k]
+                if rc[0] <= y1 and rc[1] >= y0 and rc[2] <= x1 and rc[3] >= x0:
+                    self.bin_list[p, v, by, bx, n] = k
+                    n += 1
+            self.bin_count[p, v, by, bx] = n
+
+    @ti.func
+    def intersect(self, p, v, k, dx, dy):
+        """Nearest hit of ray (dx, dy, 1) with primitive k: returns (s, surface) with s = INF for a
+        miss; surface 0 = quadric, 1 = cap z=0, 2 = cap z=1."""
+        Q = self.quadric[p, v, k]
+        a = (Q[0, 0] * dx * dx + Q[1, 1] * dy * dy + Q[2, 2] + 2.0 * (Q[0, 1] * dx * dy + Q[0, 2] * dx + Q[1, 2] * dy))
+        b = Q[0, 3] * dx + Q[1, 3] * dy + Q[2, 3]
+        c = Q[3, 3]
+        near = self.settings.near
+        best, surf = INF, 0
+        disc = b * b - a * c
+        if self.kin.prim_kind[k] != CYLINDER:
+            if disc >= 0.0 and a > 0.0:
+                sq = ti.sqrt(disc)
+                s0 = (-b - sq) / a
+                s1 = (-b + sq) / a
+                if s0 > near:
+                    best = s0
+                elif s1 > near:
+                    best = s1
+        else:
+            zw = self.zw_rows[p, v, k]
+            zd = zw[0] * dx + zw[1] * dy + zw[2]
+            wd = zw[4] * dx + zw[5] * dy + zw[6]
+            zc, wc = zw[3], zw[7]
+            if disc >= 0.0 and ti.abs(a) > 1e-20:
+                sq = ti.sqrt(disc)
+                for r in ti.static(range(2)):
+                    s = (-b + (2 * r - 1) * sq) / a
+                    lz, lw = zc + s * zd, wc + s * wd
+                    if s > near and s < best and lz * lw >= 0.0 and (lz - lw) * lw <= 0.0:
+                        best, surf = s, 0
+            if ti.abs(zd) > 1e-20:
+                s = -zc / zd
+                if s > near and s < best and (a * s + 2.0 * b) * s + c <= 0.0:
+                    best, surf = s, 1
+            if ti.abs(zd - wd) > 1e-20:
+                s = -(zc - wc) / (zd - wd)
+                if s > near and s < best and (a * s + 2.0 * b) * s + c <= 0.0:
+                    best, surf = s, 2
+        return best, surf
+
+    @ti.func
+    def surface_normal(self, p, v, k, surf, dx, dy, s):
+        """Unit normal (camera frame) at the hit, facing the camera."""
+        n = ti.Vector([0.0, 0.0, 0.0], ti.f32)
+        if surf == 0:
+            Q = self.quadric[p, v, k]
+            X = ti.Vector([s * dx, s * dy, s, 1.0], ti.f32)
+            g = Q @ X
+            n = ti.Vector([g[0], g[1], g[2]], ti.f32)
+        else:
+            zw = self.zw_rows[p, v, k]
+            n = ti.Vector([zw[0], zw[1], zw[2]], ti.f32)
+            if surf == 2:
+                n -= ti.Vector([zw[4], zw[5], zw[6]], ti.f32)
+        d = ti.Vector([dx, dy, 1.0], ti.f32)
+        if n.dot(d) > 0.0:
+            n = -n
+        return n.normalized(1e-30)
+
+    @ti.func
+    def pixel_ray(self, v, i, j):
+        fx, fy, cx, cy = self.intrinsics[v][0], self.intrinsics[v][1], self.intrinsics[v][2], self.intrinsics[v][3]
+        return (ti.f32(j) - cx) / fx, (ti.f32(i) - cy) / fy
+
+    @ti.kernel
+    def _cast(self, cull: ti.template()):
+        """Nearest hit per pixel: writes ``hit = 3 k + surface`` (or -1) and the ray parameter s."""
+        for p, v, i, j in self.depth:
+            dx, dy = self.pixel_ray(v, i, j)
+            best, best_hit = INF, -1
+            if ti.static(cull):
+                by, bx = i // self.bin, j // self.bin
+                for m in range(self.bin_count[p, v, by, bx]):
+                    k = self.bin_list[p, v, by, bx, m]
+                    rc = self.rect[p, v, k]
+                    if i >= rc[0] and i <= rc[1] and j >= rc[2] and j <= rc[3]:
+                        s, surf = self.intersect(p, v, k, dx, dy)
+                        if s < best:
+                            best, best_hit = s, 3 * k + surf
+            else:
+                for k in range(K_PRIM):
+                    s, surf = self.intersect(p, v, k, dx, dy)
+                    if s < best:
+                        best, best_hit = s, 3 * k + surf
+            self.prim_id[p, v, i, j] = best_hit
+            self.depth[p, v, i, j] = best
+
+    @ti.kernel
+    def _shade(self):
+        """Hit -> primitive id, world normal and depth along the ray (one code path for any cast)."""
+        for p, v, i, j in self.depth:
+            hit = self.prim_id[p, v, i, j]
+            if hit >= 0:
+                k, surf = hit // 3, hit % 3
+                dx, dy = self.pixel_ray(v, i, j)
+                s = self.depth[p, v, i, j]
+                n_cam = self.surface_normal(p, v, k, surf, dx, dy, s)
+                M = self.view_from_world[v]
+                self.normal[p, v, i, j] = ti.Vector([
+                    M[0, 0] * n_cam[0] + M[1, 0] * n_cam[1] + M[2, 0] * n_cam[2],
+                    M[0, 1] * n_cam[0] + M[1, 1] * n_cam[1] + M[2, 1] * n_cam[2],
+                    M[0, 2] * n_cam[0] + M[1, 2] * n_cam[1] + M[2, 2] * n_cam[2]], ti.f32)
+                self.depth[p, v, i, j] = s * ti.sqrt(dx * dx + dy * dy + 1.0)
+                self.prim_id[p, v, i, j] = k
+            else:
+                self.normal[p, v, i, j] = ti.Vector([0.0, 0.0, 0.0], ti.f32)
+
+    # ------------------------------------------------------------------ public
+    def prepare(self) -> None:
+        """Forward kinematics and per-primitive set-up for the poses in ``kin.poses``."""
+        self.kin.run()
+        self._setup()
+
+    def render(self, cull: bool | None = None) -> None:
+        """Render every (pose, view) tile from the poses already in the field (stays on device)."""
+        self.prepare()
+        self._cast(self.settings.cull if cull is None else bool(cull))
+        self._shade()
+
+    def to_numpy(self) -> RenderBuffers:
+        depth = self.depth.to_numpy()
+        depth[depth >= INF * 0.5] = np.inf
+        prim = self.prim_id.to_numpy()
+        return RenderBuffers(depth, self.normal.to_numpy(), prim, prim >= 0)
