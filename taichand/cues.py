@@ -1,0 +1,200 @@
+"""The observation model (paper Sec. 2.1), once per multiframe, on the host with OpenCV.
+
+Per view: a skin map o_s (skin-colour classifier or a given mask), an edge map o_e (Canny or a
+given map) and its distance transform o_d. The ROI step crops and resamples them into the S x S
+tiles the objective compares against, using the zoomed camera of each view.
+
+Default skin model: a box in YCrCb chroma, Cr in [133, 173] and Cb in [77, 127] (Chai & Ngan,
+1999), which ignores luma and so tolerates shading. The paper uses the Bayesian classifier of
+Argyros & Lourakis [14], which needs training data this package does not ship; pass your own
+masks (``mask=``) to use any other segmentation.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple, Sequence
+
+import cv2
+import numpy as np
+
+from .camera import Camera, square_box
+
+
+@dataclass(frozen=True)
+class SkinSettings:
+    cr_range: tuple[int, int] = (133, 173)
+    cb_range: tuple[int, int] = (77, 127)
+    open_kernel: int = 3  # morphological opening (pixels) that removes speckle; 0 disables
+
+
+@dataclass(frozen=True)
+class EdgeSettings:
+    canny_low: int = 50
+    canny_high: int = 150
+
+
+class Observation(NamedTuple):
+    """One view's cues at camera resolution: skin (H, W) uint8 0/1, edges (H, W) uint8 0/1 and
+    dist (H, W) float32 distance (pixels) to the nearest edge pixel."""
+
+    skin: np.ndarray
+    edges: np.ndarray
+    dist: np.ndarray
+
+
+def _check_image(image: np.ndarray, camera: Camera | None, what: str, channels: int | None) -> np.ndarray:
+    a = np.asarray(image)
+    if channels == 3 and (a.ndim != 3 or a.shape[2] != 3):
+        raise ValueError(f"{what} must be an (H, W, 3) colour image, got shape {a.shape}")
+    if channels == 1 and a.ndim != 2:
+        raise ValueError(f"{what} must be an (H, W) map, got shape {a.shape}")
+    if camera is not None and a.shape[:2] != (camera.height, camera.width):
+        raise ValueError(f"{what} is {a.shape[1]}x{a.shape[0]} but camera {camera.name!r} is "
+                         f"{camera.width}x{camera.height}")
+    return a
+
+
+def skin_map(rgb: np.ndarray, settings: SkinSettings = SkinSettings()) -> np.ndarray:
+    """RGB (H, W, 3) uint8 -> skin map (H, W) uint8 0/1."""
+    rgb = _check_image(rgb, None, "image", 3)
+    ycrcb = cv2.cvtColor(np.ascontiguousarray(rgb, dtype=np.uint8), cv2.COLOR_RGB2YCrCb)
+    lo = np.array([0, settings.cr_range[0], settings.cb_range[0]], np.uint8)
+    hi = np.array([255, settings.cr_range[1], settings.cb_range[1]], np.uint8)
+    m = cv2.inRange(ycrcb, lo, hi)
+    if settings.open_kernel > 0:
+        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (settings.open_kernel, settings.open_kernel))
+        m = cv2.morphologyEx(m, cv2.MORPH_OPEN, k)
+    return (m > 0).astype(np.uint8)
+
+
+def edge_map(rgb: np.ndarray, settings: EdgeSettings = EdgeSettings()) -> np.ndarray:
+    """RGB (H, W, 3) or grey (H, W) uint8 -> Canny edge map (H, W) uint8 0/1."""
+    a = np.asarray(rgb)
+    grey = cv2.cvtColor(np.ascontiguousarray(a, np.uint8), cv2.COLOR_RGB2GRAY) if a.ndim == 3 else a.astype(np.uint8)
+    return (cv2.Canny(grey, settings.canny_low, settings.canny_high) > 0).astype(np.uint8)
+
+
+def distance_transform(edges: np.ndarray) -> np.ndarray:
+    """Edge map (H, W) -> float32 Euclidean distance (pixels) to the nearest edge pixel; a map with
+    no edges gives the image diagonal everywhere."""
+    e = np.asarray(edges) > 0
+    if not e.any():
+        return np.full(e.shape, float(np.hypot(*e.shape)), np.float32)
+    return cv2.distanceTransform((~e).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+
+
+class Undistorter:
+    """Maps a distorted camera's images onto its ideal pinhole (same K), cached per camera."""
+
+    def __init__(self, camera: Camera):
+        self.camera = camera
+        self.maps = cv2.initUndistortRectifyMap(camera.K, camera.dist, None, camera.K, camera.size, cv2.CV_32FC1)
+
+    def __call__(self, image: np.ndarray, nearest: bool = False) -> np.ndarray:
+        return cv2.remap(image, *self.maps, cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR)
+
+
+def observe(camera: Camera, rgb: np.ndarray | None = None, mask: np.ndarray | None = None,
+            edges: np.ndarray | None = None, skin: SkinSettings = SkinSettings(),
+            edge: EdgeSettings = EdgeSettings(), undistorter: Undistorter | None = None) -> Observation:
+    """One view's observation cues. ``mask`` / ``edges`` (0/1 or 0/255) replace skin detection /
+    Canny; ``rgb`` is needed for whichever is not given. Distorted cameras are undistorted first."""
+    if rgb is None and (mask is None or edges is None):
+        raise ValueError(f"camera {camera.name!r}: need an RGB image unless both a mask and an edge map are given")
+    if rgb is not None:
+        rgb = _check_image(rgb, camera, f"camera {camera.name!r}: image", 3)
+    s = (_check_image(mask, camera, f"camera {camera.name!r}: mask", 1) > 0).astype(np.uint8) if mask is not None else skin_map(rgb, skin)
+    e = (_check_image(edges, camera, f"camera {camera.name!r}: edge map", 1) > 0).astype(np.uint8) if edges is not None else edge_map(rgb, edge)
+    if camera.has_distortion:
+        und = undistorter or Undistorter(camera)
+        s, e = und(s, nearest=True), und(e, nearest=True)
+    return Observation(s, e, distance_transform(e))
+
+
+# ----------------------------------------------------------------------------- noise (Sec. 3.1)
+def add_disc_noise(label_map: np.ndarray, fraction: float, rng: np.random.Generator,
+                   max_radius: float | None = None) -> np.ndarray:
+    """Flip all labels in discs of random centre and radius until ``fraction`` of the pixels differ
+    from the input (the paper's segmentation noise). Returns a new uint8 0/1 map."""
+    if not 0.0 <= fraction < 1.0:
+        raise ValueError(f"noise fraction must be in [0, 1), got {fraction}")
+    src = (np.asarray(label_map) > 0).astype(np.uint8)
+    out = src.copy()
+    H, W = src.shape
+    target = fraction * H * W
+    if target <= 0:
+        return out
+    rmax = max_radius if max_radius is not None else max(2.0, 0.03 * min(H, W))
+    flipped = 0
+    while flipped < target:
+        cy, cx = rng.uniform(0, H), rng.uniform(0, W)
+        r = rng.uniform(1.0, rmax)
+        y0, y1 = max(int(cy - r), 0), min(int(cy + r) + 1, H)
+        x0, x1 = max(int(cx - r), 0), min(int(cx + r) + 1, W)
+        yy, xx = np.ogrid[y0:y1, x0:x1]
+        disc = (yy - cy) ** 2 + (xx - cx) ** 2 <= r * r
+        before = (out[y0:y1, x0:x1] != src[y0:y1, x0:x1])[disc].sum()
+        out[y0:y1, x0:x1][disc] ^= 1
+        after = (out[y0:y1, x0:x1] != src[y0:y1, x0:x1])[disc].sum()
+        flipped += int(after) - int(before)
+    return out
+
+
+def noisy_observation(obs: Observation, skin_fraction: float, rng: np.random.Generator) -> Observation:
+    """Skin map flipped at ``skin_fraction``, edge map at a third of it (the paper's protocol)."""
+    s = add_disc_noise(obs.skin, skin_fraction, rng)
+    e = add_disc_noise(obs.edges, skin_fraction / 3.0, rng, max_radius=2.0)
+    return Observation(s, e, distance_transform(e))
+
+
+# ----------------------------------------------------------------------------- ROI and tiles
+class Tiles(NamedTuple):
+    """Observation tiles for V views: skin (V, S, S) float32 0/1, dist (V, S, S) float32 in tile
+    pixels (clamped), the zoomed cameras, the boxes (x0, y0, size) and whether each view's box
+    meets its image."""
+
+    skin: np.ndarray
+    dist: np.ndarray
+    cameras: list
+    boxes: list
+    in_view: np.ndarray
+
+
+def roi_box(camera: Camera, points_in_world: np.ndarray, margin: float = 0.1, min_size: float = 24.0):
+    """Square box (x0, y0, size) around the projection of ``points_in_world`` plus ``margin``."""
+    uv = camera.project(points_in_world)
+    if not np.isfinite(uv).any():
+        return None
+    return square_box(uv, margin=margin, min_size=min_size)
+
+
+def box_from_mask(skin: np.ndarray, margin: float = 0.1, min_size: float = 24.0):
+    """Square box around the skin pixels of a map, or None when there are none."""
+    ys, xs = np.nonzero(skin)
+    if len(xs) == 0:
+        return None
+    return square_box(np.stack([xs, ys], 1), margin=margin, min_size=min_size)
+
+
+def make_tiles(cameras: Sequence[Camera], observations: Sequence[Observation], boxes: Sequence, tile: int,
+               dist_clamp: float) -> Tiles:
+    """Crop and resample each view's cues into a ``tile x tile`` tile of its box."""
+    V = len(cameras)
+    skin = np.zeros((V, tile, tile), np.float32)
+    dist = np.full((V, tile, tile), dist_clamp, np.float32)
+    zoomed, used, in_view = [], [], np.zeros(V, bool)
+    for v, (cam, obs, box) in enumerate(zip(cameras, observations, boxes)):
+        if box is None:  # the hand projects nowhere in front of this camera
+            box = (0.0, 0.0, float(max(cam.width, cam.height)))
+        x0, y0, size = box
+        in_view[v] = x0 < cam.width and y0 < cam.height and x0 + size > 0 and y0 + size > 0
+        A = Camera.zoom_affine(box, tile)
+        s = cv2.warpAffine(obs.skin.astype(np.float32), A, (tile, tile), flags=cv2.INTER_LINEAR,
+                           borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+        skin[v] = (s >= 0.5).astype(np.float32)
+        d = cv2.warpAffine(obs.dist, A, (tile, tile), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                           borderValue=1e6)
+        dist[v] = np.minimum(d * (tile / size), dist_clamp)
+        zoomed.append(cam.zoom(box, tile))
+        used.append(box)
+    return Tiles(skin, dist, zoomed, used, in_view)

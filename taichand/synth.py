@@ -1,0 +1,227 @@
+"""The paper's synthetic world (Sec. 3.1): a 360-pose motion of the model observed by 8 cameras
+surrounding it, with observations synthesized by rendering and optional segmentation noise.
+
+``SceneRenderer`` renders full frames (one large tile per camera, the same ray caster) and turns
+them into skin / edge / distance observations, or shaded RGB frames for the skin-detection path.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple, Sequence
+
+import numpy as np
+
+from . import pose as P
+from .camera import CameraRig
+from .cues import Observation, distance_transform, noisy_observation
+from .hand import HandModel
+
+#: Views in the order the paper would add them (large baselines, complementary directions first):
+#: for the default 8-camera ring, 2 views = opposite sides at different heights, 4 = every other.
+VIEW_ORDER_8 = (0, 5, 2, 7, 4, 1, 6, 3)
+
+#: Skin colour for synthetic RGB frames (RGB), inside the default YCrCb skin box when shaded.
+SKIN_RGB = np.array([222.0, 170.0, 138.0])
+
+
+def view_subset(n_views: int, total: int = 8) -> list[int]:
+    """Indices of ``n_views`` cameras of a ``total``-camera ring, chosen as complementary as possible."""
+    if not 1 <= n_views <= total:
+        raise ValueError(f"n_views must be in [1, {total}], got {n_views}")
+    if total == 8:
+        return sorted(VIEW_ORDER_8[:n_views])
+    return sorted(np.linspace(0, total, n_views, endpoint=False).astype(int).tolist())
+
+
+class SceneRenderer:
+    """Full-frame renders of one pose from every camera of a rig (all cameras one size).
+
+    Needs Taichi initialized (:func:`taichand.init`)."""
+
+    def __init__(self, model: HandModel, rig: CameraRig, settings=None):
+        from .objective import EdgeDetector, ObjectiveSettings
+        from .render import TileRenderer
+
+        sizes = {(c.width, c.height) for c in rig}
+        if len(sizes) != 1:
+            raise ValueError(f"SceneRenderer needs cameras of one size, got {sorted(sizes)}")
+        (W, H), = sizes
+        self.model, self.rig = model, rig
+        self.renderer = TileRenderer(model, 1, len(rig), H, W)
+        self.renderer.set_views(list(rig))
+        self.edges = EdgeDetector(self.renderer, settings or ObjectiveSettings())
+
+    def render(self, pose):
+        self.renderer.set_poses(np.asarray(pose, np.float64).reshape(1, -1))
+        self.renderer.render()
+        return self.renderer.to_numpy()
+
+    def observations(self, pose) -> list[Observation]:
+        """Skin = rendered silhouette, edges = rendered edges, their distance transform."""
+        buf = self.render(pose)
+        edges = self.edges.edge_map()[0]
+        return [Observation(buf.silhouette[0, v].astype(np.uint8), edges[v], distance_transform(edges[v]))
+                for v in range(len(self.rig))]
+
+    def rgb(self, pose, background: Sequence[np.ndarray] | None = None) -> list[np.ndarray]:
+        """Shaded skin-coloured hand over ``background`` images (default: :func:`backgrounds`)."""
+        buf = self.render(pose)
+        bgs = background if background is not None else backgrounds(self.rig)
+        out = []
+        for v, cam in enumerate(self.rig):
+            n_cam = buf.normal[0, v] @ cam.R.T  # world -> camera
+            shade = np.clip(0.35 + 0.65 * np.clip(-n_cam[..., 2], 0, 1), 0, 1)[..., None]
+            img = np.where(buf.silhouette[0, v][..., None], SKIN_RGB * shade, bgs[v])
+            out.append(np.clip(img, 0, 255).astype(np.uint8))
+        return out
+
+
+def backgrounds(rig: CameraRig, seed: int = 0) -> list[np.ndarray]:
+    """Textured, non-skin backgrounds (smooth blue-grey noise), one per camera."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    out = []
+    for cam in rig:
+        noise = rng.uniform(0, 1, (max(cam.height // 16, 2), max(cam.width // 16, 2), 3))
+        noise = cv2.resize(noise, (cam.width, cam.height), interpolation=cv2.INTER_CUBIC)
+        base = np.array([70.0, 95.0, 120.0])
+        out.append(np.clip(base + 40.0 * (noise - 0.5), 0, 255))
+    return out
+
+
+# ----------------------------------------------------------------------------- motion
+def _smooth(t: float) -> float:
+    return 0.5 - 0.5 * np.cos(np.pi * np.clip(t, 0.0, 1.0))
+
+
+def _slerp(q0: np.ndarray, q1: np.ndarray, t: float) -> np.ndarray:
+    d = float(np.dot(q0, q1))
+    if d < 0:
+        q1, d = -q1, -d
+    if d > 0.9995:
+        q = q0 + t * (q1 - q0)
+        return q / np.linalg.norm(q)
+    th = np.arccos(d)
+    return (np.sin((1 - t) * th) * q0 + np.sin(t * th) * q1) / np.sin(th)
+
+
+def _fingers(thumb=(0.0, 0.0, 0.0, 0.0), index=(0.0, 0.0, 0.0, 0.0), middle=(0.0, 0.0, 0.0, 0.0),
+             ring=(0.0, 0.0, 0.0, 0.0), little=(0.0, 0.0, 0.0, 0.0)) -> np.ndarray:
+    return np.array(list(thumb) + list(index) + list(middle) + list(ring) + list(little), float)
+
+
+def _key(frame, t=(0, 0, 0), rot=((1, 0, 0), 0.0), fingers=None):
+    q = P.quat_from_axis_angle(rot[0], rot[1])
+    return frame, np.asarray(t, float), q, (fingers if fingers is not None else _fingers())
+
+
+_RELAXED = _fingers((0.1, 0.1, 0.15, 0.1), (0.15, 0.05, 0.2, 0.1), (0.15, 0.0, 0.2, 0.1),
+                    (0.2, -0.05, 0.25, 0.15), (0.25, -0.1, 0.3, 0.15))
+_SPREAD = _fingers((-0.2, 0.6, 0.0, 0.0), (0.0, 0.3, 0.0, 0.0), (0.0, 0.0, 0.0, 0.0),
+                   (0.0, -0.25, 0.0, 0.0), (0.0, -0.32, 0.0, 0.0))
+_POINT = _fingers((0.6, 0.2, 0.6, 0.6), (0.05, 0.0, 0.1, 0.05), (1.3, 0.0, 1.5, 0.9),
+                  (1.3, 0.0, 1.5, 0.9), (1.3, 0.0, 1.5, 0.9))
+_WAVE_F = _fingers((0.3, 0.3, 0.4, 0.3), (0.9, 0.1, 1.0, 0.6), (0.2, 0.0, 0.3, 0.2),
+                   (0.9, 0.0, 1.0, 0.6), (0.2, -0.1, 0.3, 0.2))
+_GRASP = _fingers((0.5, 0.5, 0.5, 0.5), (0.9, 0.05, 1.0, 0.6), (0.95, 0.0, 1.05, 0.65),
+                  (1.0, -0.05, 1.1, 0.7), (1.05, -0.1, 1.15, 0.7))
+_FIST = _fingers((0.7, 0.3, 0.8, 0.9), (1.5, 0.0, 1.7, 1.1), (1.5, 0.0, 1.7, 1.1),
+                 (1.5, 0.0, 1.7, 1.1), (1.5, 0.0, 1.7, 1.1))
+
+#: Keyframes of the 360-frame motion: waving (simple) -> counting / spreading -> turning the
+#: palm -> closing into a cylindrical grasp and a fist (complex).
+_KEYFRAMES = [
+    _key(0, (0, 0, 0), ((0, 1, 0), 0.0), _RELAXED),
+    _key(30, (10, 0, 0), ((0, 1, 0), 0.55), _RELAXED),
+    _key(60, (-10, 0, 5), ((0, 1, 0), -0.55), _RELAXED),
+    _key(90, (0, 5, 0), ((1, 0, 0), 0.3), _SPREAD),
+    _key(120, (0, 0, 0), ((0, 0, 1), 0.4), _POINT),
+    _key(150, (5, -5, 5), ((0, 0, 1), -0.3), _WAVE_F),
+    _key(180, (0, 0, 0), ((1, 0, 0), -0.3), _SPREAD),
+    _key(210, (10, 10, 0), ((0, 1, 0), 1.1), _RELAXED),
+    _key(240, (0, 0, 10), ((0, 1, 0), 2.0), _GRASP),
+    _key(270, (-10, 0, 0), ((1, 1, 0), 0.8), _GRASP),
+    _key(300, (0, 10, 0), ((0, 1, 0), 0.4), _FIST),
+    _key(330, (5, 0, -5), ((1, 0, 0), 0.5), _GRASP),
+    _key(359, (0, 0, 0), ((0, 0, 1), 0.3), _RELAXED),
+]
+
+
+def motion(num_frames: int = 360, seed: int = 0, centre=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """(num_frames, 27) ground-truth poses: the keyframed motion resampled to ``num_frames``,
+    with small seeded variations of the keyframes (seed 0 = the canonical sequence)."""
+    if int(num_frames) < 1:
+        raise ValueError(f"num_frames must be >= 1, got {num_frames}")
+    rng = np.random.default_rng(seed)
+    keys = []
+    for f, t, q, fing in _KEYFRAMES:
+        if seed:
+            t = t + rng.normal(0, 5, 3)
+            q = P.quat_multiply(P.quat_from_axis_angle(rng.normal(size=3), rng.normal(0, 0.1)), q)
+            fing = fing + rng.normal(0, 0.05, 20)
+        keys.append((f / 359.0, t, q, fing))
+    out = np.zeros((int(num_frames), P.NUM_PARAMS))
+    for n in range(int(num_frames)):
+        u = n / max(int(num_frames) - 1, 1)
+        k = min(np.searchsorted([k[0] for k in keys], u, side="right") - 1, len(keys) - 2)
+        (u0, t0, q0, f0), (u1, t1, q1, f1) = keys[k], keys[k + 1]
+        s = _smooth((u - u0) / (u1 - u0))
+        out[n, :3] = np.asarray(centre) + t0 + s * (t1 - t0)
+        out[n, 3:7] = _slerp(q0, q1, s)
+        out[n, 7:] = f0 + s * (f1 - f0)
+    out[:, 7:] = np.clip(out[:, 7:], P.LOWER[7:], P.UPPER[7:])
+    return out
+
+
+class SyntheticFrame(NamedTuple):
+    index: int
+    pose: np.ndarray
+    observations: list
+
+
+@dataclass
+class SyntheticSequence:
+    """Ground truth + rendered observations, produced frame by frame (as they would arrive live).
+
+    Args:
+        rig: the cameras (default: the paper's 8-camera ring, 320x240).
+        num_frames: length (360 in the paper).
+        noise: fraction of skin-map pixels flipped (edges: a third of it); 0 = clean.
+        seed: motion variation and noise seed.
+    """
+
+    model: HandModel
+    rig: CameraRig
+    num_frames: int = 360
+    noise: float = 0.0
+    seed: int = 0
+
+    def __post_init__(self):
+        self.poses = motion(self.num_frames, self.seed)
+        self._scene = None
+
+    @property
+    def scene(self) -> SceneRenderer:
+        if self._scene is None:
+            self._scene = SceneRenderer(self.model, self.rig)
+        return self._scene
+
+    def __len__(self) -> int:
+        return self.num_frames
+
+    def frame(self, n: int) -> SyntheticFrame:
+        obs = self.scene.observations(self.poses[n])
+        if self.noise > 0:
+            rng = np.random.default_rng([self.seed, n])
+            obs = [noisy_observation(o, self.noise, rng) for o in obs]
+        return SyntheticFrame(n, self.poses[n], obs)
+
+    def __iter__(self):
+        for n in range(self.num_frames):
+            yield self.frame(n)
+
+
+def default_rig(n_views: int = 8, width: int = 320, height: int = 240) -> CameraRig:
+    """The paper-like rig: an 8-camera ring at 650 mm, subset to ``n_views`` complementary views."""
+    return CameraRig.ring(8, radius=650.0, width=width, height=height).subset(view_subset(n_views))
