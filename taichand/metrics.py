@@ -1,0 +1,28 @@
+"""3D errors in mm (paper Sec. 3.1): mean distance of the five fingertips and the palm centre."""
+from typing import NamedTuple
+
+import numpy as np
+
+
+class ErrorSummary(NamedTuple):
+    mean_mm: float  # the paper's metric, over all frames
+    per_frame_mm: np.ndarray  # (F,)
+    per_point_mm: np.ndarray  # (F, N) distance of each point
+    share_under_10mm: float
+    share_under_20mm: float
+
+
+def point_errors(estimate, truth) -> np.ndarray:
+    """(..., N, 3) estimated and true points (mm) -> (..., N) Euclidean distances."""
+    a, b = np.asarray(estimate, np.float64), np.asarray(truth, np.float64)
+    if a.shape != b.shape or a.shape[-1] != 3:
+        raise ValueError(f"estimate and truth must have the same (..., N, 3) shape, got {a.shape} and {b.shape}")
+    return np.linalg.norm(a - b, axis=-1)
+
+
+def summarize(estimate, truth) -> ErrorSummary:
+    """Errors of (F, N, 3) point sets: with the 6 reference points this is the paper's metric."""
+    d = point_errors(estimate, truth)
+    d = d.reshape(-1, d.shape[-1])
+    per_frame = d.mean(axis=1)
+    return ErrorSummary(float(per_frame.mean()), per_frame, d, float((per_frame < 10).mean()), float((per_frame < 20).mean()))

@@ -1,0 +1,293 @@
+"""The per-multiframe loop (paper Sec. 2.4 "tracking"): ROI, observation tiles, PSO, result.
+
+Temporal continuity: the swarm of multiframe t+1 is the solution of t plus perturbations
+(DESIGN.md standard deviations). Initialization, when no pose is given: skin-blob centroids are
+triangulated across views for the position, then a wide PSO search over orientation and finger
+configuration with a larger budget. Loss: when E per seeing view stays above a threshold for a few
+frames, or the hand leaves every view, the estimate says so and the tracker re-initializes.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+from typing import NamedTuple, Sequence
+
+import cv2
+import numpy as np
+
+from . import pose as P
+from .camera import Camera, CameraRig
+from .cues import EdgeSettings, Observation, SkinSettings, Undistorter, box_from_mask, make_tiles, observe, roi_box
+from .hand import HandModel
+from .objective import Objective, ObjectiveSettings
+from .pso import PSOSettings, Swarm
+from .render import TileRenderer
+
+TRACKING, INITIALIZED, REINITIALIZED, LOST = "tracking", "initialized", "reinitialized", "lost"
+
+
+@dataclass(frozen=True)
+class TrackerSettings:
+    """The per-frame budget (``particles`` x ``generations``) is the knob that matters.
+
+    tile: tile edge in pixels. roi_margin: ROI padding, as a fraction of the box.
+    sigma: per-parameter perturbation std (27,). lost_score: E per seeing view above which a frame
+    counts as bad; lost_frames: that many bad frames in a row = lost. init_*: the wide search.
+    """
+
+    particles: int = 64
+    generations: int = 25
+    tile: int = 64
+    roi_margin: float = 0.15
+    sigma: tuple = tuple(P.DEFAULT_SIGMA)
+    seed: int = 0
+    objective: ObjectiveSettings = field(default_factory=ObjectiveSettings)
+    pso: PSOSettings = field(default_factory=PSOSettings)
+    lost_score: float = 25.0
+    lost_frames: int = 3
+    init_particles: int = 128
+    init_generations: int = 40
+    init_restarts: int = 3
+    init_position_sigma_mm: float = 40.0
+    min_blob_pixels: int = 30
+
+    def __post_init__(self):
+        for name in ("particles", "generations", "tile", "init_particles", "init_generations", "init_restarts", "lost_frames"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, np.integer)) or v < 1:
+                raise ValueError(f"TrackerSettings.{name} must be a positive integer, got {v!r}")
+        if len(self.sigma) != P.NUM_PARAMS or not np.all(np.isfinite(self.sigma)) or np.any(np.asarray(self.sigma) < 0):
+            raise ValueError("TrackerSettings.sigma must be 27 finite non-negative numbers")
+
+
+class Estimate(NamedTuple):
+    """One multiframe's result. pose (27,), score (E of the pose; None when nothing was scored),
+    keypoints (21, 3) and reference_points (6, 3) in mm (world), generation_scores (G,) best E
+    after each generation, timings (stage -> seconds), status, boxes (per view ROI or None)."""
+
+    frame: int
+    pose: np.ndarray
+    score: float | None
+    keypoints: np.ndarray
+    reference_points: np.ndarray
+    generation_scores: np.ndarray
+    timings: dict
+    status: str
+    boxes: list
+
+
+class _Engine:
+    """Renderer + objective + swarm for one batch size, the swarm writing the poses in place."""
+
+    def __init__(self, model, views: int, particles: int, tile: int, settings: TrackerSettings, max_generations: int):
+        self.renderer = TileRenderer(model, particles, views, tile)
+        self.objective = Objective(self.renderer, settings.objective)
+        self.swarm = Swarm(particles, P.NUM_PARAMS, P.LOWER, P.UPPER, settings.pso, max_generations=max_generations,
+                           positions=self.renderer.kin.poses)
+
+    def set_tiles(self, tiles, weights) -> None:
+        self.renderer.set_views(tiles.cameras)
+        self.objective.set_observation(tiles.skin, tiles.dist, weights)
+
+    def run(self, centre, sigma, seed: int, generations: int):
+        sw = self.swarm
+        sw.reset_around(centre, sigma, seed)
+        for g in range(generations):
+            self.objective.evaluate()
+            sw.tell(self.objective.E)
+            if g < generations - 1:
+                sw.step()
+        return sw.result()
+
+
+def _frame_seed(seed: int, frame: int, salt: int = 0) -> int:
+    return int(np.random.SeedSequence([seed, frame, salt]).generate_state(1)[0])
+
+
+def normalize_pose(x: np.ndarray) -> np.ndarray:
+    x = np.asarray(x, np.float64).copy()
+    n = np.linalg.norm(x[3:7])
+    x[3:7] = x[3:7] / n if n > 1e-9 else [1.0, 0.0, 0.0, 0.0]
+    if x[3] < 0:
+        x[3:7] *= -1
+    return x
+
+
+def triangulate(cameras: Sequence[Camera], points_px: Sequence[np.ndarray]) -> np.ndarray:
+    """Linear (DLT) triangulation of one point seen at ``points_px[i]`` by ``cameras[i]``."""
+    rows = []
+    for cam, (u, v) in zip(cameras, points_px):
+        Pm = cam.K @ np.c_[cam.R, cam.t]
+        rows += [u * Pm[2] - Pm[0], v * Pm[2] - Pm[1]]
+    _, _, vt = np.linalg.svd(np.array(rows))
+    X = vt[-1]
+    return X[:3] / X[3]
+
+
+def largest_blob(skin: np.ndarray):
+    """(pixel count, centroid (u, v), mask) of the largest connected skin blob, or None."""
+    n, labels, stats, cents = cv2.connectedComponentsWithStats(skin.astype(np.uint8), connectivity=8)
+    if n <= 1:
+        return None
+    k = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+    return int(stats[k, cv2.CC_STAT_AREA]), cents[k], labels == k
+
+
+class Tracker:
+    """Tracks one hand through multiframes from a calibrated rig.
+
+    Args:
+        model: the hand model (size settings included).
+        rig: the cameras, in the order observations are given.
+        settings: budget and behaviour.
+        init_pose: the first frame's pose (27,); None = find the hand automatically.
+    Needs Taichi initialized (:func:`taichand.init`).
+    """
+
+    def __init__(self, model: HandModel, rig: CameraRig, settings: TrackerSettings = TrackerSettings(), init_pose=None):
+        self.model, self.rig, self.settings = model, rig, settings
+        # Observations are undistorted onto each camera's ideal pinhole, so ROI maths uses those.
+        self.ideal = [Camera(c.name, c.width, c.height, c.K, c.R, c.t) for c in rig]
+        self._undistort = {c.name: Undistorter(c) for c in rig if c.has_distortion}
+        gmax = max(settings.generations, settings.init_generations)
+        self.engine = _Engine(model, len(rig), settings.particles, settings.tile, settings, gmax)
+        self._wide: _Engine | None = None
+        self.frame = 0
+        self._bad = 0
+        self.reset(init_pose)
+
+    def reset(self, pose=None) -> None:
+        """Forget the past; start from ``pose`` (or search for the hand on the next frame)."""
+        if pose is not None:
+            pose = P.check_poses(pose, "init pose")
+            if pose.shape != (P.NUM_PARAMS,):
+                raise ValueError(f"init pose must have {P.NUM_PARAMS} numbers, got shape {pose.shape}")
+        self.pose = None if pose is None else normalize_pose(pose)
+        self._bad = 0
+
+    # ------------------------------------------------------------------ observations
+    def observe(self, images=None, masks=None, edges=None, skin: SkinSettings = SkinSettings(),
+                edge: EdgeSettings = EdgeSettings()) -> list[Observation]:
+        """Cues for one multiframe from per-camera RGB images and / or masks and edge maps."""
+        V = len(self.rig)
+        lists = {}
+        for name, val in (("images", images), ("masks", masks), ("edges", edges)):
+            if val is not None and len(val) != V:
+                raise ValueError(f"{name}: expected {V} (one per camera), got {len(val)}")
+            lists[name] = val if val is not None else [None] * V
+        return [observe(c, lists["images"][v], lists["masks"][v], lists["edges"][v], skin, edge, self._undistort.get(c.name))
+                for v, c in enumerate(self.rig)]
+
+    def track(self, images=None, masks=None, edges=None) -> Estimate:
+        t0 = time.perf_counter()
+        obs = self.observe(images, masks, edges)
+        t_obs = time.perf_counter() - t0
+        est = self.step(obs)
+        est.timings["observe"] = t_obs
+        est.timings["total"] += t_obs
+        return est
+
+    # ------------------------------------------------------------------ the loop
+    def step(self, observations: Sequence[Observation]) -> Estimate:
+        """Process one multiframe of observations (one per camera) and return the estimate."""
+        if len(observations) != len(self.rig):
+            raise ValueError(f"expected {len(self.rig)} observations (one per camera), got {len(observations)}")
+        for c, o in zip(self.rig, observations):
+            if o.skin.shape != (c.height, c.width):
+                raise ValueError(f"camera {c.name!r}: observation is {o.skin.shape[1]}x{o.skin.shape[0]}, "
+                                 f"calibration says {c.width}x{c.height}")
+        t_start = time.perf_counter()
+        timings = {}
+        frame = self.frame
+        self.frame += 1
+        if not any(o.skin.any() for o in observations):
+            # The hand left every view: keep the last pose, say so, search when it returns.
+            self._bad = self.settings.lost_frames
+            return self._estimate(frame, self.pose, None, np.zeros(0), timings, LOST, [None] * len(self.rig), t_start)
+        if self.pose is None or self._bad >= self.settings.lost_frames:
+            status = INITIALIZED if self.pose is None else REINITIALIZED
+            found = self._initialize(observations, frame, timings)
+            if found is None:
+                return self._estimate(frame, self.pose, None, np.zeros(0), timings, LOST, [None] * len(self.rig), t_start)
+            self.pose = found
+            self._bad = 0
+        else:
+            status = TRACKING
+        pose, score, history, boxes, weights = self._optimize(self.engine, self.pose, observations, frame, timings,
+                                                              self.settings.generations, np.asarray(self.settings.sigma))
+        per_view = score / max(float(weights.sum()), 1.0)
+        self._bad = self._bad + 1 if per_view > self.settings.lost_score else 0
+        if status == TRACKING and self._bad >= self.settings.lost_frames:
+            status = LOST
+        self.pose = pose
+        return self._estimate(frame, pose, score, history, timings, status, boxes, t_start)
+
+    def _optimize(self, engine: _Engine, centre, observations, frame, timings, generations, sigma, boxes=None, salt=0):
+        t0 = time.perf_counter()
+        if boxes is None:
+            pts = self.model.surface_points(centre)
+            boxes = [roi_box(c, pts, self.settings.roi_margin) for c in self.ideal]
+        tiles = make_tiles(self.ideal, observations, boxes, self.settings.tile, self.settings.objective.dist_clamp)
+        weights = tiles.in_view.astype(np.float32)
+        engine.set_tiles(tiles, weights)
+        t1 = time.perf_counter()
+        res = engine.run(centre, sigma, _frame_seed(self.settings.seed, frame, salt), generations)
+        t2 = time.perf_counter()
+        timings["roi"] = timings.get("roi", 0.0) + (t1 - t0)
+        timings["optimize"] = timings.get("optimize", 0.0) + (t2 - t1)
+        return normalize_pose(res.x), res.score, res.history, tiles.boxes, weights
+
+    def _initialize(self, observations, frame, timings):
+        """Find the hand: triangulate skin blobs, then a wide PSO over orientation and fingers."""
+        t0 = time.perf_counter()
+        s = self.settings
+        cams, cents, boxes = [], [], []
+        for cam, o in zip(self.ideal, observations):
+            blob = largest_blob(o.skin)
+            if blob is None or blob[0] < s.min_blob_pixels:
+                boxes.append(None)
+                continue
+            cams.append(cam)
+            cents.append(blob[1])
+            boxes.append(box_from_mask(blob[2], margin=s.roi_margin))
+        if not cams:
+            return None
+        if len(cams) >= 2:
+            position = triangulate(cams, cents)
+        else:  # one view: depth from the blob's size against a typical hand extent
+            cam, (u, v) = cams[0], cents[0]
+            size = [b for b in boxes if b is not None][0][2]
+            z = cam.K[0, 0] * 200.0 * self.model.scale / size
+            ray = np.linalg.solve(cam.K, [u, v, 1.0])
+            position = cam.R.T @ (ray * z - cam.t)
+        # Views that see no blob still constrain the search (absence of skin), via the predicted box.
+        guess = P.rest_pose(position)
+        guess[7:] = np.clip([0.3, 0.0, 0.3, 0.2] * 5, P.LOWER[7:], P.UPPER[7:])  # a relaxed hand
+        pts = self.model.surface_points(guess)
+        boxes = [b if b is not None else roi_box(c, pts, 0.5) for b, c in zip(boxes, self.ideal)]
+        if self._wide is None:
+            self._wide = _Engine(self.model, len(self.rig), s.init_particles, s.tile, s, s.init_generations)
+        sigma = np.r_[[s.init_position_sigma_mm] * 3, [1.0] * 4, [0.6] * 20]
+        # A search window around the triangulated point: without it the swarm can escape to poses
+        # that render nothing (E = 1 per view), which beat any misaligned hand's chamfer term.
+        lo, hi = P.LOWER.copy(), P.UPPER.copy()
+        lo[:3], hi[:3] = position - 2.5 * s.init_position_sigma_mm, position + 2.5 * s.init_position_sigma_mm
+        self._wide.swarm.set_bounds(lo, hi)
+        best = None
+        for r in range(s.init_restarts):
+            pose, score, _, _, _ = self._optimize(self._wide, guess, observations, frame, timings, s.init_generations,
+                                                  sigma, boxes=boxes, salt=100 + r)
+            if best is None or score < best[1]:
+                best = (pose, score)
+        timings["initialize"] = time.perf_counter() - t0
+        return best[0]
+
+    def _estimate(self, frame, pose, score, history, timings, status, boxes, t_start) -> Estimate:
+        t0 = time.perf_counter()
+        if pose is None:
+            pose = P.rest_pose()
+        kp = self.model.keypoints(pose)
+        ref = self.model.reference_points(pose)
+        timings["finish"] = time.perf_counter() - t0
+        timings["total"] = time.perf_counter() - t_start
+        return Estimate(frame, pose, None if score is None else float(score), kp, ref, np.asarray(history), timings, status, boxes)

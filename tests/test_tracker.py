@@ -1,0 +1,88 @@
+"""The tracker end to end on short synthetic excerpts (small budgets; full runs live in apps/)."""
+import numpy as np
+import pytest
+
+from taichand import pose as P
+from taichand.cues import Observation
+from taichand.metrics import summarize
+from taichand.synth import SyntheticSequence, default_rig, motion, view_subset
+from taichand.tracker import LOST, REINITIALIZED, TRACKING, Tracker, TrackerSettings, triangulate
+
+SMALL = dict(particles=24, generations=12, tile=40, init_particles=64, init_generations=25, init_restarts=2)
+
+
+@pytest.fixture(scope="module")
+def seq(cpu, model):
+    return SyntheticSequence(model, default_rig(4, 160, 120), num_frames=360)
+
+
+def test_tracks_excerpt_from_true_start(seq, model):
+    tr = Tracker(model, seq.rig, TrackerSettings(**SMALL), init_pose=seq.poses[0])
+    est = [tr.step(seq.frame(n).observations) for n in range(25)]
+    err = summarize(np.array([e.reference_points for e in est]), model.reference_points(seq.poses[:25]))
+    # Measured 2.6-3.1 mm over seeds 0-2 at this budget; the bound leaves margin.
+    assert err.mean_mm < 6.0, err.mean_mm
+    assert all(e.status == TRACKING for e in est)
+    e = est[-1]
+    assert e.pose.shape == (27,) and e.keypoints.shape == (21, 3) and e.reference_points.shape == (6, 3)
+    assert len(e.generation_scores) == 12 and np.all(np.diff(e.generation_scores) <= 0)
+    assert e.score == pytest.approx(e.generation_scores[-1])
+    assert {"roi", "optimize", "total"} <= set(e.timings)
+    assert np.isclose(np.linalg.norm(e.pose[3:7]), 1.0)
+
+
+def test_reproducible_for_a_seed(seq, model):
+    runs = []
+    for _ in range(2):
+        tr = Tracker(model, seq.rig, TrackerSettings(**SMALL, seed=5), init_pose=seq.poses[0])
+        runs.append([tr.step(seq.frame(n).observations).pose for n in range(3)])
+    assert np.array_equal(np.array(runs[0]), np.array(runs[1]))
+
+
+def test_automatic_initialization(seq, model):
+    tr = Tracker(model, seq.rig, TrackerSettings(**SMALL))
+    est = [tr.step(seq.frame(n).observations) for n in range(3)]
+    assert est[0].status == "initialized" and est[1].status == TRACKING
+    err = np.linalg.norm(est[-1].reference_points - model.reference_points(seq.poses[2]), axis=-1).mean()
+    assert err < 25.0, err  # measured 7.9 mm at this budget
+
+
+def test_loss_and_reinitialization(seq, model):
+    tr = Tracker(model, seq.rig, TrackerSettings(**SMALL), init_pose=seq.poses[0])
+    tr.step(seq.frame(0).observations)
+    empty = [Observation(np.zeros_like(o.skin), np.zeros_like(o.edges), np.full(o.dist.shape, 300, np.float32))
+             for o in seq.frame(1).observations]
+    e = tr.step(empty)
+    assert e.status == LOST and e.score is None and np.all(np.isfinite(e.pose))
+    e = tr.step(seq.frame(2).observations)
+    assert e.status == REINITIALIZED
+    assert np.linalg.norm(e.reference_points - model.reference_points(seq.poses[2]), axis=-1).mean() < 25.0
+
+
+def test_bad_input(seq, model):
+    tr = Tracker(model, seq.rig, TrackerSettings(**SMALL), init_pose=seq.poses[0])
+    obs = seq.frame(0).observations
+    with pytest.raises(ValueError, match="expected 4 observations"):
+        tr.step(obs[:3])
+    small = [Observation(o.skin[:50], o.edges[:50], o.dist[:50]) for o in obs]
+    with pytest.raises(ValueError, match="calibration says 160x120"):
+        tr.step(small)
+    with pytest.raises(ValueError, match="27 numbers"):
+        Tracker(model, seq.rig, TrackerSettings(**SMALL), init_pose=np.zeros((2, 27)) + P.rest_pose())
+    with pytest.raises(ValueError, match="particles must be a positive integer"):
+        TrackerSettings(particles=0)
+
+
+def test_triangulate(model):
+    rig = default_rig(3)
+    X = np.array([12.0, -30.0, 45.0])
+    assert np.allclose(triangulate(list(rig), [c.project(X) for c in rig]), X, atol=1e-6)
+
+
+def test_synthetic_protocol():
+    m = motion(360)
+    assert m.shape == (360, 27) and np.all(m >= P.LOWER) and np.all(m <= P.UPPER)
+    step = np.abs(np.diff(m[:, 7:], axis=0)).max()
+    assert step < 0.1  # smooth enough to track frame to frame
+    assert np.array_equal(motion(50, seed=3), motion(50, seed=3)) and not np.array_equal(motion(50, 3), motion(50, 4))
+    assert view_subset(2) == [0, 5] and view_subset(8) == list(range(8))
