@@ -4,7 +4,9 @@ Library code never initializes Taichi at import; apps and tests call :func:`init
 """
 from __future__ import annotations
 
+import glob
 import os
+import sys
 
 import taichi as ti
 
@@ -26,6 +28,14 @@ def _arch_name(arch) -> str:
 
 class BackendUnavailable(RuntimeError):
     """The requested Taichi backend does not exist on this machine."""
+
+
+def _gpu_device_node_present() -> bool:
+    """Whether a GPU device node exists (Linux). Without one only a software Vulkan driver (Mesa
+    lavapipe) can answer, which is slower than Taichi's own CPU backend, so "auto" skips it."""
+    if not sys.platform.startswith("linux"):
+        return True
+    return bool(glob.glob("/dev/dri/renderD*") or glob.glob("/dev/nvidia[0-9]*"))
 
 
 def current() -> str | None:
@@ -50,7 +60,8 @@ def init(arch: str | None = None, **kwargs) -> str:
     """Initialize Taichi on ``arch`` and return the arch actually in use.
 
     ``arch`` is one of "auto", "cpu", "vulkan", "cuda", "metal"; None means the environment
-    variable ``TAICHAND_ARCH`` or else "auto". "auto" prefers CUDA, then Vulkan, then CPU.
+    variable ``TAICHAND_ARCH`` or else "auto". "auto" prefers CUDA, then Vulkan, then CPU (on Linux it
+    skips Vulkan when no GPU device node exists: that Vulkan is software, slower than the CPU).
     Calling it again with the arch in use is a no-op (fields stay valid); another arch resets
     Taichi, which invalidates every field made before.
 
@@ -65,6 +76,8 @@ def init(arch: str | None = None, **kwargs) -> str:
         if _current is not None and not kwargs:
             return _current
         for name in _AUTO_ORDER:
+            if name == "vulkan" and not _gpu_device_node_present():
+                continue
             if available(name) and _try_init(name, **kwargs):
                 return name
         raise BackendUnavailable("no Taichi backend could be initialized (tried cuda, vulkan, cpu)")

@@ -148,9 +148,13 @@ _KEYFRAMES = [
 ]
 
 
-def motion(num_frames: int = 360, seed: int = 0, centre=(0.0, 0.0, 0.0)) -> np.ndarray:
-    """(num_frames, 27) ground-truth poses: the keyframed motion resampled to ``num_frames``,
-    with small seeded variations of the keyframes (seed 0 = the canonical sequence)."""
+MOTION_FRAMES = 360
+
+
+def motion(num_frames: int = MOTION_FRAMES, seed: int = 0, centre=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """(num_frames, 27) ground-truth poses: the first ``num_frames`` frames of the 360-frame
+    keyframed motion (played back and forth beyond 360), with small seeded variations of the
+    keyframes (seed 0 = the canonical sequence)."""
     if int(num_frames) < 1:
         raise ValueError(f"num_frames must be >= 1, got {num_frames}")
     rng = np.random.default_rng(seed)
@@ -163,7 +167,8 @@ def motion(num_frames: int = 360, seed: int = 0, centre=(0.0, 0.0, 0.0)) -> np.n
         keys.append((f / 359.0, t, q, fing))
     out = np.zeros((int(num_frames), P.NUM_PARAMS))
     for n in range(int(num_frames)):
-        u = n / max(int(num_frames) - 1, 1)
+        m = n % (2 * (MOTION_FRAMES - 1))
+        u = (m if m < MOTION_FRAMES else 2 * (MOTION_FRAMES - 1) - m) / (MOTION_FRAMES - 1)
         k = min(np.searchsorted([k[0] for k in keys], u, side="right") - 1, len(keys) - 2)
         (u0, t0, q0, f0), (u1, t1, q1, f1) = keys[k], keys[k + 1]
         s = _smooth((u - u0) / (u1 - u0))

@@ -63,7 +63,8 @@ class TrackerSettings:
 class Estimate(NamedTuple):
     """One multiframe's result. pose (27,), score (E of the pose; None when nothing was scored),
     keypoints (21, 3) and reference_points (6, 3) in mm (world), generation_scores (G,) best E
-    after each generation, timings (stage -> seconds), status, boxes (per view ROI or None)."""
+    after each generation, timings (stage -> seconds), status, boxes (per view ROI or None),
+    tiles (the observation tiles of the last optimization)."""
 
     frame: int
     pose: np.ndarray
@@ -74,6 +75,7 @@ class Estimate(NamedTuple):
     timings: dict
     status: str
     boxes: list
+    tiles: object = None  # cues.Tiles the final optimization compared against (for logging)
 
 
 class _Engine:
@@ -154,6 +156,7 @@ class Tracker:
         self._wide: _Engine | None = None
         self.frame = 0
         self._bad = 0
+        self._last_tiles = None
         self.reset(init_pose)
 
     def reset(self, pose=None) -> None:
@@ -235,6 +238,7 @@ class Tracker:
         t2 = time.perf_counter()
         timings["roi"] = timings.get("roi", 0.0) + (t1 - t0)
         timings["optimize"] = timings.get("optimize", 0.0) + (t2 - t1)
+        self._last_tiles = tiles
         return normalize_pose(res.x), res.score, res.history, tiles.boxes, weights
 
     def _initialize(self, observations, frame, timings):
@@ -290,4 +294,6 @@ class Tracker:
         ref = self.model.reference_points(pose)
         timings["finish"] = time.perf_counter() - t0
         timings["total"] = time.perf_counter() - t_start
-        return Estimate(frame, pose, None if score is None else float(score), kp, ref, np.asarray(history), timings, status, boxes)
+        tiles = self._last_tiles if score is not None else None
+        return Estimate(frame, pose, None if score is None else float(score), kp, ref, np.asarray(history), timings, status,
+                        boxes, tiles)

@@ -86,3 +86,9 @@ def test_synthetic_protocol():
     assert step < 0.1  # smooth enough to track frame to frame
     assert np.array_equal(motion(50, seed=3), motion(50, seed=3)) and not np.array_equal(motion(50, 3), motion(50, 4))
     assert view_subset(2) == [0, 5] and view_subset(8) == list(range(8))
+
+
+def test_motion_prefix_and_ping_pong():
+    full = motion(360)
+    assert np.allclose(motion(20), full[:20])
+    assert np.allclose(motion(400)[360], full[358])

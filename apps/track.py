@@ -1,0 +1,251 @@
+"""taichand live-style tracker: frames in, one multiframe at a time; poses and a rerun recording out.
+
+Sources (pick one):
+  (none)                      the built-in synthetic sequence (the paper's Sec. 3.1 protocol)
+  DATASET                     a dataset folder (see README, "Dataset format")
+  VIDEO VIDEO ...             one video file per camera, with --calibration
+  --live INDEX [INDEX ...]    live OpenCV cameras, with --calibration
+
+Examples:
+  python -m apps.track                                    # synthetic demo -> recordings/track.rrd
+  python -m apps.track data/seq1 --out poses.jsonl --save recordings/seq1.rrd
+  python -m apps.track --live 0 1 --calibration calib.json --connect
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from taichand import pose as P
+
+EXIT_BAD_INPUT = 2
+
+
+def build_parser() -> argparse.ArgumentParser:
+    import rerun as rr
+
+    p = argparse.ArgumentParser(prog="python -m apps.track", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("sources", nargs="*", help="a dataset folder, or one video file per camera (default: synthetic)")
+    p.add_argument("--live", nargs="+", type=int, metavar="INDEX", help="live OpenCV camera indices, one per calibrated camera")
+    p.add_argument("--calibration", type=Path, help="calibration.json for video files or live cameras")
+    p.add_argument("--out", type=Path, help="pose file: one JSON object per multiframe (default: beside the recording)")
+    p.add_argument("--arch", default=None, help="Taichi backend: auto, cpu, vulkan, cuda (default: $TAICHAND_ARCH or auto)")
+    p.add_argument("--particles", type=int, default=32, help="PSO particles per generation (default 32)")
+    p.add_argument("--generations", type=int, default=20, help="PSO generations per multiframe (default 20)")
+    p.add_argument("--tile", type=int, default=64, help="tile edge in pixels (default 64)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--init", default=None,
+                   help="first-frame pose: a JSON file {'pose': [27]}, 'auto' (find the hand), or 'truth' (synthetic / "
+                        "ground truth). Default: the dataset's init_pose.json, the truth for the synthetic sequence, else auto")
+    p.add_argument("--frames", type=int, default=None, help="process at most this many multiframes")
+    p.add_argument("--views", type=int, default=4, help="synthetic source: number of cameras of the 8-camera ring (default 4)")
+    p.add_argument("--noise", type=float, default=0.0, help="synthetic source: fraction of skin pixels flipped (default 0)")
+    p.add_argument("--image-size", type=int, nargs=2, default=(320, 240), metavar=("W", "H"), help="synthetic image size")
+    p.add_argument("--realtime", action="store_true", help="pace to the source frame rate; frames that arrive while "
+                   "the tracker is busy are dropped (and counted)")
+    p.add_argument("--fps", type=float, default=None, help="source frame rate for --realtime (default: the source's, or 30)")
+    p.add_argument("--log-every", type=int, default=1, help="log images and tiles every N frames (scalars always)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    rr.script_add_args(p)
+    return p
+
+
+def fail(msg: str) -> None:
+    print(f"error: {msg}", file=sys.stderr)
+    raise SystemExit(EXIT_BAD_INPUT)
+
+
+def open_source(args, model):
+    """-> (rig, iterable of Multiframe or SyntheticFrame, n_frames, truth poses or keypoints, init pose, fps, name)."""
+    from taichand.camera import CameraRig
+    from taichand.io import CaptureSource, Dataset
+
+    if args.live:
+        if args.calibration is None:
+            fail("--live needs --calibration")
+        rig = CameraRig.load(args.calibration)
+        src = CaptureSource(rig, args.live, live=True)
+        return rig, src, None, None, None, src.fps, "live"
+    if len(args.sources) == 1 and Path(args.sources[0]).is_dir():
+        ds = Dataset(args.sources[0])
+        return ds.rig, ds, len(ds), ds.groundtruth, ds.init_pose, ds.fps, Path(args.sources[0]).name
+    if args.sources:
+        for s in args.sources:
+            if not Path(s).exists():
+                fail(f"source not found: {s}")
+        if args.calibration is None:
+            fail("video files need --calibration")
+        rig = CameraRig.load(args.calibration)
+        src = CaptureSource(rig, args.sources)
+        return rig, src, len(src), None, None, src.fps, Path(args.sources[0]).stem
+    from taichand.synth import SyntheticSequence, default_rig
+
+    if not 1 <= args.views <= 8:
+        fail(f"--views must be between 1 and 8, got {args.views}")
+    if not 0 <= args.noise < 1:
+        fail(f"--noise must be in [0, 1), got {args.noise}")
+    rig = default_rig(args.views, *args.image_size)
+    seq = SyntheticSequence(model, rig, num_frames=360, noise=args.noise, seed=args.seed)
+    return rig, seq, len(seq), {"poses": seq.poses}, seq.poses[0], 30.0, "synthetic"
+
+
+def read_init(arg, default_init, truth):
+    if arg is None:
+        return default_init
+    if arg == "auto":
+        return None
+    if arg == "truth":
+        if truth is None or "poses" not in truth:
+            fail("--init truth needs ground-truth poses")
+        return truth["poses"][0]
+    path = Path(arg)
+    if not path.is_file():
+        fail(f"--init: file not found: {arg}")
+    try:
+        pose = np.asarray(json.loads(path.read_text())["pose"], np.float64).ravel()
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
+        fail(f"--init {arg}: expected {{\"pose\": [27 numbers]}} ({e})")
+    if pose.shape != (P.NUM_PARAMS,):
+        fail(f"--init {arg}: the pose has {pose.size} numbers, need {P.NUM_PARAMS}")
+    return pose
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    for name in ("particles", "generations", "tile", "log_every"):
+        if getattr(args, name) < 1:
+            fail(f"--{name.replace('_', '-')} must be >= 1")
+    if args.frames is not None and args.frames < 1:
+        fail("--frames must be >= 1")
+    try:
+        return run(args)
+    except SystemExit:
+        raise
+    except (ValueError, FileNotFoundError, IndexError) as e:  # bad input found while reading
+        fail(str(e))
+    except KeyboardInterrupt:
+        print("interrupted: what was processed is saved", file=sys.stderr)
+        return 130
+
+
+def run(args) -> int:
+    import rerun as rr
+    from tqdm import tqdm
+
+    import taichand
+    from taichand.hand import HandModel
+    from taichand.io import PoseWriter
+    from taichand.metrics import point_errors
+    from taichand.objective import EdgeDetector
+    from taichand.render import TileRenderer
+    from taichand.synth import SyntheticFrame
+    from taichand.tracker import Tracker, TrackerSettings
+    from taichand.viz import RerunLogger, blueprint, tile_overlay
+
+    try:
+        arch = taichand.init(args.arch)
+    except (ValueError, taichand.BackendUnavailable) as e:
+        fail(str(e))
+    model = HandModel()
+    rig, source, n_frames, truth, default_init, src_fps, name = open_source(args, model)
+    init_pose = read_init(args.init, default_init, truth)
+    if args.frames is not None:
+        n_frames = min(n_frames, args.frames) if n_frames else args.frames
+
+    if not (args.save or args.connect or args.serve or getattr(args, "stdout", False) or args.headless):
+        args.save = str(Path("recordings") / f"{name}.rrd")
+    if args.save:
+        Path(args.save).parent.mkdir(parents=True, exist_ok=True)
+    out = args.out or (Path(args.save).with_suffix(".jsonl") if args.save else Path("recordings") / f"{name}.jsonl")
+
+    settings = TrackerSettings(particles=args.particles, generations=args.generations, tile=args.tile, seed=args.seed)
+    tracker = Tracker(model, rig, settings, init_pose=init_pose)
+    preview = TileRenderer(model, 1, len(rig), args.tile)
+    preview_edges = EdgeDetector(preview, settings.objective)
+
+    rec = rr.script_setup(args, "taichand_track", default_blueprint=blueprint(rig))
+    logger = RerunLogger(model, rig, rec)
+    logger.log_rig()
+    rr.log("world", rr.AnyValues(arch=arch, particles=args.particles, generations=args.generations, tile=args.tile),
+           static=True, recording=rec)
+
+    fps_src = args.fps or src_fps or 30.0
+    dropped, errors, done = 0, [], 0
+    t_run = time.perf_counter()
+    bar = tqdm(total=n_frames, unit="frame", disable=args.no_progress, dynamic_ncols=True, desc=f"tracking [{arch}]")
+    writer = PoseWriter(out)
+    try:
+        for item in source:
+            n = item.index
+            if n_frames is not None and n >= n_frames:
+                break
+            if args.realtime:
+                due = t_run + n / fps_src
+                now = time.perf_counter()
+                if now > due + 1.0 / fps_src:  # this frame's slot has passed while we were busy
+                    dropped += 1
+                    bar.update(1)
+                    continue
+                if now < due:
+                    time.sleep(due - now)
+            t0 = time.perf_counter()
+            if isinstance(item, SyntheticFrame):
+                est = tracker.step(item.observations)
+                images = [o.skin * 255 for o in item.observations]
+            else:
+                est = tracker.track(item.images, item.masks, item.edges)
+                images = item.images if item.images is not None else item.masks
+            dt = time.perf_counter() - t0
+            truth_kp = None
+            if truth is not None:
+                truth_kp = model.keypoints(truth["poses"][n]) if "poses" in truth else truth["keypoints"][n]
+            err = None
+            if truth_kp is not None:
+                if "poses" in truth:
+                    err = float(point_errors(est.reference_points, model.reference_points(truth["poses"][n])).mean())
+                else:  # keypoints only: fingertips from the keypoints, palm centre unknown
+                    err = float(point_errors(est.keypoints[[4, 8, 12, 16, 20]], truth_kp[[4, 8, 12, 16, 20]]).mean())
+                errors.append(err)
+            writer.write(est)
+            heavy = done % args.log_every == 0
+            obs_tiles = rendered = None
+            if heavy and est.tiles is not None:
+                preview.set_views(est.tiles.cameras)
+                preview.set_poses(est.pose[None])
+                preview.render()
+                buf = preview.to_numpy()
+                obs_tiles = est.tiles.skin
+                rendered = tile_overlay(est.tiles.skin, buf.silhouette[0], preview_edges.edge_map()[0])
+            logger.log_frame(est, images if heavy else None, obs_tiles, rendered, truth_kp, err, 1.0 / dt if dt > 0 else None)
+            done += 1
+            post = {"fps": f"{1.0 / dt:.1f}", "status": est.status}
+            if err is not None:
+                post["err_mm"] = f"{err:.1f}"
+            bar.set_postfix(post)
+            bar.update(1)
+    finally:
+        bar.close()
+        writer.close()
+        rr.script_teardown(args)
+        # Close the sink so the file gets its footer even when the process goes on (or failed).
+        rec.flush()
+        rec.disconnect()
+    wall = time.perf_counter() - t_run
+    msg = f"{done} multiframes in {wall:.1f} s ({done / wall:.2f} fps) on {arch}"
+    if errors:
+        msg += f"; mean error {np.mean(errors):.2f} mm (fingertips + palm centre)"
+    if args.realtime:
+        msg += f"; dropped {dropped} frames"
+    print(msg)
+    print(f"poses: {out}" + (f"; recording: {args.save}" if args.save else ""))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

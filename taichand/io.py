@@ -1,0 +1,278 @@
+"""Sequences on disk, frame sources and pose files.
+
+Dataset layout::
+
+    <dataset>/calibration.json                  # CameraRig.save format (OpenCV conventions, mm)
+    <dataset>/<camera>/rgb/000000.png ...       # colour frames (or <camera>/rgb.mp4)
+    <dataset>/<camera>/mask/000000.png ...      # optional skin masks 0/255 (replace skin detection)
+    <dataset>/<camera>/edges/000000.png ...     # optional edge maps 0/255 (replace Canny)
+    <dataset>/init_pose.json                    # optional {"pose": [27 numbers]}
+    <dataset>/groundtruth.json                  # optional {"poses": [[27] ...]} or {"keypoints": [[[x,y,z] x 21] ...]}
+
+A camera needs rgb or mask; every camera must have the same number of frames.
+"""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Iterator, NamedTuple, Sequence
+
+import cv2
+import numpy as np
+
+from . import pose as P
+from .camera import CameraRig
+
+
+class DatasetError(ValueError):
+    """A dataset on disk is malformed; the message names the file or field."""
+
+
+class Multiframe(NamedTuple):
+    """One synchronized set of per-camera inputs (lists aligned with the rig; entries may be None)."""
+
+    index: int
+    images: list | None
+    masks: list | None
+    edges: list | None
+
+
+def _frames_in(folder: Path) -> list[Path]:
+    if not folder.is_dir():
+        return []
+    return sorted(p for p in folder.iterdir() if p.suffix.lower() in (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff"))
+
+
+def read_image(path: Path, grey: bool = False) -> np.ndarray:
+    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE if grey else cv2.IMREAD_COLOR)
+    if img is None:
+        raise DatasetError(f"cannot read image {path}")
+    return img if grey else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+class _VideoReader:
+    def __init__(self, path: Path):
+        self.path = path
+        cap = cv2.VideoCapture(str(path))
+        if not cap.isOpened():
+            raise DatasetError(f"cannot open video {path}")
+        self.count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+        self.fps = cap.get(cv2.CAP_PROP_FPS) or 0.0
+        self.cap, self.next = cap, 0
+
+    def read(self, n: int) -> np.ndarray:
+        if n != self.next:
+            self.cap.set(cv2.CAP_PROP_POS_FRAMES, n)
+        ok, img = self.cap.read()
+        if not ok:
+            raise DatasetError(f"cannot read frame {n} of {self.path}")
+        self.next = n + 1
+        return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+class Dataset:
+    """A dataset folder (see module docstring), read one multiframe at a time."""
+
+    def __init__(self, root: str | os.PathLike):
+        self.root = Path(root)
+        if not self.root.is_dir():
+            raise DatasetError(f"dataset folder not found: {self.root}")
+        calib = self.root / "calibration.json"
+        if not calib.is_file():
+            raise DatasetError(f"no calibration: {calib} is missing")
+        try:
+            self.rig = CameraRig.load(calib)
+        except (ValueError, FileNotFoundError) as e:
+            raise DatasetError(str(e)) from None
+        self.rgb, self.mask, self.edges, self.videos = {}, {}, {}, {}
+        counts = {}
+        for cam in self.rig:
+            d = self.root / cam.name
+            if not d.is_dir():
+                raise DatasetError(f"camera {cam.name!r}: folder {d} is missing")
+            self.rgb[cam.name] = _frames_in(d / "rgb")
+            self.mask[cam.name] = _frames_in(d / "mask")
+            self.edges[cam.name] = _frames_in(d / "edges")
+            if not self.rgb[cam.name] and (d / "rgb.mp4").is_file():
+                self.videos[cam.name] = _VideoReader(d / "rgb.mp4")
+            n_rgb = len(self.rgb[cam.name]) or (self.videos[cam.name].count if cam.name in self.videos else 0)
+            n_mask = len(self.mask[cam.name])
+            if n_rgb == 0 and n_mask == 0:
+                raise DatasetError(f"camera {cam.name!r}: no frames (need {d}/rgb/*.png, {d}/rgb.mp4 or {d}/mask/*.png)")
+            for what, n in (("rgb", n_rgb), ("mask", n_mask), ("edges", len(self.edges[cam.name]))):
+                if n and n_rgb and n != n_rgb:
+                    raise DatasetError(f"camera {cam.name!r}: {what} has {n} frames but rgb has {n_rgb}")
+            counts[cam.name] = n_rgb or n_mask
+        if len(set(counts.values())) != 1:
+            lo = min(counts, key=counts.get)
+            raise DatasetError(f"camera {lo!r} has {counts[lo]} frames, others have {max(counts.values())}: "
+                               f"every camera needs the same frame count ({counts})")
+        self.num_frames = next(iter(counts.values()))
+        self.has_rgb = all(self.rgb[c.name] or c.name in self.videos for c in self.rig)
+        self.init_pose = self._read_init_pose()
+        self.groundtruth = self._read_groundtruth()
+        self.fps = next((v.fps for v in self.videos.values() if v.fps), 30.0)
+
+    def __len__(self) -> int:
+        return self.num_frames
+
+    def _read_json(self, name: str):
+        path = self.root / name
+        if not path.is_file():
+            return None
+        try:
+            return json.loads(path.read_text())
+        except json.JSONDecodeError as e:
+            raise DatasetError(f"{path}: not valid JSON ({e})") from None
+
+    def _read_init_pose(self):
+        d = self._read_json("init_pose.json")
+        if d is None:
+            return None
+        pose = np.asarray(d.get("pose", []) if isinstance(d, dict) else [], dtype=np.float64).ravel()
+        if pose.shape != (P.NUM_PARAMS,):
+            raise DatasetError(f"{self.root / 'init_pose.json'}: 'pose' must have {P.NUM_PARAMS} numbers, got {pose.size}")
+        try:
+            return P.check_poses(pose, "init_pose.json pose")
+        except ValueError as e:
+            raise DatasetError(str(e)) from None
+
+    def _read_groundtruth(self):
+        d = self._read_json("groundtruth.json")
+        if d is None:
+            return None
+        path = self.root / "groundtruth.json"
+        if "poses" in d:
+            a = np.asarray(d["poses"], np.float64)
+            if a.shape != (self.num_frames, P.NUM_PARAMS):
+                raise DatasetError(f"{path}: 'poses' must be {self.num_frames} x {P.NUM_PARAMS}, got {a.shape}")
+            return {"poses": a}
+        if "keypoints" in d:
+            a = np.asarray(d["keypoints"], np.float64)
+            if a.shape != (self.num_frames, 21, 3):
+                raise DatasetError(f"{path}: 'keypoints' must be {self.num_frames} x 21 x 3, got {a.shape}")
+            return {"keypoints": a}
+        raise DatasetError(f"{path}: needs 'poses' or 'keypoints'")
+
+    def frame(self, n: int) -> Multiframe:
+        if not 0 <= n < self.num_frames:
+            raise IndexError(f"frame {n} out of range 0..{self.num_frames - 1}")
+        images = masks = edges = None
+        if self.has_rgb:
+            images = [self.videos[c.name].read(n) if c.name in self.videos else read_image(self.rgb[c.name][n]) for c in self.rig]
+        if all(self.mask[c.name] for c in self.rig):
+            masks = [read_image(self.mask[c.name][n], grey=True) for c in self.rig]
+        if all(self.edges[c.name] for c in self.rig):
+            edges = [read_image(self.edges[c.name][n], grey=True) for c in self.rig]
+        for lst, what in ((images, "image"), (masks, "mask"), (edges, "edge map")):
+            for c, img in zip(self.rig, lst or []):
+                if img.shape[:2] != (c.height, c.width):
+                    raise DatasetError(f"camera {c.name!r} frame {n}: {what} is {img.shape[1]}x{img.shape[0]} "
+                                       f"but calibration says {c.width}x{c.height}")
+        return Multiframe(n, images, masks, edges)
+
+    def __iter__(self) -> Iterator[Multiframe]:
+        for n in range(self.num_frames):
+            yield self.frame(n)
+
+
+class CaptureSource:
+    """Video files or live OpenCV camera indices, one per calibrated camera, read in lockstep."""
+
+    def __init__(self, rig: CameraRig, sources: Sequence[str | int], live: bool = False):
+        if len(sources) != len(rig):
+            raise DatasetError(f"{len(sources)} sources given but the calibration has {len(rig)} cameras")
+        self.rig, self.live = rig, live
+        self.caps = []
+        for s in sources:
+            cap = cv2.VideoCapture(int(s) if live else str(s))
+            if not cap.isOpened():
+                raise DatasetError(f"cannot open {'camera' if live else 'video'} {s}")
+            self.caps.append(cap)
+        counts = [int(c.get(cv2.CAP_PROP_FRAME_COUNT)) for c in self.caps]
+        self.num_frames = None if live else min(counts)
+        if not live and len(set(counts)) != 1:
+            raise DatasetError(f"videos have different frame counts {counts}: every camera needs the same count")
+        self.fps = self.caps[0].get(cv2.CAP_PROP_FPS) or 30.0
+        self.groundtruth = self.init_pose = None
+
+    def __len__(self):
+        return self.num_frames or 0
+
+    def __iter__(self) -> Iterator[Multiframe]:
+        n = 0
+        while self.num_frames is None or n < self.num_frames:
+            imgs = []
+            for cap, cam in zip(self.caps, self.rig):
+                ok, img = cap.read()
+                if not ok:
+                    return
+                if img.shape[:2] != (cam.height, cam.width):
+                    raise DatasetError(f"camera {cam.name!r}: frame is {img.shape[1]}x{img.shape[0]} but calibration says "
+                                       f"{cam.width}x{cam.height}")
+                imgs.append(cv2.cvtColor(img, cv2.COLOR_BGR2RGB))
+            yield Multiframe(n, imgs, None, None)
+            n += 1
+
+
+class DatasetWriter:
+    """Writes a dataset folder frame by frame (used by ``apps.synth``)."""
+
+    def __init__(self, root: str | os.PathLike, rig: CameraRig, overwrite: bool = False):
+        self.root = Path(root)
+        if self.root.exists() and any(self.root.iterdir()) and not overwrite:
+            raise DatasetError(f"{self.root} exists and is not empty (pass overwrite to replace its frames)")
+        self.root.mkdir(parents=True, exist_ok=True)
+        self.rig = rig
+        rig.save(self.root / "calibration.json")
+        for cam in rig:
+            for sub in ("rgb", "mask", "edges"):
+                (self.root / cam.name / sub).mkdir(parents=True, exist_ok=True)
+
+    def write(self, n: int, images=None, masks=None, edges=None) -> None:
+        for v, cam in enumerate(self.rig):
+            d = self.root / cam.name
+            if images is not None:
+                cv2.imwrite(str(d / "rgb" / f"{n:06d}.png"), cv2.cvtColor(images[v], cv2.COLOR_RGB2BGR))
+            if masks is not None:
+                cv2.imwrite(str(d / "mask" / f"{n:06d}.png"), (masks[v] > 0).astype(np.uint8) * 255)
+            if edges is not None:
+                cv2.imwrite(str(d / "edges" / f"{n:06d}.png"), (edges[v] > 0).astype(np.uint8) * 255)
+
+    def finish(self, poses=None, init_pose=None) -> None:
+        if poses is not None:
+            (self.root / "groundtruth.json").write_text(json.dumps({"poses": np.asarray(poses).tolist()}))
+        if init_pose is not None:
+            (self.root / "init_pose.json").write_text(json.dumps({"pose": np.asarray(init_pose).tolist()}))
+
+
+class PoseWriter:
+    """JSON lines, one object per multiframe, flushed as written (a crash loses nothing)."""
+
+    def __init__(self, path: str | os.PathLike):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.f = open(self.path, "w")
+
+    def write(self, estimate) -> None:
+        rec = {"frame": int(estimate.frame), "pose": [float(v) for v in estimate.pose],
+               "score": estimate.score, "keypoints": np.round(estimate.keypoints, 4).tolist(),
+               "reference_points": np.round(estimate.reference_points, 4).tolist(), "status": estimate.status}
+        self.f.write(json.dumps(rec) + "\n")
+        self.f.flush()
+        os.fsync(self.f.fileno())
+
+    def close(self) -> None:
+        self.f.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def read_poses(path: str | os.PathLike) -> list[dict]:
+    with open(path) as f:
+        return [json.loads(line) for line in f if line.strip()]
