@@ -66,8 +66,7 @@ class BatchedKinematics:
         self.prim_shape = ti.Matrix.field(4, 4, ti.f32, shape=NUM_PRIMITIVES)
         self.prim_shape_inv = ti.Matrix.field(4, 4, ti.f32, shape=NUM_PRIMITIVES)
         self.prim_kind = ti.field(ti.i32, shape=NUM_PRIMITIVES)
-        self.bound_centre = ti.Vector.field(3, ti.f32, shape=NUM_PRIMITIVES)
-        self.bound_radius = ti.field(ti.f32, shape=NUM_PRIMITIVES)
+        self.prim_capped = ti.field(ti.i32, shape=NUM_PRIMITIVES)
         self.set_model(model)
 
     def set_model(self, model: HandModel) -> None:
@@ -81,26 +80,22 @@ class BatchedKinematics:
         self.prim_shape.from_numpy(model.primitive_shape.astype(np.float32))
         self.prim_shape_inv.from_numpy(model.primitive_shape_inv.astype(np.float32))
         self.prim_kind.from_numpy(model.primitive_kind)
-        self.bound_centre.from_numpy(model.primitive_bound_centre.astype(np.float32))
-        self.bound_radius.from_numpy(model.primitive_bound_radius.astype(np.float32))
+        self.prim_capped.from_numpy(model.primitive_capped)
 
-    def set_primitives(self, kinds, shapes, joints=None) -> None:
-        """Replace the primitive table (36 kinds, 4x4 shape matrices C, joint indices): for
-        analytic test scenes and custom models. Bounding spheres are recomputed."""
-        from .hand import bounding_spheres_local
-
+    def set_primitives(self, kinds, shapes, joints=None, capped=None) -> None:
+        """Replace the primitive table (36 kinds, 4x4 shape matrices C, joint indices, whether a
+        cylinder's caps are closed; default closed): for analytic scenes and custom models."""
         kinds = np.asarray(kinds, dtype=np.int32)
         shapes = np.asarray(shapes, dtype=np.float64)
         if kinds.shape != (NUM_PRIMITIVES,) or shapes.shape != (NUM_PRIMITIVES, 4, 4):
             raise ValueError(f"need {NUM_PRIMITIVES} kinds and ({NUM_PRIMITIVES}, 4, 4) shapes")
         joints = np.zeros(NUM_PRIMITIVES, np.int32) if joints is None else np.asarray(joints, np.int32)
-        c, r = bounding_spheres_local(kinds, shapes)
+        capped = np.ones(NUM_PRIMITIVES, np.int32) if capped is None else np.asarray(capped, np.int32)
         self.prim_kind.from_numpy(kinds)
+        self.prim_capped.from_numpy(capped)
         self.prim_shape.from_numpy(shapes.astype(np.float32))
         self.prim_shape_inv.from_numpy(np.linalg.inv(shapes).astype(np.float32))
         self.prim_joint.from_numpy(joints)
-        self.bound_centre.from_numpy(c.astype(np.float32))
-        self.bound_radius.from_numpy(r.astype(np.float32))
 
     def set_poses(self, poses) -> None:
         """Upload (P, 27) poses (validated; quaternions normalized)."""

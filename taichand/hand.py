@@ -203,6 +203,11 @@ class HandModel:
         self.primitive_joint = np.array(prim_joint, dtype=np.int32)
         self.primitive_shape = np.array(prim_C)  # C = T_local . Ts, (36, 4, 4)
         self.primitive_shape_inv = np.linalg.inv(self.primitive_shape)
+        # Every cylinder end of this model lies inside a primitive: a finger cone's end disc is a
+        # great disc of the joint sphere of the same radius, the palm's end ellipses are the
+        # central sections of its ellipsoid caps. A ray through an open end meets that primitive
+        # first, so the caps never win the z-test and the ray caster may skip them.
+        self.primitive_capped = np.zeros(NUM_PRIMITIVES, dtype=np.int32)
         self.keypoint_joint = np.array(kp_joint, dtype=np.int32)
         self.keypoint_local = np.array(kp_local)
         self._bounding_spheres()

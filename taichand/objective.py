@@ -126,25 +126,35 @@ class Objective:
         for v, i, j in self.obs_skin:
             self.obs_skin_sum[v] += self.obs_skin[v, i, j]
 
+    @ti.func
+    def row_sums(self, p, v, i):
+        r = self.renderer
+        rs, xo, re, ch = 0.0, 0.0, 0.0, 0.0
+        for j in range(r.W):
+            sil = 1.0 if r.prim_id[p, v, i, j] >= 0 else 0.0
+            rs += sil
+            xo += ti.abs(sil - self.obs_skin[v, i, j])
+            if sil > 0.0:
+                if self.edges.is_edge(p, v, i, j):
+                    re += 1.0
+                    ch += self.obs_dist[v, i, j]
+        return ti.Vector([rs, xo, re, ch])
+
     @ti.kernel
-    def _reduce(self):
+    def _reduce_rows(self):
+        """A thread per tile row, one atomic add per row and sum."""
         r = self.renderer
         for p, v, c in self.sums:
             self.sums[p, v, c] = 0.0
         for p, v, i in ti.ndrange(r.P, r.V, r.H):
-            rs, xo, re, ch = 0.0, 0.0, 0.0, 0.0
-            for j in range(r.W):
-                sil = 1.0 if r.prim_id[p, v, i, j] >= 0 else 0.0
-                rs += sil
-                xo += ti.abs(sil - self.obs_skin[v, i, j])
-                if sil > 0.0:
-                    if self.edges.is_edge(p, v, i, j):
-                        re += 1.0
-                        ch += self.obs_dist[v, i, j]
-            self.sums[p, v, 0] += rs
-            self.sums[p, v, 1] += xo
-            self.sums[p, v, 2] += re
-            self.sums[p, v, 3] += ch
+            t = self.row_sums(p, v, i)
+            for c in ti.static(range(NUM_SUMS)):
+                self.sums[p, v, c] += t[c]
+
+    def _reduce(self, schedule: str | None = None):
+        # One schedule on every backend: a task per tile row measured faster on the CPU than a
+        # task per tile (9.7 vs 18.9 ms at P=64, V=8, S=64), and it suits GPUs.
+        self._reduce_rows()
 
     @ti.func
     def kc(self, p):
@@ -169,10 +179,11 @@ class Objective:
                 e += self.view_weight[v] * d
             self.E[p] = e + lam_k * self.kc(p)
 
-    def evaluate(self, cull: bool | None = None) -> None:
-        """Render and score every pose in ``renderer.kin.poses``; results in ``self.E`` (device)."""
-        self.renderer.render(cull)
-        self._reduce()
+    def evaluate(self, cull: bool | None = None, schedule: str | None = None) -> None:
+        """Render and score every pose in ``renderer.kin.poses``; results in ``self.E`` (device).
+        ``schedule``: as :meth:`TileRenderer.render` ("bins" for CPUs, "pixels" for GPUs)."""
+        self.renderer.render(cull, schedule)
+        self._reduce(schedule)
         self._score()
 
     def scores(self) -> np.ndarray:

@@ -7,11 +7,12 @@ Eq. 2), the surface is ``X^T Q X = 0`` with ``Q = Tinv^T Q0 Tinv`` (Q0 = diag(1,
 unit sphere, diag(1,1,0,-1) for the unit cylinder's side). Rays start at the camera centre, so in
 camera coordinates ``X = (s d, 1)`` and ``X^T Q X = a s^2 + 2 b s + c`` with c per primitive.
 Cylinders are clipped to ``0 <= z/w <= 1`` in their unit frame (the projective Ts of Eq. 1 keeps
-this exact, so a cone renders as a cone) and both caps are closed: the finger cones end inside the
-joint spheres either way, and the palm's closed ends are what its ellipsoid caps overlap.
+this exact, so a cone renders as a cone). Caps are closed per primitive (``prim_capped``): the hand
+model leaves them all open because every end disc lies inside a joint sphere or a palm ellipsoid
+(see ``HandModel.primitive_capped``), which a test checks against an all-closed render.
 
-Culling: per (pose, view, primitive) the screen box of the primitive's bounding sphere (exact
-tangent planes through the camera centre, plus a pixel) is computed once per generation, then per
+Culling: per (pose, view, primitive) the primitive's exact screen box (from the dual quadric of an
+ellipsoid, or of a frustum's two end discs, plus a pixel) is computed once per generation, then per
 8 x 8 pixel bin the list of primitives whose box meets it. A pixel tests only its bin's list,
 in primitive order, with the same arithmetic as the unculled path: the images are bit-identical.
 
@@ -125,21 +126,30 @@ class TileRenderer:
             self.quadric[p, v, k] = Tinv.transpose() @ Q0 @ Tinv
             self.zw_rows[p, v, k] = ti.Vector([Tinv[2, 0], Tinv[2, 1], Tinv[2, 2], Tinv[2, 3],
                                                Tinv[3, 0], Tinv[3, 1], Tinv[3, 2], Tinv[3, 3]], ti.f32)
-            # Screen box of the bounding sphere.
-            c4 = G @ ti.Vector([self.kin.bound_centre[k][0], self.kin.bound_centre[k][1], self.kin.bound_centre[k][2], 1.0], ti.f32)
-            r = self.kin.bound_radius[k]
-            fx, fy, cx, cy = self.intrinsics[v][0], self.intrinsics[v][1], self.intrinsics[v][2], self.intrinsics[v][3]
+            # Screen box: exact for an ellipsoid, from its dual quadric; a frustum is the convex hull
+            # of its two end discs (flat ellipsoids), so its box is the union of theirs.
+            Tcam = G @ self.kin.prim_shape[k]
+            box = ti.Vector([INF, -INF, INF, -INF], ti.f32)
+            state = 0  # 0: in front, 1: crosses the near plane (whole tile), 2: wholly behind
+            if self.kin.prim_kind[k] == CYLINDER:
+                n_front, n_behind = 0, 0
+                for end in ti.static(range(2)):
+                    S = ti.Matrix([[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 0.0, ti.static(float(end))],
+                                   [0.0, 0.0, 0.0, 1.0]], ti.f32)
+                    b, st = self.dual_box(Tcam @ S, v)
+                    box = ti.Vector([ti.min(box[0], b[0]), ti.max(box[1], b[1]), ti.min(box[2], b[2]), ti.max(box[3], b[3])])
+                    if st == 0:
+                        n_front += 1
+                    elif st == 2:
+                        n_behind += 1
+                state = 0 if n_front == 2 else (2 if n_behind == 2 else 1)
+            else:
+                box, state = self.dual_box(Tcam, v)
             i0, i1, j0, j1 = 0, self.H - 1, 0, self.W - 1
-            if c4[2] + r < self.settings.near:
-                i0, i1, j0, j1 = 1, 0, 1, 0  # wholly behind the camera
-            elif c4[2] - r > self.settings.near:
-                z2r2 = c4[2] * c4[2] - r * r
-                sx = r * ti.sqrt(c4[0] * c4[0] + z2r2)
-                sy = r * ti.sqrt(c4[1] * c4[1] + z2r2)
-                u0 = fx * (c4[0] * c4[2] - sx) / z2r2 + cx
-                u1 = fx * (c4[0] * c4[2] + sx) / z2r2 + cx
-                w0 = fy * (c4[1] * c4[2] - sy) / z2r2 + cy
-                w1 = fy * (c4[1] * c4[2] + sy) / z2r2 + cy
+            if state == 2:
+                i0, i1, j0, j1 = 1, 0, 1, 0
+            elif state == 0:
+                u0, u1, w0, w1 = box[0], box[1], box[2], box[3]
                 if u1 < -2.0 or u0 > self.W + 1.0 or w1 < -2.0 or w0 > self.H + 1.0:
                     i0, i1, j0, j1 = 1, 0, 1, 0
                 else:
@@ -159,6 +169,30 @@ class TileRenderer:
                     self.bin_list[p, v, by, bx, n] = k
                     n += 1
             self.bin_count[p, v, by, bx] = n
+
+    @ti.func
+    def dual_box(self, M, v):
+        """Pixel box (u0, u1, w0, w1) of the ellipsoid ``M . unit sphere`` (camera frame) and its
+        state: 0 wholly in front of the near plane, 1 crossing it, 2 wholly behind."""
+        Qd = M @ ti.Matrix([[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, -1.0]], ti.f32) @ M.transpose()
+        near = self.settings.near
+        w = Qd[3, 3]
+        state = 1
+        box = ti.Vector([0.0, 0.0, 0.0, 0.0], ti.f32)
+        if w < 0.0:
+            cz = Qd[2, 3] / w
+            apart = (Qd[2, 2] - 2.0 * near * Qd[2, 3] + near * near * w) / w  # > 0: the plane misses it
+            if apart > 0.0:
+                state = 0 if cz > near else 2
+        if state == 0:
+            fx, fy, cx, cy = self.intrinsics[v][0], self.intrinsics[v][1], self.intrinsics[v][2], self.intrinsics[v][3]
+            c33 = Qd[2, 2]
+            du = ti.sqrt(ti.max(Qd[0, 2] * Qd[0, 2] - Qd[0, 0] * c33, 0.0))
+            dv = ti.sqrt(ti.max(Qd[1, 2] * Qd[1, 2] - Qd[1, 1] * c33, 0.0))
+            ua, ub = (Qd[0, 2] - du) / c33, (Qd[0, 2] + du) / c33
+            va, vb = (Qd[1, 2] - dv) / c33, (Qd[1, 2] + dv) / c33
+            box = ti.Vector([fx * ti.min(ua, ub) + cx, fx * ti.max(ua, ub) + cx, fy * ti.min(va, vb) + cy, fy * ti.max(va, vb) + cy])
+        return box, state
 
     @ti.func
     def intersect(self, p, v, k, dx, dy):
@@ -192,14 +226,15 @@ class TileRenderer:
                     lz, lw = zc + s * zd, wc + s * wd
                     if s > near and s < best and lz * lw >= 0.0 and (lz - lw) * lw <= 0.0:
                         best, surf = s, 0
-            if ti.abs(zd) > 1e-20:
-                s = -zc / zd
-                if s > near and s < best and (a * s + 2.0 * b) * s + c <= 0.0:
-                    best, surf = s, 1
-            if ti.abs(zd - wd) > 1e-20:
-                s = -(zc - wc) / (zd - wd)
-                if s > near and s < best and (a * s + 2.0 * b) * s + c <= 0.0:
-                    best, surf = s, 2
+            if self.kin.prim_capped[k]:
+                if ti.abs(zd) > 1e-20:
+                    s = -zc / zd
+                    if s > near and s < best and (a * s + 2.0 * b) * s + c <= 0.0:
+                        best, surf = s, 1
+                if ti.abs(zd - wd) > 1e-20:
+                    s = -(zc - wc) / (zd - wd)
+                    if s > near and s < best and (a * s + 2.0 * b) * s + c <= 0.0:
+                        best, surf = s, 2
         return best, surf
 
     @ti.func
@@ -250,6 +285,27 @@ class TileRenderer:
             self.depth[p, v, i, j] = best
 
     @ti.kernel
+    def _cast_bins(self):
+        """CPU schedule of the culled cast: one task per 8x8 bin; each listed primitive is swept
+        over its box within the bin. Per pixel the primitives are still met in ascending order
+        with the same arithmetic, so the result is bit-identical to ``_cast``."""
+        for p, v, by, bx in self.bin_count:
+            y0, x0 = by * self.bin, bx * self.bin
+            y1, x1 = ti.min(y0 + self.bin, self.H) - 1, ti.min(x0 + self.bin, self.W) - 1
+            for i, j in ti.ndrange((y0, y1 + 1), (x0, x1 + 1)):
+                self.prim_id[p, v, i, j] = -1
+                self.depth[p, v, i, j] = INF
+            for m in range(self.bin_count[p, v, by, bx]):
+                k = self.bin_list[p, v, by, bx, m]
+                rc = self.rect[p, v, k]
+                for i, j in ti.ndrange((ti.max(rc[0], y0), ti.min(rc[1], y1) + 1), (ti.max(rc[2], x0), ti.min(rc[3], x1) + 1)):
+                    dx, dy = self.pixel_ray(v, i, j)
+                    s, surf = self.intersect(p, v, k, dx, dy)
+                    if s < self.depth[p, v, i, j]:
+                        self.depth[p, v, i, j] = s
+                        self.prim_id[p, v, i, j] = 3 * k + surf
+
+    @ti.kernel
     def _shade(self):
         """Hit -> primitive id, world normal and depth along the ray (one code path for any cast)."""
         for p, v, i, j in self.depth:
@@ -275,10 +331,23 @@ class TileRenderer:
         self.kin.run()
         self._setup()
 
-    def render(self, cull: bool | None = None) -> None:
-        """Render every (pose, view) tile from the poses already in the field (stays on device)."""
+    def render(self, cull: bool | None = None, schedule: str | None = None) -> None:
+        """Render every (pose, view) tile from the poses already in the field (stays on device).
+
+        ``schedule``: "bins" (one task per 8x8 bin, best on CPUs) or "pixels" (one thread per
+        pixel, for GPUs); default by backend. Both give bit-identical images."""
         self.prepare()
-        self._cast(self.settings.cull if cull is None else bool(cull))
+        cull = self.settings.cull if cull is None else bool(cull)
+        if schedule is None:
+            from .backend import current
+
+            schedule = "bins" if current() == "cpu" else "pixels"
+        if schedule not in ("bins", "pixels"):
+            raise ValueError(f"schedule must be 'bins' or 'pixels', got {schedule!r}")
+        if cull and schedule == "bins":
+            self._cast_bins()
+        else:
+            self._cast(cull)
         self._shade()
 
     def to_numpy(self) -> RenderBuffers:

@@ -122,14 +122,15 @@ def test_culled_equals_unculled_bitwise(arch, model):
     r = TileRenderer(model, 6, 4, 48)
     r.set_views(tile_cameras(model, poses[0], rig, 48))
     r.set_poses(poses)
-    r.render(cull=True)
-    a = r.to_numpy()
     r.render(cull=False)
     b = r.to_numpy()
-    assert a.silhouette.sum() > 1000
-    assert np.array_equal(a.primitive, b.primitive)
-    assert np.array_equal(a.depth.view(np.uint32), b.depth.view(np.uint32))
-    assert np.array_equal(a.normal.view(np.uint32), b.normal.view(np.uint32))
+    assert b.silhouette.sum() > 1000
+    for schedule in ("bins", "pixels"):
+        r.render(cull=True, schedule=schedule)
+        a = r.to_numpy()
+        assert np.array_equal(a.primitive, b.primitive), schedule
+        assert np.array_equal(a.depth.view(np.uint32), b.depth.view(np.uint32)), schedule
+        assert np.array_equal(a.normal.view(np.uint32), b.normal.view(np.uint32)), schedule
 
 
 def test_tiles_do_not_bleed(arch, model):
@@ -156,7 +157,7 @@ def test_full_frame_same_path(arch, model):
     r.set_poses(pose)
     r.render()
     out = r.to_numpy()
-    _, _, prim = render_tile(model.primitive_kind, model.primitive_transforms(pose[0]), cam)
+    _, _, prim = render_tile(model.primitive_kind, model.primitive_transforms(pose[0]), cam, model.primitive_capped)
     away = ~boundary_band(prim)
     assert out.silhouette.sum() > 100 and np.array_equal(out.primitive[0, 0][away], prim[away])
 
@@ -191,3 +192,47 @@ def test_backends_agree(model):
     assert np.array_equal(a.primitive[away], b.primitive[away])
     both = away & a.silhouette
     assert np.allclose(a.depth[both], b.depth[both], rtol=1e-4)
+
+
+def test_open_caps_render_like_closed_caps(arch, model):
+    """The model's open cylinder ends are hidden inside joint spheres / palm caps: closing every
+    cap changes no pixel's primitive and no depth beyond float noise."""
+    rng = np.random.default_rng(8)
+    poses = sample_poses(rng, 4, sigma_scale=3.0)
+    rig = CameraRig.ring(3, width=320, height=240)
+    r = TileRenderer(model, 4, 3, 48)
+    r.set_views(tile_cameras(model, poses[0], rig, 48))
+    r.set_poses(poses)
+    r.render()
+    a = r.to_numpy()
+    r.kin.set_primitives(model.primitive_kind, model.primitive_shape, model.primitive_joint, capped=np.ones(36))
+    r.render()
+    b = r.to_numpy()
+    assert a.silhouette.sum() > 1000
+    assert (a.primitive != b.primitive).mean() < 1e-4
+    both = a.silhouette & b.silhouette
+    assert np.allclose(a.depth[both], b.depth[both], rtol=1e-5)
+
+
+def test_screen_boxes_are_tight_and_conservative(cpu, model):
+    """Every covered pixel lies inside its primitive's box, and the boxes are far tighter than the tile."""
+    rng = np.random.default_rng(12)
+    poses = sample_poses(rng, 4, sigma_scale=3.0)
+    rig = CameraRig.ring(4, width=320, height=240)
+    r = TileRenderer(model, 4, 4, 64)
+    r.set_views(tile_cameras(model, poses[0], rig, 64))
+    r.set_poses(poses)
+    r.render(cull=False)
+    prim = r.to_numpy().primitive
+    rect = r.rect.to_numpy()
+    ii, jj = np.meshgrid(np.arange(64), np.arange(64), indexing="ij")
+    for p in range(4):
+        for v in range(4):
+            for k in np.unique(prim[p, v]):
+                if k < 0:
+                    continue
+                m = prim[p, v] == k
+                i0, i1, j0, j1 = rect[p, v, k]
+                assert ii[m].min() >= i0 and ii[m].max() <= i1 and jj[m].min() >= j0 and jj[m].max() <= j1
+    area = np.clip(rect[..., 1] - rect[..., 0] + 1, 0, None) * np.clip(rect[..., 3] - rect[..., 2] + 1, 0, None)
+    assert area.mean() < 0.1 * 64 * 64

@@ -20,8 +20,9 @@ def pixel_rays(camera):
     return camera.centre, d_cam @ camera.R  # R^T d for each pixel
 
 
-def render_tile(kinds, transforms, camera):
-    """kinds (K,), transforms (K, 4, 4) unit -> world, camera -> (depth, normal, prim_id) (H, W ...)."""
+def render_tile(kinds, transforms, camera, capped=None):
+    """kinds (K,), transforms (K, 4, 4) unit -> world, camera -> (depth, normal, prim_id) (H, W ...).
+    ``capped`` (K,): whether a cylinder's end discs are closed (default: all closed)."""
     o, d = pixel_rays(camera)
     H, W = d.shape[:2]
     best = np.full((H, W), np.inf)
@@ -54,7 +55,7 @@ def render_tile(kinds, transforms, camera):
             else:
                 grad = np.stack([L[..., 0], L[..., 1], L[..., 2], -L[..., 3]], axis=-1)
             cand.append((np.where(ok, s, np.inf), grad))
-        if kind == CYLINDER:
+        if kind == CYLINDER and (capped is None or capped[k]):
             for plane in (0.0, 1.0):
                 # L_z - plane * L_w = 0
                 num = A[2] - plane * A[3]
@@ -84,7 +85,7 @@ def render_tile(kinds, transforms, camera):
 def render_batch(model, poses, cameras):
     """(P, 27) poses x V cameras -> depth (P, V, H, W), normal (..., 3), prim_id."""
     T = model.primitive_transforms(poses)
-    out = [[render_tile(model.primitive_kind, T[p], c) for c in cameras] for p in range(len(poses))]
+    out = [[render_tile(model.primitive_kind, T[p], c, model.primitive_capped) for c in cameras] for p in range(len(poses))]
     depth = np.array([[o[0] for o in row] for row in out])
     normal = np.array([[o[1] for o in row] for row in out])
     prim = np.array([[o[2] for o in row] for row in out])
