@@ -75,9 +75,9 @@ class EdgeDetector:
             out[p, v, i, j] = ti.u8(self.is_edge(p, v, i, j))
 
     def edge_map(self) -> np.ndarray:
-        """(P, V, H, W) uint8 0/1 rendered edges of the current atlas."""
+        """(C, V, H, W) uint8 0/1 rendered edges of the current atlas (C = the renderer's chunk)."""
         if self._map is None:
-            self._map = ti.field(ti.u8, shape=(self.r.P, self.r.V, self.r.H, self.r.W))
+            self._map = ti.field(ti.u8, shape=(self.r.C, self.r.V, self.r.H, self.r.W))
         self._fill(self._map)
         return self._map.to_numpy()
 
@@ -126,35 +126,38 @@ class Objective:
         for v, i, j in self.obs_skin:
             self.obs_skin_sum[v] += self.obs_skin[v, i, j]
 
-    @ti.func
-    def row_sums(self, p, v, i):
-        r = self.renderer
-        rs, xo, re, ch = 0.0, 0.0, 0.0, 0.0
-        for j in range(r.W):
-            sil = 1.0 if r.prim_id[p, v, i, j] >= 0 else 0.0
-            rs += sil
-            xo += ti.abs(sil - self.obs_skin[v, i, j])
-            if sil > 0.0:
-                if self.edges.is_edge(p, v, i, j):
-                    re += 1.0
-                    ch += self.obs_dist[v, i, j]
-        return ti.Vector([rs, xo, re, ch])
-
     @ti.kernel
-    def _reduce_rows(self):
-        """A thread per tile row, one atomic add per row and sum."""
-        r = self.renderer
-        for p, v, c in self.sums:
-            self.sums[p, v, c] = 0.0
-        for p, v, i in ti.ndrange(r.P, r.V, r.H):
-            t = self.row_sums(p, v, i)
-            for c in ti.static(range(NUM_SUMS)):
-                self.sums[p, v, c] += t[c]
+    def _reduce(self, start: ti.i32):
+        """Sums of the atlas chunk holding poses start ...
 
-    def _reduce(self, schedule: str | None = None):
-        # One schedule on every backend: a task per tile row measured faster on the CPU than a
-        # task per tile (9.7 vs 18.9 ms at P=64, V=8, S=64), and it suits GPUs.
-        self._reduce_rows()
+        Only silhouette pixels contribute once sum(o_s XOR r_s) is written as sum(o_s) +
+        sum over r_s of (1 - 2 o_s), and only bins that some primitive's box meets can hold
+        silhouette, so a thread takes one 8 x 8 bin, skips it when empty, and adds its four
+        partial sums atomically."""
+        r = self.renderer
+        for q, v in ti.ndrange(r.C, r.V):
+            if start + q < r.P:
+                self.sums[start + q, v, 0] = 0.0
+                self.sums[start + q, v, 1] = self.obs_skin_sum[v]
+                self.sums[start + q, v, 2] = 0.0
+                self.sums[start + q, v, 3] = 0.0
+        for q, v, by, bx in ti.ndrange(r.C, r.V, r.BY, r.BX):
+            p = start + q
+            if p < r.P:
+                if r.bin_count[p, v, by, bx] > 0:
+                    rs, xo, re, ch = 0.0, 0.0, 0.0, 0.0
+                    y0, x0 = by * r.bin, bx * r.bin
+                    for i, j in ti.ndrange((y0, ti.min(y0 + r.bin, r.H)), (x0, ti.min(x0 + r.bin, r.W))):
+                        if r.prim_id[q, v, i, j] >= 0:
+                            rs += 1.0
+                            xo += 1.0 - 2.0 * self.obs_skin[v, i, j]
+                            if self.edges.is_edge(q, v, i, j):
+                                re += 1.0
+                                ch += self.obs_dist[v, i, j]
+                    self.sums[p, v, 0] += rs
+                    self.sums[p, v, 1] += xo
+                    self.sums[p, v, 2] += re
+                    self.sums[p, v, 3] += ch
 
     @ti.func
     def kc(self, p):
@@ -182,8 +185,11 @@ class Objective:
     def evaluate(self, cull: bool | None = None, schedule: str | None = None) -> None:
         """Render and score every pose in ``renderer.kin.poses``; results in ``self.E`` (device).
         ``schedule``: as :meth:`TileRenderer.render` ("bins" for CPUs, "pixels" for GPUs)."""
-        self.renderer.render(cull, schedule)
-        self._reduce(schedule)
+        r = self.renderer
+        r.prepare()
+        for start in r.chunk_starts:
+            r.render_chunk(start, cull, schedule)
+            self._reduce(start)
         self._score()
 
     def scores(self) -> np.ndarray:

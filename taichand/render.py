@@ -69,7 +69,8 @@ class TileRenderer:
     """
 
     def __init__(self, model: HandModel, num_poses: int, num_views: int, height: int, width: int | None = None,
-                 settings: RenderSettings = RenderSettings(), kinematics: BatchedKinematics | None = None):
+                 settings: RenderSettings = RenderSettings(), kinematics: BatchedKinematics | None = None,
+                 chunk: int | None = None):
         width = height if width is None else width
         if int(num_views) < 1 or int(height) < 1 or int(width) < 1:
             raise ValueError(f"need num_views, height, width >= 1, got {num_views}, {height}, {width}")
@@ -81,10 +82,16 @@ class TileRenderer:
         b = int(settings.bin_size)
         self.bin = b
         self.BY, self.BX = -(-self.H // b), -(-self.W // b)
+        # The atlas holds ``chunk`` poses at a time (default all): the objective renders and reduces
+        # the swarm chunk by chunk so the atlas stays in cache.
+        self.C = min(self.P, int(chunk)) if chunk else self.P
+        if self.C < 1:
+            raise ValueError(f"chunk must be >= 1, got {chunk}")
         P, V, H, W = self.P, self.V, self.H, self.W
         # Views: camera_from_world and (fx, fy, cx, cy) of each tile camera.
         self.view_from_world = ti.Matrix.field(4, 4, ti.f32, shape=V)
         self.intrinsics = ti.Vector.field(4, ti.f32, shape=V)
+        self.inv_focal = ti.Vector.field(2, ti.f32, shape=V)
         # Per (pose, view, primitive): camera-frame quadric, the unit-frame z and w rows, screen box.
         self.quadric = ti.Matrix.field(4, 4, ti.f32, shape=(P, V, K_PRIM))
         self.zw_rows = ti.Vector.field(8, ti.f32, shape=(P, V, K_PRIM))
@@ -92,9 +99,9 @@ class TileRenderer:
         self.bin_count = ti.field(ti.i32, shape=(P, V, self.BY, self.BX))
         self.bin_list = ti.field(ti.i32, shape=(P, V, self.BY, self.BX, K_PRIM))
         # The atlas.
-        self.depth = ti.field(ti.f32, shape=(P, V, H, W))
-        self.normal = ti.Vector.field(3, ti.f32, shape=(P, V, H, W))
-        self.prim_id = ti.field(ti.i32, shape=(P, V, H, W))
+        self.depth = ti.field(ti.f32, shape=(self.C, V, H, W))
+        self.normal = ti.Vector.field(3, ti.f32, shape=(self.C, V, H, W))
+        self.prim_id = ti.field(ti.i32, shape=(self.C, V, H, W))
         self.cameras: list[Camera] = []
 
     # ------------------------------------------------------------------ host-side set-up
@@ -110,6 +117,7 @@ class TileRenderer:
         self.cameras = list(cameras)
         self.view_from_world.from_numpy(np.stack([c.camera_from_world for c in cameras]).astype(np.float32))
         self.intrinsics.from_numpy(np.array([[c.K[0, 0], c.K[1, 1], c.K[0, 2], c.K[1, 2]] for c in cameras], np.float32))
+        self.inv_focal.from_numpy(np.array([[1.0 / c.K[0, 0], 1.0 / c.K[1, 1]] for c in cameras], np.float32))
 
     def set_poses(self, poses) -> None:
         self.kin.set_poses(poses)
@@ -195,38 +203,51 @@ class TileRenderer:
         return box, state
 
     @ti.func
-    def intersect(self, p, v, k, dx, dy):
-        """Nearest hit of ray (dx, dy, 1) with primitive k: returns (s, surface) with s = INF for a
-        miss; surface 0 = quadric, 1 = cap z=0, 2 = cap z=1."""
+    def row_coeffs(self, p, v, k, dy):
+        """The ray test of primitive k along a pixel row (fixed dy) as polynomials in dx:
+        a = (A2 dx + A1) dx + A0, b = B1 dx + B0, c; the unit-frame z and w of the ray point
+        are zc + s (Z1 dx + Z0) and wc + s (W1 dx + W0). Hoisted out of a row by the bin
+        schedule, evaluated per pixel by the pixel schedule: the same arithmetic either way."""
         Q = self.quadric[p, v, k]
-        a = (Q[0, 0] * dx * dx + Q[1, 1] * dy * dy + Q[2, 2] + 2.0 * (Q[0, 1] * dx * dy + Q[0, 2] * dx + Q[1, 2] * dy))
-        b = Q[0, 3] * dx + Q[1, 3] * dy + Q[2, 3]
-        c = Q[3, 3]
+        zw = self.zw_rows[p, v, k]
+        return ti.Vector([Q[0, 0], 2.0 * (Q[0, 1] * dy + Q[0, 2]), (Q[1, 1] * dy + 2.0 * Q[1, 2]) * dy + Q[2, 2],
+                          Q[0, 3], Q[1, 3] * dy + Q[2, 3], Q[3, 3],
+                          zw[0], zw[1] * dy + zw[2], zw[4], zw[5] * dy + zw[6], zw[3], zw[7]], ti.f32)
+
+    @ti.func
+    def hit_at(self, kind, capped, R, dx):
+        """Nearest hit along ray (dx, dy, 1) given the row coefficients R of a primitive:
+        (s, surface) with s = INF for a miss; surface 0 = quadric, 1 = cap z=0, 2 = cap z=1."""
+        a = (R[0] * dx + R[1]) * dx + R[2]
+        b = R[3] * dx + R[4]
+        c = R[5]
         near = self.settings.near
         best, surf = INF, 0
         disc = b * b - a * c
-        if self.kin.prim_kind[k] != CYLINDER:
+        if kind != CYLINDER:
             if disc >= 0.0 and a > 0.0:
                 sq = ti.sqrt(disc)
-                s0 = (-b - sq) / a
-                s1 = (-b + sq) / a
+                inv_a = 1.0 / a
+                s0 = (-b - sq) * inv_a
                 if s0 > near:
                     best = s0
-                elif s1 > near:
-                    best = s1
+                else:
+                    s1 = (-b + sq) * inv_a
+                    if s1 > near:
+                        best = s1
         else:
-            zw = self.zw_rows[p, v, k]
-            zd = zw[0] * dx + zw[1] * dy + zw[2]
-            wd = zw[4] * dx + zw[5] * dy + zw[6]
-            zc, wc = zw[3], zw[7]
+            zd = R[6] * dx + R[7]
+            wd = R[8] * dx + R[9]
+            zc, wc = R[10], R[11]
             if disc >= 0.0 and ti.abs(a) > 1e-20:
                 sq = ti.sqrt(disc)
+                inv_a = 1.0 / a
                 for r in ti.static(range(2)):
-                    s = (-b + (2 * r - 1) * sq) / a
+                    s = (-b + (2 * r - 1) * sq) * inv_a
                     lz, lw = zc + s * zd, wc + s * wd
                     if s > near and s < best and lz * lw >= 0.0 and (lz - lw) * lw <= 0.0:
                         best, surf = s, 0
-            if self.kin.prim_capped[k]:
+            if capped:
                 if ti.abs(zd) > 1e-20:
                     s = -zc / zd
                     if s > near and s < best and (a * s + 2.0 * b) * s + c <= 0.0:
@@ -236,6 +257,10 @@ class TileRenderer:
                     if s > near and s < best and (a * s + 2.0 * b) * s + c <= 0.0:
                         best, surf = s, 2
         return best, surf
+
+    @ti.func
+    def intersect(self, p, v, k, dx, dy):
+        return self.hit_at(self.kin.prim_kind[k], self.kin.prim_capped[k], self.row_coeffs(p, v, k, dy), dx)
 
     @ti.func
     def surface_normal(self, p, v, k, surf, dx, dy, s):
@@ -257,14 +282,23 @@ class TileRenderer:
         return n.normalized(1e-30)
 
     @ti.func
+    def ray_x(self, v, j):
+        return (ti.f32(j) - self.intrinsics[v][2]) * self.inv_focal[v][0]
+
+    @ti.func
+    def ray_y(self, v, i):
+        return (ti.f32(i) - self.intrinsics[v][3]) * self.inv_focal[v][1]
+
+    @ti.func
     def pixel_ray(self, v, i, j):
-        fx, fy, cx, cy = self.intrinsics[v][0], self.intrinsics[v][1], self.intrinsics[v][2], self.intrinsics[v][3]
-        return (ti.f32(j) - cx) / fx, (ti.f32(i) - cy) / fy
+        return self.ray_x(v, j), self.ray_y(v, i)
 
     @ti.kernel
-    def _cast(self, cull: ti.template()):
-        """Nearest hit per pixel: writes ``hit = 3 k + surface`` (or -1) and the ray parameter s."""
-        for p, v, i, j in self.depth:
+    def _cast(self, cull: ti.template(), start: ti.i32):
+        """Nearest hit per pixel: writes ``hit = 3 k + surface`` (or -1) and the ray parameter s,
+        for poses start .. start + C - 1 (atlas slot q = pose - start)."""
+        for q, v, i, j in self.depth:
+            p = ti.min(start + q, self.P - 1)
             dx, dy = self.pixel_ray(v, i, j)
             best, best_hit = INF, -1
             if ti.static(cull):
@@ -281,49 +315,66 @@ class TileRenderer:
                     s, surf = self.intersect(p, v, k, dx, dy)
                     if s < best:
                         best, best_hit = s, 3 * k + surf
-            self.prim_id[p, v, i, j] = best_hit
-            self.depth[p, v, i, j] = best
+            self.prim_id[q, v, i, j] = best_hit
+            self.depth[q, v, i, j] = best
 
     @ti.kernel
-    def _cast_bins(self):
+    def _cast_bins(self, start: ti.i32):
         """CPU schedule of the culled cast: one task per 8x8 bin; each listed primitive is swept
-        over its box within the bin. Per pixel the primitives are still met in ascending order
-        with the same arithmetic, so the result is bit-identical to ``_cast``."""
-        for p, v, by, bx in self.bin_count:
+        over its box within the bin, row coefficients hoisted, then the bin is shaded while hot.
+        Per pixel the primitives are still met in ascending order with the same arithmetic, so
+        the result is bit-identical to ``_cast`` + ``_shade``."""
+        for q, v, by, bx in ti.ndrange(self.C, self.V, self.BY, self.BX):
+            p = ti.min(start + q, self.P - 1)
             y0, x0 = by * self.bin, bx * self.bin
             y1, x1 = ti.min(y0 + self.bin, self.H) - 1, ti.min(x0 + self.bin, self.W) - 1
             for i, j in ti.ndrange((y0, y1 + 1), (x0, x1 + 1)):
-                self.prim_id[p, v, i, j] = -1
-                self.depth[p, v, i, j] = INF
-            for m in range(self.bin_count[p, v, by, bx]):
+                self.prim_id[q, v, i, j] = -1
+                self.depth[q, v, i, j] = INF
+            n = self.bin_count[p, v, by, bx]
+            for m in range(n):
                 k = self.bin_list[p, v, by, bx, m]
                 rc = self.rect[p, v, k]
-                for i, j in ti.ndrange((ti.max(rc[0], y0), ti.min(rc[1], y1) + 1), (ti.max(rc[2], x0), ti.min(rc[3], x1) + 1)):
-                    dx, dy = self.pixel_ray(v, i, j)
-                    s, surf = self.intersect(p, v, k, dx, dy)
-                    if s < self.depth[p, v, i, j]:
-                        self.depth[p, v, i, j] = s
-                        self.prim_id[p, v, i, j] = 3 * k + surf
+                kind, capped = self.kin.prim_kind[k], self.kin.prim_capped[k]
+                for i in range(ti.max(rc[0], y0), ti.min(rc[1], y1) + 1):
+                    R = self.row_coeffs(p, v, k, self.ray_y(v, i))
+                    for j in range(ti.max(rc[2], x0), ti.min(rc[3], x1) + 1):
+                        s, surf = self.hit_at(kind, capped, R, self.ray_x(v, j))
+                        if s < self.depth[q, v, i, j]:
+                            self.depth[q, v, i, j] = s
+                            self.prim_id[q, v, i, j] = 3 * k + surf
+            if n > 0:
+                for i, j in ti.ndrange((y0, y1 + 1), (x0, x1 + 1)):
+                    self.shade_pixel(q, p, v, i, j)
+
+    @ti.func
+    def shade_pixel(self, q, p, v, i, j):
+        """Hit -> primitive id, world normal and depth along the ray (one code path for any cast)."""
+        hit = self.prim_id[q, v, i, j]
+        if hit >= 0:
+            k, surf = hit // 3, hit % 3
+            dx, dy = self.pixel_ray(v, i, j)
+            s = self.depth[q, v, i, j]
+            n_cam = self.surface_normal(p, v, k, surf, dx, dy, s)
+            M = self.view_from_world[v]
+            self.normal[q, v, i, j] = ti.Vector([
+                M[0, 0] * n_cam[0] + M[1, 0] * n_cam[1] + M[2, 0] * n_cam[2],
+                M[0, 1] * n_cam[0] + M[1, 1] * n_cam[1] + M[2, 1] * n_cam[2],
+                M[0, 2] * n_cam[0] + M[1, 2] * n_cam[1] + M[2, 2] * n_cam[2]], ti.f32)
+            self.depth[q, v, i, j] = s * ti.sqrt(dx * dx + dy * dy + 1.0)
+            self.prim_id[q, v, i, j] = k
 
     @ti.kernel
-    def _shade(self):
-        """Hit -> primitive id, world normal and depth along the ray (one code path for any cast)."""
-        for p, v, i, j in self.depth:
-            hit = self.prim_id[p, v, i, j]
-            if hit >= 0:
-                k, surf = hit // 3, hit % 3
-                dx, dy = self.pixel_ray(v, i, j)
-                s = self.depth[p, v, i, j]
-                n_cam = self.surface_normal(p, v, k, surf, dx, dy, s)
-                M = self.view_from_world[v]
-                self.normal[p, v, i, j] = ti.Vector([
-                    M[0, 0] * n_cam[0] + M[1, 0] * n_cam[1] + M[2, 0] * n_cam[2],
-                    M[0, 1] * n_cam[0] + M[1, 1] * n_cam[1] + M[2, 1] * n_cam[2],
-                    M[0, 2] * n_cam[0] + M[1, 2] * n_cam[1] + M[2, 2] * n_cam[2]], ti.f32)
-                self.depth[p, v, i, j] = s * ti.sqrt(dx * dx + dy * dy + 1.0)
-                self.prim_id[p, v, i, j] = k
-            else:
-                self.normal[p, v, i, j] = ti.Vector([0.0, 0.0, 0.0], ti.f32)
+    def _shade(self, start: ti.i32):
+        """Shading after the pixel-schedule cast. Only bins that some primitive's box meets can
+        hold a hit (the boxes are conservative), so empty bins are skipped; background normals
+        are left unwritten (never read; :meth:`to_numpy` zeroes them)."""
+        for q, v, by, bx in ti.ndrange(self.C, self.V, self.BY, self.BX):
+            p = ti.min(start + q, self.P - 1)
+            if self.bin_count[p, v, by, bx] > 0:
+                y0, x0 = by * self.bin, bx * self.bin
+                for i, j in ti.ndrange((y0, ti.min(y0 + self.bin, self.H)), (x0, ti.min(x0 + self.bin, self.W))):
+                    self.shade_pixel(q, p, v, i, j)
 
     # ------------------------------------------------------------------ public
     def prepare(self) -> None:
@@ -331,12 +382,22 @@ class TileRenderer:
         self.kin.run()
         self._setup()
 
+    @property
+    def chunk_starts(self) -> range:
+        return range(0, self.P, self.C)
+
     def render(self, cull: bool | None = None, schedule: str | None = None) -> None:
         """Render every (pose, view) tile from the poses already in the field (stays on device).
+        With ``chunk < num_poses`` the atlas ends up holding the last chunk.
 
         ``schedule``: "bins" (one task per 8x8 bin, best on CPUs) or "pixels" (one thread per
         pixel, for GPUs); default by backend. Both give bit-identical images."""
         self.prepare()
+        for start in self.chunk_starts:
+            self.render_chunk(start, cull, schedule)
+
+    def render_chunk(self, start: int, cull: bool | None = None, schedule: str | None = None) -> None:
+        """Cast and shade poses ``start .. start + C - 1`` into the atlas (after :meth:`prepare`)."""
         cull = self.settings.cull if cull is None else bool(cull)
         if schedule is None:
             from .backend import current
@@ -345,13 +406,15 @@ class TileRenderer:
         if schedule not in ("bins", "pixels"):
             raise ValueError(f"schedule must be 'bins' or 'pixels', got {schedule!r}")
         if cull and schedule == "bins":
-            self._cast_bins()
+            self._cast_bins(start)  # shades as it goes
         else:
-            self._cast(cull)
-        self._shade()
+            self._cast(cull, start)
+            self._shade(start)
 
     def to_numpy(self) -> RenderBuffers:
         depth = self.depth.to_numpy()
         depth[depth >= INF * 0.5] = np.inf
         prim = self.prim_id.to_numpy()
-        return RenderBuffers(depth, self.normal.to_numpy(), prim, prim >= 0)
+        normal = self.normal.to_numpy()
+        normal[prim < 0] = 0.0
+        return RenderBuffers(depth, normal, prim, prim >= 0)

@@ -1,0 +1,365 @@
+"""Kernel and tracker benchmarks per backend.
+
+  python -m kernels.bench render --arch cpu             # tile renders per second
+  python -m kernels.bench objective --arch cpu          # render + score, plus the numpy baseline
+  python -m kernels.bench pso --arch cpu                # swarm update only
+  python -m kernels.bench track --arch cpu              # the paper's Table 1 grid, frames per second
+  python -m kernels.bench memory --frames 10000         # resident set over a long run
+  python -m kernels.bench all --arch all --quick
+
+Each timed region runs after a warm-up that excludes compilation and is bracketed by ti.sync();
+it is repeated (--repeats) and reported as median with min / max. Results go to JSON under
+kernels/results/ (or --json PATH) with machine, backend, Taichi version and commit.
+"""
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import platform
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+#: The paper's Table 1: multiframes per second on an Nvidia GTX 295, (particles, generations, views).
+PAPER_TABLE1 = {
+    (16, 10, 2): 7.69, (128, 10, 2): 2.48,
+    (16, 15, 2): 7.09, (128, 15, 2): 1.91, (16, 15, 4): 3.65, (128, 15, 4): 0.97, (16, 15, 8): 1.85, (128, 15, 8): 0.49,
+    (16, 20, 2): 6.23, (128, 20, 2): 1.55, (16, 20, 4): 3.19, (128, 20, 4): 0.79, (16, 20, 8): 1.62, (128, 20, 8): 0.39,
+    (16, 25, 2): 5.53, (128, 25, 2): 1.31, (16, 25, 4): 2.85, (128, 25, 4): 0.67, (16, 25, 8): 1.44, (128, 25, 8): 0.33,
+    (16, 30, 2): 5.00, (128, 30, 2): 1.13,
+    (16, 35, 2): 4.55, (128, 35, 2): 1.00, (16, 35, 4): 2.34, (128, 35, 4): 0.50, (16, 35, 8): 1.18, (128, 35, 8): 0.25,
+    (16, 40, 2): 4.18, (128, 40, 2): 0.89, (16, 40, 4): 2.15, (128, 40, 4): 0.45, (16, 40, 8): 1.09, (128, 40, 8): 0.23,
+}
+TABLE1_GENERATIONS = (15, 20, 25, 35, 40)
+ARCHS = ("cpu", "vulkan", "cuda")
+
+
+# ----------------------------------------------------------------------------- helpers
+def machine() -> dict:
+    cpu = platform.processor()
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    try:
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                                cwd=Path(__file__).parent, timeout=10).stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        commit = "unknown"
+    import taichi as ti
+
+    return {"cpu": cpu, "cores": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
+            "taichi": ".".join(map(str, ti.__version__)), "commit": commit,
+            "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
+
+
+def timed(fn, repeats: int, min_time: float = 0.2) -> dict:
+    """Median / min / max seconds per call of ``fn`` (device-synced), after a warm-up."""
+    import taichi as ti
+
+    fn()
+    ti.sync()
+    t0 = time.perf_counter()
+    fn()
+    ti.sync()
+    once = max(time.perf_counter() - t0, 1e-6)
+    inner = max(1, int(min_time / once))
+    samples = []
+    for _ in range(repeats):
+        ti.sync()
+        t0 = time.perf_counter()
+        for _ in range(inner):
+            fn()
+        ti.sync()
+        samples.append((time.perf_counter() - t0) / inner)
+    return {"median_s": statistics.median(samples), "min_s": min(samples), "max_s": max(samples), "calls": inner * repeats}
+
+
+class Scene:
+    """A synthetic multiframe (frame 100 of the motion), its tiles, and perturbed particle poses."""
+
+    def __init__(self, views: int, seed: int = 0):
+        from taichand.hand import HandModel
+        from taichand.synth import SyntheticSequence, default_rig
+
+        self.model = HandModel()
+        self.rig = default_rig(views)
+        self.seq = SyntheticSequence(self.model, self.rig, num_frames=360)
+        self.frame = self.seq.frame(100)
+        self.rng = np.random.default_rng(seed)
+
+    def tiles(self, tile: int):
+        from taichand.cues import make_tiles, roi_box
+
+        pts = self.model.surface_points(self.frame.pose)
+        boxes = [roi_box(c, pts, 0.15) for c in self.rig]
+        return make_tiles(list(self.rig), self.frame.observations, boxes, tile, 5.0)
+
+    def poses(self, n: int) -> np.ndarray:
+        from taichand import pose as P
+
+        x = self.frame.pose + self.rng.normal(0, 1, (n, 27)) * P.DEFAULT_SIGMA
+        x[0] = self.frame.pose
+        return P.clip_to_bounds(x)
+
+
+def record(kernel, arch, particles, views, tile, t, per_call_tiles, **extra) -> dict:
+    tps = per_call_tiles / t["median_s"] if per_call_tiles else None
+    return {"kernel": kernel, "arch": arch, "particles": particles, "views": views, "tile": tile,
+            "tiles_per_second": tps, **{k: v for k, v in t.items()}, **extra}
+
+
+# ----------------------------------------------------------------------------- benchmarks
+def bench_render(arch, grid, repeats, scenes, objective=False):
+    from taichand.objective import Objective
+    from taichand.render import TileRenderer
+
+    out = []
+    for V in grid["views"]:
+        sc = scenes(V)
+        for S in grid["tiles"]:
+            tiles = sc.tiles(S)
+            for Pn in grid["particles"]:
+                r = TileRenderer(sc.model, Pn, V, S)
+                r.set_views(tiles.cameras)
+                r.set_poses(sc.poses(Pn))
+                if objective:
+                    obj = Objective(r)
+                    obj.set_observation(tiles.skin, tiles.dist)
+                    t = timed(obj.evaluate, repeats)
+                else:
+                    t = timed(r.render, repeats)
+                rec = record("objective" if objective else "render", arch, Pn, V, S, t, Pn * V)
+                out.append(rec)
+                print(f"  {rec['kernel']:9s} {arch:6s} P={Pn:3d} V={V} S={S:3d}: {rec['tiles_per_second']:10.0f} tiles/s "
+                      f"({1e3 * t['median_s']:.2f} ms, {1e3 * t['min_s']:.2f}-{1e3 * t['max_s']:.2f})", flush=True)
+    return out
+
+
+def bench_numpy_baseline(arch, scenes, taichi_records, particles=4, views=2, tile=64):
+    """The numpy reference objective (tests/reference) on the same work, and the ratio."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from taichand.objective import ObjectiveSettings
+    from tests.reference.objective_ref import objective as objective_ref
+    from tests.reference.render_ref import render_batch
+
+    sc = scenes(views)
+    tiles = sc.tiles(tile)
+    x = sc.poses(particles)
+    t0 = time.perf_counter()
+    depth, normal, prim = render_batch(sc.model, x, tiles.cameras)
+    objective_ref(prim, normal, depth, tiles.skin, tiles.dist, x, ObjectiveSettings())
+    dt = time.perf_counter() - t0
+    tps = particles * views / dt
+    ours = [r for r in taichi_records if r["kernel"] == "objective" and r["views"] == views and r["tile"] == tile]
+    best = max(ours, key=lambda r: r["tiles_per_second"]) if ours else None
+    ratio = best["tiles_per_second"] / tps if best else None
+    print(f"  numpy reference objective P={particles} V={views} S={tile}: {tps:.1f} tiles/s"
+          + (f"; Taichi ({arch}, P={best['particles']}) / numpy = {ratio:.0f}x" if ratio else ""), flush=True)
+    return [{"kernel": "objective_numpy_reference", "arch": "numpy", "particles": particles, "views": views, "tile": tile,
+             "tiles_per_second": tps, "median_s": dt, "taichi_over_numpy": ratio, "taichi_arch": arch}]
+
+
+def bench_pso(arch, grid, repeats):
+    import taichi as ti
+
+    from taichand import pose as P
+    from taichand.pso import Swarm
+
+    out = []
+    for Pn in grid["particles"]:
+        sw = Swarm(Pn, 27, P.LOWER, P.UPPER, max_generations=2)
+        scores = ti.field(ti.f32, Pn)
+        scores.from_numpy(np.random.default_rng(0).uniform(0, 1, Pn).astype(np.float32))
+        sw.reset_around(P.rest_pose(), P.DEFAULT_SIGMA, 0)
+
+        def gen():
+            sw.generation = 0
+            sw.tell(scores)
+            sw.step()
+
+        t = timed(gen, repeats)
+        rec = record("pso", arch, Pn, None, None, t, None, generations_per_second=1.0 / t["median_s"])
+        out.append(rec)
+        print(f"  pso       {arch:6s} P={Pn:3d}: {rec['generations_per_second']:10.0f} generations/s ({1e6 * t['median_s']:.1f} us)",
+              flush=True)
+    return out
+
+
+def bench_track(arch, cells, frames, tile):
+    """Whole tracker per multiframe on RGB input (skin detection, Canny, distance transform, ROI,
+    PSO): the paper's Table 1 configurations."""
+    from taichand.hand import HandModel
+    from taichand.metrics import summarize
+    from taichand.synth import SyntheticSequence, default_rig
+    from taichand.tracker import Tracker, TrackerSettings
+
+    model = HandModel()
+    out = []
+    by_views = {}
+    for (Pn, G, V) in cells:
+        if V not in by_views:
+            rig = default_rig(V)
+            seq = SyntheticSequence(model, rig, num_frames=360)
+            by_views[V] = (rig, seq, [seq.scene.rgb(seq.poses[n]) for n in range(frames + 1)])
+        rig, seq, rgb = by_views[V]
+        tr = Tracker(model, rig, TrackerSettings(particles=Pn, generations=G, tile=tile), init_pose=seq.poses[0])
+        tr.track(images=rgb[0])  # warm-up: compiles every kernel
+        ests, stages = [], {}
+        t0 = time.perf_counter()
+        for n in range(1, frames + 1):
+            e = tr.track(images=rgb[n])
+            ests.append(e.reference_points)
+            for k, v in e.timings.items():
+                stages[k] = stages.get(k, 0.0) + v
+        wall = time.perf_counter() - t0
+        fps = frames / wall
+        err = summarize(np.array(ests), model.reference_points(seq.poses[1:frames + 1])).mean_mm
+        paper = PAPER_TABLE1.get((Pn, G, V))
+        host = sum(v for k, v in stages.items() if k in ("observe", "roi", "finish"))
+        rec = {"kernel": "track", "arch": arch, "particles": Pn, "views": V, "tile": tile, "generations": G,
+               "frames_per_second": fps, "tiles_per_second": fps * Pn * G * V, "frames": frames, "mean_error_mm": err,
+               "paper_fps": paper, "ratio_to_paper": fps / paper if paper else None,
+               "stage_ms": {k: 1e3 * v / frames for k, v in stages.items()}, "host_share": host / wall}
+        out.append(rec)
+        print(f"  track     {arch:6s} P={Pn:3d} G={G:2d} V={V}: {fps:7.2f} fps"
+              + (f" (paper {paper:.2f}, x{fps / paper:.1f})" if paper else "")
+              + f", {rec['tiles_per_second']:.0f} tiles/s, host {100 * rec['host_share']:.1f} %, err {err:.1f} mm "
+              f"(over {frames} frames)", flush=True)
+    return out
+
+
+def rss_mb() -> float:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def bench_memory(arch, frames):
+    from tqdm import tqdm
+
+    from taichand.hand import HandModel
+    from taichand.synth import SyntheticSequence, default_rig
+    from taichand.tracker import Tracker, TrackerSettings
+
+    model = HandModel()
+    rig = default_rig(2)
+    seq = SyntheticSequence(model, rig, num_frames=frames)
+    tr = Tracker(model, rig, TrackerSettings(particles=16, generations=15), init_pose=seq.poses[0])
+    marks = {}
+    for n in tqdm(range(frames), unit="frame", desc="memory run", mininterval=5):
+        tr.step(seq.frame(n).observations)
+        if n + 1 in (100, 1000, frames) or (n + 1) % 2000 == 0:
+            marks[n + 1] = rss_mb()
+    print("  RSS (MiB) at frame " + ", ".join(f"{k}: {v:.1f}" for k, v in sorted(marks.items())), flush=True)
+    return [{"kernel": "memory", "arch": arch, "particles": 16, "views": 2, "tile": 64, "tiles_per_second": None,
+             "generations": 15, "frames": frames, "rss_mib_at_frame": marks, "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}]
+
+
+# ----------------------------------------------------------------------------- report
+def table1(records) -> str:
+    tr = [r for r in records if r["kernel"] == "track"]
+    if not tr:
+        return ""
+    lines = []
+    for arch in sorted({r["arch"] for r in tr}):
+        lines.append(f"\nTable 1 on {arch} (multiframes per second, ours / paper, ratio; error over the benchmark frames):")
+        views = sorted({r["views"] for r in tr if r["arch"] == arch})
+        lines.append("| particles | generations | " + " | ".join(f"{v} views" for v in views) + " |")
+        lines.append("| --- | --- | " + " | ".join("---" for _ in views) + " |")
+        for Pn in sorted({r["particles"] for r in tr if r["arch"] == arch}):
+            for G in sorted({r["generations"] for r in tr if r["arch"] == arch and r["particles"] == Pn}):
+                cells = []
+                for V in views:
+                    m = [r for r in tr if (r["arch"], r["particles"], r["generations"], r["views"]) == (arch, Pn, G, V)]
+                    if not m:
+                        cells.append("")
+                        continue
+                    r = m[0]
+                    cell = f"{r['frames_per_second']:.2f}"
+                    if r["paper_fps"]:
+                        cell += f" / {r['paper_fps']:.2f} (x{r['ratio_to_paper']:.1f})"
+                    cells.append(cell + f", {r['mean_error_mm']:.1f} mm")
+                lines.append(f"| {Pn} | {G} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m kernels.bench", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("what", nargs="?", default="all", choices=["render", "objective", "pso", "track", "memory", "all"])
+    p.add_argument("--arch", default="cpu", help="cpu, vulkan, cuda or all (missing backends are reported as skipped)")
+    p.add_argument("--particles", type=int, nargs="+", default=[16, 64, 128])
+    p.add_argument("--views", type=int, nargs="+", default=[2, 4, 8])
+    p.add_argument("--tiles", type=int, nargs="+", default=[32, 64, 128])
+    p.add_argument("--repeats", type=int, default=7)
+    p.add_argument("--track-frames", type=int, default=8, help="timed multiframes per Table 1 cell (after one warm-up)")
+    p.add_argument("--track-particles", type=int, nargs="+", default=[16, 128])
+    p.add_argument("--track-generations", type=int, nargs="+", default=list(TABLE1_GENERATIONS))
+    p.add_argument("--frames", type=int, default=10000, help="memory run length")
+    p.add_argument("--quick", action="store_true", help="a reduced grid (P 16 64, V 2 8, S 64; Table 1 at 15 and 40 generations)")
+    p.add_argument("--json", type=Path, default=None, help="output file (default kernels/results/<what>-<arch>-<date>.json)")
+    args = p.parse_args(argv)
+    if args.quick:
+        args.particles, args.views, args.tiles = [16, 64], [2, 8], [64]
+        args.track_generations, args.track_frames = [15, 40], 4
+    archs = ARCHS if args.arch == "all" else (args.arch,)
+    for a in archs:
+        if a not in ARCHS:
+            p.error(f"unknown arch {a!r}; valid: {', '.join(ARCHS)}, all")
+
+    import taichand
+
+    grid = {"particles": args.particles, "views": args.views, "tiles": args.tiles}
+    what = ["render", "objective", "pso", "track"] if args.what == "all" else [args.what]
+    records, skipped, meta = [], [], None
+    for arch in archs:
+        try:
+            taichand.init(arch)
+        except taichand.BackendUnavailable as e:
+            print(f"[{arch}] skipped: {e}")
+            skipped.append({"arch": arch, "reason": str(e)})
+            continue
+        meta = meta or machine()
+        print(f"[{arch}] {meta['cpu']} ({meta['cores']} cores), Taichi {meta['taichi']}, commit {meta['commit']}")
+        cache = {}
+
+        def scenes(V):
+            if V not in cache:
+                cache[V] = Scene(V)
+            return cache[V]
+
+        if "render" in what:
+            records += bench_render(arch, grid, args.repeats, scenes)
+        if "objective" in what:
+            obj = bench_render(arch, grid, args.repeats, scenes, objective=True)
+            records += obj + bench_numpy_baseline(arch, scenes, obj)
+        if "pso" in what:
+            records += bench_pso(arch, grid, args.repeats)
+        if "track" in what:
+            cells = [(Pn, G, V) for Pn in args.track_particles for G in args.track_generations for V in args.views]
+            records += bench_track(arch, cells, args.track_frames, 64)
+        if "memory" in what:
+            records += bench_memory(arch, args.frames)
+    print(table1(records))
+    out = args.json or Path(__file__).parent / "results" / f"{args.what}-{args.arch}-{datetime.date.today().isoformat()}.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"machine": meta or machine(), "skipped": skipped, "records": records}, indent=1))
+    print(f"results: {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
