@@ -167,16 +167,19 @@ class TileRenderer:
                     i0 = ti.max(ti.i32(ti.floor(ti.max(w0, -4.0))) - 1, 0)
                     i1 = ti.min(ti.i32(ti.ceil(ti.min(w1, self.H + 4.0))) + 1, self.H - 1)
             self.rect[p, v, k] = ti.Vector([i0, i1, j0, j1])
-        for p, v, by, bx in self.bin_count:
-            n = 0
+        # Bin lists, one bin row per task: each primitive (in ascending order, so lists are
+        # deterministic) is appended to the bins its box spans.
+        for p, v, by in ti.ndrange(self.P, self.V, self.BY):
+            for bx in range(self.BX):
+                self.bin_count[p, v, by, bx] = 0
             y0, y1 = by * self.bin, by * self.bin + self.bin - 1
-            x0, x1 = bx * self.bin, bx * self.bin + self.bin - 1
             for k in range(K_PRIM):
                 rc = self.rect[p, v, k]
-                if rc[0] <= y1 and rc[1] >= y0 and rc[2] <= x1 and rc[3] >= x0:
-                    self.bin_list[p, v, by, bx, n] = k
-                    n += 1
-            self.bin_count[p, v, by, bx] = n
+                if rc[0] <= y1 and rc[1] >= y0 and rc[0] <= rc[1] and rc[2] <= rc[3]:
+                    for bx in range(rc[2] // self.bin, rc[3] // self.bin + 1):
+                        n = self.bin_count[p, v, by, bx]
+                        self.bin_list[p, v, by, bx, n] = k
+                        self.bin_count[p, v, by, bx] = n + 1
 
     @ti.func
     def dual_box(self, M, v):

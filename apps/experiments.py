@@ -1,0 +1,214 @@
+"""Reproduce the paper's quantitative evaluation (Sec. 3.1, Fig. 3, Table 1) on the synthetic sequence.
+
+Studies (--only picks some; default all):
+  targets   the tracker issue's three checks on the whole sequence: 8 views 64x25; 2 views 16x20;
+            8 views 64x25 with 10 % skin noise
+  budget    error and mean E against particles x generations, 2 and 8 views   (Fig. 3 a-d)
+  views     error and mean E against the number of views                      (Fig. 3 e-f)
+  noise     error and mean E against segmentation noise, 8 views              (Fig. 3 g-h)
+  table1    multiframes per second for every Table 1 cell, beside the paper's
+
+Every run starts from the true first pose. Writes results.csv, table.md, one PNG per study
+(needs matplotlib: pip install 'taichand[plots]') and experiments.rrd (per-frame error and E of
+every run) into --out. --quick runs a reduced grid on fewer frames in a few minutes.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+STUDIES = ("targets", "budget", "views", "noise", "table1")
+
+
+class ObservationCache:
+    """Clean observations of the synthetic sequence, rendered once and shared by every run."""
+
+    def __init__(self, model, frames: int):
+        from taichand.synth import SyntheticSequence, default_rig
+
+        self.rig8 = default_rig(8)
+        self.seq = SyntheticSequence(model, self.rig8, num_frames=frames)
+        self.frames = frames
+        self._maps = None
+
+    def maps(self):
+        if self._maps is None:
+            from tqdm import tqdm
+
+            self._maps = []
+            for n in tqdm(range(self.frames), desc="rendering observations", unit="frame", leave=False):
+                obs = self.seq.frame(n).observations
+                self._maps.append([(o.skin, o.edges) for o in obs])
+        return self._maps
+
+    def observations(self, n: int, views: list[int], noise: float, seed: int = 0):
+        from taichand.cues import Observation, distance_transform, noisy_observation
+
+        out = []
+        for v in views:
+            skin, edges = self.maps()[n][v]
+            o = Observation(skin, edges, distance_transform(edges))
+            if noise > 0:
+                o = noisy_observation(o, noise, np.random.default_rng([seed, n, v]))
+            out.append(o)
+        return out
+
+
+def run_sequence(cache, model, views: int, particles: int, generations: int, noise: float = 0.0, tile: int = 64,
+                 seed: int = 0, label: str = "") -> dict:
+    from tqdm import tqdm
+
+    from taichand.metrics import summarize
+    from taichand.synth import view_subset
+    from taichand.tracker import Tracker, TrackerSettings
+
+    idx = view_subset(views)
+    rig = cache.rig8.subset(idx)
+    tr = Tracker(model, rig, TrackerSettings(particles=particles, generations=generations, tile=tile, seed=seed),
+                 init_pose=cache.seq.poses[0])
+    est, scores = [], []
+    t0 = time.perf_counter()
+    for n in tqdm(range(cache.frames), desc=label, unit="frame", leave=False):
+        e = tr.step(cache.observations(n, idx, noise, seed))
+        est.append(e.reference_points)
+        scores.append(e.score if e.score is not None else np.nan)
+    wall = time.perf_counter() - t0
+    s = summarize(np.array(est), model.reference_points(cache.seq.poses[:cache.frames]))
+    return {"views": views, "particles": particles, "generations": generations, "noise": noise, "tile": tile,
+            "frames": cache.frames, "mean_error_mm": s.mean_mm, "mean_E": float(np.nanmean(scores)),
+            "share_under_10mm": s.share_under_10mm, "share_under_20mm": s.share_under_20mm,
+            "fps": cache.frames / wall, "per_frame_error_mm": s.per_frame_mm.tolist(), "per_frame_E": scores}
+
+
+def plot(rows, study, x, series, path):
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        print(f"  (matplotlib not installed: no {path.name}; pip install 'taichand[plots]')")
+        return
+    if not any(r["study"] == study for r in rows):
+        return
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
+    for key, label in series:
+        sub = sorted([r for r in rows if r["study"] == study and key(r)], key=lambda r: r[x])
+        if not sub:
+            continue
+        xs = [r[x] for r in sub]
+        axes[0].plot(xs, [r["mean_E"] for r in sub], "o-", label=label)
+        axes[1].plot(xs, [r["mean_error_mm"] for r in sub], "o-", label=label)
+    axes[0].set_ylabel("mean score E")
+    axes[1].set_ylabel("mean error (mm)")
+    for ax in axes:
+        ax.set_xlabel(x)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    frames = next((r["frames"] for r in rows if r["study"] == study), "?")
+    fig.suptitle(f"taichand: {study} (synthetic sequence, {frames} frames)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m apps.experiments", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", type=Path, default=Path("recordings/experiments"), help="output folder")
+    p.add_argument("--only", nargs="+", choices=STUDIES, default=list(STUDIES))
+    p.add_argument("--frames", type=int, default=None, help="frames of the sequence per run (default 360; --quick 40)")
+    p.add_argument("--quick", action="store_true", help="reduced grids on 40 frames")
+    p.add_argument("--arch", default=None, help="Taichi backend (default: $TAICHAND_ARCH or auto)")
+    p.add_argument("--seed", type=int, default=0)
+    args = p.parse_args(argv)
+    frames = args.frames or (40 if args.quick else 360)
+    if frames < 2:
+        print("error: --frames must be >= 2", file=sys.stderr)
+        return 2
+
+    import rerun as rr
+
+    import taichand
+    from taichand.hand import HandModel
+
+    arch = taichand.init(args.arch)
+    args.out.mkdir(parents=True, exist_ok=True)
+    model = HandModel()
+    cache = ObservationCache(model, frames)
+    rec = rr.RecordingStream("taichand_experiments")
+    rec.save(str(args.out / "experiments.rrd"))
+    rows = []
+
+    def add(study, r):
+        r = {"study": study, "arch": arch, **r}
+        rows.append(r)
+        name = f"{study}/V{r['views']}_P{r['particles']}_G{r['generations']}_N{int(100 * r['noise'])}"
+        for n, (e, s) in enumerate(zip(r["per_frame_error_mm"], r["per_frame_E"])):
+            rec.set_time("frame", sequence=n)
+            rec.log(f"experiments/{name}/error_mm", rr.Scalars(e))
+            rec.log(f"experiments/{name}/E", rr.Scalars(float(s)))
+        print(f"  {study:8s} V={r['views']} P={r['particles']:3d} G={r['generations']:2d} noise={100 * r['noise']:4.1f}%: "
+              f"error {r['mean_error_mm']:6.2f} mm, E {r['mean_E']:7.2f}, {r['fps']:.2f} fps", flush=True)
+        write()
+
+    def write():
+        keys = ["study", "arch", "views", "particles", "generations", "noise", "tile", "frames", "mean_error_mm", "mean_E",
+                "share_under_10mm", "share_under_20mm", "fps"]
+        with open(args.out / "results.csv", "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=keys, extrasaction="ignore")
+            w.writeheader()
+            w.writerows(rows)
+
+    q = args.quick
+    if "targets" in args.only:
+        for V, Pn, G, noise in ((8, 64, 25, 0.0), (2, 16, 20, 0.0), (8, 64, 25, 0.10)):
+            add("targets", run_sequence(cache, model, V, Pn, G, noise, seed=args.seed, label=f"targets V{V} {Pn}x{G}"))
+    if "budget" in args.only:
+        for V in (2, 8):
+            for Pn in ((16, 64) if q else (16, 32, 64, 128)):
+                for G in ((10, 25) if q else (10, 20, 30, 40)):
+                    add("budget", run_sequence(cache, model, V, Pn, G, seed=args.seed, label=f"budget V{V} {Pn}x{G}"))
+    if "views" in args.only:
+        Pn, G = (32, 15) if q else (128, 35)
+        for V in ((1, 2, 4, 8) if q else range(1, 9)):
+            add("views", run_sequence(cache, model, V, Pn, G, seed=args.seed, label=f"views V{V}"))
+    if "noise" in args.only:
+        Pn, G = (32, 15) if q else (128, 35)
+        for noise in ((0.0, 0.1, 0.3) if q else (0.0, 0.05, 0.1, 0.2, 0.3, 0.4)):
+            add("noise", run_sequence(cache, model, 8, Pn, G, noise, seed=args.seed, label=f"noise {noise:.2f}"))
+    table = []
+    if "table1" in args.only:
+        from kernels.bench import PAPER_TABLE1, bench_track, table1
+
+        cells = [(Pn, G, V) for Pn in (16, 128) for G in ((15, 40) if q else (15, 20, 25, 35, 40)) for V in (2, 4, 8)]
+        table = bench_track(arch, cells, 3 if q else 8, 64)
+        (args.out / "table1.json").write_text(json.dumps(table, indent=1))
+
+    plot(rows, "budget", "generations", [(lambda r, V=V, Pn=Pn: r["views"] == V and r["particles"] == Pn, f"{V} views, {Pn} particles")
+                                         for V in (2, 8) for Pn in (16, 32, 64, 128)], args.out / "budget.png")
+    plot(rows, "views", "views", [(lambda r: True, "views")], args.out / "views.png")
+    plot(rows, "noise", "noise", [(lambda r: True, "8 views")], args.out / "noise.png")
+
+    md = [f"# taichand experiments ({arch}, {frames} frames of the synthetic sequence)\n",
+          "| study | views | particles | generations | noise | mean error (mm) | mean E | fps |",
+          "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    md += [f"| {r['study']} | {r['views']} | {r['particles']} | {r['generations']} | {100 * r['noise']:.0f} % | "
+           f"{r['mean_error_mm']:.2f} | {r['mean_E']:.2f} | {r['fps']:.2f} |" for r in rows]
+    if table:
+        md.append(table1(table))
+    (args.out / "table.md").write_text("\n".join(md) + "\n")
+    rec.flush()
+    rec.disconnect()
+    print(f"results: {args.out}/results.csv, table.md, *.png, experiments.rrd")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
