@@ -104,6 +104,9 @@ class Swarm:
         self.upper = ti.field(ti.f32, shape=D)
         self.centre = ti.field(ti.f32, shape=D)
         self.sigma = ti.field(ti.f32, shape=D)
+        self.spread_centre = ti.field(ti.f32, shape=D)
+        self.sigma_alt = ti.field(ti.f32, shape=D)
+        self.split = ti.field(ti.i32, shape=())
         self.history = ti.field(ti.f32, shape=max(int(max_generations), 1))
         self.set_bounds(lower, upper)
         self.seed = 0
@@ -114,8 +117,11 @@ class Swarm:
     def _reset_around(self, seed: ti.u32):
         for p, d in self.x:
             val = self.centre[d]
-            if p > 0:
-                val += self.sigma[d] * normal01(seed, 0, p, d)
+            if p == 1:
+                val = self.spread_centre[d]
+            elif p > 1:
+                sig = self.sigma[d] if p < self.split[None] else self.sigma_alt[d]
+                val = self.spread_centre[d] + sig * normal01(seed, 0, p, d)
             self.x[p, d] = ti.min(ti.max(val, self.lower[d]), self.upper[d])
             self.v[p, d] = 0.0
         for p in self.pbest_score:
@@ -176,12 +182,19 @@ class Swarm:
         self.lower.from_numpy(lo.astype(np.float32))
         self.upper.from_numpy(hi.astype(np.float32))
 
-    def reset_around(self, centre, sigma, seed: int) -> None:
-        """Particle 0 = ``centre``; the others centre + N(0, sigma^2) per dimension, clipped."""
+    def reset_around(self, centre, sigma, seed: int, spread_centre=None, sigma_alt=None, split: int | None = None) -> None:
+        """Particle 0 = ``centre``; particle 1 = ``spread_centre`` (default: centre) and the others
+        spread_centre + N(0, sigma^2) per dimension, with ``sigma_alt`` instead for particles
+        ``split`` and up; all clipped to the bounds."""
         c, s = np.asarray(centre, np.float32), np.asarray(sigma, np.float32)
-        if c.shape != (self.D,) or s.shape != (self.D,) or not (np.isfinite(c).all() and np.isfinite(s).all()):
-            raise ValueError(f"centre and sigma must be finite ({self.D},) arrays")
+        sc = c if spread_centre is None else np.asarray(spread_centre, np.float32)
+        if (c.shape != (self.D,) or s.shape != (self.D,) or sc.shape != (self.D,)
+                or not (np.isfinite(c).all() and np.isfinite(s).all() and np.isfinite(sc).all())):
+            raise ValueError(f"centre, spread_centre and sigma must be finite ({self.D},) arrays")
         self.centre.from_numpy(c)
+        self.spread_centre.from_numpy(sc)
+        self.sigma_alt.from_numpy(s if sigma_alt is None else np.asarray(sigma_alt, np.float32))
+        self.split[None] = self.P if split is None else int(split)
         self.sigma.from_numpy(s)
         self.seed, self.generation = int(seed) & 0xFFFFFFFF, 0
         self._reset_around(self.seed)

@@ -31,7 +31,13 @@ class TrackerSettings:
     """The per-frame budget (``particles`` x ``generations``) is the knob that matters.
 
     tile: tile edge in pixels. roi_margin: ROI padding, as a fraction of the box.
-    sigma: per-parameter perturbation std (27,). lost_score: E per seeing view above which a frame
+    sigma: per-parameter perturbation std (27,). predict: the swarm spreads around
+    x_t + predict (x_t - x_(t-1)) (constant velocity; 0 = the paper's x_t), while particle 0 stays
+    the previous solution x_t. articulation_share: the fraction of the swarm (the last particles)
+    perturbed in the finger angles only, global pose held, with articulation_sigma_scale times
+    their sigma: it keeps the finger search from drowning in global-pose noise (on the synthetic
+    sequence, 4 views, 32 x 20: mean error 13.7 mm without, 6.2 mm with 0.5 / 2.0; 0 = the
+    paper's plain perturbation). lost_score: E per seeing view above which a frame
     counts as bad; lost_frames: that many bad frames in a row = lost. init_*: the wide search.
     """
 
@@ -50,6 +56,9 @@ class TrackerSettings:
     init_restarts: int = 3
     init_position_sigma_mm: float = 40.0
     min_blob_pixels: int = 30
+    predict: float = 0.0
+    articulation_share: float = 0.5
+    articulation_sigma_scale: float = 2.0
 
     def __post_init__(self):
         for name in ("particles", "generations", "tile", "init_particles", "init_generations", "init_restarts", "lost_frames"):
@@ -91,9 +100,9 @@ class _Engine:
         self.renderer.set_views(tiles.cameras)
         self.objective.set_observation(tiles.skin, tiles.dist, weights)
 
-    def run(self, centre, sigma, seed: int, generations: int):
+    def run(self, centre, sigma, seed: int, generations: int, spread_centre=None, sigma_alt=None, split=None):
         sw = self.swarm
-        sw.reset_around(centre, sigma, seed)
+        sw.reset_around(centre, sigma, seed, spread_centre, sigma_alt, split)
         for g in range(generations):
             self.objective.evaluate()
             sw.tell(self.objective.E)
@@ -166,6 +175,7 @@ class Tracker:
             if pose.shape != (P.NUM_PARAMS,):
                 raise ValueError(f"init pose must have {P.NUM_PARAMS} numbers, got shape {pose.shape}")
         self.pose = None if pose is None else normalize_pose(pose)
+        self._previous = None
         self._bad = 0
 
     # ------------------------------------------------------------------ observations
@@ -216,25 +226,44 @@ class Tracker:
             self._bad = 0
         else:
             status = TRACKING
+        predicted = self._predict()
         pose, score, history, boxes, weights = self._optimize(self.engine, self.pose, observations, frame, timings,
-                                                              self.settings.generations, np.asarray(self.settings.sigma))
+                                                              self.settings.generations, np.asarray(self.settings.sigma),
+                                                              spread_centre=predicted)
         per_view = score / max(float(weights.sum()), 1.0)
         self._bad = self._bad + 1 if per_view > self.settings.lost_score else 0
         if status == TRACKING and self._bad >= self.settings.lost_frames:
             status = LOST
+        self._previous = self.pose if status == TRACKING else None
         self.pose = pose
         return self._estimate(frame, pose, score, history, timings, status, boxes, t_start)
 
-    def _optimize(self, engine: _Engine, centre, observations, frame, timings, generations, sigma, boxes=None, salt=0):
+    def _predict(self):
+        """Constant-velocity prediction x_t + k (x_t - x_(t-1)), clipped to the bounds."""
+        k = self.settings.predict
+        if self._previous is None or k == 0:
+            return self.pose
+        prev = self._previous.copy()
+        if np.dot(prev[3:7], self.pose[3:7]) < 0:  # q and -q are one rotation
+            prev[3:7] *= -1
+        return normalize_pose(P.clip_to_bounds(self.pose + k * (self.pose - prev)))
+
+    def _optimize(self, engine: _Engine, centre, observations, frame, timings, generations, sigma, boxes=None, salt=0,
+                  spread_centre=None):
         t0 = time.perf_counter()
         if boxes is None:
-            pts = self.model.surface_points(centre)
+            pts = self.model.surface_points(centre if spread_centre is None else np.stack([centre, spread_centre]))
             boxes = [roi_box(c, pts, self.settings.roi_margin) for c in self.ideal]
         tiles = make_tiles(self.ideal, observations, boxes, self.settings.tile, self.settings.objective.dist_clamp)
         weights = tiles.in_view.astype(np.float32)
         engine.set_tiles(tiles, weights)
         t1 = time.perf_counter()
-        res = engine.run(centre, sigma, _frame_seed(self.settings.seed, frame, salt), generations)
+        split, sigma_alt = None, None
+        if self.settings.articulation_share > 0 and engine is self.engine:
+            split = engine.swarm.P - int(round(self.settings.articulation_share * engine.swarm.P))
+            sigma_alt = np.r_[np.zeros(7), self.settings.articulation_sigma_scale * np.asarray(sigma)[7:]]
+        res = engine.run(centre, sigma, _frame_seed(self.settings.seed, frame, salt), generations, spread_centre,
+                         sigma_alt, split)
         t2 = time.perf_counter()
         timings["roi"] = timings.get("roi", 0.0) + (t1 - t0)
         timings["optimize"] = timings.get("optimize", 0.0) + (t2 - t1)

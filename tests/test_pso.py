@@ -99,3 +99,14 @@ def test_bad_arguments(cpu):
     sw = Swarm(4, 3, -np.ones(3), np.ones(3))
     with pytest.raises(ValueError, match="finite"):
         sw.reset_around([0, np.nan, 0], [1, 1, 1], 0)
+
+
+def test_reset_around_spread_centre_and_split(arch):
+    lo, hi = -10 * np.ones(3), 10 * np.ones(3)
+    sw = Swarm(3000, 3, lo, hi)
+    c, sc = np.zeros(3), np.array([1.0, 2.0, 3.0])
+    sw.reset_around(c, np.full(3, 0.5), seed=2, spread_centre=sc, sigma_alt=np.array([0.0, 0.0, 2.0]), split=1500)
+    x = sw.x.to_numpy()
+    assert np.allclose(x[0], c) and np.allclose(x[1], sc)
+    assert np.allclose(x[2:1500].std(0), 0.5, rtol=0.1) and np.allclose(x[2:1500].mean(0), sc, atol=0.1)
+    assert np.allclose(x[1500:, :2], sc[:2]) and x[1500:, 2].std() == pytest.approx(2.0, rel=0.1)
