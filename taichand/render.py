@@ -103,6 +103,10 @@ class TileRenderer:
         self.normal = ti.Vector.field(3, ti.f32, shape=(self.C, V, H, W))
         self.prim_id = ti.field(ti.i32, shape=(self.C, V, H, W))
         self.cameras: list[Camera] = []
+        from .backend import current
+
+        # Fields belong to one backend for their whole life, so the schedule is fixed here.
+        self.default_schedule = "bins" if current() == "cpu" else "pixels"
 
     # ------------------------------------------------------------------ host-side set-up
     def set_views(self, cameras: Sequence[Camera]) -> None:
@@ -402,10 +406,7 @@ class TileRenderer:
     def render_chunk(self, start: int, cull: bool | None = None, schedule: str | None = None) -> None:
         """Cast and shade poses ``start .. start + C - 1`` into the atlas (after :meth:`prepare`)."""
         cull = self.settings.cull if cull is None else bool(cull)
-        if schedule is None:
-            from .backend import current
-
-            schedule = "bins" if current() == "cpu" else "pixels"
+        schedule = schedule or self.default_schedule
         if schedule not in ("bins", "pixels"):
             raise ValueError(f"schedule must be 'bins' or 'pixels', got {schedule!r}")
         if cull and schedule == "bins":
