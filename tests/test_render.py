@@ -22,6 +22,16 @@ def boundary_band(prim):
     return band
 
 
+def posed_renderer(model, seed, n, views, tile, sigma_scale):
+    """A renderer with ``n`` random poses and ``views`` ring cameras zoomed on the first pose."""
+    poses = sample_poses(np.random.default_rng(seed), n, sigma_scale=sigma_scale)
+    rig = CameraRig.ring(views, width=320, height=240)
+    r = TileRenderer(model, n, views, tile)
+    r.set_views(tile_cameras(model, poses[0], rig, tile))
+    r.set_poses(poses)
+    return r
+
+
 @pytest.fixture(scope="module")
 def scene(model):
     rng = np.random.default_rng(7)
@@ -116,12 +126,7 @@ def test_occluded_primitive_never_shows(arch, model):
 
 
 def test_culled_equals_unculled_bitwise(arch, model):
-    rng = np.random.default_rng(3)
-    poses = sample_poses(rng, 6, sigma_scale=4.0)
-    rig = CameraRig.ring(4, width=320, height=240)
-    r = TileRenderer(model, 6, 4, 48)
-    r.set_views(tile_cameras(model, poses[0], rig, 48))
-    r.set_poses(poses)
+    r = posed_renderer(model, seed=3, n=6, views=4, tile=48, sigma_scale=4.0)
     r.render(cull=False)
     b = r.to_numpy()
     assert b.silhouette.sum() > 1000
@@ -197,12 +202,7 @@ def test_backends_agree(model):
 def test_open_caps_render_like_closed_caps(arch, model):
     """The model's open cylinder ends are hidden inside joint spheres / palm caps: closing every
     cap changes no pixel's primitive and no depth beyond float noise."""
-    rng = np.random.default_rng(8)
-    poses = sample_poses(rng, 4, sigma_scale=3.0)
-    rig = CameraRig.ring(3, width=320, height=240)
-    r = TileRenderer(model, 4, 3, 48)
-    r.set_views(tile_cameras(model, poses[0], rig, 48))
-    r.set_poses(poses)
+    r = posed_renderer(model, seed=8, n=4, views=3, tile=48, sigma_scale=3.0)
     r.render()
     a = r.to_numpy()
     r.kin.set_primitives(model.primitive_kind, model.primitive_shape, model.primitive_joint, capped=np.ones(36))
@@ -216,12 +216,7 @@ def test_open_caps_render_like_closed_caps(arch, model):
 
 def test_screen_boxes_are_tight_and_conservative(cpu, model):
     """Every covered pixel lies inside its primitive's box, and the boxes are far tighter than the tile."""
-    rng = np.random.default_rng(12)
-    poses = sample_poses(rng, 4, sigma_scale=3.0)
-    rig = CameraRig.ring(4, width=320, height=240)
-    r = TileRenderer(model, 4, 4, 64)
-    r.set_views(tile_cameras(model, poses[0], rig, 64))
-    r.set_poses(poses)
+    r = posed_renderer(model, seed=12, n=4, views=4, tile=64, sigma_scale=3.0)
     r.render(cull=False)
     prim = r.to_numpy().primitive
     rect = r.rect.to_numpy()
