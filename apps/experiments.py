@@ -80,7 +80,7 @@ def run_sequence(cache, model, views: int, particles: int, generations: int, noi
         scores.append(e.score if e.score is not None else np.nan)
     wall = time.perf_counter() - t0
     s = summarize(np.array(est), model.reference_points(cache.seq.poses[:cache.frames]))
-    return {"views": views, "particles": particles, "generations": generations, "noise": noise, "tile": tile,
+    return {"seed": seed, "views": views, "particles": particles, "generations": generations, "noise": noise, "tile": tile,
             "frames": cache.frames, "mean_error_mm": s.mean_mm, "mean_E": float(np.nanmean(scores)),
             "share_under_10mm": s.share_under_10mm, "share_under_20mm": s.share_under_20mm,
             "fps": cache.frames / wall, "per_frame_error_mm": s.per_frame_mm.tolist(), "per_frame_E": scores}
@@ -126,7 +126,11 @@ def main(argv=None) -> int:
     p.add_argument("--frames", type=int, default=None, help="frames of the sequence per run (default 360; --quick 40)")
     p.add_argument("--quick", action="store_true", help="reduced grids on 40 frames")
     p.add_argument("--arch", default=None, help="Taichi backend (default: $TAICHAND_ARCH or auto)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="tracker seed of every run")
+    p.add_argument("--targets", nargs="+", choices=("8", "2", "8noise"), default=["8", "2", "8noise"],
+                   help="targets study: which of its settings (8 views 64x25, 2 views 16x20, 8 views with noise)")
+    p.add_argument("--seeds", type=int, nargs="+", default=None,
+                   help="targets study: run each setting once per seed (default: --seed); table.md gives the mean")
     args = p.parse_args(argv)
     frames = args.frames or (40 if args.quick else 360)
     if frames < 2:
@@ -149,17 +153,17 @@ def main(argv=None) -> int:
     def add(study, r):
         r = {"study": study, "arch": arch, **r}
         rows.append(r)
-        name = f"{study}/V{r['views']}_P{r['particles']}_G{r['generations']}_N{int(100 * r['noise'])}"
+        name = f"{study}/V{r['views']}_P{r['particles']}_G{r['generations']}_N{int(100 * r['noise'])}_S{r['seed']}"
         for n, (e, s) in enumerate(zip(r["per_frame_error_mm"], r["per_frame_E"])):
             rec.set_time("frame", sequence=n)
             rec.log(f"experiments/{name}/error_mm", rr.Scalars(e))
             rec.log(f"experiments/{name}/E", rr.Scalars(float(s)))
-        print(f"  {study:8s} V={r['views']} P={r['particles']:3d} G={r['generations']:2d} noise={100 * r['noise']:4.1f}%: "
+        print(f"  {study:8s} seed={r['seed']} V={r['views']} P={r['particles']:3d} G={r['generations']:2d} noise={100 * r['noise']:4.1f}%: "
               f"error {r['mean_error_mm']:6.2f} mm, E {r['mean_E']:7.2f}, {r['fps']:.2f} fps", flush=True)
         write()
 
     def write():
-        keys = ["study", "arch", "views", "particles", "generations", "noise", "tile", "frames", "mean_error_mm", "mean_E",
+        keys = ["study", "arch", "seed", "views", "particles", "generations", "noise", "tile", "frames", "mean_error_mm", "mean_E",
                 "share_under_10mm", "share_under_20mm", "fps"]
         with open(args.out / "results.csv", "w", newline="") as f:
             w = csv.DictWriter(f, fieldnames=keys, extrasaction="ignore")
@@ -168,8 +172,10 @@ def main(argv=None) -> int:
 
     q = args.quick
     if "targets" in args.only:
-        for V, Pn, G, noise in ((8, 64, 25, 0.0), (2, 16, 20, 0.0), (8, 64, 25, 0.10)):
-            add("targets", run_sequence(cache, model, V, Pn, G, noise, seed=args.seed, label=f"targets V{V} {Pn}x{G}"))
+        settings = {"8": (8, 64, 25, 0.0), "2": (2, 16, 20, 0.0), "8noise": (8, 64, 25, 0.10)}
+        for V, Pn, G, noise in (settings[t] for t in args.targets):
+            for sd in args.seeds or [args.seed]:
+                add("targets", run_sequence(cache, model, V, Pn, G, noise, seed=sd, label=f"targets V{V} {Pn}x{G} seed {sd}"))
     if "budget" in args.only:
         for V in (2, 8):
             for Pn in ((16, 64) if q else (16, 32, 64, 128)):
@@ -197,10 +203,19 @@ def main(argv=None) -> int:
     plot(rows, "noise", "noise", [(lambda r: True, "8 views")], args.out / "noise.png")
 
     md = [f"# taichand experiments ({arch}, {frames} frames of the synthetic sequence)\n",
-          "| study | views | particles | generations | noise | mean error (mm) | mean E | fps |",
-          "| --- | --- | --- | --- | --- | --- | --- | --- |"]
-    md += [f"| {r['study']} | {r['views']} | {r['particles']} | {r['generations']} | {100 * r['noise']:.0f} % | "
+          "| study | seed | views | particles | generations | noise | mean error (mm) | mean E | fps |",
+          "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    md += [f"| {r['study']} | {r['seed']} | {r['views']} | {r['particles']} | {r['generations']} | {100 * r['noise']:.0f} % | "
            f"{r['mean_error_mm']:.2f} | {r['mean_E']:.2f} | {r['fps']:.2f} |" for r in rows]
+    groups = {}
+    for r in rows:
+        groups.setdefault((r["study"], r["views"], r["particles"], r["generations"], r["noise"]), []).append(r["mean_error_mm"])
+    multi = {k: v for k, v in groups.items() if len(v) > 1}
+    if multi:
+        md += ["\nOver seeds:\n", "| study | views | particles | generations | noise | seeds | mean error (mm) | min | max |",
+               "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+        md += [f"| {k[0]} | {k[1]} | {k[2]} | {k[3]} | {100 * k[4]:.0f} % | {len(v)} | {np.mean(v):.2f} | {min(v):.2f} | {max(v):.2f} |"
+               for k, v in multi.items()]
     if table:
         md.append(table1(table))
     (args.out / "table.md").write_text("\n".join(md) + "\n")

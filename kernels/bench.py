@@ -215,24 +215,31 @@ def bench_track(arch, cells, frames, tile):
         rig, seq, rgb = by_views[V]
         tr = Tracker(model, rig, TrackerSettings(particles=Pn, generations=G, tile=tile), init_pose=seq.poses[0])
         tr.track(images=rgb[0])  # warm-up: compiles every kernel
-        ests, stages = [], {}
+        ests, stages, per_frame = [], {}, []
         t0 = time.perf_counter()
         for n in range(1, frames + 1):
+            t1 = time.perf_counter()
             e = tr.track(images=rgb[n])
+            per_frame.append(time.perf_counter() - t1)
             ests.append(e.reference_points)
             for k, v in e.timings.items():
                 stages[k] = stages.get(k, 0.0) + v
         wall = time.perf_counter() - t0
-        fps = frames / wall
+        # The median frame, so one frame slowed by another process on a shared machine does not
+        # set the figure; the mean and the spread are recorded beside it.
+        fps = 1.0 / statistics.median(per_frame)
         err = summarize(np.array(ests), model.reference_points(seq.poses[1:frames + 1])).mean_mm
         paper = PAPER_TABLE1.get((Pn, G, V))
         host = sum(v for k, v in stages.items() if k in ("observe", "roi", "finish"))
         rec = {"kernel": "track", "arch": arch, "particles": Pn, "views": V, "tile": tile, "generations": G,
-               "frames_per_second": fps, "tiles_per_second": fps * Pn * G * V, "frames": frames, "mean_error_mm": err,
+               "frames_per_second": fps, "frames_per_second_mean": frames / wall,
+               "frames_per_second_min": 1.0 / max(per_frame), "frames_per_second_max": 1.0 / min(per_frame),
+               "tiles_per_second": fps * Pn * G * V, "frames": frames, "mean_error_mm": err,
                "paper_fps": paper, "ratio_to_paper": fps / paper if paper else None,
                "stage_ms": {k: 1e3 * v / frames for k, v in stages.items()}, "host_share": host / wall}
         out.append(rec)
-        print(f"  track     {arch:6s} P={Pn:3d} G={G:2d} V={V}: {fps:7.2f} fps"
+        print(f"  track     {arch:6s} P={Pn:3d} G={G:2d} V={V}: {fps:7.2f} fps median "
+              f"({rec['frames_per_second_min']:.2f}-{rec['frames_per_second_max']:.2f})"
               + (f" (paper {paper:.2f}, x{fps / paper:.1f})" if paper else "")
               + f", {rec['tiles_per_second']:.0f} tiles/s, host {100 * rec['host_share']:.1f} %, err {err:.1f} mm "
               f"(over {frames} frames)", flush=True)

@@ -6,6 +6,7 @@ Reads the same joint/primitive tables as the numpy reference in :mod:`taichand.h
 import numpy as np
 import taichi as ti
 
+from .backend import serial_small_loop
 from .hand import NUM_JOINTS, NUM_PRIMITIVES, HandModel
 from .pose import NUM_PARAMS, check_poses
 
@@ -68,6 +69,7 @@ class BatchedKinematics:
         self.prim_kind = ti.field(ti.i32, shape=NUM_PRIMITIVES)
         self.prim_capped = ti.field(ti.i32, shape=NUM_PRIMITIVES)
         self.set_model(model)
+        self._serial = serial_small_loop(P * NUM_PRIMITIVES)
 
     def set_model(self, model: HandModel) -> None:
         """Upload a (re-sized) hand model's tables."""
@@ -122,7 +124,8 @@ class BatchedKinematics:
 
     @ti.kernel
     def run(self):
-        """poses -> joints -> transforms, for every pose in parallel."""
+        """poses -> joints -> transforms, for every pose in parallel (serially for small CPU batches)."""
+        ti.loop_config(serialize=self._serial)
         for p in range(self.num_poses):
             R = quat_rotation(self.poses[p, 3], self.poses[p, 4], self.poses[p, 5], self.poses[p, 6])
             root = ti.Matrix.identity(ti.f32, 4)
@@ -134,5 +137,6 @@ class BatchedKinematics:
             # Parents precede children in the table, so one pass in order suffices.
             for j in range(1, NUM_JOINTS):
                 self.joints[p, j] = self.joints[p, self.joint_parent[j]] @ self.joint_local(p, j)
-        for p, k in self.transforms:
+        ti.loop_config(serialize=self._serial)
+        for p, k in ti.ndrange(self.num_poses, NUM_PRIMITIVES):
             self.transforms[p, k] = self.joints[p, self.prim_joint[k]] @ self.prim_shape[k]

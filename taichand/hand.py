@@ -201,6 +201,8 @@ class HandModel:
         self.primitive_names = tuple(prim_names)
         self.primitive_kind = np.array(prim_kind, dtype=np.int32)
         self.primitive_joint = np.array(prim_joint, dtype=np.int32)
+        # Part of each primitive: 0 = palm, 1 + i = finger i (thumb..little), 3 joints per finger.
+        self.primitive_part = np.where(self.primitive_joint == 0, 0, (self.primitive_joint - 1) // 3 + 1).astype(np.int32)
         self.primitive_shape = np.array(prim_C)  # C = T_local . Ts, (36, 4, 4)
         self.primitive_shape_inv = np.linalg.inv(self.primitive_shape)
         # Every cylinder end of this model lies inside a primitive: a finger cone's end disc is a

@@ -16,11 +16,13 @@ import numpy as np
 import taichi as ti
 
 from .pose import index as pose_index
+from .backend import serial_small_loop
 from .render import TileRenderer
 
 #: Pose indices of the base abduction of index, middle, ring, little (kc pairs are neighbours).
 ABDUCTION_INDEX = tuple(pose_index(f"{f}_base_abduction") for f in ("index", "middle", "ring", "little"))
 NUM_SUMS = 4  # r_s, o_s xor r_s, r_e, o_d * r_e
+NUM_PARTS = 6  # palm + five fingers (HandModel.primitive_part)
 _NEIGHBOURS = ((1, 0), (-1, 0), (0, 1), (0, -1))
 
 
@@ -29,7 +31,11 @@ class ObjectiveSettings:
     """lam: edge-term weight (Eq. 4). lam_k: kc weight (Eq. 3). eps: the denominators' epsilon.
     edge_angle_deg / edge_depth_mm: a rendered pixel is an edge where a 4-neighbour shows another
     primitive whose normal turns more than this angle or whose depth jumps more than this, or where
-    the silhouette ends. dist_clamp: o_d clamp in tile pixels."""
+    the silhouette ends. dist_clamp: o_d clamp in tile pixels. part_sums: also split the sums by
+    hand part (palm, each finger) by the primitive seen at each pixel (for finger recombination). A hypothesis that renders no edge
+    in a view that observes skin is charged the clamp as its chamfer mean: Eq. 4's ratio is 0/eps
+    there, which made "render nothing" (E = 1 per view) beat every visible pose whose chamfer
+    mean exceeds 0.1 px, and swarms escaped out of the tiles to reach it."""
 
     lam: float = 10.0
     lam_k: float = 10.0
@@ -37,6 +43,7 @@ class ObjectiveSettings:
     edge_angle_deg: float = 45.0
     edge_depth_mm: float = 10.0
     dist_clamp: float = 5.0
+    part_sums: bool = False
 
 
 @ti.data_oriented
@@ -99,7 +106,12 @@ class Objective:
         self.obs_skin_sum = ti.field(ti.f32, shape=r.V)
         self.view_weight = ti.field(ti.f32, shape=r.V)
         self.sums = ti.field(ti.f32, shape=(r.P, r.V, NUM_SUMS))
+        # Per part: r_s, sum over r_s of (1 - 2 o_s) (the XOR sum less sum o_s), r_e, o_d r_e.
+        self.part_sums = ti.field(ti.f32, shape=(r.P, r.V, NUM_PARTS, NUM_SUMS) if settings.part_sums else (1, 1, 1, 1))
+        self.part_of = ti.field(ti.i32, shape=len(r.kin.model.primitive_part))
+        self.part_of.from_numpy(r.kin.model.primitive_part)
         self.E = ti.field(ti.f32, shape=r.P)
+        self._serial = serial_small_loop(r.P * r.V * NUM_PARTS)
 
     def set_observation(self, skin: np.ndarray, dist: np.ndarray, view_weight=None) -> None:
         """Upload (V, H, W) skin 0/1 and distance (tile pixels) tiles; ``view_weight`` (V,) lets
@@ -135,25 +147,44 @@ class Objective:
         silhouette, so a thread takes one 8 x 8 bin, skips it when empty, and adds its four
         partial sums atomically."""
         r = self.renderer
+        ti.loop_config(serialize=self._serial)
         for q, v in ti.ndrange(r.C, r.V):
             if start + q < r.P:
                 self.sums[start + q, v, 0] = 0.0
                 self.sums[start + q, v, 1] = self.obs_skin_sum[v]
                 self.sums[start + q, v, 2] = 0.0
                 self.sums[start + q, v, 3] = 0.0
+                if ti.static(self.settings.part_sums):
+                    for g, k in ti.ndrange(NUM_PARTS, NUM_SUMS):
+                        self.part_sums[start + q, v, g, k] = 0.0
         for q, v, by, bx in ti.ndrange(r.C, r.V, r.BY, r.BX):
             p = start + q
             if p < r.P:
                 if r.bin_count[p, v, by, bx] > 0:
                     rs, xo, re, ch = 0.0, 0.0, 0.0, 0.0
+                    acc = ti.Matrix.zero(ti.f32, NUM_PARTS, NUM_SUMS)
                     y0, x0 = by * r.bin, bx * r.bin
                     for i, j in ti.ndrange((y0, ti.min(y0 + r.bin, r.H)), (x0, ti.min(x0 + r.bin, r.W))):
-                        if r.prim_id[q, v, i, j] >= 0:
-                            rs += 1.0
-                            xo += 1.0 - 2.0 * self.obs_skin[v, i, j]
+                        k = r.prim_id[q, v, i, j]
+                        if k >= 0:
+                            x1 = 1.0 - 2.0 * self.obs_skin[v, i, j]
+                            e1, c1 = 0.0, 0.0
                             if self.edges.is_edge(q, v, i, j):
-                                re += 1.0
-                                ch += self.obs_dist[v, i, j]
+                                e1, c1 = 1.0, self.obs_dist[v, i, j]
+                            rs += 1.0
+                            xo += x1
+                            re += e1
+                            ch += c1
+                            if ti.static(self.settings.part_sums):
+                                g = self.part_of[k]
+                                acc[g, 0] += 1.0
+                                acc[g, 1] += x1
+                                acc[g, 2] += e1
+                                acc[g, 3] += c1
+                    if ti.static(self.settings.part_sums):
+                        for g, m in ti.static(ti.ndrange(NUM_PARTS, NUM_SUMS)):
+                            if acc[g, m] != 0.0:
+                                self.part_sums[p, v, g, m] += acc[g, m]
                     self.sums[p, v, 0] += rs
                     self.sums[p, v, 1] += xo
                     self.sums[p, v, 2] += re
@@ -174,11 +205,15 @@ class Objective:
     def _score(self):
         r = self.renderer
         eps, lam, lam_k = ti.static(self.settings.eps, self.settings.lam, self.settings.lam_k)
+        clamp = ti.static(self.settings.dist_clamp)
+        ti.loop_config(serialize=self._serial)
         for p in range(r.P):
             e = 0.0
             for v in range(r.V):
-                d = (self.sums[p, v, 1] / (self.obs_skin_sum[v] + self.sums[p, v, 0] + eps)
-                     + lam * self.sums[p, v, 3] / (self.sums[p, v, 2] + eps))
+                chamfer = self.sums[p, v, 3] / (self.sums[p, v, 2] + eps)
+                if self.sums[p, v, 2] == 0.0 and self.obs_skin_sum[v] > 0.0:
+                    chamfer = clamp
+                d = self.sums[p, v, 1] / (self.obs_skin_sum[v] + self.sums[p, v, 0] + eps) + lam * chamfer
                 e += self.view_weight[v] * d
             self.E[p] = e + lam_k * self.kc(p)
 

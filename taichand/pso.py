@@ -19,6 +19,8 @@ from typing import Callable, NamedTuple
 import numpy as np
 import taichi as ti
 
+from .backend import serial_small_loop
+
 
 def constriction(c1: float, c2: float) -> float:
     """Clerc & Kennedy's K = 2 / |2 - psi - sqrt(psi^2 - 4 psi)|, psi = c1 + c2 > 4."""
@@ -107,8 +109,10 @@ class Swarm:
         self.spread_centre = ti.field(ti.f32, shape=D)
         self.sigma_alt = ti.field(ti.f32, shape=D)
         self.split = ti.field(ti.i32, shape=())
+        self.spread_exact = ti.field(ti.i32, shape=())
         self.history = ti.field(ti.f32, shape=max(int(max_generations), 1))
         self.set_bounds(lower, upper)
+        self._serial = serial_small_loop(P * D)
         self.seed = 0
         self.generation = 0
 
@@ -117,9 +121,9 @@ class Swarm:
     def _reset_around(self, seed: ti.u32):
         for p, d in self.x:
             val = self.centre[d]
-            if p == 1:
+            if p == 1 and self.spread_exact[None] == 1:
                 val = self.spread_centre[d]
-            elif p > 1:
+            elif p > 0:
                 sig = self.sigma[d] if p < self.split[None] else self.sigma_alt[d]
                 val = self.spread_centre[d] + sig * normal01(seed, 0, p, d)
             self.x[p, d] = ti.min(ti.max(val, self.lower[d]), self.upper[d])
@@ -140,6 +144,7 @@ class Swarm:
 
     @ti.kernel
     def _tell(self, scores: ti.template(), g: ti.i32):
+        ti.loop_config(serialize=self._serial)
         for p in range(self.P):
             s = scores[p]
             if s < self.pbest_score[p]:  # NaN never wins
@@ -161,7 +166,8 @@ class Swarm:
 
     @ti.kernel
     def _step(self, seed: ti.u32, g: ti.i32, K: ti.f32, c1: ti.f32, c2: ti.f32):
-        for p, d in self.x:
+        ti.loop_config(serialize=self._serial)
+        for p, d in ti.ndrange(self.P, self.D):
             r1 = uniform01(seed, g + 1, p, d, 1)
             r2 = uniform01(seed, g + 1, p, d, 2)
             x = self.x[p, d]
@@ -183,8 +189,8 @@ class Swarm:
         self.upper.from_numpy(hi.astype(np.float32))
 
     def reset_around(self, centre, sigma, seed: int, spread_centre=None, sigma_alt=None, split: int | None = None) -> None:
-        """Particle 0 = ``centre``; particle 1 = ``spread_centre`` (default: centre) and the others
-        spread_centre + N(0, sigma^2) per dimension, with ``sigma_alt`` instead for particles
+        """Particle 0 = ``centre``; particle 1 = ``spread_centre`` when one is given, and the others
+        spread_centre (default: centre) + N(0, sigma^2) per dimension, with ``sigma_alt`` instead for particles
         ``split`` and up; all clipped to the bounds."""
         c, s = np.asarray(centre, np.float32), np.asarray(sigma, np.float32)
         sc = c if spread_centre is None else np.asarray(spread_centre, np.float32)
@@ -195,9 +201,27 @@ class Swarm:
         self.spread_centre.from_numpy(sc)
         self.sigma_alt.from_numpy(s if sigma_alt is None else np.asarray(sigma_alt, np.float32))
         self.split[None] = self.P if split is None else int(split)
+        self.spread_exact[None] = int(spread_centre is not None)
         self.sigma.from_numpy(s)
         self.seed, self.generation = int(seed) & 0xFFFFFFFF, 0
         self._reset_around(self.seed)
+
+    @ti.kernel
+    def _set_rows(self, rows: ti.types.ndarray(), values: ti.types.ndarray()):
+        for r, d in ti.ndrange(rows.shape[0], self.D):
+            p = rows[r]
+            self.x[p, d] = ti.min(ti.max(values[r, d], self.lower[d]), self.upper[d])
+            self.v[p, d] = 0.0
+
+    def set_particles(self, rows, values) -> None:
+        """Overwrite the positions of particles ``rows`` (k,) with ``values`` (k, D) (clipped to
+        the bounds, velocity zero); call after a reset, before the first evaluation."""
+        rows = np.asarray(rows, np.int32).reshape(-1)
+        values = np.asarray(values, np.float32).reshape(len(rows), -1)
+        if values.shape[1] != self.D or not np.isfinite(values).all() or (rows.size and (rows.min() < 0 or rows.max() >= self.P)):
+            raise ValueError(f"set_particles: rows must index the {self.P} particles and values be finite (k, {self.D})")
+        if rows.size:
+            self._set_rows(rows, values)
 
     def reset_uniform(self, seed: int) -> None:
         """Particles uniform in the bounds, velocities zero."""

@@ -26,6 +26,7 @@ from typing import NamedTuple, Sequence
 import numpy as np
 import taichi as ti
 
+from .backend import serial_small_loop
 from .camera import Camera
 from .fk import BatchedKinematics, rigid_inverse
 from .hand import CYLINDER, NUM_PRIMITIVES, HandModel
@@ -82,6 +83,7 @@ class TileRenderer:
         b = int(settings.bin_size)
         self.bin = b
         self.BY, self.BX = -(-self.H // b), -(-self.W // b)
+        self._serial_bins = serial_small_loop(self.P * self.V * self.BY, limit=512)
         # The atlas holds ``chunk`` poses at a time (default all): the objective renders and reduces
         # the swarm chunk by chunk so the atlas stays in cache.
         self.C = min(self.P, int(chunk)) if chunk else self.P
@@ -173,6 +175,7 @@ class TileRenderer:
             self.rect[p, v, k] = ti.Vector([i0, i1, j0, j1])
         # Bin lists, one bin row per task: each primitive (in ascending order, so lists are
         # deterministic) is appended to the bins its box spans.
+        ti.loop_config(serialize=self._serial_bins)
         for p, v, by in ti.ndrange(self.P, self.V, self.BY):
             for bx in range(self.BX):
                 self.bin_count[p, v, by, bx] = 0

@@ -21,6 +21,7 @@ from .cues import EdgeSettings, Observation, SkinSettings, Undistorter, box_from
 from .hand import HandModel
 from .objective import Objective, ObjectiveSettings
 from .pso import PSOSettings, Swarm
+from .recombine import FingerRecombination
 from .render import TileRenderer
 
 TRACKING, INITIALIZED, REINITIALIZED, LOST = "tracking", "initialized", "reinitialized", "lost"
@@ -31,14 +32,24 @@ class TrackerSettings:
     """The per-frame budget (``particles`` x ``generations``) is the knob that matters.
 
     tile: tile edge in pixels. roi_margin: ROI padding, as a fraction of the box.
-    sigma: per-parameter perturbation std (27,). predict: the swarm spreads around
-    x_t + predict (x_t - x_(t-1)) (constant velocity; 0 = the paper's x_t), while particle 0 stays
-    the previous solution x_t. articulation_share: the fraction of the swarm (the last particles)
-    perturbed in the finger angles only, global pose held, with articulation_sigma_scale times
-    their sigma: it keeps the finger search from drowning in global-pose noise (on the synthetic
-    sequence, 4 views, 32 x 20: mean error 13.7 mm without, 6.2 mm with 0.5 / 2.0; 0 = the
-    paper's plain perturbation). lost_score: E per seeing view above which a frame
-    counts as bad; lost_frames: that many bad frames in a row = lost. init_*: the wide search.
+    sigma: per-parameter perturbation std (27,), the paper's sampling (DESIGN.md defaults).
+
+    Three additions to the paper's per-frame search, all inside the same budget (measured on the
+    synthetic sequence, README "Accuracy"):
+    predict: the swarm spreads around x_t + predict (x_t - x_(t-1)) (constant velocity; 0 = the
+    paper's x_t); particle 0 stays the previous solution x_t, particle 1 is the prediction.
+    refine_share: the fraction of the swarm (the last particles) drawn with smaller steps,
+    refine_global_scale x sigma for the global pose and refine_finger_scale x sigma for the
+    fingers: a local search beside the paper's wide one (0 = the paper's sampling only).
+    recombine: each generation, one particle is replaced by the pose made of the best-fitting
+    finger of any particle (:mod:`taichand.recombine`).
+    jump_particles: that many particles of the wide half redraw one finger's curl (a different
+    finger each, cycling over frames): its three flexions set to c times their upper bounds, c
+    uniform in [0, 1], the rest of the pose at the centre. A finger lost far from its true
+    angles (hidden behind the others, say) then has candidates to come back from, which
+    recombination can take; one number per finger covers the curl range in a few frames.
+    lost_score: E per seeing view above which a frame counts as bad; lost_frames: that many bad
+    frames in a row = lost. init_*: the wide search.
     """
 
     particles: int = 64
@@ -56,15 +67,24 @@ class TrackerSettings:
     init_restarts: int = 3
     init_position_sigma_mm: float = 40.0
     min_blob_pixels: int = 30
-    predict: float = 0.0
-    articulation_share: float = 0.5
-    articulation_sigma_scale: float = 2.0
+    predict: float = 1.0
+    refine_share: float = 0.5
+    refine_global_scale: float = 0.25
+    refine_finger_scale: float = 0.5
+    recombine: bool = True
+    jump_particles: int = 2
 
     def __post_init__(self):
         for name in ("particles", "generations", "tile", "init_particles", "init_generations", "init_restarts", "lost_frames"):
             v = getattr(self, name)
             if not isinstance(v, (int, np.integer)) or v < 1:
                 raise ValueError(f"TrackerSettings.{name} must be a positive integer, got {v!r}")
+        if not 0.0 <= self.refine_share <= 1.0:
+            raise ValueError(f"TrackerSettings.refine_share must be in [0, 1], got {self.refine_share!r}")
+        for name in ("predict", "refine_global_scale", "refine_finger_scale"):
+            v = getattr(self, name)
+            if not np.isfinite(v) or v < 0:
+                raise ValueError(f"TrackerSettings.{name} must be a finite number >= 0, got {v!r}")
         if len(self.sigma) != P.NUM_PARAMS or not np.all(np.isfinite(self.sigma)) or np.any(np.asarray(self.sigma) < 0):
             raise ValueError("TrackerSettings.sigma must be 27 finite non-negative numbers")
 
@@ -90,24 +110,34 @@ class Estimate(NamedTuple):
 class _Engine:
     """Renderer + objective + swarm for one batch size, the swarm writing the poses in place."""
 
-    def __init__(self, model, views: int, particles: int, tile: int, settings: TrackerSettings, max_generations: int):
+    def __init__(self, model, views: int, particles: int, tile: int, settings: TrackerSettings, max_generations: int,
+                 recombine: bool = False):
         self.renderer = TileRenderer(model, particles, views, tile)
-        self.objective = Objective(self.renderer, settings.objective)
+        obj_settings = replace(settings.objective, part_sums=settings.objective.part_sums or recombine)
+        self.objective = Objective(self.renderer, obj_settings)
         self.swarm = Swarm(particles, P.NUM_PARAMS, P.LOWER, P.UPPER, settings.pso, max_generations=max_generations,
                            positions=self.renderer.kin.poses)
+        self.recombination = FingerRecombination(self.objective, self.swarm) if recombine else None
 
     def set_tiles(self, tiles, weights) -> None:
         self.renderer.set_views(tiles.cameras)
         self.objective.set_observation(tiles.skin, tiles.dist, weights)
 
-    def run(self, centre, sigma, seed: int, generations: int, spread_centre=None, sigma_alt=None, split=None):
+    def run(self, centre, sigma, seed: int, generations: int, spread_centre=None, sigma_alt=None, split=None,
+            jumps=None):
         sw = self.swarm
         sw.reset_around(centre, sigma, seed, spread_centre, sigma_alt, split)
+        if jumps is not None:
+            sw.set_particles(*jumps)
         for g in range(generations):
             self.objective.evaluate()
             sw.tell(self.objective.E)
             if g < generations - 1:
+                if self.recombination is not None:
+                    self.recombination.propose()
                 sw.step()
+                if self.recombination is not None:
+                    self.recombination.inject()
         return sw.result()
 
 
@@ -161,7 +191,7 @@ class Tracker:
         self.ideal = [Camera(c.name, c.width, c.height, c.K, c.R, c.t) for c in rig]
         self._undistort = {c.name: Undistorter(c) for c in rig if c.has_distortion}
         gmax = max(settings.generations, settings.init_generations)
-        self.engine = _Engine(model, len(rig), settings.particles, settings.tile, settings, gmax)
+        self.engine = _Engine(model, len(rig), settings.particles, settings.tile, settings, gmax, settings.recombine)
         self._wide: _Engine | None = None
         self.frame = 0
         self._bad = 0
@@ -259,11 +289,26 @@ class Tracker:
         engine.set_tiles(tiles, weights)
         t1 = time.perf_counter()
         split, sigma_alt = None, None
-        if self.settings.articulation_share > 0 and engine is self.engine:
-            split = engine.swarm.P - int(round(self.settings.articulation_share * engine.swarm.P))
-            sigma_alt = np.r_[np.zeros(7), self.settings.articulation_sigma_scale * np.asarray(sigma)[7:]]
+        if self.settings.refine_share > 0 and engine is self.engine:
+            split = engine.swarm.P - int(round(self.settings.refine_share * engine.swarm.P))
+            sigma_alt = np.r_[self.settings.refine_global_scale * np.asarray(sigma)[:7],
+                              self.settings.refine_finger_scale * np.asarray(sigma)[7:]]
+        if spread_centre is not None and np.array_equal(spread_centre, centre):
+            spread_centre = None  # no prediction: particle 1 is a perturbation, not a copy of particle 0
+        jumps = None
+        k = min(self.settings.jump_particles, (split if split is not None else engine.swarm.P) - 2)
+        if k > 0 and engine is self.engine:
+            base = centre if spread_centre is None else spread_centre
+            rows = np.arange(k) + (split if split is not None else engine.swarm.P) - k
+            rng = np.random.default_rng(_frame_seed(self.settings.seed, frame, salt + 7))
+            values = np.repeat(np.asarray(base, np.float64)[None], k, axis=0)
+            for j in range(k):
+                fs = P.finger_slice(P.FINGERS[(frame * k + j) % len(P.FINGERS)])
+                flex = np.arange(fs.start, fs.stop)[[0, 2, 3]]  # base, middle, distal flexion; abduction kept
+                values[j, flex] = rng.uniform() * P.UPPER[flex]
+            jumps = (rows, values)
         res = engine.run(centre, sigma, _frame_seed(self.settings.seed, frame, salt), generations, spread_centre,
-                         sigma_alt, split)
+                         sigma_alt, split, jumps)
         t2 = time.perf_counter()
         timings["roi"] = timings.get("roi", 0.0) + (t1 - t0)
         timings["optimize"] = timings.get("optimize", 0.0) + (t2 - t1)

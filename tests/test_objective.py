@@ -94,7 +94,10 @@ def test_empty_and_all_skin_views_are_finite(arch, model):
     r.set_poses(x)
     obj.evaluate()
     E = obj.scores()
-    assert np.all(np.isfinite(E)) and E[1] == pytest.approx(1.0, abs=1e-4)  # empty render: XOR term 1 in the all-skin view, 0 elsewhere
+    # Empty render: 0 in the empty view; in the all-skin view XOR term 1 plus the clamp as chamfer mean.
+    s = obj.settings
+    assert np.all(np.isfinite(E)) and E[1] == pytest.approx(1.0 + s.lam * s.dist_clamp, abs=1e-4)
+    assert E[2] == pytest.approx(E[1], abs=1e-4)  # behind the camera = out of view
 
 
 def test_kc_penalty(arch, model):

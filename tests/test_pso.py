@@ -110,3 +110,16 @@ def test_reset_around_spread_centre_and_split(arch):
     assert np.allclose(x[0], c) and np.allclose(x[1], sc)
     assert np.allclose(x[2:1500].std(0), 0.5, rtol=0.1) and np.allclose(x[2:1500].mean(0), sc, atol=0.1)
     assert np.allclose(x[1500:, :2], sc[:2]) and x[1500:, 2].std() == pytest.approx(2.0, rel=0.1)
+
+
+def test_set_particles_overwrites_rows_within_bounds(arch):
+    sw = Swarm(6, 3, -np.ones(3), np.ones(3))
+    sw.reset_around(np.zeros(3), np.full(3, 0.3), seed=1)
+    before = sw.x.to_numpy()
+    sw.set_particles([2, 4], [[0.5, -0.5, 0.25], [3.0, 0.0, -3.0]])
+    x = sw.x.to_numpy()
+    assert np.allclose(x[2], [0.5, -0.5, 0.25]) and np.allclose(x[4], [1.0, 0.0, -1.0])  # clipped
+    assert np.array_equal(np.delete(x, [2, 4], axis=0), np.delete(before, [2, 4], axis=0))
+    for rows, vals in (([6], [[0, 0, 0]]), ([0], [[np.nan, 0, 0]]), ([0], [[0, 0]])):
+        with pytest.raises(ValueError):
+            sw.set_particles(rows, vals)

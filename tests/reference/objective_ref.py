@@ -48,7 +48,26 @@ def objective(prim, normal, depth, obs_skin, obs_dist, poses, settings, view_wei
             rs = (prim[p, v] >= 0).astype(np.float64)
             re = rendered_edges(prim[p, v], normal[p, v], depth[p, v], settings).astype(np.float64)
             sums[p, v] = [rs.sum(), np.logical_xor(rs > 0, os_[v] > 0).sum(), re.sum(), (od[v] * re).sum()]
-            D = sums[p, v, 1] / (os_[v].sum() + sums[p, v, 0] + settings.eps) + settings.lam * sums[p, v, 3] / (sums[p, v, 2] + settings.eps)
+            chamfer = sums[p, v, 3] / (sums[p, v, 2] + settings.eps)
+            if sums[p, v, 2] == 0 and os_[v].sum() > 0:  # no rendered edge where skin is seen: the worst mean
+                chamfer = settings.dist_clamp
+            D = sums[p, v, 1] / (os_[v].sum() + sums[p, v, 0] + settings.eps) + settings.lam * chamfer
             E[p] += w[v] * D
         E[p] += settings.lam_k * kc(poses[p])
     return E, sums
+
+
+def part_sums(prim, normal, depth, obs_skin, obs_dist, part_of, settings):
+    """Atlas (P, V, H, W ...) -> (P, V, 6, 4) sums by the hand part of the primitive at each pixel:
+    r_s, sum over r_s of (1 - 2 o_s), r_e, o_d * r_e."""
+    P, V = prim.shape[:2]
+    os_ = (obs_skin > 0.5).astype(np.float64)
+    od = np.minimum(obs_dist, settings.dist_clamp).astype(np.float64)
+    out = np.zeros((P, V, 6, 4))
+    for p in range(P):
+        for v in range(V):
+            re = rendered_edges(prim[p, v], normal[p, v], depth[p, v], settings)
+            for i, j in zip(*np.nonzero(prim[p, v] >= 0)):
+                g = part_of[prim[p, v, i, j]]
+                out[p, v, g] += [1.0, 1.0 - 2.0 * os_[v, i, j], re[i, j], od[v, i, j] * re[i, j]]
+    return out

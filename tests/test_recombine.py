@@ -1,0 +1,89 @@
+"""Part sums and finger recombination vs their numpy references, and what recombination is for."""
+import numpy as np
+import pytest
+
+from taichand import pose as P
+from taichand.camera import CameraRig
+from taichand.objective import ObjectiveSettings
+from taichand.pso import Swarm
+from taichand.recombine import PART_PARAMS, FingerRecombination
+
+from .conftest import sample_poses
+from .reference.objective_ref import part_sums as part_sums_ref
+from .reference.recombine_ref import propose as propose_ref
+from .test_objective import build
+
+SETTINGS = ObjectiveSettings(part_sums=True)
+
+
+def recombination_setup(model, true, poses, tile=24):
+    obj, tiles = build(model, CameraRig.ring(2, width=160, height=120), true, len(poses), tile, SETTINGS)
+    swarm = Swarm(len(poses), P.NUM_PARAMS, P.LOWER, P.UPPER, positions=obj.renderer.kin.poses)
+    swarm.reset_around(poses[0], np.zeros(P.NUM_PARAMS), seed=0)  # clears the personal bests
+    obj.renderer.set_poses(poses)
+    obj.evaluate()
+    return obj, tiles, swarm, FingerRecombination(obj, swarm)
+
+
+def test_part_sums_match_reference_and_add_up(arch, model):
+    rng = np.random.default_rng(3)
+    true = sample_poses(rng, 1)[0]
+    obj, tiles, _, _ = recombination_setup(model, true, sample_poses(rng, 4, centre=true, sigma_scale=1.5))
+    buf = obj.renderer.to_numpy()
+    ref = part_sums_ref(buf.primitive, buf.normal, buf.depth, tiles.skin, tiles.dist, model.primitive_part, SETTINGS)
+    got = obj.part_sums.to_numpy()
+    assert np.allclose(got, ref, rtol=1e-4, atol=1e-3)
+    assert (ref[..., 1:, 0] > 0).sum() > 10  # fingers were seen
+    totals = got.sum(axis=2)
+    totals[..., 1] += obj.obs_skin_sum.to_numpy()[None, :]
+    assert np.allclose(totals, obj.sums.to_numpy(), rtol=1e-4, atol=1e-2)
+
+
+def test_proposal_matches_reference(arch, model):
+    rng = np.random.default_rng(8)
+    true = sample_poses(rng, 1)[0]
+    poses = sample_poses(rng, 7, centre=true, sigma_scale=2.0)
+    obj, _, swarm, rec = recombination_setup(model, true, poses)
+    rec.propose()
+    prop, choice, value = propose_ref(swarm.x.to_numpy().astype(np.float64), obj.scores(), obj.part_sums.to_numpy(),
+                                      obj.obs_skin_sum.to_numpy(), obj.view_weight.to_numpy(), SETTINGS)
+    assert np.array_equal(rec.choice.to_numpy(), choice)
+    assert np.allclose(rec.proposal.to_numpy(), prop, atol=1e-6)
+    assert rec.predicted[None] == pytest.approx(value, rel=1e-4)
+    assert rec.changed[None] == int(np.any(choice != choice[0]))
+
+
+def test_recombination_assembles_the_right_fingers(arch, model):
+    """Particle g holds finger g right and the others wrong: no particle is right, the proposal is."""
+    rng = np.random.default_rng(4)
+    true = sample_poses(rng, 1, sigma_scale=0.3)[0]
+    wrong = true.copy()
+    flex = np.array([i for i in range(7, 27) if "abduction" not in P.NAMES[i]])
+    wrong[flex] += 0.35  # flexions only: abductions unchanged keep kc out of it
+    wrong = P.clip_to_bounds(wrong)
+    poses = np.repeat(wrong[None], 6, axis=0)
+    for g in range(1, 6):
+        lo, hi = PART_PARAMS[g]
+        poses[g, lo:hi] = true[lo:hi]
+    obj, _, swarm, rec = recombination_setup(model, true, poses, tile=32)
+    E = obj.scores()
+    swarm.tell(obj.E)
+    rec.propose()
+    assert list(rec.choice.to_numpy()[1:]) == [1, 2, 3, 4, 5]
+    assert np.allclose(rec.proposal.to_numpy()[7:], true[7:], atol=1e-6)
+    # Inject: the worst personal best takes the proposal, velocity zero, and it scores best of all.
+    swarm.step()
+    worst = int(np.argmax(E))
+    rec.inject()
+    x = swarm.x.to_numpy()
+    assert np.allclose(x[worst], np.clip(rec.proposal.to_numpy(), P.LOWER, P.UPPER), atol=1e-6)
+    assert np.all(swarm.v.to_numpy()[worst] == 0)
+    obj.evaluate()
+    assert obj.scores()[worst] < E.min()
+
+
+def test_recombination_needs_part_sums(cpu, model):
+    obj, _ = build(model, CameraRig.ring(1, width=64, height=48), P.rest_pose(), 2, 16)
+    swarm = Swarm(2, P.NUM_PARAMS, P.LOWER, P.UPPER, positions=obj.renderer.kin.poses)
+    with pytest.raises(ValueError, match="part_sums"):
+        FingerRecombination(obj, swarm)
