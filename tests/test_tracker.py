@@ -20,7 +20,7 @@ def test_tracks_excerpt_from_true_start(seq, model):
     tr = Tracker(model, seq.rig, TrackerSettings(**SMALL), init_pose=seq.poses[0])
     est = [tr.step(seq.frame(n).observations) for n in range(25)]
     err = summarize(np.array([e.reference_points for e in est]), model.reference_points(seq.poses[:25]))
-    # Measured 2.6-3.1 mm over seeds 0-2 at this budget; the bound leaves margin.
+    # Measured 2.0-2.1 mm over seeds 0-2 at this budget (2.6-3.1 before the search additions); the bound leaves margin.
     assert err.mean_mm < 6.0, err.mean_mm
     assert all(e.status == TRACKING for e in est)
     e = est[-1]
