@@ -26,16 +26,38 @@ NUM_PARTS = 6  # palm + five fingers (HandModel.primitive_part)
 _NEIGHBOURS = ((1, 0), (-1, 0), (0, 1), (0, -1))
 
 
+@ti.func
+def view_distance(obs_skin_sum, rs, xor, re, ch, eps, lam, clamp):
+    """Eq. 4 for one view from its sums: sum o_s, sum r_s, sum (o_s XOR r_s), sum r_e, sum o_d r_e.
+    No rendered edge where skin is seen costs the clamp as chamfer mean (see ObjectiveSettings)."""
+    chamfer = ch / (re + eps)
+    if re < 0.5 and obs_skin_sum > 0.0:
+        chamfer = clamp
+    return xor / (obs_skin_sum + rs + eps) + lam * chamfer
+
+
+@ti.func
+def kc_penalty(abd):
+    """Eq. 5 from the base abductions (index, middle, ring, little): sum of -phi where phi < 0."""
+    total = 0.0
+    for a in ti.static(range(3)):
+        phi = abd[a] - abd[a + 1]
+        if phi < 0.0:
+            total -= phi
+    return total
+
+
 @dataclass(frozen=True)
 class ObjectiveSettings:
     """lam: edge-term weight (Eq. 4). lam_k: kc weight (Eq. 3). eps: the denominators' epsilon.
     edge_angle_deg / edge_depth_mm: a rendered pixel is an edge where a 4-neighbour shows another
     primitive whose normal turns more than this angle or whose depth jumps more than this, or where
     the silhouette ends. dist_clamp: o_d clamp in tile pixels. part_sums: also split the sums by
-    hand part (palm, each finger) by the primitive seen at each pixel (for finger recombination). A hypothesis that renders no edge
-    in a view that observes skin is charged the clamp as its chamfer mean: Eq. 4's ratio is 0/eps
-    there, which made "render nothing" (E = 1 per view) beat every visible pose whose chamfer
-    mean exceeds 0.1 px, and swarms escaped out of the tiles to reach it."""
+    hand part (palm, each finger) by the primitive seen at each pixel (for finger recombination).
+
+    A hypothesis that renders no edge in a view that observes skin is charged the clamp as its
+    chamfer mean: Eq. 4's ratio is 0/eps there, which made "render nothing" (E = 1 per view) beat
+    every visible pose whose chamfer mean exceeds 0.1 px, and swarms escaped out of the tiles."""
 
     lam: float = 10.0
     lam_k: float = 10.0
@@ -192,14 +214,9 @@ class Objective:
 
     @ti.func
     def kc(self, p):
-        """Eq. 5: sum over adjacent finger pairs of -phi where phi < 0."""
+        """Eq. 5 of pose p."""
         x = ti.static(self.renderer.kin.poses)
-        total = 0.0
-        for a in ti.static(range(3)):
-            phi = x[p, ABDUCTION_INDEX[a]] - x[p, ABDUCTION_INDEX[a + 1]]
-            if phi < 0.0:
-                total -= phi
-        return total
+        return kc_penalty(ti.Vector([x[p, ABDUCTION_INDEX[a]] for a in ti.static(range(4))], ti.f32))
 
     @ti.kernel
     def _score(self):
@@ -210,11 +227,8 @@ class Objective:
         for p in range(r.P):
             e = 0.0
             for v in range(r.V):
-                chamfer = self.sums[p, v, 3] / (self.sums[p, v, 2] + eps)
-                if self.sums[p, v, 2] == 0.0 and self.obs_skin_sum[v] > 0.0:
-                    chamfer = clamp
-                d = self.sums[p, v, 1] / (self.obs_skin_sum[v] + self.sums[p, v, 0] + eps) + lam * chamfer
-                e += self.view_weight[v] * d
+                e += self.view_weight[v] * view_distance(self.obs_skin_sum[v], self.sums[p, v, 0], self.sums[p, v, 1],
+                                                         self.sums[p, v, 2], self.sums[p, v, 3], eps, lam, clamp)
             self.E[p] = e + lam_k * self.kc(p)
 
     def evaluate(self, cull: bool | None = None, schedule: str | None = None) -> None:

@@ -17,7 +17,7 @@ change: the proposal takes one particle's evaluation. All on the device, one ser
 """
 import taichi as ti
 
-from .objective import ABDUCTION_INDEX, NUM_PARTS, NUM_SUMS, Objective
+from .objective import ABDUCTION_INDEX, NUM_PARTS, NUM_SUMS, Objective, kc_penalty, view_distance
 from .pose import FINGERS, NUM_PARAMS, finger_slice
 from .pso import Swarm
 
@@ -66,20 +66,13 @@ class FingerRecombination:
             t1 = total[v, 1] - ps[cur, v, swap_part, 1] + ps[q, v, swap_part, 1]
             t2 = total[v, 2] - ps[cur, v, swap_part, 2] + ps[q, v, swap_part, 2]
             t3 = total[v, 3] - ps[cur, v, swap_part, 3] + ps[q, v, swap_part, 3]
-            chamfer = t3 / (t2 + self.eps)
-            if t2 <= 0.5 and self.obs_skin_sum[v] > 0.0:
-                chamfer = self.clamp
-            xor = self.obs_skin_sum[v] + t1
-            e += self.view_weight[v] * (xor / (self.obs_skin_sum[v] + t0 + self.eps) + self.lam * chamfer)
+            e += self.view_weight[v] * view_distance(self.obs_skin_sum[v], t0, self.obs_skin_sum[v] + t1, t2, t3,
+                                                     self.eps, self.lam, self.clamp)
         a_q = abd
         for a in ti.static(range(4)):
             if swap_part == ABDUCTION_PART[a]:
                 a_q[a] = self.x[q, ABDUCTION_INDEX[a]]
-        kc = 0.0
-        for a in ti.static(range(3)):
-            if a_q[a] - a_q[a + 1] < 0.0:
-                kc -= a_q[a] - a_q[a + 1]
-        return e + self.lam_k * kc
+        return e + self.lam_k * kc_penalty(a_q)
 
     @ti.kernel
     def _propose(self):

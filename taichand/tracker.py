@@ -79,6 +79,8 @@ class TrackerSettings:
             v = getattr(self, name)
             if not isinstance(v, (int, np.integer)) or v < 1:
                 raise ValueError(f"TrackerSettings.{name} must be a positive integer, got {v!r}")
+        if not isinstance(self.jump_particles, (int, np.integer)) or self.jump_particles < 0:
+            raise ValueError(f"TrackerSettings.jump_particles must be an integer >= 0, got {self.jump_particles!r}")
         if not 0.0 <= self.refine_share <= 1.0:
             raise ValueError(f"TrackerSettings.refine_share must be in [0, 1], got {self.refine_share!r}")
         for name in ("predict", "refine_global_scale", "refine_finger_scale"):
@@ -288,25 +290,12 @@ class Tracker:
         weights = tiles.in_view.astype(np.float32)
         engine.set_tiles(tiles, weights)
         t1 = time.perf_counter()
-        split, sigma_alt = None, None
-        if self.settings.refine_share > 0 and engine is self.engine:
-            split = engine.swarm.P - int(round(self.settings.refine_share * engine.swarm.P))
-            sigma_alt = np.r_[self.settings.refine_global_scale * np.asarray(sigma)[:7],
-                              self.settings.refine_finger_scale * np.asarray(sigma)[7:]]
         if spread_centre is not None and np.array_equal(spread_centre, centre):
             spread_centre = None  # no prediction: particle 1 is a perturbation, not a copy of particle 0
-        jumps = None
-        k = min(self.settings.jump_particles, (split if split is not None else engine.swarm.P) - 2)
-        if k > 0 and engine is self.engine:
+        split, sigma_alt, jumps = None, None, None
+        if engine is self.engine:  # the wide initial search keeps the paper's plain sampling
             base = centre if spread_centre is None else spread_centre
-            rows = np.arange(k) + (split if split is not None else engine.swarm.P) - k
-            rng = np.random.default_rng(_frame_seed(self.settings.seed, frame, salt + 7))
-            values = np.repeat(np.asarray(base, np.float64)[None], k, axis=0)
-            for j in range(k):
-                fs = P.finger_slice(P.FINGERS[(frame * k + j) % len(P.FINGERS)])
-                flex = np.arange(fs.start, fs.stop)[[0, 2, 3]]  # base, middle, distal flexion; abduction kept
-                values[j, flex] = rng.uniform() * P.UPPER[flex]
-            jumps = (rows, values)
+            split, sigma_alt, jumps = self._search_additions(engine.swarm.P, base, sigma, frame, salt)
         res = engine.run(centre, sigma, _frame_seed(self.settings.seed, frame, salt), generations, spread_centre,
                          sigma_alt, split, jumps)
         t2 = time.perf_counter()
@@ -314,6 +303,26 @@ class Tracker:
         timings["optimize"] = timings.get("optimize", 0.0) + (t2 - t1)
         self._last_tiles = tiles
         return normalize_pose(res.x), res.score, res.history, tiles.boxes, weights
+
+    def _search_additions(self, num_particles, base, sigma, frame, salt):
+        """The local half (split index, its sigma) and the curl jumps (rows, poses) of one run."""
+        s = self.settings
+        split, sigma_alt = num_particles, None
+        if s.refine_share > 0:
+            split = num_particles - int(round(s.refine_share * num_particles))
+            sigma = np.asarray(sigma)
+            sigma_alt = np.r_[s.refine_global_scale * sigma[:7], s.refine_finger_scale * sigma[7:]]
+        jumps = None
+        k = min(s.jump_particles, split - 2)  # the last particles of the wide part
+        if k > 0:
+            rng = np.random.default_rng(_frame_seed(s.seed, frame, salt + 7))
+            values = np.repeat(np.asarray(base, np.float64)[None], k, axis=0)
+            for j in range(k):
+                fs = P.finger_slice(P.FINGERS[(frame * k + j) % len(P.FINGERS)])
+                flex = np.arange(fs.start, fs.stop)[[0, 2, 3]]  # base, middle, distal flexion; abduction kept
+                values[j, flex] = rng.uniform() * P.UPPER[flex]
+            jumps = (np.arange(split - k, split), values)
+        return (split if sigma_alt is not None else None), sigma_alt, jumps
 
     def _initialize(self, observations, frame, timings):
         """Find the hand: triangulate skin blobs, then a wide PSO over orientation and fingers."""

@@ -35,6 +35,14 @@ def kc(poses):
     return np.where(phi < 0, -phi, 0.0).sum(axis=-1)
 
 
+def view_distance(obs_skin_sum, rs, xor, re, ch, settings):
+    """Eq. 4 for one view from its sums (no rendered edge where skin is seen: the clamp as mean)."""
+    chamfer = ch / (re + settings.eps)
+    if re == 0 and obs_skin_sum > 0:
+        chamfer = settings.dist_clamp
+    return xor / (obs_skin_sum + rs + settings.eps) + settings.lam * chamfer
+
+
 def objective(prim, normal, depth, obs_skin, obs_dist, poses, settings, view_weight=None):
     """Atlas (P, V, H, W ...) + observation tiles (V, H, W) -> E (P,), sums (P, V, 4)."""
     P, V = prim.shape[:2]
@@ -48,11 +56,7 @@ def objective(prim, normal, depth, obs_skin, obs_dist, poses, settings, view_wei
             rs = (prim[p, v] >= 0).astype(np.float64)
             re = rendered_edges(prim[p, v], normal[p, v], depth[p, v], settings).astype(np.float64)
             sums[p, v] = [rs.sum(), np.logical_xor(rs > 0, os_[v] > 0).sum(), re.sum(), (od[v] * re).sum()]
-            chamfer = sums[p, v, 3] / (sums[p, v, 2] + settings.eps)
-            if sums[p, v, 2] == 0 and os_[v].sum() > 0:  # no rendered edge where skin is seen: the worst mean
-                chamfer = settings.dist_clamp
-            D = sums[p, v, 1] / (os_[v].sum() + sums[p, v, 0] + settings.eps) + settings.lam * chamfer
-            E[p] += w[v] * D
+            E[p] += w[v] * view_distance(os_[v].sum(), *sums[p, v], settings)
         E[p] += settings.lam_k * kc(poses[p])
     return E, sums
 

@@ -1,8 +1,9 @@
 """Slow, obvious numpy version of the greedy finger recombination (taichand/recombine.py)."""
 import numpy as np
 
-from taichand.objective import ABDUCTION_INDEX
 from taichand.recombine import PART_PARAMS
+
+from .objective_ref import kc, view_distance
 
 
 def approx_E(total, obs_skin_sum, weights, pose, settings):
@@ -10,13 +11,8 @@ def approx_E(total, obs_skin_sum, weights, pose, settings):
     e = 0.0
     for v in range(len(weights)):
         rs, xo, re, ch = total[v]
-        chamfer = ch / (re + settings.eps)
-        if re <= 0.5 and obs_skin_sum[v] > 0:
-            chamfer = settings.dist_clamp
-        e += weights[v] * ((obs_skin_sum[v] + xo) / (obs_skin_sum[v] + rs + settings.eps) + settings.lam * chamfer)
-    abd = pose[list(ABDUCTION_INDEX)]
-    phi = abd[:-1] - abd[1:]
-    return e + settings.lam_k * np.where(phi < 0, -phi, 0.0).sum()
+        e += weights[v] * view_distance(obs_skin_sum[v], rs, obs_skin_sum[v] + xo, round(re), ch, settings)
+    return e + settings.lam_k * kc(pose)
 
 
 def propose(x, E, part_sums, obs_skin_sum, weights, settings):
