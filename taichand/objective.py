@@ -186,23 +186,24 @@ class Objective:
                     rs, xo, re, ch = 0.0, 0.0, 0.0, 0.0
                     acc = ti.Matrix.zero(ti.f32, NUM_PARTS, NUM_SUMS)
                     y0, x0 = by * r.bin, bx * r.bin
-                    for i, j in ti.ndrange((y0, ti.min(y0 + r.bin, r.H)), (x0, ti.min(x0 + r.bin, r.W))):
-                        k = r.prim_id[q, v, i, j]
-                        if k >= 0:
-                            x1 = 1.0 - 2.0 * self.obs_skin[v, i, j]
-                            e1, c1 = 0.0, 0.0
-                            if self.edges.is_edge(q, v, i, j):
-                                e1, c1 = 1.0, self.obs_dist[v, i, j]
-                            rs += 1.0
-                            xo += x1
-                            re += e1
-                            ch += c1
-                            if ti.static(self.settings.part_sums):
-                                g = self.part_of[k]
-                                acc[g, 0] += 1.0
-                                acc[g, 1] += x1
-                                acc[g, 2] += e1
-                                acc[g, 3] += c1
+                    for i in range(y0, ti.min(y0 + r.bin, r.H)):
+                        for j in range(x0, ti.min(x0 + r.bin, r.W)):
+                            k = r.prim_id[q, v, i, j]
+                            if k >= 0:
+                                x1 = 1.0 - 2.0 * self.obs_skin[v, i, j]
+                                e1, c1 = 0.0, 0.0
+                                if self.edges.is_edge(q, v, i, j):
+                                    e1, c1 = 1.0, self.obs_dist[v, i, j]
+                                rs += 1.0
+                                xo += x1
+                                re += e1
+                                ch += c1
+                                if ti.static(self.settings.part_sums):
+                                    g = self.part_of[k]
+                                    acc[g, 0] += 1.0
+                                    acc[g, 1] += x1
+                                    acc[g, 2] += e1
+                                    acc[g, 3] += c1
                     if ti.static(self.settings.part_sums):
                         for g, m in ti.static(ti.ndrange(NUM_PARTS, NUM_SUMS)):
                             if acc[g, m] != 0.0:

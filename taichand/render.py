@@ -338,9 +338,10 @@ class TileRenderer:
             p = ti.min(start + q, self.P - 1)
             y0, x0 = by * self.bin, bx * self.bin
             y1, x1 = ti.min(y0 + self.bin, self.H) - 1, ti.min(x0 + self.bin, self.W) - 1
-            for i, j in ti.ndrange((y0, y1 + 1), (x0, x1 + 1)):
-                self.prim_id[q, v, i, j] = -1
-                self.depth[q, v, i, j] = INF
+            for i in range(y0, y1 + 1):
+                for j in range(x0, x1 + 1):
+                    self.prim_id[q, v, i, j] = -1
+                    self.depth[q, v, i, j] = INF
             n = self.bin_count[p, v, by, bx]
             for m in range(n):
                 k = self.bin_list[p, v, by, bx, m]
@@ -354,8 +355,9 @@ class TileRenderer:
                             self.depth[q, v, i, j] = s
                             self.prim_id[q, v, i, j] = 3 * k + surf
             if n > 0:
-                for i, j in ti.ndrange((y0, y1 + 1), (x0, x1 + 1)):
-                    self.shade_pixel(q, p, v, i, j)
+                for i in range(y0, y1 + 1):
+                    for j in range(x0, x1 + 1):
+                        self.shade_pixel(q, p, v, i, j)
 
     @ti.func
     def shade_pixel(self, q, p, v, i, j):
