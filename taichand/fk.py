@@ -125,6 +125,13 @@ class BatchedKinematics:
     @ti.kernel
     def run(self):
         """poses -> joints -> transforms, for every pose in parallel (serially for small CPU batches)."""
+        self.joints_loop()
+        self.transforms_loop()
+
+    @ti.func
+    def joints_loop(self):
+        """poses -> joint frames (a top-level loop of whatever kernel calls it: the renderer's
+        fused evaluation needs only these)."""
         ti.loop_config(serialize=self._serial)
         for p in range(self.num_poses):
             R = quat_rotation(self.poses[p, 3], self.poses[p, 4], self.poses[p, 5], self.poses[p, 6])
@@ -137,6 +144,9 @@ class BatchedKinematics:
             # Parents precede children in the table, so one pass in order suffices.
             for j in range(1, NUM_JOINTS):
                 self.joints[p, j] = self.joints[p, self.joint_parent[j]] @ self.joint_local(p, j)
+
+    @ti.func
+    def transforms_loop(self):
         ti.loop_config(serialize=self._serial)
         for p, k in ti.ndrange(self.num_poses, NUM_PRIMITIVES):
             self.transforms[p, k] = self.joints[p, self.prim_joint[k]] @ self.prim_shape[k]

@@ -133,6 +133,7 @@ class Objective:
         self.part_of = ti.field(ti.i32, shape=len(r.kin.model.primitive_part))
         self.part_of.from_numpy(r.kin.model.primitive_part)
         self.E = ti.field(ti.f32, shape=r.P)
+        self._cull, self._bins = r.resolve(None, None)
         self._serial = serial_small_loop(r.P * r.V * NUM_PARTS)
 
     def set_observation(self, skin: np.ndarray, dist: np.ndarray, view_weight=None) -> None:
@@ -162,6 +163,10 @@ class Objective:
 
     @ti.kernel
     def _reduce(self, start: ti.i32):
+        self.reduce_loops(start)
+
+    @ti.func
+    def reduce_loops(self, start):
         """Sums of the atlas chunk holding poses start ...
 
         Only silhouette pixels contribute once sum(o_s XOR r_s) is written as sum(o_s) +
@@ -221,6 +226,10 @@ class Objective:
 
     @ti.kernel
     def _score(self):
+        self.score_loop()
+
+    @ti.func
+    def score_loop(self):
         r = self.renderer
         eps, lam, lam_k = ti.static(self.settings.eps, self.settings.lam, self.settings.lam_k)
         clamp = ti.static(self.settings.dist_clamp)
@@ -232,9 +241,49 @@ class Objective:
                                                          self.sums[p, v, 2], self.sums[p, v, 3], eps, lam, clamp)
             self.E[p] = e + lam_k * self.kc(p)
 
+    @ti.func
+    def evaluation_loops(self, cull: ti.template(), bins: ti.template()):
+        """The whole evaluation as top-level loops of the calling kernel: joint frames, set-up,
+        cast + reduce per atlas chunk, E. One launch instead of a dozen: on CPUs a launch costs
+        tens of microseconds of Python, as much as a small batch's pixels. One atlas chunk only:
+        with several, Taichi 1.7's SPIR-V codegen fails on the unrolled loops ("Value ... does not
+        yet exist"), so :meth:`evaluate` launches chunked atlases kernel by kernel."""
+        r = self.renderer
+        ti.static_assert(len(r.chunk_starts) == 1, "the fused evaluation needs a single atlas chunk")
+        r.kin.joints_loop()
+        r.setup_loops()
+        r.render_chunk_loops(0, cull, bins)
+        self.reduce_loops(0)
+        self.score_loop()
+
+    @ti.kernel
+    def _evaluate(self, cull: ti.template(), bins: ti.template()):
+        self.evaluation_loops(cull, bins)
+
+    # The problem protocol of Swarm.run_generation: default render options, no step hooks.
+    @ti.func
+    def evaluate_loops(self):
+        self.evaluation_loops(ti.static(self._cull), ti.static(self._bins))
+
+    @ti.func
+    def before_step(self):
+        pass
+
+    @ti.func
+    def after_step(self):
+        pass
+
     def evaluate(self, cull: bool | None = None, schedule: str | None = None) -> None:
         """Render and score every pose in ``renderer.kin.poses``; results in ``self.E`` (device).
         ``schedule``: as :meth:`TileRenderer.render` ("bins" for CPUs, "pixels" for GPUs)."""
+        if len(self.renderer.chunk_starts) > 1:
+            self.evaluate_steps(cull, schedule)
+        else:
+            self._evaluate(*self.renderer.resolve(cull, schedule))
+
+    def evaluate_steps(self, cull: bool | None = None, schedule: str | None = None) -> None:
+        """:meth:`evaluate` launched kernel by kernel (FK, set-up, cast, reduce, score), for
+        profiling each stage and for checking the fused launch against it."""
         r = self.renderer
         r.prepare()
         for start in r.chunk_starts:

@@ -144,6 +144,10 @@ class Swarm:
 
     @ti.kernel
     def _tell(self, scores: ti.template(), g: ti.i32):
+        self.tell_loops(scores, g)
+
+    @ti.func
+    def tell_loops(self, scores: ti.template(), g):
         ti.loop_config(serialize=self._serial)
         for p in range(self.P):
             s = scores[p]
@@ -166,6 +170,20 @@ class Swarm:
 
     @ti.kernel
     def _step(self, seed: ti.u32, g: ti.i32, K: ti.f32, c1: ti.f32, c2: ti.f32):
+        self.step_loop(seed, g, K, c1, c2)
+
+    @ti.kernel
+    def _generation(self, problem: ti.template(), g: ti.i32, seed: ti.u32, K: ti.f32, c1: ti.f32, c2: ti.f32,
+                    step: ti.template()):
+        problem.evaluate_loops()
+        self.tell_loops(problem.E, g)
+        if ti.static(step):
+            problem.before_step()
+            self.step_loop(seed, g, K, c1, c2)
+            problem.after_step()
+
+    @ti.func
+    def step_loop(self, seed, g, K, c1, c2):
         ti.loop_config(serialize=self._serial)
         for p, d in ti.ndrange(self.P, self.D):
             r1 = uniform01(seed, g + 1, p, d, 1)
@@ -238,6 +256,20 @@ class Swarm:
         """One velocity and position update (Eq. 6-7)."""
         self._step(self.seed, self.generation, self.K, self.settings.c1, self.settings.c2)
         self.generation += 1
+
+    def run_generation(self, problem, step: bool = True) -> None:
+        """One generation in one kernel launch: evaluate, :meth:`tell` and (``step``) :meth:`step`.
+
+        ``problem`` is a ``ti.data_oriented`` object with ti.funcs ``evaluate_loops()`` (writes the
+        scores of ``x`` into its (P,) f32 field ``E``), ``before_step()`` and ``after_step()``
+        (run around the update, e.g. finger recombination; they may be empty). The same arithmetic
+        as the separate calls; on CPUs a launch costs tens of microseconds of Python, which is a
+        large part of a small swarm's generation."""
+        if self.generation >= self.history.shape[0]:
+            raise RuntimeError(f"more generations than max_generations={self.history.shape[0]}")
+        self._generation(problem, self.generation, self.seed, self.K, self.settings.c1, self.settings.c2, bool(step))
+        if step:
+            self.generation += 1
 
     def result(self) -> PSOResult:
         """Read the global best back (the only device -> host transfer of a run)."""

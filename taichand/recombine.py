@@ -76,6 +76,10 @@ class FingerRecombination:
 
     @ti.kernel
     def _propose(self):
+        self.propose_loop()
+
+    @ti.func
+    def propose_loop(self):
         # Running sums, choices and abductions are locals: Taichi 1.7's loop-invariant caching of
         # global loads at constant indices missed the stores of this loop (measured: a stale kc).
         ps = ti.static(self.part_sums)
@@ -121,6 +125,10 @@ class FingerRecombination:
 
     @ti.kernel
     def _inject(self):
+        self.inject_loop()
+
+    @ti.func
+    def inject_loop(self):
         ti.loop_config(serialize=True)
         for _ in range(1):
             if self.changed[None] == 1:
@@ -134,6 +142,19 @@ class FingerRecombination:
                     for d in range(self.D):
                         self.x[arg, d] = ti.min(ti.max(self.proposal[d], self.lower[d]), self.upper[d])
                         self.v[arg, d] = 0.0
+
+    # The problem protocol of Swarm.run_generation: the objective, then recombination around the step.
+    @ti.func
+    def evaluate_loops(self):
+        self.obj.evaluate_loops()
+
+    @ti.func
+    def before_step(self):
+        self.propose_loop()
+
+    @ti.func
+    def after_step(self):
+        self.inject_loop()
 
     def propose(self) -> None:
         """Build the proposal from the scores and part sums of the current positions."""

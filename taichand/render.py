@@ -131,6 +131,12 @@ class TileRenderer:
     # ------------------------------------------------------------------ kernels
     @ti.kernel
     def _setup(self):
+        self.setup_loops()
+
+    @ti.func
+    def setup_loops(self):
+        """Per (pose, view, primitive) quadrics and screen boxes, then the bin lists (two
+        top-level loops of the calling kernel)."""
         for p, v, k in self.quadric:
             G = self.view_from_world[v] @ self.kin.joints[p, self.kin.prim_joint[k]]
             Tinv = self.kin.prim_shape_inv[k] @ rigid_inverse(G)
@@ -305,6 +311,10 @@ class TileRenderer:
 
     @ti.kernel
     def _cast(self, cull: ti.template(), start: ti.i32):
+        self.cast_loop(cull, start)
+
+    @ti.func
+    def cast_loop(self, cull: ti.template(), start):
         """Nearest hit per pixel: writes ``hit = 3 k + surface`` (or -1) and the ray parameter s,
         for poses start .. start + C - 1 (atlas slot q = pose - start)."""
         for q, v, i, j in self.depth:
@@ -330,6 +340,10 @@ class TileRenderer:
 
     @ti.kernel
     def _cast_bins(self, start: ti.i32):
+        self.cast_bins_loop(start)
+
+    @ti.func
+    def cast_bins_loop(self, start):
         """CPU schedule of the culled cast: one task per 8x8 bin; each listed primitive is swept
         over its box within the bin, row coefficients hoisted, then the bin is shaded while hot.
         Per pixel the primitives are still met in ascending order with the same arithmetic, so
@@ -378,6 +392,10 @@ class TileRenderer:
 
     @ti.kernel
     def _shade(self, start: ti.i32):
+        self.shade_loop(start)
+
+    @ti.func
+    def shade_loop(self, start):
         """Shading after the pixel-schedule cast. Only bins that some primitive's box meets can
         hold a hit (the boxes are conservative), so empty bins are skipped; background normals
         are left unwritten (never read; :meth:`to_numpy` zeroes them)."""
@@ -387,6 +405,24 @@ class TileRenderer:
                 y0, x0 = by * self.bin, bx * self.bin
                 for i, j in ti.ndrange((y0, ti.min(y0 + self.bin, self.H)), (x0, ti.min(x0 + self.bin, self.W))):
                     self.shade_pixel(q, p, v, i, j)
+
+    @ti.func
+    def render_chunk_loops(self, start, cull: ti.template(), bins: ti.template()):
+        """:meth:`render_chunk` as top-level loops of the calling kernel (one launch for a fused
+        evaluation); ``bins``: the bin schedule (needs ``cull``)."""
+        if ti.static(cull and bins):
+            self.cast_bins_loop(start)
+        else:
+            self.cast_loop(cull, start)
+            self.shade_loop(start)
+
+    def resolve(self, cull: bool | None, schedule: str | None) -> tuple[bool, bool]:
+        """(cull, bins) from the render options, defaults filled in and checked."""
+        cull = self.settings.cull if cull is None else bool(cull)
+        schedule = schedule or self.default_schedule
+        if schedule not in ("bins", "pixels"):
+            raise ValueError(f"schedule must be 'bins' or 'pixels', got {schedule!r}")
+        return cull, cull and schedule == "bins"
 
     # ------------------------------------------------------------------ public
     def prepare(self) -> None:
@@ -410,11 +446,8 @@ class TileRenderer:
 
     def render_chunk(self, start: int, cull: bool | None = None, schedule: str | None = None) -> None:
         """Cast and shade poses ``start .. start + C - 1`` into the atlas (after :meth:`prepare`)."""
-        cull = self.settings.cull if cull is None else bool(cull)
-        schedule = schedule or self.default_schedule
-        if schedule not in ("bins", "pixels"):
-            raise ValueError(f"schedule must be 'bins' or 'pixels', got {schedule!r}")
-        if cull and schedule == "bins":
+        cull, bins = self.resolve(cull, schedule)
+        if bins:
             self._cast_bins(start)  # shades as it goes
         else:
             self._cast(cull, start)

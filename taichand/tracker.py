@@ -131,15 +131,9 @@ class _Engine:
         sw.reset_around(centre, sigma, seed, spread_centre, sigma_alt, split)
         if jumps is not None:
             sw.set_particles(*jumps)
+        problem = self.objective if self.recombination is None else self.recombination
         for g in range(generations):
-            self.objective.evaluate()
-            sw.tell(self.objective.E)
-            if g < generations - 1:
-                if self.recombination is not None:
-                    self.recombination.propose()
-                sw.step()
-                if self.recombination is not None:
-                    self.recombination.inject()
+            sw.run_generation(problem, step=g < generations - 1)
         return sw.result()
 
 

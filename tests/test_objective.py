@@ -179,3 +179,26 @@ def test_tiles_follow_box(model):
     assert tiles.skin[0].mean() == pytest.approx(1.0, abs=0.1)  # box = the skin square
     assert tiles.dist[0, 0].max() < 1.0 and tiles.dist[0, -1].mean() == pytest.approx(19.5 * 20 / 40 * 2, rel=0.1)
     assert tiles.cameras[0].width == 20 and tiles.in_view[0]
+
+
+@pytest.mark.parametrize("schedule", ["bins", "pixels"])
+def test_fused_evaluation_matches_kernel_by_kernel(arch, model, schedule):
+    """evaluate() is one launch of the same loops as FK, set-up, cast, reduce and score launched
+    one by one: the scores and sums must be bit-identical."""
+    rng = np.random.default_rng(21)
+    true = sample_poses(rng, 1)[0]
+    rig = CameraRig.ring(2, width=160, height=120)
+    _, tiles = build(model, rig, true, 5, 24)
+    r = TileRenderer(model, 5, 2, 24)
+    r.set_views(tiles.cameras)
+    fused = Objective(r, ObjectiveSettings(part_sums=True))
+    fused.set_observation(tiles.skin, tiles.dist)
+    r.set_poses(sample_poses(rng, 5, centre=true, sigma_scale=1.5))
+    fused.evaluate(schedule=schedule)
+    E1, s1, p1 = fused.scores(), fused.sums.to_numpy(), fused.part_sums.to_numpy()
+    fused.E.fill(0.0)
+    fused.evaluate_steps(schedule=schedule)
+    assert np.array_equal(E1, fused.scores())
+    assert np.array_equal(s1, fused.sums.to_numpy())
+    assert np.array_equal(p1, fused.part_sums.to_numpy())
+    assert np.isfinite(E1).all() and np.ptp(E1) > 0

@@ -87,3 +87,30 @@ def test_recombination_needs_part_sums(cpu, model):
     swarm = Swarm(2, P.NUM_PARAMS, P.LOWER, P.UPPER, positions=obj.renderer.kin.poses)
     with pytest.raises(ValueError, match="part_sums"):
         FingerRecombination(obj, swarm)
+
+
+def test_one_launch_generation_matches_separate_calls(arch, model):
+    """Swarm.run_generation (evaluate, tell, propose, step, inject in one kernel) against the same
+    steps launched one by one, from the same start: identical swarms after three generations."""
+    rng = np.random.default_rng(9)
+    true = sample_poses(rng, 1)[0]
+    poses = sample_poses(rng, 6, centre=true, sigma_scale=1.5)
+    sigma = P.DEFAULT_SIGMA * 0.5
+    runs = []
+    for fused in (True, False):
+        obj, _, swarm, rec = recombination_setup(model, true, poses)
+        swarm.reset_around(true, sigma, seed=5)
+        for g in range(3):
+            if fused:
+                swarm.run_generation(rec, step=g < 2)
+            else:
+                obj.evaluate_steps()
+                swarm.tell(obj.E)
+                if g < 2:
+                    rec.propose()
+                    swarm.step()
+                    rec.inject()
+        runs.append((swarm.x.to_numpy(), swarm.pbest_score.to_numpy(), swarm.result().history, rec.changed[None]))
+    for a, b in zip(*runs):
+        assert np.array_equal(a, b)
+    assert runs[0][2][-1] <= runs[0][2][0]
