@@ -11,6 +11,7 @@ masks (``mask=``) to use any other segmentation.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import NamedTuple, Sequence
 
@@ -35,7 +36,9 @@ class EdgeSettings:
 
 class Observation(NamedTuple):
     """One view's cues at camera resolution: skin (H, W) uint8 0/1, edges (H, W) uint8 0/1 and
-    dist (H, W) float32 distance (pixels) to the nearest edge pixel."""
+    dist (H, W) float32 distance (pixels) to the nearest edge pixel, or None: then
+    :func:`make_tiles` computes it around each box only (the tracker's default, exact within the
+    clamp and several times cheaper than the whole frame)."""
 
     skin: np.ndarray
     edges: np.ndarray
@@ -96,9 +99,11 @@ class Undistorter:
 
 def observe(camera: Camera, rgb: np.ndarray | None = None, mask: np.ndarray | None = None,
             edges: np.ndarray | None = None, skin: SkinSettings = SkinSettings(),
-            edge: EdgeSettings = EdgeSettings(), undistorter: Undistorter | None = None) -> Observation:
+            edge: EdgeSettings = EdgeSettings(), undistorter: Undistorter | None = None,
+            distance: bool = True) -> Observation:
     """One view's observation cues. ``mask`` / ``edges`` (0/1 or 0/255) replace skin detection /
-    Canny; ``rgb`` is needed for whichever is not given. Distorted cameras are undistorted first."""
+    Canny; ``rgb`` is needed for whichever is not given. Distorted cameras are undistorted first.
+    ``distance=False`` leaves ``dist`` None (computed per tile by :func:`make_tiles`)."""
     if rgb is None and (mask is None or edges is None):
         raise ValueError(f"camera {camera.name!r}: need an RGB image unless both a mask and an edge map are given")
     if rgb is not None:
@@ -108,7 +113,7 @@ def observe(camera: Camera, rgb: np.ndarray | None = None, mask: np.ndarray | No
     if camera.has_distortion:
         und = undistorter or Undistorter(camera)
         s, e = und(s, nearest=True), und(e, nearest=True)
-    return Observation(s, e, distance_transform(e))
+    return Observation(s, e, distance_transform(e) if distance else None)
 
 
 # ----------------------------------------------------------------------------- noise (Sec. 3.1)
@@ -192,9 +197,25 @@ def make_tiles(cameras: Sequence[Camera], observations: Sequence[Observation], b
         s = cv2.warpAffine(obs.skin.astype(np.float32), A, (tile, tile), flags=cv2.INTER_LINEAR,
                            borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
         skin[v] = (s >= 0.5).astype(np.float32)
-        d = cv2.warpAffine(obs.dist, A, (tile, tile), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                           borderValue=1e6)
-        dist[v] = np.minimum(d * (tile / size), dist_clamp)
+        if obs.dist is None:
+            # Distances only around the box: any edge nearer than the clamp (in frame pixels,
+            # plus the interpolation's reach) lies inside the crop, so the clamped tile is exact.
+            m = int(math.ceil(dist_clamp * size / tile)) + 3
+            H, W = obs.edges.shape
+            cx0, cy0 = min(max(int(math.floor(x0)) - m, 0), W), min(max(int(math.floor(y0)) - m, 0), H)
+            cx1, cy1 = max(min(int(math.ceil(x0 + size)) + m, W), cx0), max(min(int(math.ceil(y0 + size)) + m, H), cy0)
+            crop = obs.edges[cy0:cy1, cx0:cx1]
+            src = None
+            if crop.any():  # else every edge is farther than the clamp: the tile stays at the clamp
+                src = distance_transform(crop)
+                A = A.copy()
+                A[:, 2] += A[:, 0] * cx0 + A[:, 1] * cy0
+        else:
+            src = obs.dist
+        if src is not None:
+            d = cv2.warpAffine(src, A, (tile, tile), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                               borderValue=1e6)
+            dist[v] = np.minimum(d * (tile / size), dist_clamp)
         zoomed.append(cam.zoom(box, tile))
         used.append(box)
     return Tiles(skin, dist, zoomed, used, in_view)

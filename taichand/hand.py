@@ -257,9 +257,10 @@ class HandModel:
         Mk = M[..., self.keypoint_joint, :, :]
         return np.einsum("...kij,kj->...ki", Mk[..., :3, :3], self.keypoint_local) + Mk[..., :3, 3]
 
-    def reference_points(self, poses) -> np.ndarray:
-        """(..., 27) -> (..., 6, 3): five fingertips (thumb..little) and the palm centre (mm)."""
-        kp = self.keypoints(poses)
+    def reference_points(self, poses, keypoints=None) -> np.ndarray:
+        """(..., 27) -> (..., 6, 3): five fingertips (thumb..little) and the palm centre (mm);
+        ``keypoints``: this pose's :meth:`keypoints`, when already computed."""
+        kp = self.keypoints(poses) if keypoints is None else keypoints
         tips = kp[..., [4, 8, 12, 16, 20], :]
         palm = np.asarray(poses, dtype=np.float64)[..., None, :3]
         return np.concatenate([tips, palm], axis=-2)

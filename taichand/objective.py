@@ -149,17 +149,21 @@ class Objective:
         w = np.ones(r.V, np.float32) if view_weight is None else np.asarray(view_weight, np.float32)
         if w.shape != (r.V,):
             raise ValueError(f"view_weight must have shape ({r.V},), got {w.shape}")
-        self.obs_skin.from_numpy((skin > 0.5).astype(np.float32))
-        self.obs_dist.from_numpy(np.minimum(dist, self.settings.dist_clamp))
-        self.view_weight.from_numpy(w)
-        self._skin_sums()
+        self._upload(np.ascontiguousarray(skin), np.ascontiguousarray(dist), w)
 
     @ti.kernel
-    def _skin_sums(self):
-        for v in self.obs_skin_sum:
+    def _upload(self, skin: ti.types.ndarray(), dist: ti.types.ndarray(), weight: ti.types.ndarray()):
+        # One launch per multiframe: tiles thresholded and clamped, weights, per-view sum o_s.
+        clamp = ti.static(self.settings.dist_clamp)
+        ti.loop_config(serialize=True)
+        for v in range(self.renderer.V):
             self.obs_skin_sum[v] = 0.0
+            self.view_weight[v] = weight[v]
         for v, i, j in self.obs_skin:
-            self.obs_skin_sum[v] += self.obs_skin[v, i, j]
+            s = 1.0 if skin[v, i, j] > 0.5 else 0.0
+            self.obs_skin[v, i, j] = s
+            self.obs_dist[v, i, j] = ti.min(dist[v, i, j], clamp)
+            self.obs_skin_sum[v] += s
 
     @ti.kernel
     def _reduce(self, start: ti.i32):

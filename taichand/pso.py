@@ -118,7 +118,16 @@ class Swarm:
 
     # ------------------------------------------------------------------ kernels
     @ti.kernel
-    def _reset_around(self, seed: ti.u32):
+    def _reset_around(self, seed: ti.u32, split: ti.i32, exact: ti.i32, rows: ti.types.ndarray()):
+        # rows: centre, spread centre, sigma, sigma_alt (one upload per run).
+        ti.loop_config(serialize=True)
+        for d in range(self.D):
+            self.centre[d] = rows[0, d]
+            self.spread_centre[d] = rows[1, d]
+            self.sigma[d] = rows[2, d]
+            self.sigma_alt[d] = rows[3, d]
+        self.split[None] = split
+        self.spread_exact[None] = exact
         for p, d in self.x:
             val = self.centre[d]
             if p == 1 and self.spread_exact[None] == 1:
@@ -215,14 +224,12 @@ class Swarm:
         if (c.shape != (self.D,) or s.shape != (self.D,) or sc.shape != (self.D,)
                 or not (np.isfinite(c).all() and np.isfinite(s).all() and np.isfinite(sc).all())):
             raise ValueError(f"centre, spread_centre and sigma must be finite ({self.D},) arrays")
-        self.centre.from_numpy(c)
-        self.spread_centre.from_numpy(sc)
-        self.sigma_alt.from_numpy(s if sigma_alt is None else np.asarray(sigma_alt, np.float32))
-        self.split[None] = self.P if split is None else int(split)
-        self.spread_exact[None] = int(spread_centre is not None)
-        self.sigma.from_numpy(s)
+        alt = s if sigma_alt is None else np.asarray(sigma_alt, np.float32)
+        if alt.shape != (self.D,) or not np.isfinite(alt).all():
+            raise ValueError(f"sigma_alt must be a finite ({self.D},) array")
         self.seed, self.generation = int(seed) & 0xFFFFFFFF, 0
-        self._reset_around(self.seed)
+        self._reset_around(self.seed, self.P if split is None else int(split), int(spread_centre is not None),
+                           np.stack([c, sc, s, alt]).astype(np.float32))
 
     @ti.kernel
     def _set_rows(self, rows: ti.types.ndarray(), values: ti.types.ndarray()):
@@ -271,11 +278,23 @@ class Swarm:
         if step:
             self.generation += 1
 
+    @ti.kernel
+    def _read_result(self, out: ti.types.ndarray()):
+        ti.loop_config(serialize=True)
+        for d in range(self.D):
+            out[d] = self.gbest[d]
+        out[self.D] = self.gbest_score[None]
+        ti.loop_config(serialize=True)
+        for g in range(self.history.shape[0]):
+            out[self.D + 1 + g] = self.history[g]
+
     def result(self) -> PSOResult:
-        """Read the global best back (the only device -> host transfer of a run)."""
+        """Read the global best back (the only device -> host transfer of a run; one launch)."""
         n = self.generation + 1
-        return PSOResult(self.gbest.to_numpy().astype(np.float64), float(self.gbest_score[None]),
-                         self.history.to_numpy()[:n].astype(np.float64))
+        out = np.empty(self.D + 1 + self.history.shape[0], np.float32)
+        self._read_result(out)
+        return PSOResult(out[:self.D].astype(np.float64), float(out[self.D]),
+                         out[self.D + 1:self.D + 1 + n].astype(np.float64))
 
 
 def minimize(objective: Callable, lower, upper, particles: int = 32, generations: int = 50, seed: int = 0,

@@ -121,9 +121,21 @@ class TileRenderer:
             if c.has_distortion:
                 raise ValueError(f"camera {c.name!r} has lens distortion; render with its undistorted (zoomed) camera")
         self.cameras = list(cameras)
-        self.view_from_world.from_numpy(np.stack([c.camera_from_world for c in cameras]).astype(np.float32))
-        self.intrinsics.from_numpy(np.array([[c.K[0, 0], c.K[1, 1], c.K[0, 2], c.K[1, 2]] for c in cameras], np.float32))
-        self.inv_focal.from_numpy(np.array([[1.0 / c.K[0, 0], 1.0 / c.K[1, 1]] for c in cameras], np.float32))
+        # One upload per multiframe (a from_numpy per field would be three launches).
+        self._upload_views(np.stack([c.camera_from_world for c in cameras]).astype(np.float32),
+                           np.array([[c.K[0, 0], c.K[1, 1], c.K[0, 2], c.K[1, 2], 1.0 / c.K[0, 0], 1.0 / c.K[1, 1]]
+                                     for c in cameras], np.float32))
+
+    @ti.kernel
+    def _upload_views(self, view_from_world: ti.types.ndarray(), intrinsics: ti.types.ndarray()):
+        # intrinsics (V, 6): fx, fy, cx, cy and the inverse focals (in float64 on the host, as before)
+        ti.loop_config(serialize=True)
+        for v in range(self.V):
+            for a, b in ti.static(ti.ndrange(4, 4)):
+                self.view_from_world[v][a, b] = view_from_world[v, a, b]
+            for a in ti.static(range(4)):
+                self.intrinsics[v][a] = intrinsics[v, a]
+            self.inv_focal[v] = ti.Vector([intrinsics[v, 4], intrinsics[v, 5]], ti.f32)
 
     def set_poses(self, poses) -> None:
         self.kin.set_poses(poses)

@@ -214,7 +214,9 @@ class Tracker:
             if val is not None and len(val) != V:
                 raise ValueError(f"{name}: expected {V} (one per camera), got {len(val)}")
             lists[name] = val if val is not None else [None] * V
-        return [observe(c, lists["images"][v], lists["masks"][v], lists["edges"][v], skin, edge, self._undistort.get(c.name))
+        # Distances are left to make_tiles, which computes them around each ROI only.
+        return [observe(c, lists["images"][v], lists["masks"][v], lists["edges"][v], skin, edge, self._undistort.get(c.name),
+                        distance=False)
                 for v, c in enumerate(self.rig)]
 
     def track(self, images=None, masks=None, edges=None) -> Estimate:
@@ -368,7 +370,7 @@ class Tracker:
         if pose is None:
             pose = P.rest_pose()
         kp = self.model.keypoints(pose)
-        ref = self.model.reference_points(pose)
+        ref = self.model.reference_points(pose, kp)
         timings["finish"] = time.perf_counter() - t0
         timings["total"] = time.perf_counter() - t_start
         tiles = self._last_tiles if score is not None else None

@@ -181,6 +181,29 @@ def test_tiles_follow_box(model):
     assert tiles.cameras[0].width == 20 and tiles.in_view[0]
 
 
+def test_tiles_from_box_distances_match_full_frame(cpu, model):
+    """Observation(dist=None): make_tiles takes distances around each box only; the clamped tiles
+    must match the whole-frame transform, boxes half or wholly outside the image included."""
+    rng = np.random.default_rng(5)
+    rig = CameraRig.ring(3, width=160, height=120)
+    scene = SceneRenderer(model, rig)
+    checked = 0
+    for _ in range(3):
+        pose = sample_poses(rng, 1)[0]
+        obs = scene.observations(pose)
+        lazy = [Observation(o.skin, o.edges, None) for o in obs]
+        pts = model.surface_points(pose)
+        for shift, grow in [(0, 0), (25, 10), (-70, 0), (400, 0)]:
+            boxes = [(b[0] + shift, b[1] - shift / 2, b[2] + grow) for b in (roi_box(c, pts, 0.15) for c in rig)]
+            for tile, clamp in [(32, 5.0), (64, 5.0), (24, 20.0)]:
+                full = make_tiles(list(rig), obs, boxes, tile, clamp)
+                part = make_tiles(list(rig), lazy, boxes, tile, clamp)
+                assert np.array_equal(full.skin, part.skin)
+                assert np.allclose(full.dist, part.dist, atol=1e-4), (shift, grow, tile)
+                checked += int((full.dist < clamp).sum() > 0)
+    assert checked > 10  # edges fell inside the tiles, not only clamped background
+
+
 @pytest.mark.parametrize("schedule", ["bins", "pixels"])
 def test_fused_evaluation_matches_kernel_by_kernel(arch, model, schedule):
     """evaluate() is one launch of the same loops as FK, set-up, cast, reduce and score launched
