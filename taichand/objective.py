@@ -135,6 +135,7 @@ class Objective:
         self.E = ti.field(ti.f32, shape=r.P)
         self._cull, self._bins = r.resolve(None, None)
         self._serial = serial_small_loop(r.P * r.V * NUM_PARTS)
+        self._serial_upload = serial_small_loop(r.V * r.H * r.W, limit=65536)
 
     def set_observation(self, skin: np.ndarray, dist: np.ndarray, view_weight=None) -> None:
         """Upload (V, H, W) skin 0/1 and distance (tile pixels) tiles; ``view_weight`` (V,) lets
@@ -155,15 +156,30 @@ class Objective:
     def _upload(self, skin: ti.types.ndarray(), dist: ti.types.ndarray(), weight: ti.types.ndarray()):
         # One launch per multiframe: tiles thresholded and clamped, weights, per-view sum o_s.
         clamp = ti.static(self.settings.dist_clamp)
+        r = self.renderer
         ti.loop_config(serialize=True)
-        for v in range(self.renderer.V):
+        for v in range(r.V):
             self.obs_skin_sum[v] = 0.0
             self.view_weight[v] = weight[v]
-        for v, i, j in self.obs_skin:
-            s = 1.0 if skin[v, i, j] > 0.5 else 0.0
-            self.obs_skin[v, i, j] = s
-            self.obs_dist[v, i, j] = ti.min(dist[v, i, j], clamp)
-            self.obs_skin_sum[v] += s
+        if ti.static(self._serial_upload):
+            # CPU: one serial pass summing in a local (V x S x S atomic adds on V floats from two
+            # threads, plus a parallel launch, cost more than the loop itself).
+            ti.loop_config(serialize=True)
+            for v in range(r.V):
+                total = 0.0
+                for i in range(r.H):
+                    for j in range(r.W):
+                        s = 1.0 if skin[v, i, j] > 0.5 else 0.0
+                        self.obs_skin[v, i, j] = s
+                        self.obs_dist[v, i, j] = ti.min(dist[v, i, j], clamp)
+                        total += s
+                self.obs_skin_sum[v] = total
+        else:
+            for v, i, j in self.obs_skin:
+                s = 1.0 if skin[v, i, j] > 0.5 else 0.0
+                self.obs_skin[v, i, j] = s
+                self.obs_dist[v, i, j] = ti.min(dist[v, i, j], clamp)
+                self.obs_skin_sum[v] += s
 
     @ti.kernel
     def _reduce(self, start: ti.i32):

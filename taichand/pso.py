@@ -128,7 +128,8 @@ class Swarm:
             self.sigma_alt[d] = rows[3, d]
         self.split[None] = split
         self.spread_exact[None] = exact
-        for p, d in self.x:
+        ti.loop_config(serialize=self._serial)
+        for p, d in ti.ndrange(self.P, self.D):
             val = self.centre[d]
             if p == 1 and self.spread_exact[None] == 1:
                 val = self.spread_centre[d]

@@ -207,7 +207,8 @@ def test_tiles_from_box_distances_match_full_frame(cpu, model):
 @pytest.mark.parametrize("schedule", ["bins", "pixels"])
 def test_fused_evaluation_matches_kernel_by_kernel(arch, model, schedule):
     """evaluate() is one launch of the same loops as FK, set-up, cast, reduce and score launched
-    one by one: the scores and sums must be bit-identical."""
+    one by one: identical pixel counts; the chamfer sums and E may differ only in the order of
+    the per-bin atomic float additions."""
     rng = np.random.default_rng(21)
     true = sample_poses(rng, 1)[0]
     rig = CameraRig.ring(2, width=160, height=120)
@@ -221,7 +222,8 @@ def test_fused_evaluation_matches_kernel_by_kernel(arch, model, schedule):
     E1, s1, p1 = fused.scores(), fused.sums.to_numpy(), fused.part_sums.to_numpy()
     fused.E.fill(0.0)
     fused.evaluate_steps(schedule=schedule)
-    assert np.array_equal(E1, fused.scores())
-    assert np.array_equal(s1, fused.sums.to_numpy())
-    assert np.array_equal(p1, fused.part_sums.to_numpy())
+    s2, p2 = fused.sums.to_numpy(), fused.part_sums.to_numpy()
+    assert np.array_equal(s1[..., :3], s2[..., :3]) and np.array_equal(p1[..., :3], p2[..., :3])
+    assert np.allclose(s1[..., 3], s2[..., 3], rtol=1e-6) and np.allclose(p1[..., 3], p2[..., 3], rtol=1e-6, atol=1e-5)
+    assert np.allclose(E1, fused.scores(), rtol=1e-6)
     assert np.isfinite(E1).all() and np.ptp(E1) > 0
