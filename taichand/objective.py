@@ -155,7 +155,6 @@ class Objective:
     @ti.kernel
     def _upload(self, skin: ti.types.ndarray(), dist: ti.types.ndarray(), weight: ti.types.ndarray()):
         # One launch per multiframe: tiles thresholded and clamped, weights, per-view sum o_s.
-        clamp = ti.static(self.settings.dist_clamp)
         r = self.renderer
         ti.loop_config(serialize=True)
         for v in range(r.V):
@@ -169,17 +168,19 @@ class Objective:
                 total = 0.0
                 for i in range(r.H):
                     for j in range(r.W):
-                        s = 1.0 if skin[v, i, j] > 0.5 else 0.0
-                        self.obs_skin[v, i, j] = s
-                        self.obs_dist[v, i, j] = ti.min(dist[v, i, j], clamp)
-                        total += s
+                        total += self._store_tile_pixel(skin, dist, v, i, j)
                 self.obs_skin_sum[v] = total
         else:
             for v, i, j in self.obs_skin:
-                s = 1.0 if skin[v, i, j] > 0.5 else 0.0
-                self.obs_skin[v, i, j] = s
-                self.obs_dist[v, i, j] = ti.min(dist[v, i, j], clamp)
-                self.obs_skin_sum[v] += s
+                self.obs_skin_sum[v] += self._store_tile_pixel(skin, dist, v, i, j)
+
+    @ti.func
+    def _store_tile_pixel(self, skin: ti.template(), dist: ti.template(), v, i, j):
+        """Thresholded skin and clamped distance of one tile pixel; returns the skin value."""
+        s = 1.0 if skin[v, i, j] > 0.5 else 0.0
+        self.obs_skin[v, i, j] = s
+        self.obs_dist[v, i, j] = ti.min(dist[v, i, j], ti.static(self.settings.dist_clamp))
+        return s
 
     @ti.kernel
     def _reduce(self, start: ti.i32):

@@ -104,12 +104,6 @@ class Swarm:
         self.gbest_score = ti.field(ti.f32, shape=())
         self.lower = ti.field(ti.f32, shape=D)
         self.upper = ti.field(ti.f32, shape=D)
-        self.centre = ti.field(ti.f32, shape=D)
-        self.sigma = ti.field(ti.f32, shape=D)
-        self.spread_centre = ti.field(ti.f32, shape=D)
-        self.sigma_alt = ti.field(ti.f32, shape=D)
-        self.split = ti.field(ti.i32, shape=())
-        self.spread_exact = ti.field(ti.i32, shape=())
         self.history = ti.field(ti.f32, shape=max(int(max_generations), 1))
         self.set_bounds(lower, upper)
         self._serial = serial_small_loop(P * D)
@@ -119,23 +113,15 @@ class Swarm:
     # ------------------------------------------------------------------ kernels
     @ti.kernel
     def _reset_around(self, seed: ti.u32, split: ti.i32, exact: ti.i32, rows: ti.types.ndarray()):
-        # rows: centre, spread centre, sigma, sigma_alt (one upload per run).
-        ti.loop_config(serialize=True)
-        for d in range(self.D):
-            self.centre[d] = rows[0, d]
-            self.spread_centre[d] = rows[1, d]
-            self.sigma[d] = rows[2, d]
-            self.sigma_alt[d] = rows[3, d]
-        self.split[None] = split
-        self.spread_exact[None] = exact
+        # rows (4, D): centre, spread centre, sigma, sigma_alt (one upload per run).
         ti.loop_config(serialize=self._serial)
         for p, d in ti.ndrange(self.P, self.D):
-            val = self.centre[d]
-            if p == 1 and self.spread_exact[None] == 1:
-                val = self.spread_centre[d]
+            val = rows[0, d]
+            if p == 1 and exact == 1:
+                val = rows[1, d]
             elif p > 0:
-                sig = self.sigma[d] if p < self.split[None] else self.sigma_alt[d]
-                val = self.spread_centre[d] + sig * normal01(seed, 0, p, d)
+                sig = rows[2, d] if p < split else rows[3, d]
+                val = rows[1, d] + sig * normal01(seed, 0, p, d)
             self.x[p, d] = ti.min(ti.max(val, self.lower[d]), self.upper[d])
             self.v[p, d] = 0.0
         for p in self.pbest_score:
@@ -254,10 +240,13 @@ class Swarm:
         self.seed, self.generation = int(seed) & 0xFFFFFFFF, 0
         self._reset_uniform(self.seed)
 
-    def tell(self, scores) -> None:
-        """Take the scores (a (P,) f32 field) of the current positions."""
+    def _check_generation(self) -> None:
         if self.generation >= self.history.shape[0]:
             raise RuntimeError(f"more generations than max_generations={self.history.shape[0]}")
+
+    def tell(self, scores) -> None:
+        """Take the scores (a (P,) f32 field) of the current positions."""
+        self._check_generation()
         self._tell(scores, self.generation)
 
     def step(self) -> None:
@@ -273,8 +262,7 @@ class Swarm:
         (run around the update, e.g. finger recombination; they may be empty). The same arithmetic
         as the separate calls; on CPUs a launch costs tens of microseconds of Python, which is a
         large part of a small swarm's generation."""
-        if self.generation >= self.history.shape[0]:
-            raise RuntimeError(f"more generations than max_generations={self.history.shape[0]}")
+        self._check_generation()
         self._generation(problem, self.generation, self.seed, self.K, self.settings.c1, self.settings.c2, bool(step))
         if step:
             self.generation += 1

@@ -321,10 +321,6 @@ class TileRenderer:
     def pixel_ray(self, v, i, j):
         return self.ray_x(v, j), self.ray_y(v, i)
 
-    @ti.kernel
-    def _cast(self, cull: ti.template(), start: ti.i32):
-        self.cast_loop(cull, start)
-
     @ti.func
     def cast_loop(self, cull: ti.template(), start):
         """Nearest hit per pixel: writes ``hit = 3 k + surface`` (or -1) and the ray parameter s,
@@ -350,16 +346,12 @@ class TileRenderer:
             self.prim_id[q, v, i, j] = best_hit
             self.depth[q, v, i, j] = best
 
-    @ti.kernel
-    def _cast_bins(self, start: ti.i32):
-        self.cast_bins_loop(start)
-
     @ti.func
     def cast_bins_loop(self, start):
         """CPU schedule of the culled cast: one task per 8x8 bin; each listed primitive is swept
         over its box within the bin, row coefficients hoisted, then the bin is shaded while hot.
         Per pixel the primitives are still met in ascending order with the same arithmetic, so
-        the result is bit-identical to ``_cast`` + ``_shade``."""
+        the result is bit-identical to ``cast_loop`` + ``shade_loop``."""
         for q, v, by, bx in ti.ndrange(self.C, self.V, self.BY, self.BX):
             p = ti.min(start + q, self.P - 1)
             y0, x0 = by * self.bin, bx * self.bin
@@ -402,10 +394,6 @@ class TileRenderer:
             self.depth[q, v, i, j] = s * ti.sqrt(dx * dx + dy * dy + 1.0)
             self.prim_id[q, v, i, j] = k
 
-    @ti.kernel
-    def _shade(self, start: ti.i32):
-        self.shade_loop(start)
-
     @ti.func
     def shade_loop(self, start):
         """Shading after the pixel-schedule cast. Only bins that some primitive's box meets can
@@ -415,8 +403,9 @@ class TileRenderer:
             p = ti.min(start + q, self.P - 1)
             if self.bin_count[p, v, by, bx] > 0:
                 y0, x0 = by * self.bin, bx * self.bin
-                for i, j in ti.ndrange((y0, ti.min(y0 + self.bin, self.H)), (x0, ti.min(x0 + self.bin, self.W))):
-                    self.shade_pixel(q, p, v, i, j)
+                for i in range(y0, ti.min(y0 + self.bin, self.H)):
+                    for j in range(x0, ti.min(x0 + self.bin, self.W)):
+                        self.shade_pixel(q, p, v, i, j)
 
     @ti.func
     def render_chunk_loops(self, start, cull: ti.template(), bins: ti.template()):
@@ -427,6 +416,10 @@ class TileRenderer:
         else:
             self.cast_loop(cull, start)
             self.shade_loop(start)
+
+    @ti.kernel
+    def _render_chunk(self, start: ti.i32, cull: ti.template(), bins: ti.template()):
+        self.render_chunk_loops(start, cull, bins)
 
     def resolve(self, cull: bool | None, schedule: str | None) -> tuple[bool, bool]:
         """(cull, bins) from the render options, defaults filled in and checked."""
@@ -458,12 +451,7 @@ class TileRenderer:
 
     def render_chunk(self, start: int, cull: bool | None = None, schedule: str | None = None) -> None:
         """Cast and shade poses ``start .. start + C - 1`` into the atlas (after :meth:`prepare`)."""
-        cull, bins = self.resolve(cull, schedule)
-        if bins:
-            self._cast_bins(start)  # shades as it goes
-        else:
-            self._cast(cull, start)
-            self._shade(start)
+        self._render_chunk(start, *self.resolve(cull, schedule))
 
     def to_numpy(self) -> RenderBuffers:
         depth = self.depth.to_numpy()
