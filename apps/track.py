@@ -215,13 +215,14 @@ def run(args) -> int:
             writer.write(est)
             heavy = done % args.log_every == 0
             obs_tiles = rendered = None
-            if heavy and est.tiles is not None:
-                preview.set_views(est.tiles.cameras)
+            tiles = tracker.observation_tiles() if heavy else None
+            if tiles is not None:
+                preview.set_views(tiles.cameras)
                 preview.set_poses(est.pose[None])
                 preview.render()
                 buf = preview.to_numpy()
-                obs_tiles = est.tiles.skin
-                rendered = tile_overlay(est.tiles.skin, buf.silhouette[0], preview_edges.edge_map()[0])
+                obs_tiles = tiles.skin
+                rendered = tile_overlay(tiles.skin, buf.silhouette[0], preview_edges.edge_map()[0])
             logger.log_frame(est, images if heavy else None, obs_tiles, rendered, truth_kp, err, 1.0 / dt if dt > 0 else None)
             done += 1
             post = {"fps": f"{1.0 / dt:.1f}", "status": est.status}

@@ -138,7 +138,12 @@ class Camera:
         K[0, 1] *= s
         K[0, 2] = A[0, 0] * self.K[0, 2] + A[0, 2]
         K[1, 2] = A[1, 1] * self.K[1, 2] + A[1, 2]
-        return Camera(f"{self.name}_tile", int(tile), int(tile), K, self.R, self.t)
+        # Valid by construction (R, t checked when this camera was made, K keeps its form), and made
+        # per view per multiframe: skip the constructor's checks (a rotation test, allclose, det).
+        zoomed = object.__new__(Camera)
+        zoomed.name, zoomed.width, zoomed.height = f"{self.name}_tile", int(tile), int(tile)
+        zoomed.K, zoomed.R, zoomed.t, zoomed.dist = K, self.R, self.t, np.zeros(5)
+        return zoomed
 
     @staticmethod
     def zoom_affine(box: Sequence[float], tile: int) -> np.ndarray:

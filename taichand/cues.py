@@ -67,14 +67,15 @@ def skin_map(rgb: np.ndarray, settings: SkinSettings = SkinSettings()) -> np.nda
     if settings.open_kernel > 0:
         k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (settings.open_kernel, settings.open_kernel))
         m = cv2.morphologyEx(m, cv2.MORPH_OPEN, k)
-    return (m > 0).astype(np.uint8)
+    return np.bitwise_and(m, 1, out=m)  # 0/255 -> 0/1 in place
 
 
 def edge_map(rgb: np.ndarray, settings: EdgeSettings = EdgeSettings()) -> np.ndarray:
     """RGB (H, W, 3) or grey (H, W) uint8 -> Canny edge map (H, W) uint8 0/1."""
     a = np.asarray(rgb)
     grey = cv2.cvtColor(np.ascontiguousarray(a, np.uint8), cv2.COLOR_RGB2GRAY) if a.ndim == 3 else a.astype(np.uint8)
-    return (cv2.Canny(grey, settings.canny_low, settings.canny_high) > 0).astype(np.uint8)
+    e = cv2.Canny(grey, settings.canny_low, settings.canny_high)
+    return np.bitwise_and(e, 1, out=e)  # 0/255 -> 0/1 in place
 
 
 def distance_transform(edges: np.ndarray) -> np.ndarray:
@@ -187,12 +188,10 @@ def make_tiles(cameras: Sequence[Camera], observations: Sequence[Observation], b
     V = len(cameras)
     skin = np.zeros((V, tile, tile), np.float32)
     dist = np.full((V, tile, tile), dist_clamp, np.float32)
-    zoomed, used, in_view = [], [], np.zeros(V, bool)
-    for v, (cam, obs, box) in enumerate(zip(cameras, observations, boxes)):
-        if box is None:  # the hand projects nowhere in front of this camera
-            box = (0.0, 0.0, float(max(cam.width, cam.height)))
+    used, in_view = tile_boxes(cameras, boxes)
+    zoomed = []
+    for v, (cam, obs, box) in enumerate(zip(cameras, observations, used)):
         x0, y0, size = box
-        in_view[v] = x0 < cam.width and y0 < cam.height and x0 + size > 0 and y0 + size > 0
         A = Camera.zoom_affine(box, tile)
         s = cv2.warpAffine(obs.skin.astype(np.float32), A, (tile, tile), flags=cv2.INTER_LINEAR,
                            borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
@@ -200,10 +199,8 @@ def make_tiles(cameras: Sequence[Camera], observations: Sequence[Observation], b
         if obs.dist is None:
             # Distances only around the box: any edge nearer than the clamp (in frame pixels,
             # plus the interpolation's reach) lies inside the crop, so the clamped tile is exact.
-            m = int(math.ceil(dist_clamp * size / tile)) + 3
             H, W = obs.edges.shape
-            cx0, cy0 = min(max(int(math.floor(x0)) - m, 0), W), min(max(int(math.floor(y0)) - m, 0), H)
-            cx1, cy1 = max(min(int(math.ceil(x0 + size)) + m, W), cx0), max(min(int(math.ceil(y0 + size)) + m, H), cy0)
+            cx0, cy0, cx1, cy1 = crop_rect(box, W, H, crop_margin(size, tile, dist_clamp))
             crop = obs.edges[cy0:cy1, cx0:cx1]
             src = None
             if crop.any():  # else every edge is farther than the clamp: the tile stays at the clamp
@@ -217,5 +214,35 @@ def make_tiles(cameras: Sequence[Camera], observations: Sequence[Observation], b
                                borderValue=1e6)
             dist[v] = np.minimum(d * (tile / size), dist_clamp)
         zoomed.append(cam.zoom(box, tile))
-        used.append(box)
     return Tiles(skin, dist, zoomed, used, in_view)
+
+
+def tile_boxes(cameras: Sequence[Camera], boxes: Sequence) -> tuple[list, np.ndarray]:
+    """The boxes tiles are cut from (a view whose box is None, where the hand projects nowhere in
+    front of the camera, takes its whole image) and whether each meets its image."""
+    used, in_view = [], np.zeros(len(cameras), bool)
+    for v, (cam, box) in enumerate(zip(cameras, boxes)):
+        if box is None:
+            box = (0.0, 0.0, float(max(cam.width, cam.height)))
+        x0, y0, size = box
+        in_view[v] = x0 < cam.width and y0 < cam.height and x0 + size > 0 and y0 + size > 0
+        used.append(box)
+    return used, in_view
+
+
+def crop_margin(size: float, tile: int, dist_clamp: float) -> int:
+    """Frame pixels around a ``size`` box whose edges can still lie within ``dist_clamp`` tile
+    pixels of a tile sample, plus the bilinear reach and slack for the distance transform's
+    1-Lipschitz bound (a sample's four source pixels differ by at most sqrt(2))."""
+    return int(math.ceil(dist_clamp * size / tile)) + 3
+
+
+def crop_rect(box, width: int, height: int, margin: int) -> tuple[int, int, int, int]:
+    """The box (x0, y0, size) grown by ``margin`` and clipped to the image: (x0, y0, x1, y1),
+    possibly empty."""
+    x0, y0, size = box
+    cx0 = min(max(int(math.floor(x0)) - margin, 0), width)
+    cy0 = min(max(int(math.floor(y0)) - margin, 0), height)
+    cx1 = max(min(int(math.ceil(x0 + size)) + margin, width), cx0)
+    cy1 = max(min(int(math.ceil(y0 + size)) + margin, height), cy0)
+    return cx0, cy0, cx1, cy1

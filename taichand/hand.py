@@ -210,6 +210,10 @@ class HandModel:
         # central sections of its ellipsoid caps. A ray through an open end meets that primitive
         # first, so the caps never win the z-test and the ray caster may skip them.
         self.primitive_capped = np.zeros(NUM_PRIMITIVES, dtype=np.int32)
+        depth = [0] * NUM_JOINTS
+        for j in range(1, NUM_JOINTS):
+            depth[j] = depth[joint_parent[j]] + 1
+        self._joint_levels = [np.flatnonzero(np.array(depth) == d) for d in range(1, max(depth) + 1)]
         self.keypoint_joint = np.array(kp_joint, dtype=np.int32)
         self.keypoint_local = np.array(kp_local)
         self._bounding_spheres()
@@ -223,19 +227,17 @@ class HandModel:
         """(..., 27) poses -> (..., 16, 4, 4) joint frames (joint -> world)."""
         x = P.check_poses(poses)
         batch = x.shape[:-1]
-        root = np.broadcast_to(np.eye(4), batch + (4, 4)).copy()
-        root[..., :3, :3] = P.quat_to_matrix(x[..., 3:7])
-        root[..., :3, 3] = x[..., :3]
         M = np.empty(batch + (NUM_JOINTS, 4, 4))
-        M[..., 0, :, :] = root
-        for j in range(1, NUM_JOINTS):
-            local = np.broadcast_to(self.joint_fixed[j], batch + (4, 4))
-            ia, iff = self.joint_abduction_param[j], self.joint_flexion_param[j]
-            if ia >= 0:
-                local = local @ _batched_rot(x[..., ia], "z")
-            if iff >= 0:
-                local = local @ _batched_rot(-x[..., iff], "x")
-            M[..., j, :, :] = M[..., self.joint_parent[j], :, :] @ local
+        M[..., 0, :, :] = np.eye(4)
+        M[..., 0, :3, :3] = P.quat_to_matrix(x[..., 3:7])
+        M[..., 0, :3, 3] = x[..., :3]
+        # All joints' local frames at once (a joint without abduction gets Rz(0) = I), then one
+        # product per depth of the tree: this runs on the host once or twice per multiframe.
+        padded = np.concatenate([x, np.zeros(batch + (1,))], axis=-1)  # index -1 reads angle 0
+        local = self.joint_fixed[1:] @ _batched_rot(padded[..., self.joint_abduction_param[1:]], "z") \
+            @ _batched_rot(-padded[..., self.joint_flexion_param[1:]], "x")
+        for joints in self._joint_levels:
+            M[..., joints, :, :] = M[..., self.joint_parent[joints], :, :] @ local[..., joints - 1, :, :]
         return M
 
     def primitive_transforms(self, poses) -> np.ndarray:
@@ -251,9 +253,10 @@ class HandModel:
         T = self.primitive_transforms(x)
         return [Primitive(n, int(k), T[i]) for i, (n, k) in enumerate(zip(self.primitive_names, self.primitive_kind))]
 
-    def keypoints(self, poses) -> np.ndarray:
-        """(..., 27) -> (..., 21, 3) keypoints in MediaPipe Hands order, mm, world."""
-        M = self.joint_transforms(poses)
+    def keypoints(self, poses, joints=None) -> np.ndarray:
+        """(..., 27) -> (..., 21, 3) keypoints in MediaPipe Hands order, mm, world. ``joints``:
+        these poses' :meth:`joint_transforms`, when already computed."""
+        M = self.joint_transforms(poses) if joints is None else joints
         Mk = M[..., self.keypoint_joint, :, :]
         return np.einsum("...kij,kj->...ki", Mk[..., :3, :3], self.keypoint_local) + Mk[..., :3, 3]
 
@@ -265,15 +268,17 @@ class HandModel:
         palm = np.asarray(poses, dtype=np.float64)[..., None, :3]
         return np.concatenate([tips, palm], axis=-2)
 
-    def bounding_spheres(self, poses) -> tuple[np.ndarray, np.ndarray]:
-        """World centres (..., 36, 3) and radii (36,) of spheres enclosing each primitive."""
-        M = self.joint_transforms(poses)[..., self.primitive_joint, :, :]
+    def bounding_spheres(self, poses, joints=None) -> tuple[np.ndarray, np.ndarray]:
+        """World centres (..., 36, 3) and radii (36,) of spheres enclosing each primitive
+        (``joints`` as in :meth:`keypoints`)."""
+        M = (self.joint_transforms(poses) if joints is None else joints)[..., self.primitive_joint, :, :]
         c = np.einsum("...kij,kj->...ki", M[..., :3, :3], self.primitive_bound_centre) + M[..., :3, 3]
         return c, self.primitive_bound_radius
 
-    def surface_points(self, poses) -> np.ndarray:
-        """Points bounding the hand (sphere centres +- radii along axes) for ROI boxes: (..., 36*7, 3)."""
-        c, r = self.bounding_spheres(poses)
+    def surface_points(self, poses, joints=None) -> np.ndarray:
+        """Points bounding the hand (sphere centres +- radii along axes) for ROI boxes: (..., 36*7, 3)
+        (``joints`` as in :meth:`keypoints`)."""
+        c, r = self.bounding_spheres(poses, joints)
         offs = np.concatenate([np.zeros((1, 3)), np.eye(3), -np.eye(3)])
         pts = c[..., :, None, :] + r[:, None, None] * offs[None, :, :]
         return pts.reshape(pts.shape[:-3] + (-1, 3))

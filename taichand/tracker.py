@@ -17,12 +17,13 @@ import numpy as np
 
 from . import pose as P
 from .camera import Camera, CameraRig
-from .cues import EdgeSettings, Observation, SkinSettings, Undistorter, box_from_mask, make_tiles, observe, roi_box
+from .cues import EdgeSettings, Observation, SkinSettings, Tiles, Undistorter, box_from_mask, observe, roi_box, tile_boxes
 from .hand import HandModel
 from .objective import Objective, ObjectiveSettings
 from .pso import PSOSettings, Swarm
 from .recombine import FingerRecombination
 from .render import TileRenderer
+from .tiles import TileSampler, stack_maps
 
 TRACKING, INITIALIZED, REINITIALIZED, LOST = "tracking", "initialized", "reinitialized", "lost"
 
@@ -94,8 +95,8 @@ class TrackerSettings:
 class Estimate(NamedTuple):
     """One multiframe's result. pose (27,), score (E of the pose; None when nothing was scored),
     keypoints (21, 3) and reference_points (6, 3) in mm (world), generation_scores (G,) best E
-    after each generation, timings (stage -> seconds), status, boxes (per view ROI or None),
-    tiles (the observation tiles of the last optimization)."""
+    after each generation, timings (stage -> seconds), status, boxes (per view ROI or None); the
+    observation tiles stay on the device (:meth:`Tracker.observation_tiles` reads them back)."""
 
     frame: int
     pose: np.ndarray
@@ -106,24 +107,26 @@ class Estimate(NamedTuple):
     timings: dict
     status: str
     boxes: list
-    tiles: object = None  # cues.Tiles the final optimization compared against (for logging)
 
 
 class _Engine:
-    """Renderer + objective + swarm for one batch size, the swarm writing the poses in place."""
+    """Renderer + objective + tile sampler + swarm for one batch size, the swarm writing the poses
+    in place."""
 
-    def __init__(self, model, views: int, particles: int, tile: int, settings: TrackerSettings, max_generations: int,
-                 recombine: bool = False):
-        self.renderer = TileRenderer(model, particles, views, tile)
+    def __init__(self, model, cameras: Sequence[Camera], particles: int, tile: int, settings: TrackerSettings,
+                 max_generations: int, recombine: bool = False):
+        self.renderer = TileRenderer(model, particles, len(cameras), tile)
         obj_settings = replace(settings.objective, part_sums=settings.objective.part_sums or recombine)
         self.objective = Objective(self.renderer, obj_settings)
         self.swarm = Swarm(particles, P.NUM_PARAMS, P.LOWER, P.UPPER, settings.pso, max_generations=max_generations,
                            positions=self.renderer.kin.poses)
         self.recombination = FingerRecombination(self.objective, self.swarm) if recombine else None
+        self.sampler = TileSampler(self.objective, cameras)
 
-    def set_tiles(self, tiles, weights) -> None:
-        self.renderer.set_views(tiles.cameras)
-        self.objective.set_observation(tiles.skin, tiles.dist, weights)
+    def set_observation(self, maps, boxes, weights) -> list:
+        """The observation tiles cut from ``maps`` (skin, edges) at ``boxes`` and the tile cameras
+        (returned)."""
+        return self.sampler.sample(*maps, boxes, weights)
 
     def run(self, centre, sigma, seed: int, generations: int, spread_centre=None, sigma_alt=None, split=None,
             jumps=None):
@@ -187,11 +190,12 @@ class Tracker:
         self.ideal = [Camera(c.name, c.width, c.height, c.K, c.R, c.t) for c in rig]
         self._undistort = {c.name: Undistorter(c) for c in rig if c.has_distortion}
         gmax = max(settings.generations, settings.init_generations)
-        self.engine = _Engine(model, len(rig), settings.particles, settings.tile, settings, gmax, settings.recombine)
+        self.engine = _Engine(model, self.ideal, settings.particles, settings.tile, settings, gmax, settings.recombine)
         self._wide: _Engine | None = None
         self.frame = 0
         self._bad = 0
-        self._last_tiles = None
+        self._last_tiles = None  # (engine, zoomed cameras, boxes, in_view) of the last optimization
+        self._roi_joints = None  # (poses (2, 27), their joint frames) for the next ROI
         self.reset(init_pose)
 
     def reset(self, pose=None) -> None:
@@ -234,20 +238,27 @@ class Tracker:
         if len(observations) != len(self.rig):
             raise ValueError(f"expected {len(self.rig)} observations (one per camera), got {len(observations)}")
         for c, o in zip(self.rig, observations):
-            if o.skin.shape != (c.height, c.width):
-                raise ValueError(f"camera {c.name!r}: observation is {o.skin.shape[1]}x{o.skin.shape[0]}, "
-                                 f"calibration says {c.width}x{c.height}")
+            for name in ("skin", "edges"):
+                m = getattr(o, name)
+                if np.shape(m) != (c.height, c.width):
+                    raise ValueError(f"camera {c.name!r}: observation {name} map has shape {np.shape(m)}, "
+                                     f"calibration says {c.width}x{c.height} (expected ({c.height}, {c.width}))")
         t_start = time.perf_counter()
         timings = {}
         frame = self.frame
         self.frame += 1
+        self._last_tiles = None
         if not any(o.skin.any() for o in observations):
             # The hand left every view: keep the last pose, say so, search when it returns.
             self._bad = self.settings.lost_frames
             return self._estimate(frame, self.pose, None, np.zeros(0), timings, LOST, [None] * len(self.rig), t_start)
+        t0 = time.perf_counter()
+        shape = (max(c.height for c in self.rig), max(c.width for c in self.rig))
+        maps = (stack_maps([o.skin for o in observations], shape), stack_maps([o.edges for o in observations], shape))
+        timings["roi"] = time.perf_counter() - t0
         if self.pose is None or self._bad >= self.settings.lost_frames:
             status = INITIALIZED if self.pose is None else REINITIALIZED
-            found = self._initialize(observations, frame, timings)
+            found = self._initialize(observations, maps, frame, timings)
             if found is None:
                 return self._estimate(frame, self.pose, None, np.zeros(0), timings, LOST, [None] * len(self.rig), t_start)
             self.pose = found
@@ -255,7 +266,7 @@ class Tracker:
         else:
             status = TRACKING
         predicted = self._predict()
-        pose, score, history, boxes, weights = self._optimize(self.engine, self.pose, observations, frame, timings,
+        pose, score, history, boxes, weights = self._optimize(self.engine, self.pose, maps, frame, timings,
                                                               self.settings.generations, np.asarray(self.settings.sigma),
                                                               spread_centre=predicted)
         per_view = score / max(float(weights.sum()), 1.0)
@@ -276,15 +287,18 @@ class Tracker:
             prev[3:7] *= -1
         return normalize_pose(P.clip_to_bounds(self.pose + k * (self.pose - prev)))
 
-    def _optimize(self, engine: _Engine, centre, observations, frame, timings, generations, sigma, boxes=None, salt=0,
+    def _optimize(self, engine: _Engine, centre, maps, frame, timings, generations, sigma, boxes=None, salt=0,
                   spread_centre=None):
         t0 = time.perf_counter()
         if boxes is None:
-            pts = self.model.surface_points(centre if spread_centre is None else np.stack([centre, spread_centre]))
+            pair = np.stack([centre, centre if spread_centre is None else spread_centre])
+            cached = self._roi_joints
+            joints = cached[1] if cached is not None and np.array_equal(cached[0], pair) else None
+            pts = self.model.surface_points(pair, joints)
             boxes = [roi_box(c, pts, self.settings.roi_margin) for c in self.ideal]
-        tiles = make_tiles(self.ideal, observations, boxes, self.settings.tile, self.settings.objective.dist_clamp)
-        weights = tiles.in_view.astype(np.float32)
-        engine.set_tiles(tiles, weights)
+        boxes, in_view = tile_boxes(self.ideal, boxes)
+        weights = in_view.astype(np.float32)
+        cameras = engine.set_observation(maps, boxes, weights)
         t1 = time.perf_counter()
         if spread_centre is not None and np.array_equal(spread_centre, centre):
             spread_centre = None  # no prediction: particle 1 is a perturbation, not a copy of particle 0
@@ -297,8 +311,8 @@ class Tracker:
         t2 = time.perf_counter()
         timings["roi"] = timings.get("roi", 0.0) + (t1 - t0)
         timings["optimize"] = timings.get("optimize", 0.0) + (t2 - t1)
-        self._last_tiles = tiles
-        return normalize_pose(res.x), res.score, res.history, tiles.boxes, weights
+        self._last_tiles = (engine, cameras, boxes, in_view)
+        return normalize_pose(res.x), res.score, res.history, boxes, weights
 
     def _search_additions(self, num_particles, base, sigma, frame, salt):
         """The local half (split index, its sigma) and the curl jumps (rows, poses) of one run."""
@@ -320,7 +334,7 @@ class Tracker:
             jumps = (np.arange(split - k, split), values)
         return (split if sigma_alt is not None else None), sigma_alt, jumps
 
-    def _initialize(self, observations, frame, timings):
+    def _initialize(self, observations, maps, frame, timings):
         """Find the hand: triangulate skin blobs, then a wide PSO over orientation and fingers."""
         t0 = time.perf_counter()
         s = self.settings
@@ -349,7 +363,7 @@ class Tracker:
         pts = self.model.surface_points(guess)
         boxes = [b if b is not None else roi_box(c, pts, 0.5) for b, c in zip(boxes, self.ideal)]
         if self._wide is None:
-            self._wide = _Engine(self.model, len(self.rig), s.init_particles, s.tile, s, s.init_generations)
+            self._wide = _Engine(self.model, self.ideal, s.init_particles, s.tile, s, s.init_generations)
         sigma = np.r_[[s.init_position_sigma_mm] * 3, [1.0] * 4, [0.6] * 20]
         # A search window around the triangulated point: without it the swarm can escape to poses
         # that render nothing (E = 1 per view), which beat any misaligned hand's chamfer term.
@@ -358,7 +372,7 @@ class Tracker:
         self._wide.swarm.set_bounds(lo, hi)
         best = None
         for r in range(s.init_restarts):
-            pose, score, _, _, _ = self._optimize(self._wide, guess, observations, frame, timings, s.init_generations,
+            pose, score, _, _, _ = self._optimize(self._wide, guess, maps, frame, timings, s.init_generations,
                                                   sigma, boxes=boxes, salt=100 + r)
             if best is None or score < best[1]:
                 best = (pose, score)
@@ -369,10 +383,23 @@ class Tracker:
         t0 = time.perf_counter()
         if pose is None:
             pose = P.rest_pose()
-        kp = self.model.keypoints(pose)
+        # One FK for the keypoints and for the next multiframe's ROI, which spans this pose and
+        # its prediction (used there when the next step tracks on from here).
+        pair = np.stack([pose, self._predict() if self.pose is not None else pose])
+        joints = self.model.joint_transforms(pair)
+        self._roi_joints = (pair, joints)
+        kp = self.model.keypoints(pose, joints[0])
         ref = self.model.reference_points(pose, kp)
         timings["finish"] = time.perf_counter() - t0
         timings["total"] = time.perf_counter() - t_start
-        tiles = self._last_tiles if score is not None else None
         return Estimate(frame, pose, None if score is None else float(score), kp, ref, np.asarray(history), timings, status,
-                        boxes, tiles)
+                        boxes)
+
+    def observation_tiles(self) -> Tiles | None:
+        """The observation tiles the last step's final optimization compared against, read back
+        from the device (for logging and inspection; None when the last step scored nothing)."""
+        if self._last_tiles is None:
+            return None
+        engine, cameras, boxes, in_view = self._last_tiles
+        obj = engine.objective
+        return Tiles(obj.obs_skin.to_numpy(), obj.obs_dist.to_numpy(), cameras, boxes, in_view)

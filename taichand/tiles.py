@@ -1,0 +1,274 @@
+"""Observation tiles on the device: the ROI step of Sec. 2.4 and the distance map o_d of Sec. 2.1.
+
+Per view the host sends the full-frame skin and edge maps (uint8) and the ROI box; one launch then
+
+1. computes the exact Euclidean distance transform of the edge map over the box's crop (the box
+   plus the clamp's reach) in two separable passes (Felzenszwalb & Huttenlocher, "Distance
+   Transforms of Sampled Functions", 2012): per column the distance to the nearest edge pixel
+   below or above, per row the lower envelope of the parabolas ``g(x')^2 + (x - x')^2``;
+2. samples skin and distance bilinearly at each tile pixel's centre (the zoomed camera's pixel
+   grid, :meth:`taichand.camera.Camera.zoom`), thresholds skin at 0.5, scales distances to tile
+   pixels and clamps them, writing the objective's observation tiles, the per-view sum o_s and
+   the view weights.
+
+It is what :func:`taichand.cues.make_tiles` followed by :meth:`Objective.set_observation` computes
+with OpenCV on the host (up to OpenCV's 1/32-pixel quantization of bilinear weights), without the
+host's per-view chain of image operations. Column distances are capped at the crop margin and
+columns at the cap are left out of the row envelopes: every distance within the clamp is still
+exact, and every larger one still reaches the clamp (the transform is 1-Lipschitz, so the four
+pixels a bilinear sample reads are all beyond it together). Outside the crop and the image skin
+is 0 and the distance 1e6 pixels (so clamped), as with OpenCV's constant border.
+"""
+from typing import Sequence
+
+import numpy as np
+import taichi as ti
+
+from .camera import Camera
+from .cues import crop_margin, crop_rect
+from .objective import Objective
+
+#: Distance (frame pixels) read beyond the crop / image: far beyond any clamp.
+OUTSIDE_DISTANCE = 1e6
+_FAR = 1e12  # the envelope's bounds at +-infinity
+_COLUMN_BLOCK = 32  # columns per task of the column pass
+# per view: crop x0, y0, x1, y1, cap, pixel step, sample origin x, y, weight, tile/frame scale, and the
+# tile camera's fx, fy, cx, cy, 1/fx, 1/fy (float64 on the host, like TileRenderer.set_views)
+_NUM_PARAMS = 16
+
+
+def stack_maps(maps: Sequence[np.ndarray], shape: tuple[int, int]) -> np.ndarray:
+    """V (H_v, W_v) maps (any non-zero value is set) -> one (V, H, W) uint8 0/1 array,
+    zero-padded to ``shape`` = (H, W) (zero = no skin, no edge)."""
+    H, W = shape
+    out = np.zeros((len(maps), H, W), np.uint8)
+    for v, m in enumerate(maps):
+        m = np.asarray(m)
+        if m.ndim != 2 or m.shape[0] > H or m.shape[1] > W:
+            raise ValueError(f"map {v} has shape {m.shape}; expected a 2D map of at most {shape}")
+        np.not_equal(m, 0, out=out[v, :m.shape[0], :m.shape[1]], casting="unsafe")
+    return out
+
+
+@ti.data_oriented
+class TileSampler:
+    """Cuts the tiles of one multiframe in one launch: an objective's observation tiles from
+    full-frame skin and edge maps, and its renderer's tile cameras (the boxes' zoomed cameras).
+
+    Args:
+        objective: whose ``obs_skin``, ``obs_dist``, ``obs_skin_sum`` and ``view_weight`` it fills
+            (its renderer fixes V and the tile size S; its settings the clamp).
+        cameras: the V ideal-pinhole cameras the maps belong to (the maps are undistorted first:
+            :func:`taichand.cues.observe`); their extrinsics are uploaded to the renderer once,
+            each multiframe only the tile intrinsics change.
+
+    Fields (scratch, frame resolution, padded to the largest view): column distances, squared
+    capped distances, the envelope's sites and boundaries, and the distance map over each crop.
+    """
+
+    def __init__(self, objective: Objective, cameras: Sequence[Camera]):
+        r = objective.renderer
+        if len(cameras) != r.V:
+            raise ValueError(f"expected {r.V} cameras (one per view), got {len(cameras)}")
+        for c in cameras:
+            if c.has_distortion:
+                raise ValueError(f"camera {c.name!r} has lens distortion; tiles are cut from undistorted maps, "
+                                 "pass its ideal pinhole")
+        if r.H != r.W:
+            raise ValueError(f"tiles must be square, the renderer's are {r.W}x{r.H}")
+        self.objective = objective
+        self.cameras = list(cameras)
+        self.V, self.S = r.V, r.W
+        self.frame_sizes = sizes = [c.size for c in cameras]
+        self.Wmax, self.Hmax = max(w for w, _ in sizes), max(h for _, h in sizes)
+        self.clamp = float(objective.settings.dist_clamp)
+        # Column distances at frame resolution; per tile row, the envelopes and distances of the
+        # two frame rows its samples read (rows shared by neighbouring tile rows are recomputed:
+        # no second pass and barrier, and only the rows the samples touch).
+        self.column = ti.field(ti.i32, shape=(self.V, self.Hmax, self.Wmax))
+        self.site = ti.field(ti.i32, shape=(self.V, self.S, 2, self.Wmax))
+        self.bound = ti.field(ti.f32, shape=(self.V, self.S, 2, self.Wmax + 1))
+        self.row_dist = ti.field(ti.f32, shape=(self.V, self.S, 2, self.Wmax))
+        self._views = None  # the renderer's camera list as this sampler last set it
+
+    def params(self, boxes: Sequence, view_weight) -> tuple[np.ndarray, list]:
+        """(V, 16) float32 per-view launch parameters from the boxes (x0, y0, size) and weights,
+        and the boxes' zoomed cameras."""
+        if len(boxes) != self.V:
+            raise ValueError(f"expected {self.V} boxes (one per view), got {len(boxes)}")
+        w = np.asarray(view_weight, np.float64)
+        if w.shape != (self.V,) or not np.all(np.isfinite(w)):
+            raise ValueError(f"view_weight must be {self.V} finite numbers, got {view_weight!r}")
+        out = np.zeros((self.V, _NUM_PARAMS), np.float32)
+        zoomed = []
+        for v, (box, cam) in enumerate(zip(boxes, self.cameras)):
+            x0, y0, size = (float(b) for b in box)
+            if not (np.isfinite([x0, y0, size]).all() and size > 0):
+                raise ValueError(f"view {v}: box must be finite (x0, y0, size) with size > 0, got {box!r}")
+            m = crop_margin(size, self.S, self.clamp)
+            step = size / self.S  # frame pixels per tile pixel; tile pixel j's centre at step * j + origin
+            z = cam.zoom(box, self.S)
+            K = z.K
+            out[v] = (*crop_rect(box, cam.width, cam.height, m), m, step, x0 - 0.5 + 0.5 * step,
+                      y0 - 0.5 + 0.5 * step, w[v], self.S / size, K[0, 0], K[1, 1], K[0, 2], K[1, 2],
+                      1.0 / K[0, 0], 1.0 / K[1, 1])
+            zoomed.append(z)
+        return out, zoomed
+
+    def sample(self, skin: np.ndarray, edges: np.ndarray, boxes: Sequence, view_weight) -> list:
+        """Fill the objective's tiles from (V, H, W) uint8 0/1 skin and edge maps (H, W: the
+        largest view, smaller ones zero-padded, see :func:`stack_maps`), the V boxes (x0, y0,
+        size) in frame pixels and the (V,) view weights of Eq. 3, and set the renderer's views to
+        the boxes' zoomed cameras, which it returns."""
+        shape = (self.V, self.Hmax, self.Wmax)
+        for name, a in (("skin", skin), ("edges", edges)):
+            if not isinstance(a, np.ndarray) or a.shape != shape or a.dtype != np.uint8:
+                got = f"{a.dtype} {a.shape}" if isinstance(a, np.ndarray) else type(a).__name__
+                raise ValueError(f"{name} maps must be a uint8 array of shape {shape}, got {got}")
+        params, zoomed = self.params(boxes, view_weight)
+        r = self.objective.renderer
+        if r.cameras is not self._views:  # first call, or someone else set other views: extrinsics too
+            r.set_views(zoomed)
+        r.cameras = self._views = zoomed
+        self._sample(np.ascontiguousarray(skin), np.ascontiguousarray(edges), params)
+        return zoomed
+
+    @ti.kernel
+    def _sample(self, skin: ti.types.ndarray(dtype=ti.u8, ndim=3), edges: ti.types.ndarray(dtype=ti.u8, ndim=3),
+                params: ti.types.ndarray(dtype=ti.f32, ndim=2)):
+        obj = self.objective
+        r = obj.renderer
+        ti.loop_config(serialize=True)
+        for v in range(self.V):
+            obj.obs_skin_sum[v] = 0.0
+            obj.view_weight[v] = params[v, 8]
+            r.intrinsics[v] = ti.Vector([params[v, 10], params[v, 11], params[v, 12], params[v, 13]], ti.f32)
+            r.inv_focal[v] = ti.Vector([params[v, 14], params[v, 15]], ti.f32)
+        self._columns_loop(edges, params)
+        self._tiles_loop(skin, params)
+
+    @ti.func
+    def _rect(self, params: ti.template(), v):
+        return (ti.cast(params[v, 0], ti.i32), ti.cast(params[v, 1], ti.i32), ti.cast(params[v, 2], ti.i32),
+                ti.cast(params[v, 3], ti.i32))
+
+    @ti.func
+    def _columns_loop(self, edges: ti.template(), params: ti.template()):
+        """Per crop column: distance to the nearest edge pixel in the column, capped; a task takes
+        a block of columns and walks it row by row (contiguous reads, unlike one column each)."""
+        for v, b in ti.ndrange(self.V, (self.Wmax + _COLUMN_BLOCK - 1) // _COLUMN_BLOCK):
+            cx0, cy0, cx1, cy1 = self._rect(params, v)
+            xa, xb = ti.max(cx0, b * _COLUMN_BLOCK), ti.min(cx1, (b + 1) * _COLUMN_BLOCK)
+            cap = ti.cast(params[v, 4], ti.i32)
+            for y in range(cy0, cy1):  # nearest edge at or above
+                for x in range(xa, xb):
+                    d = cap
+                    if edges[v, y, x] != 0:
+                        d = 0
+                    elif y > cy0:
+                        d = ti.min(self.column[v, y - 1, x] + 1, cap)
+                    self.column[v, y, x] = d
+            for k in range(cy1 - cy0 - 1):  # or below
+                y = cy1 - 2 - k
+                for x in range(xa, xb):
+                    self.column[v, y, x] = ti.min(self.column[v, y, x], self.column[v, y + 1, x] + 1)
+
+    @ti.func
+    def _f(self, v, y, x):
+        g = self.column[v, y, x]
+        return ti.cast(g * g, ti.f32)
+
+    @ti.func
+    def _intersection(self, v, i, r, y, cx0, fq, q, k):
+        """Where the parabola of column q (value fq = f(q) + q^2) overtakes the envelope's k-th."""
+        p = self.site[v, i, r, k]
+        return (fq - self._f(v, y, cx0 + p) - ti.cast(p * p, ti.f32)) / ti.cast(2 * (q - p), ti.f32)
+
+    @ti.func
+    def _row(self, v, i, r, y, cx0, cx1, cap):
+        """Distances along frame row y of the crop (Felzenszwalb & Huttenlocher's lower envelope
+        of the parabolas f(q') + (q - q')^2) into row_dist[v, i, r, q], q = x - cx0.
+
+        Columns at the cap are left out of the envelope: they can only matter beyond the cap,
+        where distances are clamped anyway, and leaving them out only makes distances larger
+        (so what is clamped stays clamped, and what is exact stays exact)."""
+        n = cx1 - cx0
+        k = -1
+        for q in range(n):
+            g = self.column[v, y, cx0 + q]
+            if g < cap:
+                fq = ti.cast(g * g + q * q, ti.f32)
+                if k < 0:
+                    k = 0
+                    self.site[v, i, r, 0] = q
+                    self.bound[v, i, r, 0] = -_FAR
+                else:
+                    s = self._intersection(v, i, r, y, cx0, fq, q, k)
+                    # Pop the parabolas the new one hides (bound 0 is -inf). A plain while: Taichi
+                    # 1.7's SPIR-V code for `while True: ... break` gave wrong envelopes on Vulkan.
+                    while s <= self.bound[v, i, r, k]:
+                        k -= 1
+                        s = self._intersection(v, i, r, y, cx0, fq, q, k)
+                    k += 1
+                    self.site[v, i, r, k] = q
+                    self.bound[v, i, r, k] = s
+                self.bound[v, i, r, k + 1] = _FAR
+        if k < 0:  # no edge within the cap of this row
+            for q in range(n):
+                self.row_dist[v, i, r, q] = OUTSIDE_DISTANCE
+        else:
+            k = 0
+            for q in range(n):
+                while self.bound[v, i, r, k + 1] < ti.cast(q, ti.f32):
+                    k += 1
+                p = self.site[v, i, r, k]
+                self.row_dist[v, i, r, q] = ti.sqrt(ti.cast((q - p) * (q - p), ti.f32) + self._f(v, y, cx0 + p))
+
+    @ti.func
+    def _skin_at(self, skin: ti.template(), v, x, y):
+        value = 0.0
+        if x >= 0 and x < self.Wmax and y >= 0 and y < self.Hmax:
+            value = ti.cast(skin[v, y, x], ti.f32)
+        return value
+
+    @ti.func
+    def _dist_at(self, v, i, r, inside, x, cx0, cx1):
+        value = OUTSIDE_DISTANCE
+        if inside and x >= cx0 and x < cx1:
+            value = self.row_dist[v, i, r, x - cx0]
+        return value
+
+    @ti.func
+    def _tiles_loop(self, skin: ti.template(), params: ti.template()):
+        """Per tile row: the two frame rows' distances, bilinear samples, threshold / scale and
+        clamp, the row's skin sum."""
+        obj = self.objective
+        for v, i in ti.ndrange(self.V, self.S):
+            cx0, cy0, cx1, cy1 = self._rect(params, v)
+            step, scale = params[v, 5], params[v, 9]
+            sy = step * ti.cast(i, ti.f32) + params[v, 7]
+            y0 = ti.cast(ti.floor(sy), ti.i32)
+            fy = sy - ti.cast(y0, ti.f32)
+            in0 = y0 >= cy0 and y0 < cy1
+            in1 = y0 + 1 >= cy0 and y0 + 1 < cy1
+            cap = ti.cast(params[v, 4], ti.i32)
+            if in0:
+                self._row(v, i, 0, y0, cx0, cx1, cap)
+            if in1:
+                self._row(v, i, 1, y0 + 1, cx0, cx1, cap)
+            total = 0.0
+            for j in range(self.S):
+                sx = step * ti.cast(j, ti.f32) + params[v, 6]
+                x0 = ti.cast(ti.floor(sx), ti.i32)
+                fx = sx - ti.cast(x0, ti.f32)
+                s = ((1.0 - fy) * ((1.0 - fx) * self._skin_at(skin, v, x0, y0) + fx * self._skin_at(skin, v, x0 + 1, y0))
+                     + fy * ((1.0 - fx) * self._skin_at(skin, v, x0, y0 + 1) + fx * self._skin_at(skin, v, x0 + 1, y0 + 1)))
+                d = ((1.0 - fy) * ((1.0 - fx) * self._dist_at(v, i, 0, in0, x0, cx0, cx1)
+                                   + fx * self._dist_at(v, i, 0, in0, x0 + 1, cx0, cx1))
+                     + fy * ((1.0 - fx) * self._dist_at(v, i, 1, in1, x0, cx0, cx1)
+                             + fx * self._dist_at(v, i, 1, in1, x0 + 1, cx0, cx1)))
+                o = 1.0 if s >= 0.5 else 0.0
+                obj.obs_skin[v, i, j] = o
+                obj.obs_dist[v, i, j] = ti.min(d * scale, ti.static(self.clamp))
+                total += o
+            ti.atomic_add(obj.obs_skin_sum[v], total)
