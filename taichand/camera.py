@@ -272,7 +272,12 @@ def square_box(points_px: np.ndarray, margin: float = 0.1, min_size: float = 16.
     pts = pts[np.all(np.isfinite(pts), axis=1)]
     if len(pts) == 0:
         raise ValueError("no finite points to bound")
-    lo, hi = pts.min(axis=0), pts.max(axis=0)
-    centre = 0.5 * (lo + hi)
-    size = max(float((hi - lo).max()) * (1.0 + 2.0 * margin), min_size)
-    return (float(centre[0] - size / 2 + 0.5), float(centre[1] - size / 2 + 0.5), size)
+    return square_extent(pts.min(axis=0), pts.max(axis=0), margin, min_size)
+
+
+def square_extent(lo, hi, margin: float = 0.1, min_size: float = 16.0) -> tuple[float, float, float]:
+    """The square (x0, y0, size) around the extent lo = (u_min, v_min), hi = (u_max, v_max),
+    grown by ``margin`` of its size."""
+    cu, cv = 0.5 * (lo[0] + hi[0]), 0.5 * (lo[1] + hi[1])
+    size = max(max(float(hi[0] - lo[0]), float(hi[1] - lo[1])) * (1.0 + 2.0 * margin), min_size)
+    return (float(cu - size / 2 + 0.5), float(cv - size / 2 + 0.5), size)

@@ -11,6 +11,7 @@ masks (``mask=``) to use any other segmentation.
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import NamedTuple, Sequence
@@ -18,7 +19,7 @@ from typing import NamedTuple, Sequence
 import cv2
 import numpy as np
 
-from .camera import Camera, square_box
+from .camera import Camera, square_box, square_extent
 
 
 @dataclass(frozen=True)
@@ -57,6 +58,11 @@ def _check_image(image: np.ndarray, camera: Camera | None, what: str, channels: 
     return a
 
 
+@functools.lru_cache(maxsize=8)
+def _ellipse(size: int) -> np.ndarray:
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size, size))
+
+
 def skin_map(rgb: np.ndarray, settings: SkinSettings = SkinSettings()) -> np.ndarray:
     """RGB (H, W, 3) uint8 -> skin map (H, W) uint8 0/1."""
     rgb = _check_image(rgb, None, "image", 3)
@@ -65,8 +71,7 @@ def skin_map(rgb: np.ndarray, settings: SkinSettings = SkinSettings()) -> np.nda
     hi = np.array([255, settings.cr_range[1], settings.cb_range[1]], np.uint8)
     m = cv2.inRange(ycrcb, lo, hi)
     if settings.open_kernel > 0:
-        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (settings.open_kernel, settings.open_kernel))
-        m = cv2.morphologyEx(m, cv2.MORPH_OPEN, k)
+        m = cv2.morphologyEx(m, cv2.MORPH_OPEN, _ellipse(settings.open_kernel))
     return np.bitwise_and(m, 1, out=m)  # 0/255 -> 0/1 in place
 
 
@@ -172,6 +177,31 @@ def roi_box(camera: Camera, points_in_world: np.ndarray, margin: float = 0.1, mi
     if not np.isfinite(uv).any():
         return None
     return square_box(uv, margin=margin, min_size=min_size)
+
+
+def roi_boxes(cameras: Sequence[Camera], points_in_world: np.ndarray, margin: float = 0.1,
+              min_size: float = 24.0) -> list:
+    """:func:`roi_box` for each camera; ideal-pinhole cameras share one projection (the tracker's
+    per-multiframe ROI, where a chain of small numpy calls per view is what costs)."""
+    p = np.asarray(points_in_world, np.float64).reshape(-1, 3)
+    if any(c.has_distortion for c in cameras):
+        return [roi_box(c, p, margin, min_size) for c in cameras]
+    R = np.stack([c.R for c in cameras])
+    t = np.stack([c.t for c in cameras])
+    K = np.stack([c.K for c in cameras])
+    pc = R @ p.T + t[:, :, None]  # (V, 3, N) points in each camera
+    z = pc[:, 2]
+    front = z > 0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x, y = pc[:, 0] / z, pc[:, 1] / z
+    uv = np.stack([K[:, 0, 0, None] * x + K[:, 0, 1, None] * y + K[:, 0, 2, None],
+                   K[:, 1, 1, None] * y + K[:, 1, 2, None]], axis=1)  # (V, 2, N)
+    lo = np.where(front[:, None], uv, np.inf).min(axis=2)
+    hi = np.where(front[:, None], uv, -np.inf).max(axis=2)
+    boxes = []
+    for v in range(len(cameras)):
+        boxes.append(square_extent(lo[v], hi[v], margin, min_size) if front[v].any() else None)
+    return boxes
 
 
 def box_from_mask(skin: np.ndarray, margin: float = 0.1, min_size: float = 24.0):

@@ -83,12 +83,18 @@ def check_poses(poses, what: str = "poses") -> np.ndarray:
         raise ValueError(f"{what} must have shape (..., {NUM_PARAMS}), got {a.shape}")
     check_finite(a, what)
     q = a[..., 3:7]
-    n = np.linalg.norm(q, axis=-1, keepdims=True)
+    n = quat_norm(q)
     if np.any(n < 1e-9):
         raise ValueError(f"{what}: quaternion (qw, qx, qy, qz) is zero; it cannot encode a rotation")
     out = a.copy()
     out[..., 3:7] = q / n
     return out
+
+
+def quat_norm(q: np.ndarray) -> np.ndarray:
+    """(..., 4) -> (..., 1) Euclidean norms; np.linalg.norm's result without its Python-level
+    dispatch, which costs more than the sum on the tracker's per-frame path."""
+    return np.sqrt(np.add.reduce(q * q, axis=-1, keepdims=True))
 
 
 def clip_to_bounds(poses: np.ndarray) -> np.ndarray:
@@ -98,7 +104,7 @@ def clip_to_bounds(poses: np.ndarray) -> np.ndarray:
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:
     """(..., 4) quaternions (w, x, y, z), normalized here, to (..., 3, 3) rotation matrices."""
     q = np.asarray(q, dtype=np.float64)
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    q = q / quat_norm(q)
     w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
     R = np.empty(q.shape[:-1] + (3, 3))
     R[..., 0, 0] = 1 - 2 * (y * y + z * z)

@@ -19,6 +19,7 @@ exact, and every larger one still reaches the clamp (the transform is 1-Lipschit
 pixels a bilinear sample reads are all beyond it together). Outside the crop and the image skin
 is 0 and the distance 1e6 pixels (so clamped), as with OpenCV's constant border.
 """
+import math
 from typing import Sequence
 
 import numpy as np
@@ -103,7 +104,7 @@ class TileSampler:
         zoomed = []
         for v, (box, cam) in enumerate(zip(boxes, self.cameras)):
             x0, y0, size = (float(b) for b in box)
-            if not (np.isfinite([x0, y0, size]).all() and size > 0):
+            if not (math.isfinite(x0) and math.isfinite(y0) and math.isfinite(size) and size > 0):
                 raise ValueError(f"view {v}: box must be finite (x0, y0, size) with size > 0, got {box!r}")
             m = crop_margin(size, self.S, self.clamp)
             step = size / self.S  # frame pixels per tile pixel; tile pixel j's centre at step * j + origin

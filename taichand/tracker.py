@@ -17,7 +17,7 @@ import numpy as np
 
 from . import pose as P
 from .camera import Camera, CameraRig
-from .cues import EdgeSettings, Observation, SkinSettings, Tiles, Undistorter, box_from_mask, observe, roi_box, tile_boxes
+from .cues import EdgeSettings, Observation, SkinSettings, Tiles, Undistorter, box_from_mask, observe, roi_boxes, tile_boxes
 from .hand import HandModel
 from .objective import Objective, ObjectiveSettings
 from .pso import PSOSettings, Swarm
@@ -206,6 +206,7 @@ class Tracker:
                 raise ValueError(f"init pose must have {P.NUM_PARAMS} numbers, got shape {pose.shape}")
         self.pose = None if pose is None else normalize_pose(pose)
         self._previous = None
+        self._roi_joints = None
         self._bad = 0
 
     # ------------------------------------------------------------------ observations
@@ -265,7 +266,8 @@ class Tracker:
             self._bad = 0
         else:
             status = TRACKING
-        predicted = self._predict()
+        cached = self._roi_joints  # the last finish predicted from this same pose and history
+        predicted = cached[0][1] if cached is not None and np.array_equal(cached[0][0], self.pose) else self._predict()
         pose, score, history, boxes, weights = self._optimize(self.engine, self.pose, maps, frame, timings,
                                                               self.settings.generations, np.asarray(self.settings.sigma),
                                                               spread_centre=predicted)
@@ -295,7 +297,7 @@ class Tracker:
             cached = self._roi_joints
             joints = cached[1] if cached is not None and np.array_equal(cached[0], pair) else None
             pts = self.model.surface_points(pair, joints)
-            boxes = [roi_box(c, pts, self.settings.roi_margin) for c in self.ideal]
+            boxes = roi_boxes(self.ideal, pts, self.settings.roi_margin)
         boxes, in_view = tile_boxes(self.ideal, boxes)
         weights = in_view.astype(np.float32)
         cameras = engine.set_observation(maps, boxes, weights)
@@ -361,7 +363,7 @@ class Tracker:
         guess = P.rest_pose(position)
         guess[7:] = np.clip([0.3, 0.0, 0.3, 0.2] * 5, P.LOWER[7:], P.UPPER[7:])  # a relaxed hand
         pts = self.model.surface_points(guess)
-        boxes = [b if b is not None else roi_box(c, pts, 0.5) for b, c in zip(boxes, self.ideal)]
+        boxes = [b if b is not None else wide for b, wide in zip(boxes, roi_boxes(self.ideal, pts, 0.5))]
         if self._wide is None:
             self._wide = _Engine(self.model, self.ideal, s.init_particles, s.tile, s, s.init_generations)
         sigma = np.r_[[s.init_position_sigma_mm] * 3, [1.0] * 4, [0.6] * 20]

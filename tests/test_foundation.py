@@ -214,6 +214,26 @@ def test_zoom_maps_box_to_tile(rng):
     assert np.allclose(tile.project(pts), uv @ A[:, :2].T + A[:, 2], atol=1e-6)
     t = tile.project(pts)
     assert t.min() > -0.5 and t.max() < 63.5  # the points fit in the tile
+    # the zoomed camera skips the constructor's checks: it must still pass them
+    again = Camera(tile.name, tile.width, tile.height, tile.K, tile.R, tile.t, tile.dist)
+    assert np.array_equal(again.K, tile.K) and not tile.has_distortion
+
+
+def test_roi_boxes_match_one_camera_at_a_time(rng):
+    """roi_boxes projects all views at once; the same boxes as roi_box per camera, None for a
+    camera that sees every point behind it, and the per-camera path for distorted cameras."""
+    from taichand.cues import roi_box, roi_boxes
+
+    pts = rng.uniform(-60, 60, (80, 3))
+    front = [Camera.look_at(f"c{k}", [400 * np.cos(a), 400 * np.sin(a), 80], [0, 0, 0], 320, 240, 50)
+             for k, a in enumerate(np.linspace(0, 2, 3))]
+    behind = Camera("behind", 320, 240, front[0].K, front[0].R, front[0].t - [0, 0, 2000])
+    distorted = Camera("d", 320, 240, front[1].K, front[1].R, front[1].t, [0.1, 0, 0, 0, 0])
+    for cams in (front + [behind], front + [distorted]):
+        got, ref = roi_boxes(cams, pts, 0.15), [roi_box(c, pts, 0.15) for c in cams]
+        for g, r in zip(got, ref):
+            assert (g is None and r is None) or np.allclose(g, r, rtol=0, atol=1e-9)
+    assert roi_boxes(front + [behind], pts)[-1] is None
 
 
 @pytest.mark.parametrize("edit, match", [
