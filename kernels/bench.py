@@ -3,6 +3,7 @@
   python -m kernels.bench render --arch cpu             # tile renders per second
   python -m kernels.bench objective --arch cpu          # render + score, plus the numpy baseline
   python -m kernels.bench pso --arch cpu                # swarm update only
+  python -m kernels.bench tiles --arch cpu              # observation tiles: device sampler vs OpenCV host path
   python -m kernels.bench track --arch cpu              # the paper's Table 1 grid, frames per second
   python -m kernels.bench memory --frames 10000         # resident set over a long run
   python -m kernels.bench all --arch all --quick
@@ -170,6 +171,46 @@ def bench_numpy_baseline(arch, scenes, taichi_records, particles=4, views=2, til
              "tiles_per_second": tps, "median_s": dt, "taichi_over_numpy": ratio, "taichi_arch": arch}]
 
 
+def bench_tiles(arch, grid, repeats, scenes):
+    """Observation tiles of one multiframe (distance transform around each box, skin and distance
+    tiles, tile cameras): TileSampler's one launch against the host path it replaces
+    (cues.make_tiles with OpenCV, then set_views and set_observation), in the same run."""
+    from taichand.cues import Observation, make_tiles, roi_box
+    from taichand.objective import Objective
+    from taichand.render import TileRenderer
+    from taichand.tiles import TileSampler, stack_maps
+
+    out = []
+    for V in grid["views"]:
+        sc = scenes(V)
+        cams = list(sc.rig)
+        obs = [Observation(o.skin, o.edges, None) for o in sc.frame.observations]
+        boxes = [roi_box(c, sc.model.surface_points(sc.frame.pose), 0.15) for c in cams]
+        shape = (max(c.height for c in cams), max(c.width for c in cams))
+        weights = np.ones(V, np.float32)
+        for S in grid["tiles"]:
+            obj = Objective(TileRenderer(sc.model, 1, V, S))
+            sampler = TileSampler(obj, cams)
+
+            def device():
+                sampler.sample(stack_maps([o.skin for o in obs], shape), stack_maps([o.edges for o in obs], shape),
+                               boxes, weights)
+
+            def host():
+                tiles = make_tiles(cams, obs, boxes, S, obj.settings.dist_clamp)
+                obj.renderer.set_views(tiles.cameras)
+                obj.set_observation(tiles.skin, tiles.dist, weights)
+
+            t, th = timed(device, repeats), timed(host, repeats)
+            rec = record("tiles", arch, None, V, S, t, V, host_path_median_s=th["median_s"],
+                         host_path_over_device=th["median_s"] / t["median_s"])
+            out.append(rec)
+            print(f"  tiles     {arch:6s} V={V} S={S:3d}: {1e3 * t['median_s']:.3f} ms "
+                  f"({1e3 * t['min_s']:.3f}-{1e3 * t['max_s']:.3f}); OpenCV host path {1e3 * th['median_s']:.3f} ms "
+                  f"(x{rec['host_path_over_device']:.2f})", flush=True)
+    return out
+
+
 def bench_pso(arch, grid, repeats):
     import taichi as ti
 
@@ -306,7 +347,7 @@ def table1(records) -> str:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m kernels.bench", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("what", nargs="?", default="all", choices=["render", "objective", "pso", "track", "memory", "all"])
+    p.add_argument("what", nargs="?", default="all", choices=["render", "objective", "pso", "tiles", "track", "memory", "all"])
     p.add_argument("--arch", default="cpu", help="cpu, vulkan, cuda or all (missing backends are reported as skipped)")
     p.add_argument("--particles", type=int, nargs="+", default=[16, 64, 128])
     p.add_argument("--views", type=int, nargs="+", default=[2, 4, 8])
@@ -330,7 +371,7 @@ def main(argv=None) -> int:
     import taichand
 
     grid = {"particles": args.particles, "views": args.views, "tiles": args.tiles}
-    what = ["render", "objective", "pso", "track"] if args.what == "all" else [args.what]
+    what = ["render", "objective", "pso", "tiles", "track"] if args.what == "all" else [args.what]
     records, skipped, meta = [], [], None
     for arch in archs:
         try:
@@ -355,6 +396,8 @@ def main(argv=None) -> int:
             records += obj + bench_numpy_baseline(arch, scenes, obj)
         if "pso" in what:
             records += bench_pso(arch, grid, args.repeats)
+        if "tiles" in what:
+            records += bench_tiles(arch, grid, args.repeats, scenes)
         if "track" in what:
             cells = [(Pn, G, V) for Pn in args.track_particles for G in args.track_generations for V in args.views]
             records += bench_track(arch, cells, args.track_frames, 64)

@@ -25,6 +25,7 @@ from typing import Sequence
 import numpy as np
 import taichi as ti
 
+from .backend import current
 from .camera import Camera
 from .cues import crop_margin, crop_rect
 from .objective import Objective
@@ -91,6 +92,10 @@ class TileSampler:
         self.bound = ti.field(ti.f32, shape=(self.V, self.S, 2, self.Wmax + 1))
         self.row_dist = ti.field(ti.f32, shape=(self.V, self.S, 2, self.Wmax))
         self._views = None  # the renderer's camera list as this sampler last set it
+        # On the CPU backend both loops run on the launching thread: waking the thread pool cost
+        # more than the second core gained (kernel 0.52-0.56 ms serial, 0.63-0.73 ms parallel,
+        # 2 views, 64 px tiles, 2-core box); GPUs run them in parallel.
+        self._serial = current() == "cpu"
 
     def params(self, boxes: Sequence, view_weight) -> tuple[np.ndarray, list]:
         """(V, 16) float32 per-view launch parameters from the boxes (x0, y0, size) and weights,
@@ -157,6 +162,7 @@ class TileSampler:
     def _columns_loop(self, edges: ti.template(), params: ti.template()):
         """Per crop column: distance to the nearest edge pixel in the column, capped; a task takes
         a block of columns and walks it row by row (contiguous reads, unlike one column each)."""
+        ti.loop_config(serialize=self._serial)
         for v, b in ti.ndrange(self.V, (self.Wmax + _COLUMN_BLOCK - 1) // _COLUMN_BLOCK):
             cx0, cy0, cx1, cy1 = self._rect(params, v)
             xa, xb = ti.max(cx0, b * _COLUMN_BLOCK), ti.min(cx1, (b + 1) * _COLUMN_BLOCK)
@@ -244,6 +250,7 @@ class TileSampler:
         """Per tile row: the two frame rows' distances, bilinear samples, threshold / scale and
         clamp, the row's skin sum."""
         obj = self.objective
+        ti.loop_config(serialize=self._serial)
         for v, i in ti.ndrange(self.V, self.S):
             cx0, cy0, cx1, cy1 = self._rect(params, v)
             step, scale = params[v, 5], params[v, 9]
