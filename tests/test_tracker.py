@@ -47,6 +47,24 @@ def test_automatic_initialization(seq, model):
     assert err < 25.0, err  # measured 7.9 mm at this budget
 
 
+def test_observation_tiles_read_back(seq, model):
+    """The tiles the step compared against, read back from the device: the boxes the estimate
+    reports, and the host path's tiles from the same maps up to OpenCV's 1/32 px weights."""
+    from taichand.cues import make_tiles
+
+    tr = Tracker(model, seq.rig, TrackerSettings(**SMALL), init_pose=seq.poses[0])
+    assert tr.observation_tiles() is None
+    obs = seq.frame(0).observations
+    e = tr.step(obs)
+    tiles = tr.observation_tiles()
+    V, S = len(seq.rig), SMALL["tile"]
+    assert tiles.skin.shape == tiles.dist.shape == (V, S, S) and tiles.boxes == e.boxes and tiles.in_view.all()
+    assert [c.width for c in tiles.cameras] == [S] * V
+    host = make_tiles(tr.ideal, obs, e.boxes, S, tr.settings.objective.dist_clamp)
+    assert (tiles.skin != host.skin).mean() < 0.01 and np.abs(tiles.dist - host.dist).max() < 0.1
+    assert tiles.skin.sum() > 0.1 * V * S * S  # the hand fills its boxes
+
+
 def test_loss_and_reinitialization(seq, model):
     tr = Tracker(model, seq.rig, TrackerSettings(**SMALL), init_pose=seq.poses[0])
     tr.step(seq.frame(0).observations)
@@ -54,6 +72,7 @@ def test_loss_and_reinitialization(seq, model):
              for o in seq.frame(1).observations]
     e = tr.step(empty)
     assert e.status == LOST and e.score is None and np.all(np.isfinite(e.pose))
+    assert tr.observation_tiles() is None  # nothing was scored
     e = tr.step(seq.frame(2).observations)
     assert e.status == REINITIALIZED
     assert np.linalg.norm(e.reference_points - model.reference_points(seq.poses[2]), axis=-1).mean() < 25.0
