@@ -17,8 +17,20 @@ def seq(cpu, model):
 
 
 def test_tracks_excerpt_from_true_start(seq, model):
+    from taichand.cues import make_tiles
+
     tr = Tracker(model, seq.rig, TrackerSettings(**SMALL), init_pose=seq.poses[0])
+    assert tr.observation_tiles() is None
     est = [tr.step(seq.frame(n).observations) for n in range(25)]
+    # The tiles the last step compared against, read back from the device: the boxes the
+    # estimate reports, and the host path's tiles from the same maps up to OpenCV's 1/32 px weights.
+    tiles = tr.observation_tiles()
+    V, S = len(seq.rig), SMALL["tile"]
+    assert tiles.skin.shape == tiles.dist.shape == (V, S, S) and tiles.boxes == est[-1].boxes and tiles.in_view.all()
+    assert [c.width for c in tiles.cameras] == [S] * V
+    host = make_tiles(tr.ideal, seq.frame(24).observations, est[-1].boxes, S, tr.settings.objective.dist_clamp)
+    assert (tiles.skin != host.skin).mean() < 0.01 and np.abs(tiles.dist - host.dist).max() < 0.1
+    assert tiles.skin.sum() > 0.1 * V * S * S  # the hand fills its boxes
     err = summarize(np.array([e.reference_points for e in est]), model.reference_points(seq.poses[:25]))
     # Measured 2.0-2.1 mm over seeds 0-2 at this budget (2.6-3.1 before the search additions); the bound leaves margin.
     assert err.mean_mm < 6.0, err.mean_mm
@@ -45,24 +57,6 @@ def test_automatic_initialization(seq, model):
     assert est[0].status == "initialized" and est[1].status == TRACKING
     err = np.linalg.norm(est[-1].reference_points - model.reference_points(seq.poses[2]), axis=-1).mean()
     assert err < 25.0, err  # measured 7.9 mm at this budget
-
-
-def test_observation_tiles_read_back(seq, model):
-    """The tiles the step compared against, read back from the device: the boxes the estimate
-    reports, and the host path's tiles from the same maps up to OpenCV's 1/32 px weights."""
-    from taichand.cues import make_tiles
-
-    tr = Tracker(model, seq.rig, TrackerSettings(**SMALL), init_pose=seq.poses[0])
-    assert tr.observation_tiles() is None
-    obs = seq.frame(0).observations
-    e = tr.step(obs)
-    tiles = tr.observation_tiles()
-    V, S = len(seq.rig), SMALL["tile"]
-    assert tiles.skin.shape == tiles.dist.shape == (V, S, S) and tiles.boxes == e.boxes and tiles.in_view.all()
-    assert [c.width for c in tiles.cameras] == [S] * V
-    host = make_tiles(tr.ideal, obs, e.boxes, S, tr.settings.objective.dist_clamp)
-    assert (tiles.skin != host.skin).mean() < 0.01 and np.abs(tiles.dist - host.dist).max() < 0.1
-    assert tiles.skin.sum() > 0.1 * V * S * S  # the hand fills its boxes
 
 
 def test_loss_and_reinitialization(seq, model):
