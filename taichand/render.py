@@ -58,6 +58,13 @@ class RenderBuffers(NamedTuple):
     silhouette: np.ndarray
 
 
+def view_intrinsics(camera: Camera) -> tuple[float, float, float, float, float, float]:
+    """fx, fy, cx, cy and the inverse focals of a tile camera, as the renderer's views hold them
+    (the inverses in float64 on the host)."""
+    K = camera.K
+    return (K[0, 0], K[1, 1], K[0, 2], K[1, 2], 1.0 / K[0, 0], 1.0 / K[1, 1])
+
+
 @ti.data_oriented
 class TileRenderer:
     """Renders P poses (``self.kin.poses``, filled in place) from V cameras into P x V tiles.
@@ -123,19 +130,22 @@ class TileRenderer:
         self.cameras = list(cameras)
         # One upload per multiframe (a from_numpy per field would be three launches).
         self._upload_views(np.stack([c.camera_from_world for c in cameras]).astype(np.float32),
-                           np.array([[c.K[0, 0], c.K[1, 1], c.K[0, 2], c.K[1, 2], 1.0 / c.K[0, 0], 1.0 / c.K[1, 1]]
-                                     for c in cameras], np.float32))
+                           np.array([view_intrinsics(c) for c in cameras], np.float32))
 
     @ti.kernel
     def _upload_views(self, view_from_world: ti.types.ndarray(), intrinsics: ti.types.ndarray()):
-        # intrinsics (V, 6): fx, fy, cx, cy and the inverse focals (in float64 on the host, as before)
         ti.loop_config(serialize=True)
         for v in range(self.V):
             for a, b in ti.static(ti.ndrange(4, 4)):
                 self.view_from_world[v][a, b] = view_from_world[v, a, b]
-            for a in ti.static(range(4)):
-                self.intrinsics[v][a] = intrinsics[v, a]
-            self.inv_focal[v] = ti.Vector([intrinsics[v, 4], intrinsics[v, 5]], ti.f32)
+            self.store_intrinsics(v, intrinsics, 0)
+
+    @ti.func
+    def store_intrinsics(self, v, values: ti.template(), col):
+        """View v's intrinsics from ``values[v, col:col + 6]``, laid out as :func:`view_intrinsics`."""
+        self.intrinsics[v] = ti.Vector([values[v, col], values[v, col + 1], values[v, col + 2], values[v, col + 3]],
+                                       ti.f32)
+        self.inv_focal[v] = ti.Vector([values[v, col + 4], values[v, col + 5]], ti.f32)
 
     def set_poses(self, poses) -> None:
         self.kin.set_poses(poses)

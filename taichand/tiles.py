@@ -29,13 +29,14 @@ from .backend import current
 from .camera import Camera
 from .cues import crop_margin, crop_rect
 from .objective import Objective
+from .render import view_intrinsics
 
 #: Distance (frame pixels) read beyond the crop / image: far beyond any clamp.
 OUTSIDE_DISTANCE = 1e6
 _FAR = 1e12  # the envelope's bounds at +-infinity
 _COLUMN_BLOCK = 32  # columns per task of the column pass
 # per view: crop x0, y0, x1, y1, cap, pixel step, sample origin x, y, weight, tile/frame scale, and the
-# tile camera's fx, fy, cx, cy, 1/fx, 1/fy (float64 on the host, like TileRenderer.set_views)
+# tile camera's render.view_intrinsics (columns 10-15)
 _NUM_PARAMS = 16
 
 
@@ -64,8 +65,8 @@ class TileSampler:
             :func:`taichand.cues.observe`); their extrinsics are uploaded to the renderer once,
             each multiframe only the tile intrinsics change.
 
-    Fields (scratch, frame resolution, padded to the largest view): column distances, squared
-    capped distances, the envelope's sites and boundaries, and the distance map over each crop.
+    Fields (scratch): capped column distances at frame resolution (padded to the largest view),
+    and per tile row the two frame rows' envelope sites, boundaries and distances.
     """
 
     def __init__(self, objective: Objective, cameras: Sequence[Camera]):
@@ -81,8 +82,7 @@ class TileSampler:
         self.objective = objective
         self.cameras = list(cameras)
         self.V, self.S = r.V, r.W
-        self.frame_sizes = sizes = [c.size for c in cameras]
-        self.Wmax, self.Hmax = max(w for w, _ in sizes), max(h for _, h in sizes)
+        self.Wmax, self.Hmax = max(c.width for c in cameras), max(c.height for c in cameras)
         self.clamp = float(objective.settings.dist_clamp)
         # Column distances at frame resolution; per tile row, the envelopes and distances of the
         # two frame rows its samples read (rows shared by neighbouring tile rows are recomputed:
@@ -114,10 +114,8 @@ class TileSampler:
             m = crop_margin(size, self.S, self.clamp)
             step = size / self.S  # frame pixels per tile pixel; tile pixel j's centre at step * j + origin
             z = cam.zoom(box, self.S)
-            K = z.K
             out[v] = (*crop_rect(box, cam.width, cam.height, m), m, step, x0 - 0.5 + 0.5 * step,
-                      y0 - 0.5 + 0.5 * step, w[v], self.S / size, K[0, 0], K[1, 1], K[0, 2], K[1, 2],
-                      1.0 / K[0, 0], 1.0 / K[1, 1])
+                      y0 - 0.5 + 0.5 * step, w[v], self.S / size, *view_intrinsics(z))
             zoomed.append(z)
         return out, zoomed
 
@@ -148,8 +146,7 @@ class TileSampler:
         for v in range(self.V):
             obj.obs_skin_sum[v] = 0.0
             obj.view_weight[v] = params[v, 8]
-            r.intrinsics[v] = ti.Vector([params[v, 10], params[v, 11], params[v, 12], params[v, 13]], ti.f32)
-            r.inv_focal[v] = ti.Vector([params[v, 14], params[v, 15]], ti.f32)
+            r.store_intrinsics(v, params, 10)
         self._columns_loop(edges, params)
         self._tiles_loop(skin, params)
 

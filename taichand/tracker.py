@@ -254,7 +254,7 @@ class Tracker:
             self._bad = self.settings.lost_frames
             return self._estimate(frame, self.pose, None, np.zeros(0), timings, LOST, [None] * len(self.rig), t_start)
         t0 = time.perf_counter()
-        shape = (max(c.height for c in self.rig), max(c.width for c in self.rig))
+        shape = (self.engine.sampler.Hmax, self.engine.sampler.Wmax)
         maps = (stack_maps([o.skin for o in observations], shape), stack_maps([o.edges for o in observations], shape))
         timings["roi"] = time.perf_counter() - t0
         if self.pose is None or self._bad >= self.settings.lost_frames:
@@ -266,11 +266,12 @@ class Tracker:
             self._bad = 0
         else:
             status = TRACKING
-        cached = self._roi_joints  # the last finish predicted from this same pose and history
-        predicted = cached[0][1] if cached is not None and np.array_equal(cached[0][0], self.pose) else self._predict()
+        t0 = time.perf_counter()
+        predicted, boxes = self._tracking_roi()
+        timings["roi"] += time.perf_counter() - t0
         pose, score, history, boxes, weights = self._optimize(self.engine, self.pose, maps, frame, timings,
                                                               self.settings.generations, np.asarray(self.settings.sigma),
-                                                              spread_centre=predicted)
+                                                              boxes, spread_centre=predicted)
         per_view = score / max(float(weights.sum()), 1.0)
         self._bad = self._bad + 1 if per_view > self.settings.lost_score else 0
         if status == TRACKING and self._bad >= self.settings.lost_frames:
@@ -289,15 +290,19 @@ class Tracker:
             prev[3:7] *= -1
         return normalize_pose(P.clip_to_bounds(self.pose + k * (self.pose - prev)))
 
-    def _optimize(self, engine: _Engine, centre, maps, frame, timings, generations, sigma, boxes=None, salt=0,
+    def _tracking_roi(self):
+        """(prediction, ROI boxes) of a tracking step: the boxes span the current pose and its
+        prediction; the last finish's prediction and FK are used when it saw this same pose."""
+        cached = self._roi_joints
+        if cached is not None and np.array_equal(cached[0][0], self.pose):
+            pair, joints = cached
+        else:
+            pair, joints = np.stack([self.pose, self._predict()]), None
+        return pair[1], roi_boxes(self.ideal, self.model.surface_points(pair, joints), self.settings.roi_margin)
+
+    def _optimize(self, engine: _Engine, centre, maps, frame, timings, generations, sigma, boxes, salt=0,
                   spread_centre=None):
         t0 = time.perf_counter()
-        if boxes is None:
-            pair = np.stack([centre, centre if spread_centre is None else spread_centre])
-            cached = self._roi_joints
-            joints = cached[1] if cached is not None and np.array_equal(cached[0], pair) else None
-            pts = self.model.surface_points(pair, joints)
-            boxes = roi_boxes(self.ideal, pts, self.settings.roi_margin)
         boxes, in_view = tile_boxes(self.ideal, boxes)
         weights = in_view.astype(np.float32)
         cameras = engine.set_observation(maps, boxes, weights)
