@@ -6,6 +6,7 @@
   python -m kernels.bench tiles --arch cpu              # observation tiles: device sampler vs OpenCV host path
   python -m kernels.bench track --arch cpu              # the paper's Table 1 grid, frames per second
   python -m kernels.bench memory --frames 10000         # resident set over a long run
+  python -m kernels.bench startup --arch cpu            # fresh processes, empty / warm kernel cache
   python -m kernels.bench all --arch all --quick
 
 Each timed region runs after a warm-up that excludes compilation and is bracketed by ti.sync();
@@ -220,7 +221,7 @@ def bench_pso(arch, grid, repeats):
     out = []
     for Pn in grid["particles"]:
         sw = Swarm(Pn, 27, P.LOWER, P.UPPER, max_generations=2)
-        scores = ti.field(ti.f32, Pn)
+        scores = ti.ndarray(ti.f32, (Pn,))
         scores.from_numpy(np.random.default_rng(0).uniform(0, 1, Pn).astype(np.float32))
         sw.reset_around(P.rest_pose(), P.DEFAULT_SIGMA, 0)
 
@@ -316,6 +317,40 @@ def bench_memory(arch, frames):
              "generations": 15, "frames": frames, "rss_mib_at_frame": marks, "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}]
 
 
+def bench_startup(arch):
+    """Start-up in fresh processes: an empty offline cache, then the same cache warm. Each child
+    (kernels/startup.py) builds a tracker and tracks its first multiframe, then trackers of other
+    sizes in the same process; then the 2-frame ``apps.track`` command, cold and warm."""
+    import tempfile
+
+    out = []
+    root = Path(__file__).resolve().parents[1]
+    with tempfile.TemporaryDirectory(prefix="taichand-startup-") as tmp:
+        env = {**os.environ, "TI_OFFLINE_CACHE_FILE_PATH": str(Path(tmp) / "cache"), "PYTHONUNBUFFERED": "1"}
+        for cache in ("empty", "warm"):
+            res = Path(tmp) / f"{cache}.json"
+            t0 = time.perf_counter()
+            subprocess.run([sys.executable, "-m", "kernels.startup", "--arch", arch, "--out", str(res)], cwd=root,
+                           env=env, check=True)
+            rec = json.loads(res.read_text())
+            out.append({"kernel": "startup", "arch": arch, "cache": cache, "process_s": time.perf_counter() - t0,
+                        "tiles_per_second": None, **rec})
+            print(f"  startup   {arch:6s} {cache} cache: process start to first frame {rec['process_to_first_frame_s']:.1f} s "
+                  f"(import {rec['import_s']:.2f} s, init {rec['init_s']:.2f} s)", flush=True)
+        cmd = [sys.executable, "-m", "apps.track", "--arch", arch, "--frames", "2", "--particles", "32", "--generations",
+               "10", "--views", "4", "--save", str(Path(tmp) / "run.rrd"), "--out", str(Path(tmp) / "poses.jsonl")]
+        env["TI_OFFLINE_CACHE_FILE_PATH"] = str(Path(tmp) / "cache-command")
+        for cache in ("empty", "warm"):
+            t0 = time.perf_counter()
+            subprocess.run(cmd, cwd=root, env=env, check=True, stdout=subprocess.DEVNULL)
+            dt = time.perf_counter() - t0
+            out.append({"kernel": "startup_command", "arch": arch, "cache": cache, "command": " ".join(cmd[1:]),
+                        "wall_s": dt, "tiles_per_second": None})
+            print(f"  startup   {arch:6s} {cache} cache: python -m apps.track --frames 2 --particles 32 --generations 10 "
+                  f"--views 4: {dt:.1f} s", flush=True)
+    return out
+
+
 # ----------------------------------------------------------------------------- report
 def table1(records) -> str:
     tr = [r for r in records if r["kernel"] == "track"]
@@ -347,7 +382,7 @@ def table1(records) -> str:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m kernels.bench", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("what", nargs="?", default="all", choices=["render", "objective", "pso", "tiles", "track", "memory", "all"])
+    p.add_argument("what", nargs="?", default="all", choices=["render", "objective", "pso", "tiles", "track", "memory", "startup", "all"])
     p.add_argument("--arch", default="cpu", help="cpu, vulkan, cuda or all (missing backends are reported as skipped)")
     p.add_argument("--particles", type=int, nargs="+", default=[16, 64, 128])
     p.add_argument("--views", type=int, nargs="+", default=[2, 4, 8])
@@ -403,6 +438,8 @@ def main(argv=None) -> int:
             records += bench_track(arch, cells, args.track_frames, 64)
         if "memory" in what:
             records += bench_memory(arch, args.frames)
+        if "startup" in what:
+            records += bench_startup(arch)
     print(table1(records))
     out = args.json or Path(__file__).parent / "results" / f"{args.what}-{args.arch}-{datetime.date.today().isoformat()}.json"
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -115,19 +115,15 @@ def available(arch: str) -> bool:
         return False
 
 
-#: Loops with at most this many iterations of light work run serially on the CPU backend.
-SERIAL_LOOP_LIMIT = 4096
-
-
-def serial_small_loop(iterations: int, limit: int = SERIAL_LOOP_LIMIT) -> bool:
-    """Whether a light loop of ``iterations`` should run serially (``ti.loop_config(serialize=)``).
-
-    On the CPU backend a parallel task costs about 90 us to launch on the 2-core reference box
-    (measured: a 16-element parallel loop 108 us, the same loop serialized 17.5 us), more than
-    the per-particle bookkeeping loops take, so those run on the launching thread there; on GPUs
-    parallel is always right. Taichi must be initialized."""
-    arch = ti.lang.impl.current_cfg().arch
-    return arch in (ti.x64, ti.arm64) and int(iterations) <= limit
+def light_loops_serial() -> bool:
+    """Whether the light bookkeeping loops (per particle or per particle and dimension: FK, the
+    swarm update, scores, resets) run serially on the launching thread: on the CPU backend, yes.
+    A parallel task costs about 90 us to launch on the 2-core reference box (measured: a
+    16-element parallel loop 108 us, the same loop serialized 17.5 us), more than those loops take
+    at the batch sizes the tracker uses; GPUs run them in parallel. Evaluated when a kernel is
+    compiled (``ti.static``), so it depends on the backend only, never on a size: one compiled
+    kernel serves every batch. Taichi must be initialized."""
+    return ti.lang.impl.current_cfg().arch in (ti.x64, ti.arm64)
 
 
 def sync() -> None:

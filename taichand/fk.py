@@ -1,16 +1,17 @@
-"""Batched forward kinematics in Taichi: P poses in a field -> P x 36 primitive transforms, in place.
+"""Batched forward kinematics (Eq. 2) in Taichi: P poses -> P x 16 joint frames, in place.
 
-Reads the same joint/primitive tables as the numpy reference in :mod:`taichand.hand`.
+Reads the same joint / primitive tables as the numpy reference in :mod:`taichand.hand`, uploaded
+into :class:`taichand.buffers.ModelBuffers`; the kernels take the buffers as arguments, so a new
+model, a new batch size or a new primitive table never recompiles anything.
 """
 
 import numpy as np
 import taichi as ti
 
-from .backend import serial_small_loop
+from .backend import light_loops_serial
+from .buffers import J_ABDUCTION, J_FLEXION, J_PARENT, K_JOINT, ModelBuffers, PoseBuffers, mat4
 from .hand import NUM_JOINTS, NUM_PRIMITIVES, HandModel
 from .pose import NUM_PARAMS, check_poses
-
-mat4 = ti.types.matrix(4, 4, ti.f32)
 
 
 @ti.func
@@ -41,48 +42,86 @@ def rigid_inverse(M):
     ], ti.f32)
 
 
-@ti.data_oriented
-class BatchedKinematics:
-    """Owns the pose batch and the per-pose joint frames and primitive transforms.
+@ti.func
+def joint_local(joint_table: ti.template(), joint_fixed: ti.template(), poses: ti.template(), p, j):
+    """F_j . Rz(abduction) . Rx(-flexion) of joint j for pose p."""
+    M = joint_fixed[j]
+    ia = joint_table[j, J_ABDUCTION]
+    if ia >= 0:
+        a = poses[p, ia]
+        c, s = ti.cos(a), ti.sin(a)
+        M = M @ ti.Matrix([[c, -s, 0.0, 0.0], [s, c, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]], ti.f32)
+    iff = joint_table[j, J_FLEXION]
+    if iff >= 0:
+        b = -poses[p, iff]
+        c, s = ti.cos(b), ti.sin(b)
+        M = M @ ti.Matrix([[1.0, 0.0, 0.0, 0.0], [0.0, c, -s, 0.0], [0.0, s, c, 0.0], [0.0, 0.0, 0.0, 1.0]], ti.f32)
+    return M
 
-    Fields:
-        poses: (P, 27) f32, written in place by the optimizer.
-        joints: (P, 16) 4x4 joint -> world.
-        transforms: (P, 36) 4x4 ``T = Tk . Ts`` (unit primitive -> world).
+
+@ti.func
+def joints_loop(joint_table: ti.template(), joint_fixed: ti.template(), poses: ti.template(), joints: ti.template()):
+    """poses (P, 27) -> joint frames (P, 16): one top-level loop of the calling kernel."""
+    ti.loop_config(serialize=ti.static(light_loops_serial()))
+    for p in range(poses.shape[0]):
+        R = quat_rotation(poses[p, 3], poses[p, 4], poses[p, 5], poses[p, 6])
+        root = ti.Matrix.identity(ti.f32, 4)
+        for a, b in ti.static(ti.ndrange(3, 3)):
+            root[a, b] = R[a, b]
+        for a in ti.static(range(3)):
+            root[a, 3] = poses[p, a]
+        joints[p, 0] = root
+        # Parents precede children in the table, so one pass in order suffices.
+        for j in range(1, NUM_JOINTS):
+            joints[p, j] = joints[p, joint_table[j, J_PARENT]] @ joint_local(joint_table, joint_fixed, poses, p, j)
+
+
+@ti.kernel
+def forward_kinematics(joint_table: ti.types.ndarray(dtype=ti.i32, ndim=2),
+                       joint_fixed: ti.types.ndarray(dtype=mat4, ndim=1),
+                       poses: ti.types.ndarray(dtype=ti.f32, ndim=2), joints: ti.types.ndarray(dtype=mat4, ndim=2)):
+    """Stage kernel: ModelBuffers' joint tables + PoseBuffers.poses -> PoseBuffers.joints."""
+    joints_loop(joint_table, joint_fixed, poses, joints)
+
+
+@ti.kernel
+def _primitive_transforms(prim_table: ti.types.ndarray(dtype=ti.i32, ndim=2),
+                          prim_shape: ti.types.ndarray(dtype=mat4, ndim=2),
+                          joints: ti.types.ndarray(dtype=mat4, ndim=2), out: ti.types.ndarray(dtype=mat4, ndim=2)):
+    for p, k in ti.ndrange(joints.shape[0], NUM_PRIMITIVES):
+        out[p, k] = joints[p, prim_table[k, K_JOINT]] @ prim_shape[k, 0]
+
+
+class BatchedKinematics:
+    """Owns a model's tables and a pose batch on the device (host-side set-up only; the kernels
+    are module-level and take the buffers).
+
+    Attributes:
+        model: the hand model the tables were built from.
+        tables: :class:`ModelBuffers`.
+        batch: :class:`PoseBuffers` (``batch.poses`` is written in place by the optimizer).
     """
 
     def __init__(self, model: HandModel, num_poses: int):
         if int(num_poses) < 1:
             raise ValueError(f"num_poses must be >= 1, got {num_poses}")
-        self.model = model
-        self.num_poses = P = int(num_poses)
-        self.poses = ti.field(ti.f32, shape=(P, NUM_PARAMS))
-        self.joints = ti.Matrix.field(4, 4, ti.f32, shape=(P, NUM_JOINTS))
-        self.transforms = ti.Matrix.field(4, 4, ti.f32, shape=(P, NUM_PRIMITIVES))
-        self.joint_parent = ti.field(ti.i32, shape=NUM_JOINTS)
-        self.joint_fixed = ti.Matrix.field(4, 4, ti.f32, shape=NUM_JOINTS)
-        self.joint_abd = ti.field(ti.i32, shape=NUM_JOINTS)
-        self.joint_flex = ti.field(ti.i32, shape=NUM_JOINTS)
-        self.prim_joint = ti.field(ti.i32, shape=NUM_PRIMITIVES)
-        self.prim_shape = ti.Matrix.field(4, 4, ti.f32, shape=NUM_PRIMITIVES)
-        self.prim_shape_inv = ti.Matrix.field(4, 4, ti.f32, shape=NUM_PRIMITIVES)
-        self.prim_kind = ti.field(ti.i32, shape=NUM_PRIMITIVES)
-        self.prim_capped = ti.field(ti.i32, shape=NUM_PRIMITIVES)
+        self.num_poses = int(num_poses)
+        self.tables = ModelBuffers.allocate()
+        self.batch = PoseBuffers.allocate(self.num_poses)
         self.set_model(model)
-        self._serial = serial_small_loop(P * NUM_PRIMITIVES)
+
+    @property
+    def poses(self):
+        return self.batch.poses
+
+    @property
+    def joints(self):
+        return self.batch.joints
 
     def set_model(self, model: HandModel) -> None:
-        """Upload a (re-sized) hand model's tables."""
+        """Upload a (re-sized) hand model's tables: data only, no kernel is compiled again."""
         self.model = model
-        self.joint_parent.from_numpy(model.joint_parent)
-        self.joint_fixed.from_numpy(model.joint_fixed.astype(np.float32))
-        self.joint_abd.from_numpy(model.joint_abduction_param)
-        self.joint_flex.from_numpy(model.joint_flexion_param)
-        self.prim_joint.from_numpy(model.primitive_joint)
-        self.prim_shape.from_numpy(model.primitive_shape.astype(np.float32))
-        self.prim_shape_inv.from_numpy(model.primitive_shape_inv.astype(np.float32))
-        self.prim_kind.from_numpy(model.primitive_kind)
-        self.prim_capped.from_numpy(model.primitive_capped)
+        self.tables.upload(model)
 
     def set_primitives(self, kinds, shapes, joints=None, capped=None) -> None:
         """Replace the primitive table (36 kinds, 4x4 shape matrices C, joint indices, whether a
@@ -93,60 +132,22 @@ class BatchedKinematics:
             raise ValueError(f"need {NUM_PRIMITIVES} kinds and ({NUM_PRIMITIVES}, 4, 4) shapes")
         joints = np.zeros(NUM_PRIMITIVES, np.int32) if joints is None else np.asarray(joints, np.int32)
         capped = np.ones(NUM_PRIMITIVES, np.int32) if capped is None else np.asarray(capped, np.int32)
-        self.prim_kind.from_numpy(kinds)
-        self.prim_capped.from_numpy(capped)
-        self.prim_shape.from_numpy(shapes.astype(np.float32))
-        self.prim_shape_inv.from_numpy(np.linalg.inv(shapes).astype(np.float32))
-        self.prim_joint.from_numpy(joints)
+        parts = np.where(joints == 0, 0, (joints - 1) // 3 + 1).astype(np.int32)
+        self.tables.set_primitives(kinds, shapes, joints, capped, parts)
 
     def set_poses(self, poses) -> None:
         """Upload (P, 27) poses (validated; quaternions normalized)."""
         x = check_poses(poses)
         if x.shape != (self.num_poses, NUM_PARAMS):
             raise ValueError(f"poses must have shape ({self.num_poses}, {NUM_PARAMS}), got {x.shape}")
-        self.poses.from_numpy(x.astype(np.float32))
+        self.batch.poses.from_numpy(x.astype(np.float32))
 
-    @ti.func
-    def joint_local(self, p, j):
-        """F_j . Rz(abduction) . Rx(-flexion) for pose p."""
-        M = self.joint_fixed[j]
-        ia = self.joint_abd[j]
-        if ia >= 0:
-            a = self.poses[p, ia]
-            c, s = ti.cos(a), ti.sin(a)
-            M = M @ ti.Matrix([[c, -s, 0.0, 0.0], [s, c, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]], ti.f32)
-        iff = self.joint_flex[j]
-        if iff >= 0:
-            b = -self.poses[p, iff]
-            c, s = ti.cos(b), ti.sin(b)
-            M = M @ ti.Matrix([[1.0, 0.0, 0.0, 0.0], [0.0, c, -s, 0.0], [0.0, s, c, 0.0], [0.0, 0.0, 0.0, 1.0]], ti.f32)
-        return M
+    def run(self) -> None:
+        """poses -> joint frames, for every pose."""
+        forward_kinematics(self.tables.joint_table, self.tables.joint_fixed, self.batch.poses, self.batch.joints)
 
-    @ti.kernel
-    def run(self):
-        """poses -> joints -> transforms, for every pose in parallel (serially for small CPU batches)."""
-        self.joints_loop()
-        self.transforms_loop()
-
-    @ti.func
-    def joints_loop(self):
-        """poses -> joint frames (a top-level loop of whatever kernel calls it: the renderer's
-        fused evaluation needs only these)."""
-        ti.loop_config(serialize=self._serial)
-        for p in range(self.num_poses):
-            R = quat_rotation(self.poses[p, 3], self.poses[p, 4], self.poses[p, 5], self.poses[p, 6])
-            root = ti.Matrix.identity(ti.f32, 4)
-            for a, b in ti.static(ti.ndrange(3, 3)):
-                root[a, b] = R[a, b]
-            for a in ti.static(range(3)):
-                root[a, 3] = self.poses[p, a]
-            self.joints[p, 0] = root
-            # Parents precede children in the table, so one pass in order suffices.
-            for j in range(1, NUM_JOINTS):
-                self.joints[p, j] = self.joints[p, self.joint_parent[j]] @ self.joint_local(p, j)
-
-    @ti.func
-    def transforms_loop(self):
-        ti.loop_config(serialize=self._serial)
-        for p, k in ti.ndrange(self.num_poses, NUM_PRIMITIVES):
-            self.transforms[p, k] = self.joints[p, self.prim_joint[k]] @ self.prim_shape[k]
+    def primitive_transforms(self) -> np.ndarray:
+        """(P, 36, 4, 4) T = Tk . Ts of the current joint frames (for tests and inspection)."""
+        out = ti.ndarray(mat4, (self.num_poses, NUM_PRIMITIVES))
+        _primitive_transforms(self.tables.prim_table, self.tables.prim_shape, self.batch.joints, out)
+        return out.to_numpy()

@@ -1,13 +1,16 @@
 """The objective E(h, M) of Eq. 3-5, for all P hypotheses at once, in Taichi.
 
 Cue-map generation and reduction (paper Sec. 2.5) are one pass over the atlas: per (particle,
-view, tile row) a thread walks the row, derives the rendered edge r_e of each pixel from the
+view, 8 x 8 bin) a thread walks the bin, derives the rendered edge r_e of each pixel from the
 rendered silhouette, primitive ids, normals and depths of its 4-neighbourhood, and accumulates
-sum r_s, sum (o_s XOR r_s), sum r_e and sum (o_d * r_e); one atomic add per row and sum folds the
-rows into the tile's sums. The per-view sum o_s is computed once per multiframe.
+sum r_s, sum (o_s XOR r_s), sum r_e and sum (o_d * r_e); one atomic add per bin and sum folds
+the bins into the tile's sums. The per-view sum o_s is computed once per multiframe.
 
-Eq. 4's second numerator is the chamfer term sum(o_d * r_e) (DESIGN.md: the printed o_d * r_s
-is a typo), with o_d in tile pixels and clamped to ``dist_clamp``.
+Eq. 4's second numerator is the chamfer term sum(o_d * r_e) (docs/design.md: the printed
+o_d * r_s is a typo), with o_d in tile pixels and clamped to ``dist_clamp``.
+
+The settings travel as data (:data:`taichand.buffers.O_EPS` ...), so changing them, like
+changing any size, compiles nothing.
 """
 import math
 from dataclasses import dataclass
@@ -15,14 +18,16 @@ from dataclasses import dataclass
 import numpy as np
 import taichi as ti
 
+from .backend import light_loops_serial
+from .buffers import (BIN, K_PART, NUM_OBJECTIVE_PARAMS, NUM_PARTS, NUM_SUMS, O_CLAMP, O_COS_EDGE, O_DEPTH_EDGE,
+                      O_EPS, O_LAM, O_LAM_K, O_NEAR, O_PART_SUMS, ModelBuffers, ObservationBuffers, PoseBuffers, RasterBuffers,
+                      ScoreBuffers, ViewBuffers, ivec4, mat4, vec3, vec8)
+from .fk import joints_loop
 from .pose import index as pose_index
-from .backend import serial_small_loop
-from .render import TileRenderer
+from .render import TileRenderer, render_loops, setup_loops
 
 #: Pose indices of the base abduction of index, middle, ring, little (kc pairs are neighbours).
 ABDUCTION_INDEX = tuple(pose_index(f"{f}_base_abduction") for f in ("index", "middle", "ring", "little"))
-NUM_SUMS = 4  # r_s, o_s xor r_s, r_e, o_d * r_e
-NUM_PARTS = 6  # palm + five fingers (HandModel.primitive_part)
 _NEIGHBOURS = ((1, 0), (-1, 0), (0, 1), (0, -1))
 
 
@@ -47,6 +52,12 @@ def kc_penalty(abd):
     return total
 
 
+@ti.func
+def kc_of(poses: ti.template(), p):
+    """Eq. 5 of pose p."""
+    return kc_penalty(ti.Vector([poses[p, ABDUCTION_INDEX[a]] for a in ti.static(range(4))], ti.f32))
+
+
 @dataclass(frozen=True)
 class ObjectiveSettings:
     """lam: edge-term weight (Eq. 4). lam_k: kc weight (Eq. 3). eps: the denominators' epsilon.
@@ -67,10 +78,49 @@ class ObjectiveSettings:
     dist_clamp: float = 5.0
     part_sums: bool = False
 
+    def params(self, near: float) -> np.ndarray:
+        """The settings as the kernels read them (:data:`taichand.buffers.O_EPS` ...)."""
+        out = np.zeros(NUM_OBJECTIVE_PARAMS, np.float32)
+        out[[O_EPS, O_LAM, O_LAM_K, O_CLAMP, O_COS_EDGE, O_DEPTH_EDGE, O_NEAR, O_PART_SUMS]] = (
+            self.eps, self.lam, self.lam_k, self.dist_clamp, math.cos(math.radians(self.edge_angle_deg)),
+            self.edge_depth_mm, near, float(self.part_sums))
+        return out
 
-@ti.data_oriented
+
+# ---------------------------------------------------------------------- rendered edges
+@ti.func
+def is_edge(r: ti.template(), p, v, i, j, cos_t, depth_t) -> ti.i32:
+    """Whether atlas pixel (p, v, i, j) is a rendered edge r_e."""
+    H, W = r.prim_id.shape[2], r.prim_id.shape[3]
+    k = r.prim_id[p, v, i, j]
+    e = 0
+    if k >= 0:
+        n = r.normal[p, v, i, j]
+        d = r.depth[p, v, i, j]
+        for t in ti.static(range(4)):
+            ni = i + ti.static(_NEIGHBOURS[t][0])
+            nj = j + ti.static(_NEIGHBOURS[t][1])
+            if ni >= 0 and ni < H and nj >= 0 and nj < W:
+                kn = r.prim_id[p, v, ni, nj]
+                if kn < 0:
+                    e = 1
+                elif kn != k:
+                    if n.dot(r.normal[p, v, ni, nj]) < cos_t or ti.abs(d - r.depth[p, v, ni, nj]) > depth_t:
+                        e = 1
+    return e
+
+
+@ti.kernel
+def _edge_map(depth: ti.types.ndarray(dtype=ti.f32, ndim=4), normal: ti.types.ndarray(dtype=vec3, ndim=4),
+              prim_id: ti.types.ndarray(dtype=ti.i32, ndim=4), out: ti.types.ndarray(dtype=ti.u8, ndim=4),
+              cos_t: ti.f32, depth_t: ti.f32):
+    r = ti.static(RasterBuffers(None, None, None, None, None, depth, normal, prim_id))
+    for p, v, i, j in ti.ndrange(out.shape[0], out.shape[1], out.shape[2], out.shape[3]):
+        out[p, v, i, j] = ti.u8(is_edge(r, p, v, i, j, cos_t, depth_t))
+
+
 class EdgeDetector:
-    """Rendered edges r_e from a renderer's atlas (shared by the objective and full-frame maps)."""
+    """Rendered edges r_e from a renderer's atlas (for full-frame maps and overlays)."""
 
     def __init__(self, renderer: TileRenderer, settings: ObjectiveSettings):
         self.r = renderer
@@ -78,64 +128,184 @@ class EdgeDetector:
         self.depth_t = float(settings.edge_depth_mm)
         self._map = None
 
-    @ti.func
-    def is_edge(self, p, v, i, j) -> ti.i32:
-        r = self.r
-        k = r.prim_id[p, v, i, j]
-        e = 0
-        if k >= 0:
-            n = r.normal[p, v, i, j]
-            d = r.depth[p, v, i, j]
-            for t in ti.static(range(4)):
-                ni = i + ti.static(_NEIGHBOURS[t][0])
-                nj = j + ti.static(_NEIGHBOURS[t][1])
-                if ni >= 0 and ni < r.H and nj >= 0 and nj < r.W:
-                    kn = r.prim_id[p, v, ni, nj]
-                    if kn < 0:
-                        e = 1
-                    elif kn != k:
-                        if n.dot(r.normal[p, v, ni, nj]) < self.cos_t or ti.abs(d - r.depth[p, v, ni, nj]) > self.depth_t:
-                            e = 1
-        return e
-
-    @ti.kernel
-    def _fill(self, out: ti.template()):
-        for p, v, i, j in out:
-            out[p, v, i, j] = ti.u8(self.is_edge(p, v, i, j))
-
     def edge_map(self) -> np.ndarray:
-        """(C, V, H, W) uint8 0/1 rendered edges of the current atlas (C = the renderer's chunk)."""
+        """(P, V, H, W) uint8 0/1 rendered edges of the current atlas."""
+        r = self.r
         if self._map is None:
-            self._map = ti.field(ti.u8, shape=(self.r.C, self.r.V, self.r.H, self.r.W))
-        self._fill(self._map)
+            self._map = ti.ndarray(ti.u8, (r.P, r.V, r.H, r.W))
+        _edge_map(r.raster.depth, r.raster.normal, r.raster.prim_id, self._map, self.cos_t, self.depth_t)
         return self._map.to_numpy()
 
 
-@ti.data_oriented
+# ---------------------------------------------------------------------- observation upload (host path)
+@ti.kernel
+def _upload_observation(skin: ti.types.ndarray(dtype=ti.f32, ndim=3), dist: ti.types.ndarray(dtype=ti.f32, ndim=3),
+                        weight: ti.types.ndarray(dtype=ti.f32, ndim=1),
+                        obs_skin: ti.types.ndarray(dtype=ti.f32, ndim=3), obs_dist: ti.types.ndarray(dtype=ti.f32, ndim=3),
+                        view_stats: ti.types.ndarray(dtype=ti.f32, ndim=2), clamp: ti.f32):
+    # One launch per multiframe: tiles thresholded and clamped, weights, per-view sum o_s, one
+    # serial pass per view summing in a local (no atomics, no result that depends on their order).
+    ti.loop_config(serialize=ti.static(light_loops_serial()))
+    for v in range(skin.shape[0]):
+        total = 0.0
+        for i in range(skin.shape[1]):
+            for j in range(skin.shape[2]):
+                s = 1.0 if skin[v, i, j] > 0.5 else 0.0
+                obs_skin[v, i, j] = s
+                obs_dist[v, i, j] = ti.min(dist[v, i, j], clamp)
+                total += s
+        view_stats[v, 0] = total
+        view_stats[v, 1] = weight[v]
+
+
+# ---------------------------------------------------------------------- reduction and score
+@ti.func
+def reduce_loops(model: ti.template(), obs: ti.template(), r: ti.template(), scores: ti.template(), params: ti.template()):
+    """The Eq. 4 sums of every (pose, view) tile of the atlas (and per hand part when
+    ``params[O_PART_SUMS]`` is set).
+
+    Only silhouette pixels contribute once sum(o_s XOR r_s) is written as sum(o_s) +
+    sum over r_s of (1 - 2 o_s), and only bins that some primitive's box meets can hold
+    silhouette, so a thread takes one 8 x 8 bin, skips it when empty, and adds its partial
+    sums atomically."""
+    P, V, H, W = r.depth.shape[0], r.depth.shape[1], r.depth.shape[2], r.depth.shape[3]
+    cos_t, depth_t = params[O_COS_EDGE], params[O_DEPTH_EDGE]
+    parts = params[O_PART_SUMS] > 0.5
+    ti.loop_config(serialize=ti.static(light_loops_serial()))
+    for p, v in ti.ndrange(P, V):
+        scores.sums[p, v, 0] = 0.0
+        scores.sums[p, v, 1] = obs.view_stats[v, 0]
+        scores.sums[p, v, 2] = 0.0
+        scores.sums[p, v, 3] = 0.0
+        if parts:
+            for g, k in ti.ndrange(NUM_PARTS, NUM_SUMS):
+                scores.part_sums[p, v, g, k] = 0.0
+    for p, v, by, bx in ti.ndrange(P, V, r.bin_count.shape[2], r.bin_count.shape[3]):
+        if r.bin_count[p, v, by, bx] > 0:
+            rs, xo, re, ch = 0.0, 0.0, 0.0, 0.0
+            acc = ti.Matrix.zero(ti.f32, NUM_PARTS, NUM_SUMS)
+            y0, x0 = by * BIN, bx * BIN
+            for i in range(y0, ti.min(y0 + BIN, H)):
+                for j in range(x0, ti.min(x0 + BIN, W)):
+                    k = r.prim_id[p, v, i, j]
+                    if k >= 0:
+                        x1 = 1.0 - 2.0 * obs.skin[v, i, j]
+                        e1, c1 = 0.0, 0.0
+                        if is_edge(r, p, v, i, j, cos_t, depth_t):
+                            e1, c1 = 1.0, obs.dist[v, i, j]
+                        rs += 1.0
+                        xo += x1
+                        re += e1
+                        ch += c1
+                        if parts:
+                            g = model.prim_table[k, K_PART]
+                            acc[g, 0] += 1.0
+                            acc[g, 1] += x1
+                            acc[g, 2] += e1
+                            acc[g, 3] += c1
+            if parts:
+                for g, m in ti.static(ti.ndrange(NUM_PARTS, NUM_SUMS)):
+                    if acc[g, m] != 0.0:
+                        scores.part_sums[p, v, g, m] += acc[g, m]
+            scores.sums[p, v, 0] += rs
+            scores.sums[p, v, 1] += xo
+            scores.sums[p, v, 2] += re
+            scores.sums[p, v, 3] += ch
+
+
+@ti.func
+def score_loop(poses: ti.template(), obs: ti.template(), scores: ti.template(), params: ti.template()):
+    """E[p] (Eq. 3) from the sums and the poses' abductions (Eq. 5)."""
+    eps, lam, lam_k, clamp = params[O_EPS], params[O_LAM], params[O_LAM_K], params[O_CLAMP]
+    ti.loop_config(serialize=ti.static(light_loops_serial()))
+    for p in range(scores.E.shape[0]):
+        e = 0.0
+        for v in range(scores.sums.shape[1]):
+            e += obs.view_stats[v, 1] * view_distance(obs.view_stats[v, 0], scores.sums[p, v, 0], scores.sums[p, v, 1],
+                                                      scores.sums[p, v, 2], scores.sums[p, v, 3], eps, lam, clamp)
+        scores.E[p] = e + lam_k * kc_of(poses, p)
+
+
+@ti.func
+def evaluation_loops(model: ti.template(), pose: ti.template(), views: ti.template(), r: ti.template(),
+                     obs: ti.template(), scores: ti.template(), params: ti.template(), cull: ti.template(),
+                     bins: ti.template()):
+    """The whole evaluation as top-level loops of the calling kernel: joint frames, set-up,
+    cast, reduce, E. One launch instead of a dozen: on CPUs a launch costs tens of microseconds
+    of Python, as much as a small batch's pixels."""
+    near = params[O_NEAR]
+    joints_loop(model.joint_table, model.joint_fixed, pose.poses, pose.joints)
+    setup_loops(model, pose.joints, views, r, near)
+    render_loops(model, views, r, near, cull, bins)
+    reduce_loops(model, obs, r, scores, params)
+    score_loop(pose.poses, obs, scores, params)
+
+
+def evaluation_args(model, pose, views, raster, obs, scores, params) -> tuple:
+    """The kernel arguments of an evaluation, in order: ModelBuffers, PoseBuffers, ViewBuffers,
+    RasterBuffers, ObservationBuffers, ScoreBuffers, the settings array."""
+    return (*model, *pose, *views, *raster, *obs, *scores, params)
+
+
+@ti.kernel
+def evaluate_kernel(joint_table: ti.types.ndarray(dtype=ti.i32, ndim=2), joint_fixed: ti.types.ndarray(dtype=mat4, ndim=1),
+                    prim_table: ti.types.ndarray(dtype=ti.i32, ndim=2), prim_shape: ti.types.ndarray(dtype=mat4, ndim=2),
+                    poses: ti.types.ndarray(dtype=ti.f32, ndim=2), joints: ti.types.ndarray(dtype=mat4, ndim=2),
+                    view_from_world: ti.types.ndarray(dtype=mat4, ndim=1), intrinsics: ti.types.ndarray(dtype=ti.f32, ndim=2),
+                    quadric: ti.types.ndarray(dtype=mat4, ndim=3), zw_rows: ti.types.ndarray(dtype=vec8, ndim=3),
+                    rect: ti.types.ndarray(dtype=ivec4, ndim=3), bin_count: ti.types.ndarray(dtype=ti.i32, ndim=4),
+                    bin_list: ti.types.ndarray(dtype=ti.i32, ndim=5), depth: ti.types.ndarray(dtype=ti.f32, ndim=4),
+                    normal: ti.types.ndarray(dtype=vec3, ndim=4), prim_id: ti.types.ndarray(dtype=ti.i32, ndim=4),
+                    skin: ti.types.ndarray(dtype=ti.f32, ndim=3), dist: ti.types.ndarray(dtype=ti.f32, ndim=3),
+                    view_stats: ti.types.ndarray(dtype=ti.f32, ndim=2), sums: ti.types.ndarray(dtype=ti.f32, ndim=3),
+                    part_sums: ti.types.ndarray(dtype=ti.f32, ndim=4), E: ti.types.ndarray(dtype=ti.f32, ndim=1),
+                    params: ti.types.ndarray(dtype=ti.f32, ndim=1), cull: ti.template(), bins: ti.template()):
+    """Stage kernel: the objective of every pose (arguments as :func:`evaluation_args`)."""
+    evaluation_loops(ti.static(ModelBuffers(joint_table, joint_fixed, prim_table, prim_shape)),
+                     ti.static(PoseBuffers(poses, joints)), ti.static(ViewBuffers(view_from_world, intrinsics)),
+                     ti.static(RasterBuffers(quadric, zw_rows, rect, bin_count, bin_list, depth, normal, prim_id)),
+                     ti.static(ObservationBuffers(skin, dist, view_stats)), ti.static(ScoreBuffers(sums, part_sums, E)),
+                     params, cull, bins)
+
+
+@ti.kernel
+def reduce_kernel(prim_table: ti.types.ndarray(dtype=ti.i32, ndim=2), bin_count: ti.types.ndarray(dtype=ti.i32, ndim=4),
+                  depth: ti.types.ndarray(dtype=ti.f32, ndim=4), normal: ti.types.ndarray(dtype=vec3, ndim=4),
+                  prim_id: ti.types.ndarray(dtype=ti.i32, ndim=4), skin: ti.types.ndarray(dtype=ti.f32, ndim=3),
+                  dist: ti.types.ndarray(dtype=ti.f32, ndim=3), view_stats: ti.types.ndarray(dtype=ti.f32, ndim=2),
+                  sums: ti.types.ndarray(dtype=ti.f32, ndim=3), part_sums: ti.types.ndarray(dtype=ti.f32, ndim=4),
+                  E: ti.types.ndarray(dtype=ti.f32, ndim=1), poses: ti.types.ndarray(dtype=ti.f32, ndim=2),
+                  params: ti.types.ndarray(dtype=ti.f32, ndim=1)):
+    """Stage kernel: sums and E from a rendered atlas and the observation tiles."""
+    model = ti.static(ModelBuffers(None, None, prim_table, None))
+    r = ti.static(RasterBuffers(None, None, None, bin_count, None, depth, normal, prim_id))
+    obs = ti.static(ObservationBuffers(skin, dist, view_stats))
+    scores = ti.static(ScoreBuffers(sums, part_sums, E))
+    reduce_loops(model, obs, r, scores, params)
+    score_loop(poses, obs, scores, params)
+
+
 class Objective:
     """E[P] for the poses in ``renderer.kin.poses`` against V observation tiles.
 
-    Call :meth:`set_observation` once per multiframe, then :meth:`evaluate` per generation; the
-    scores stay on the device in ``self.E`` (and the four sums per tile in ``self.sums``).
+    Owns the :class:`ObservationBuffers`, :class:`ScoreBuffers` and the settings array of one
+    batch. Call :meth:`set_observation` (or a :class:`taichand.tiles.TileSampler`) once per
+    multiframe, then :meth:`evaluate` per generation; the scores stay on the device in
+    ``result.E`` (and the sums per tile in ``result.sums``).
     """
 
     def __init__(self, renderer: TileRenderer, settings: ObjectiveSettings = ObjectiveSettings()):
         self.renderer = r = renderer
         self.settings = settings
-        self.edges = EdgeDetector(renderer, settings)
-        self.obs_skin = ti.field(ti.f32, shape=(r.V, r.H, r.W))
-        self.obs_dist = ti.field(ti.f32, shape=(r.V, r.H, r.W))
-        self.obs_skin_sum = ti.field(ti.f32, shape=r.V)
-        self.view_weight = ti.field(ti.f32, shape=r.V)
-        self.sums = ti.field(ti.f32, shape=(r.P, r.V, NUM_SUMS))
-        # Per part: r_s, sum over r_s of (1 - 2 o_s) (the XOR sum less sum o_s), r_e, o_d r_e.
-        self.part_sums = ti.field(ti.f32, shape=(r.P, r.V, NUM_PARTS, NUM_SUMS) if settings.part_sums else (1, 1, 1, 1))
-        self.part_of = ti.field(ti.i32, shape=len(r.kin.model.primitive_part))
-        self.part_of.from_numpy(r.kin.model.primitive_part)
-        self.E = ti.field(ti.f32, shape=r.P)
+        self.obs = ObservationBuffers.allocate(r.V, r.H, r.W)
+        self.result = ScoreBuffers.allocate(r.P, r.V)
+        self.params = ti.ndarray(ti.f32, (NUM_OBJECTIVE_PARAMS,))
+        self.params.from_numpy(settings.params(r.settings.near))
         self._cull, self._bins = r.resolve(None, None)
-        self._serial = serial_small_loop(r.P * r.V * NUM_PARTS)
-        self._serial_upload = serial_small_loop(r.V * r.H * r.W, limit=65536)
+
+    @property
+    def E(self):
+        return self.result.E
 
     def set_observation(self, skin: np.ndarray, dist: np.ndarray, view_weight=None) -> None:
         """Upload (V, H, W) skin 0/1 and distance (tile pixels) tiles; ``view_weight`` (V,) lets
@@ -150,167 +320,27 @@ class Objective:
         w = np.ones(r.V, np.float32) if view_weight is None else np.asarray(view_weight, np.float32)
         if w.shape != (r.V,):
             raise ValueError(f"view_weight must have shape ({r.V},), got {w.shape}")
-        self._upload(np.ascontiguousarray(skin), np.ascontiguousarray(dist), w)
+        _upload_observation(np.ascontiguousarray(skin), np.ascontiguousarray(dist), w, *self.obs,
+                            float(self.settings.dist_clamp))
 
-    @ti.kernel
-    def _upload(self, skin: ti.types.ndarray(), dist: ti.types.ndarray(), weight: ti.types.ndarray()):
-        # One launch per multiframe: tiles thresholded and clamped, weights, per-view sum o_s.
+    def args(self) -> tuple:
+        """This objective's :func:`evaluation_args`."""
         r = self.renderer
-        ti.loop_config(serialize=True)
-        for v in range(r.V):
-            self.obs_skin_sum[v] = 0.0
-            self.view_weight[v] = weight[v]
-        if ti.static(self._serial_upload):
-            # CPU: one serial pass summing in a local (V x S x S atomic adds on V floats from two
-            # threads, plus a parallel launch, cost more than the loop itself).
-            ti.loop_config(serialize=True)
-            for v in range(r.V):
-                total = 0.0
-                for i in range(r.H):
-                    for j in range(r.W):
-                        total += self._store_tile_pixel(skin, dist, v, i, j)
-                self.obs_skin_sum[v] = total
-        else:
-            for v, i, j in self.obs_skin:
-                self.obs_skin_sum[v] += self._store_tile_pixel(skin, dist, v, i, j)
-
-    @ti.func
-    def _store_tile_pixel(self, skin: ti.template(), dist: ti.template(), v, i, j):
-        """Thresholded skin and clamped distance of one tile pixel; returns the skin value."""
-        s = 1.0 if skin[v, i, j] > 0.5 else 0.0
-        self.obs_skin[v, i, j] = s
-        self.obs_dist[v, i, j] = ti.min(dist[v, i, j], ti.static(self.settings.dist_clamp))
-        return s
-
-    @ti.kernel
-    def _reduce(self, start: ti.i32):
-        self.reduce_loops(start)
-
-    @ti.func
-    def reduce_loops(self, start):
-        """Sums of the atlas chunk holding poses start ...
-
-        Only silhouette pixels contribute once sum(o_s XOR r_s) is written as sum(o_s) +
-        sum over r_s of (1 - 2 o_s), and only bins that some primitive's box meets can hold
-        silhouette, so a thread takes one 8 x 8 bin, skips it when empty, and adds its four
-        partial sums atomically."""
-        r = self.renderer
-        ti.loop_config(serialize=self._serial)
-        for q, v in ti.ndrange(r.C, r.V):
-            if start + q < r.P:
-                self.sums[start + q, v, 0] = 0.0
-                self.sums[start + q, v, 1] = self.obs_skin_sum[v]
-                self.sums[start + q, v, 2] = 0.0
-                self.sums[start + q, v, 3] = 0.0
-                if ti.static(self.settings.part_sums):
-                    for g, k in ti.ndrange(NUM_PARTS, NUM_SUMS):
-                        self.part_sums[start + q, v, g, k] = 0.0
-        for q, v, by, bx in ti.ndrange(r.C, r.V, r.BY, r.BX):
-            p = start + q
-            if p < r.P:
-                if r.bin_count[p, v, by, bx] > 0:
-                    rs, xo, re, ch = 0.0, 0.0, 0.0, 0.0
-                    acc = ti.Matrix.zero(ti.f32, NUM_PARTS, NUM_SUMS)
-                    y0, x0 = by * r.bin, bx * r.bin
-                    for i in range(y0, ti.min(y0 + r.bin, r.H)):
-                        for j in range(x0, ti.min(x0 + r.bin, r.W)):
-                            k = r.prim_id[q, v, i, j]
-                            if k >= 0:
-                                x1 = 1.0 - 2.0 * self.obs_skin[v, i, j]
-                                e1, c1 = 0.0, 0.0
-                                if self.edges.is_edge(q, v, i, j):
-                                    e1, c1 = 1.0, self.obs_dist[v, i, j]
-                                rs += 1.0
-                                xo += x1
-                                re += e1
-                                ch += c1
-                                if ti.static(self.settings.part_sums):
-                                    g = self.part_of[k]
-                                    acc[g, 0] += 1.0
-                                    acc[g, 1] += x1
-                                    acc[g, 2] += e1
-                                    acc[g, 3] += c1
-                    if ti.static(self.settings.part_sums):
-                        for g, m in ti.static(ti.ndrange(NUM_PARTS, NUM_SUMS)):
-                            if acc[g, m] != 0.0:
-                                self.part_sums[p, v, g, m] += acc[g, m]
-                    self.sums[p, v, 0] += rs
-                    self.sums[p, v, 1] += xo
-                    self.sums[p, v, 2] += re
-                    self.sums[p, v, 3] += ch
-
-    @ti.func
-    def kc(self, p):
-        """Eq. 5 of pose p."""
-        x = ti.static(self.renderer.kin.poses)
-        return kc_penalty(ti.Vector([x[p, ABDUCTION_INDEX[a]] for a in ti.static(range(4))], ti.f32))
-
-    @ti.kernel
-    def _score(self):
-        self.score_loop()
-
-    @ti.func
-    def score_loop(self):
-        r = self.renderer
-        eps, lam, lam_k = ti.static(self.settings.eps, self.settings.lam, self.settings.lam_k)
-        clamp = ti.static(self.settings.dist_clamp)
-        ti.loop_config(serialize=self._serial)
-        for p in range(r.P):
-            e = 0.0
-            for v in range(r.V):
-                e += self.view_weight[v] * view_distance(self.obs_skin_sum[v], self.sums[p, v, 0], self.sums[p, v, 1],
-                                                         self.sums[p, v, 2], self.sums[p, v, 3], eps, lam, clamp)
-            self.E[p] = e + lam_k * self.kc(p)
-
-    @ti.func
-    def evaluation_loops(self, cull: ti.template(), bins: ti.template()):
-        """The whole evaluation as top-level loops of the calling kernel: joint frames, set-up,
-        cast + reduce per atlas chunk, E. One launch instead of a dozen: on CPUs a launch costs
-        tens of microseconds of Python, as much as a small batch's pixels. One atlas chunk only:
-        with several, Taichi 1.7's SPIR-V codegen fails on the unrolled loops ("Value ... does not
-        yet exist"), so :meth:`evaluate` launches chunked atlases kernel by kernel."""
-        r = self.renderer
-        ti.static_assert(len(r.chunk_starts) == 1, "the fused evaluation needs a single atlas chunk")
-        r.kin.joints_loop()
-        r.setup_loops()
-        r.render_chunk_loops(0, cull, bins)
-        self.reduce_loops(0)
-        self.score_loop()
-
-    @ti.kernel
-    def _evaluate(self, cull: ti.template(), bins: ti.template()):
-        self.evaluation_loops(cull, bins)
-
-    # The problem protocol of Swarm.run_generation: default render options, no step hooks.
-    @ti.func
-    def evaluate_loops(self):
-        self.evaluation_loops(ti.static(self._cull), ti.static(self._bins))
-
-    @ti.func
-    def before_step(self):
-        pass
-
-    @ti.func
-    def after_step(self):
-        pass
+        return evaluation_args(r.kin.tables, r.kin.batch, r.views, r.raster, self.obs, self.result, self.params)
 
     def evaluate(self, cull: bool | None = None, schedule: str | None = None) -> None:
-        """Render and score every pose in ``renderer.kin.poses``; results in ``self.E`` (device).
+        """Render and score every pose in ``renderer.kin.poses``; results in ``result.E`` (device).
         ``schedule``: as :meth:`TileRenderer.render` ("bins" for CPUs, "pixels" for GPUs)."""
-        if len(self.renderer.chunk_starts) > 1:
-            self.evaluate_steps(cull, schedule)
-        else:
-            self._evaluate(*self.renderer.resolve(cull, schedule))
+        evaluate_kernel(*self.args(), *self.renderer.resolve(cull, schedule))
 
     def evaluate_steps(self, cull: bool | None = None, schedule: str | None = None) -> None:
-        """:meth:`evaluate` launched kernel by kernel (FK, set-up, cast, reduce, score), for
-        profiling each stage and for checking the fused launch against it."""
+        """:meth:`evaluate` as two launches (FK + set-up + render, then reduce + score), for
+        profiling the stages and for checking the fused launch against them."""
         r = self.renderer
-        r.prepare()
-        for start in r.chunk_starts:
-            r.render_chunk(start, cull, schedule)
-            self._reduce(start)
-        self._score()
+        r.render(cull, schedule)
+        reduce_kernel(r.kin.tables.prim_table, r.raster.bin_count, r.raster.depth, r.raster.normal, r.raster.prim_id,
+                      *self.obs, *self.result, r.kin.poses, self.params)
 
     def scores(self) -> np.ndarray:
-        return self.E.to_numpy()
+        """E (P,) read back to the host."""
+        return self.result.E.to_numpy()

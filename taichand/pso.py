@@ -1,10 +1,11 @@
-"""Canonical PSO with constriction (paper Sec. 2.4, Eq. 6-7), in place on Taichi fields.
+"""Canonical PSO with constriction (paper Sec. 2.4, Eq. 6-7), in place on device buffers.
 
-The maths in small steps (kernels) so the caller owns the loop:
+The maths in small steps (module-level kernels over :class:`taichand.buffers.SwarmBuffers`) so
+the caller owns the loop:
 
     swarm.reset_around(centre, sigma, seed)       # or reset_uniform(seed)
     for g in range(generations):
-        evaluate(swarm.x) -> scores field          # e.g. Objective.evaluate()
+        evaluate(swarm.x) -> scores (P,) ndarray   # e.g. Objective.evaluate()
         swarm.tell(scores)                         # personal / global bests, history[g]
         if g < generations - 1: swarm.step()       # Eq. 6-7, bounds
 
@@ -19,7 +20,8 @@ from typing import Callable, NamedTuple
 import numpy as np
 import taichi as ti
 
-from .backend import serial_small_loop
+from .backend import light_loops_serial
+from .buffers import SwarmBuffers
 
 
 def constriction(c1: float, c2: float) -> float:
@@ -75,13 +77,135 @@ class PSOResult(NamedTuple):
     history: np.ndarray  # (G,) best score after each generation
 
 
-@ti.data_oriented
+F32_2D = ti.types.ndarray(dtype=ti.f32, ndim=2)
+F32_1D = ti.types.ndarray(dtype=ti.f32, ndim=1)
+#: Scores above every real one: a fresh personal best loses to any score but NaN.
+_WORST = 3.0e38
+
+
+# ---------------------------------------------------------------------- the steps as ti.funcs
+@ti.func
+def clear_bests(sw: ti.template()):
+    for p in range(sw.pbest_score.shape[0]):
+        sw.pbest_score[p] = _WORST
+    sw.best[0] = _WORST
+
+
+@ti.func
+def tell_loops(sw: ti.template(), scores: ti.template(), g):
+    """Personal bests from ``scores`` (P,), then the global best and history[g]."""
+    P, D = sw.x.shape[0], sw.x.shape[1]
+    ti.loop_config(serialize=ti.static(light_loops_serial()))
+    for p in range(P):
+        s = scores[p]
+        if s < sw.pbest_score[p]:  # NaN never wins
+            sw.pbest_score[p] = s
+            for d in range(D):
+                sw.pbest[p, d] = sw.x[p, d]
+    # Global best: a short serial scan (P is tens to hundreds), deterministic tie-break.
+    ti.loop_config(serialize=True)
+    for _ in range(1):
+        best, arg = sw.best[0], -1
+        for p in range(P):
+            if sw.pbest_score[p] < best:
+                best, arg = sw.pbest_score[p], p
+        if arg >= 0:
+            sw.best[0] = best
+            for d in range(D):
+                sw.box[0, d] = sw.pbest[arg, d]
+        sw.best[1 + g] = sw.best[0]
+
+
+@ti.func
+def step_loop(sw: ti.template(), seed, g, K, c1, c2, active=1):
+    """Eq. 6-7 with the paper's bounds rule (a move that leaves the box is not made); nothing
+    when ``active`` is 0 (a runtime flag: a kernel's last generation needs no second compile)."""
+    ti.loop_config(serialize=ti.static(light_loops_serial()))
+    for p, d in ti.ndrange(sw.x.shape[0] * active, sw.x.shape[1]):
+        r1 = uniform01(seed, g + 1, p, d, 1)
+        r2 = uniform01(seed, g + 1, p, d, 2)
+        x = sw.x[p, d]
+        v = K * (sw.v[p, d] + c1 * r1 * (sw.pbest[p, d] - x) + c2 * r2 * (sw.box[0, d] - x))
+        nx = x + v
+        if nx < sw.box[1, d] or nx > sw.box[2, d]:
+            v = 0.0  # the paper's only velocity constraint: no move in this dimension
+            nx = x
+        sw.v[p, d] = v
+        sw.x[p, d] = nx
+
+
+# ---------------------------------------------------------------------- stage kernels
+@ti.kernel
+def reset_around_kernel(x: F32_2D, v: F32_2D, pbest: F32_2D, pbest_score: F32_1D, box: F32_2D, best: F32_1D,
+                        seed: ti.u32, split: ti.i32, exact: ti.i32, rows: F32_2D):
+    """rows (4, D): centre, spread centre, sigma, sigma_alt (one upload per run)."""
+    sw = ti.static(SwarmBuffers(x, v, pbest, pbest_score, box, best))
+    ti.loop_config(serialize=ti.static(light_loops_serial()))
+    for p, d in ti.ndrange(x.shape[0], x.shape[1]):
+        val = rows[0, d]
+        if p == 1 and exact == 1:
+            val = rows[1, d]
+        elif p > 0:
+            sig = rows[2, d] if p < split else rows[3, d]
+            val = rows[1, d] + sig * normal01(seed, 0, p, d)
+        x[p, d] = ti.min(ti.max(val, box[1, d]), box[2, d])
+        v[p, d] = 0.0
+    ti.loop_config(serialize=True)
+    for _ in range(1):
+        clear_bests(sw)
+
+
+@ti.kernel
+def reset_uniform_kernel(x: F32_2D, v: F32_2D, pbest: F32_2D, pbest_score: F32_1D, box: F32_2D, best: F32_1D,
+                         seed: ti.u32):
+    sw = ti.static(SwarmBuffers(x, v, pbest, pbest_score, box, best))
+    for p, d in ti.ndrange(x.shape[0], x.shape[1]):
+        u = uniform01(seed, 0, p, d, 7)
+        x[p, d] = box[1, d] + u * (box[2, d] - box[1, d])
+        v[p, d] = 0.0
+    ti.loop_config(serialize=True)
+    for _ in range(1):
+        clear_bests(sw)
+
+
+@ti.kernel
+def tell_kernel(x: F32_2D, v: F32_2D, pbest: F32_2D, pbest_score: F32_1D, box: F32_2D, best: F32_1D,
+                scores: F32_1D, g: ti.i32):
+    tell_loops(ti.static(SwarmBuffers(x, v, pbest, pbest_score, box, best)), scores, g)
+
+
+@ti.kernel
+def step_kernel(x: F32_2D, v: F32_2D, pbest: F32_2D, pbest_score: F32_1D, box: F32_2D, best: F32_1D,
+                g: ti.i32, seed: ti.u32, K: ti.f32, c1: ti.f32, c2: ti.f32):
+    step_loop(ti.static(SwarmBuffers(x, v, pbest, pbest_score, box, best)), seed, g, K, c1, c2)
+
+
+@ti.kernel
+def _set_rows(x: F32_2D, v: F32_2D, box: F32_2D, rows: ti.types.ndarray(dtype=ti.i32, ndim=1), values: F32_2D):
+    for r, d in ti.ndrange(rows.shape[0], x.shape[1]):
+        p = rows[r]
+        x[p, d] = ti.min(ti.max(values[r, d], box[1, d]), box[2, d])
+        v[p, d] = 0.0
+
+
+@ti.kernel
+def _read_result(box: F32_2D, best: F32_1D, out: F32_1D):
+    ti.loop_config(serialize=True)
+    for d in range(box.shape[1]):
+        out[d] = box[0, d]
+    ti.loop_config(serialize=True)
+    for g in range(best.shape[0]):
+        out[box.shape[1] + g] = best[g]
+
+
 class Swarm:
-    """P particles in D dimensions with box bounds, all state in Taichi fields.
+    """P particles in D dimensions with box bounds, all state in :class:`SwarmBuffers` on the
+    device (host-side set-up only; the kernels are module-level and take the buffers).
 
     Args:
-        positions: optional existing (P, D) f32 field to use as ``x`` (e.g. the renderer's pose
+        positions: optional existing (P, D) f32 ndarray to use as ``x`` (e.g. the renderer's pose
             batch), so the objective reads the particles with no copy.
+        max_generations: G, the length of the history buffer.
     """
 
     def __init__(self, num_particles: int, dim: int, lower, upper, settings: PSOSettings = PSOSettings(),
@@ -91,116 +215,32 @@ class Swarm:
             raise ValueError(f"need at least one particle and one dimension, got P={P}, D={D}")
         self.P, self.D, self.settings = P, D, settings
         self.K = settings.K
-        if positions is not None:
-            if tuple(positions.shape) != (P, D):
-                raise ValueError(f"positions field must be ({P}, {D}), got {positions.shape}")
-            self.x = positions
-        else:
-            self.x = ti.field(ti.f32, shape=(P, D))
-        self.v = ti.field(ti.f32, shape=(P, D))
-        self.pbest = ti.field(ti.f32, shape=(P, D))
-        self.pbest_score = ti.field(ti.f32, shape=P)
-        self.gbest = ti.field(ti.f32, shape=D)
-        self.gbest_score = ti.field(ti.f32, shape=())
-        self.lower = ti.field(ti.f32, shape=D)
-        self.upper = ti.field(ti.f32, shape=D)
-        self.history = ti.field(ti.f32, shape=max(int(max_generations), 1))
+        if positions is not None and tuple(positions.shape) != (P, D):
+            raise ValueError(f"positions array must be ({P}, {D}), got {tuple(positions.shape)}")
+        self.buffers = SwarmBuffers.allocate(P, D, max(int(max_generations), 1), positions)
         self.set_bounds(lower, upper)
-        self._serial = serial_small_loop(P * D)
         self.seed = 0
         self.generation = 0
 
-    # ------------------------------------------------------------------ kernels
-    @ti.kernel
-    def _reset_around(self, seed: ti.u32, split: ti.i32, exact: ti.i32, rows: ti.types.ndarray()):
-        # rows (4, D): centre, spread centre, sigma, sigma_alt (one upload per run).
-        ti.loop_config(serialize=self._serial)
-        for p, d in ti.ndrange(self.P, self.D):
-            val = rows[0, d]
-            if p == 1 and exact == 1:
-                val = rows[1, d]
-            elif p > 0:
-                sig = rows[2, d] if p < split else rows[3, d]
-                val = rows[1, d] + sig * normal01(seed, 0, p, d)
-            self.x[p, d] = ti.min(ti.max(val, self.lower[d]), self.upper[d])
-            self.v[p, d] = 0.0
-        for p in self.pbest_score:
-            self.pbest_score[p] = 3.0e38
-        self.gbest_score[None] = 3.0e38
+    # The buffers by name (for tests and callers that read the state back).
+    x = property(lambda self: self.buffers.x)
+    v = property(lambda self: self.buffers.v)
+    pbest = property(lambda self: self.buffers.pbest)
+    pbest_score = property(lambda self: self.buffers.pbest_score)
 
-    @ti.kernel
-    def _reset_uniform(self, seed: ti.u32):
-        for p, d in self.x:
-            u = uniform01(seed, 0, p, d, 7)
-            self.x[p, d] = self.lower[d] + u * (self.upper[d] - self.lower[d])
-            self.v[p, d] = 0.0
-        for p in self.pbest_score:
-            self.pbest_score[p] = 3.0e38
-        self.gbest_score[None] = 3.0e38
-
-    @ti.kernel
-    def _tell(self, scores: ti.template(), g: ti.i32):
-        self.tell_loops(scores, g)
-
-    @ti.func
-    def tell_loops(self, scores: ti.template(), g):
-        ti.loop_config(serialize=self._serial)
-        for p in range(self.P):
-            s = scores[p]
-            if s < self.pbest_score[p]:  # NaN never wins
-                self.pbest_score[p] = s
-                for d in range(self.D):
-                    self.pbest[p, d] = self.x[p, d]
-        # Global best: a short serial scan (P is tens to hundreds), deterministic tie-break.
-        ti.loop_config(serialize=True)
-        for _ in range(1):
-            best, arg = self.gbest_score[None], -1
-            for p in range(self.P):
-                if self.pbest_score[p] < best:
-                    best, arg = self.pbest_score[p], p
-            if arg >= 0:
-                self.gbest_score[None] = best
-                for d in range(self.D):
-                    self.gbest[d] = self.pbest[arg, d]
-            self.history[g] = self.gbest_score[None]
-
-    @ti.kernel
-    def _step(self, seed: ti.u32, g: ti.i32, K: ti.f32, c1: ti.f32, c2: ti.f32):
-        self.step_loop(seed, g, K, c1, c2)
-
-    @ti.kernel
-    def _generation(self, problem: ti.template(), g: ti.i32, seed: ti.u32, K: ti.f32, c1: ti.f32, c2: ti.f32,
-                    step: ti.template()):
-        problem.evaluate_loops()
-        self.tell_loops(problem.E, g)
-        if ti.static(step):
-            problem.before_step()
-            self.step_loop(seed, g, K, c1, c2)
-            problem.after_step()
-
-    @ti.func
-    def step_loop(self, seed, g, K, c1, c2):
-        ti.loop_config(serialize=self._serial)
-        for p, d in ti.ndrange(self.P, self.D):
-            r1 = uniform01(seed, g + 1, p, d, 1)
-            r2 = uniform01(seed, g + 1, p, d, 2)
-            x = self.x[p, d]
-            v = K * (self.v[p, d] + c1 * r1 * (self.pbest[p, d] - x) + c2 * r2 * (self.gbest[d] - x))
-            nx = x + v
-            if nx < self.lower[d] or nx > self.upper[d]:
-                v = 0.0  # the paper's only velocity constraint: no move in this dimension
-                nx = x
-            self.v[p, d] = v
-            self.x[p, d] = nx
+    @property
+    def max_generations(self) -> int:
+        return self.buffers.best.shape[0] - 1
 
     # ------------------------------------------------------------------ host API
     def set_bounds(self, lower, upper) -> None:
-        """Replace the box bounds (e.g. a search window for one run)."""
+        """Replace the box bounds (e.g. a search window for one run); the global best is kept."""
         lo, hi = np.asarray(lower, np.float64), np.asarray(upper, np.float64)
         if lo.shape != (self.D,) or hi.shape != (self.D,) or not np.all(lo <= hi) or not (np.isfinite(lo).all() and np.isfinite(hi).all()):
             raise ValueError(f"lower/upper must be finite ({self.D},) arrays with lower <= upper")
-        self.lower.from_numpy(lo.astype(np.float32))
-        self.upper.from_numpy(hi.astype(np.float32))
+        box = self.buffers.box.to_numpy()
+        box[1], box[2] = lo, hi
+        self.buffers.box.from_numpy(box.astype(np.float32))
 
     def reset_around(self, centre, sigma, seed: int, spread_centre=None, sigma_alt=None, split: int | None = None) -> None:
         """Particle 0 = ``centre``; particle 1 = ``spread_centre`` when one is given, and the others
@@ -215,15 +255,8 @@ class Swarm:
         if alt.shape != (self.D,) or not np.isfinite(alt).all():
             raise ValueError(f"sigma_alt must be a finite ({self.D},) array")
         self.seed, self.generation = int(seed) & 0xFFFFFFFF, 0
-        self._reset_around(self.seed, self.P if split is None else int(split), int(spread_centre is not None),
-                           np.stack([c, sc, s, alt]).astype(np.float32))
-
-    @ti.kernel
-    def _set_rows(self, rows: ti.types.ndarray(), values: ti.types.ndarray()):
-        for r, d in ti.ndrange(rows.shape[0], self.D):
-            p = rows[r]
-            self.x[p, d] = ti.min(ti.max(values[r, d], self.lower[d]), self.upper[d])
-            self.v[p, d] = 0.0
+        reset_around_kernel(*self.buffers, self.seed, self.P if split is None else int(split),
+                            int(spread_centre is not None), np.stack([c, sc, s, alt]).astype(np.float32))
 
     def set_particles(self, rows, values) -> None:
         """Overwrite the positions of particles ``rows`` (k,) with ``values`` (k, D) (clipped to
@@ -233,55 +266,36 @@ class Swarm:
         if values.shape[1] != self.D or not np.isfinite(values).all() or (rows.size and (rows.min() < 0 or rows.max() >= self.P)):
             raise ValueError(f"set_particles: rows must index the {self.P} particles and values be finite (k, {self.D})")
         if rows.size:
-            self._set_rows(rows, values)
+            _set_rows(self.buffers.x, self.buffers.v, self.buffers.box, rows, values)
 
     def reset_uniform(self, seed: int) -> None:
         """Particles uniform in the bounds, velocities zero."""
         self.seed, self.generation = int(seed) & 0xFFFFFFFF, 0
-        self._reset_uniform(self.seed)
+        reset_uniform_kernel(*self.buffers, self.seed)
 
-    def _check_generation(self) -> None:
-        if self.generation >= self.history.shape[0]:
-            raise RuntimeError(f"more generations than max_generations={self.history.shape[0]}")
+    def check_generation(self) -> None:
+        if self.generation >= self.max_generations:
+            raise RuntimeError(f"more generations than max_generations={self.max_generations}")
 
     def tell(self, scores) -> None:
-        """Take the scores (a (P,) f32 field) of the current positions."""
-        self._check_generation()
-        self._tell(scores, self.generation)
+        """Take the scores (a (P,) f32 ndarray on the device) of the current positions."""
+        self.check_generation()
+        tell_kernel(*self.buffers, scores, self.generation)
 
     def step(self) -> None:
         """One velocity and position update (Eq. 6-7)."""
-        self._step(self.seed, self.generation, self.K, self.settings.c1, self.settings.c2)
+        step_kernel(*self.buffers, *self.step_args())
         self.generation += 1
 
-    def run_generation(self, problem, step: bool = True) -> None:
-        """One generation in one kernel launch: evaluate, :meth:`tell` and (``step``) :meth:`step`.
-
-        ``problem`` is a ``ti.data_oriented`` object with ti.funcs ``evaluate_loops()`` (writes the
-        scores of ``x`` into its (P,) f32 field ``E``), ``before_step()`` and ``after_step()``
-        (run around the update, e.g. finger recombination; they may be empty). The same arithmetic
-        as the separate calls; on CPUs a launch costs tens of microseconds of Python, which is a
-        large part of a small swarm's generation."""
-        self._check_generation()
-        self._generation(problem, self.generation, self.seed, self.K, self.settings.c1, self.settings.c2, bool(step))
-        if step:
-            self.generation += 1
-
-    @ti.kernel
-    def _read_result(self, out: ti.types.ndarray()):
-        ti.loop_config(serialize=True)
-        for d in range(self.D):
-            out[d] = self.gbest[d]
-        out[self.D] = self.gbest_score[None]
-        ti.loop_config(serialize=True)
-        for g in range(self.history.shape[0]):
-            out[self.D + 1 + g] = self.history[g]
+    def step_args(self) -> tuple:
+        """generation, seed, K, c1, c2: the scalars of the step at the current generation."""
+        return self.generation, self.seed, self.K, self.settings.c1, self.settings.c2
 
     def result(self) -> PSOResult:
         """Read the global best back (the only device -> host transfer of a run; one launch)."""
         n = self.generation + 1
-        out = np.empty(self.D + 1 + self.history.shape[0], np.float32)
-        self._read_result(out)
+        out = np.empty(self.D + self.buffers.best.shape[0], np.float32)
+        _read_result(self.buffers.box, self.buffers.best, out)
         return PSOResult(out[:self.D].astype(np.float64), float(out[self.D]),
                          out[self.D + 1:self.D + 1 + n].astype(np.float64))
 
@@ -292,11 +306,11 @@ def minimize(objective: Callable, lower, upper, particles: int = 32, generations
 
     ``objective`` is either a numpy function ``f(x: (P, D)) -> (P,)`` (``on_device=False``; the
     swarm crosses to the host each generation) or, with ``on_device=True``, a function
-    ``f(x_field, scores_field)`` that fills the (P,) f32 field from the (P, D) field in Taichi.
+    ``f(x, scores)`` that fills the (P,) f32 ndarray from the (P, D) f32 ndarray in Taichi.
     """
     lo = np.asarray(lower, np.float64)
     swarm = Swarm(particles, lo.size, lo, upper, settings, max_generations=generations)
-    scores = ti.field(ti.f32, shape=particles)
+    scores = ti.ndarray(ti.f32, (particles,))
     swarm.reset_uniform(seed)
     for g in range(int(generations)):
         if on_device:

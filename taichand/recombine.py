@@ -15,11 +15,14 @@ and is scored exactly with the next generation. The budget (particles x generati
 change: the proposal takes one particle's evaluation. All on the device, one serial thread
 (P x 5 x V candidate sums).
 """
+import numpy as np
 import taichi as ti
 
-from .objective import ABDUCTION_INDEX, NUM_PARTS, NUM_SUMS, Objective, kc_penalty, view_distance
+from .buffers import (C_CHANGED, C_ENABLED, NUM_PARTS, NUM_SUMS, O_CLAMP, O_EPS, O_LAM, O_LAM_K, ObservationBuffers,
+                      RecombinationBuffers, ScoreBuffers, SwarmBuffers)
+from .objective import ABDUCTION_INDEX, Objective, kc_penalty, view_distance
 from .pose import FINGERS, NUM_PARAMS, finger_slice
-from .pso import Swarm
+from .pso import F32_1D, F32_2D, Swarm
 
 #: Pose-parameter range of each part: part 0 (palm) carries the global pose, parts 1..5 the fingers.
 PART_PARAMS = ((0, 7),) + tuple((finger_slice(f).start, finger_slice(f).stop) for f in FINGERS)
@@ -27,139 +30,157 @@ PART_PARAMS = ((0, 7),) + tuple((finger_slice(f).start, finger_slice(f).stop) fo
 ABDUCTION_PART = (2, 3, 4, 5)
 
 
-@ti.data_oriented
-class FingerRecombination:
-    """Greedy per-finger recombination for one swarm / objective pair.
+@ti.func
+def _approx_E(sw: ti.template(), scores: ti.template(), obs: ti.template(), rec: ti.template(), params: ti.template(),
+              abd, cur, swap_part: ti.template(), q):
+    """Approximate E of the running sums ``rec.total`` (V, 4) and abductions ``abd`` (4,) with
+    part ``swap_part``'s sums and angles taken from particle ``q`` instead of ``cur``."""
+    ps = ti.static(scores.part_sums)
+    eps, lam, lam_k, clamp = params[O_EPS], params[O_LAM], params[O_LAM_K], params[O_CLAMP]
+    e = 0.0
+    for v in range(rec.total.shape[0]):
+        t0 = rec.total[v, 0] - ps[cur, v, swap_part, 0] + ps[q, v, swap_part, 0]
+        t1 = rec.total[v, 1] - ps[cur, v, swap_part, 1] + ps[q, v, swap_part, 1]
+        t2 = rec.total[v, 2] - ps[cur, v, swap_part, 2] + ps[q, v, swap_part, 2]
+        t3 = rec.total[v, 3] - ps[cur, v, swap_part, 3] + ps[q, v, swap_part, 3]
+        e += obs.view_stats[v, 1] * view_distance(obs.view_stats[v, 0], t0, obs.view_stats[v, 0] + t1, t2, t3,
+                                                  eps, lam, clamp)
+    a_q = abd
+    for a in ti.static(range(4)):
+        if ti.static(swap_part == ABDUCTION_PART[a]):
+            a_q[a] = sw.x[q, ABDUCTION_INDEX[a]]
+    return e + lam_k * kc_penalty(a_q)
 
-    Fields after :meth:`propose`: ``proposal`` (D,), ``choice`` (6,) the particle each part was
-    taken from (part 0 = the base particle), ``predicted`` () the approximate E of the proposal,
-    ``changed`` () 1 when some finger comes from another particle than the base.
-    """
 
-    def __init__(self, objective: Objective, swarm: Swarm):
-        if not objective.settings.part_sums:
-            raise ValueError("finger recombination needs ObjectiveSettings(part_sums=True)")
-        if swarm.D != NUM_PARAMS or swarm.P != objective.renderer.P:
-            raise ValueError("swarm and objective must share the pose batch")
-        self.obj, self.swarm = objective, swarm
-        # Kernels read these directly (fields, and Python numbers as compile-time constants).
-        self.part_sums, self.E = objective.part_sums, objective.E
-        self.obs_skin_sum, self.view_weight = objective.obs_skin_sum, objective.view_weight
-        self.x, self.v, self.lower, self.upper = swarm.x, swarm.v, swarm.lower, swarm.upper
-        self.pbest_score, self.gbest_score = swarm.pbest_score, swarm.gbest_score
-        st = objective.settings
-        self.eps, self.lam, self.lam_k, self.clamp = float(st.eps), float(st.lam), float(st.lam_k), float(st.dist_clamp)
-        self.P, self.V, self.D = swarm.P, objective.renderer.V, swarm.D
-        self.proposal = ti.field(ti.f32, shape=NUM_PARAMS)
-        self.choice = ti.field(ti.i32, shape=NUM_PARTS)
-        self.predicted = ti.field(ti.f32, shape=())
-        self.changed = ti.field(ti.i32, shape=())
-
-    @ti.func
-    def _approx_E(self, total, abd, cur, swap_part, q):
-        """Approximate E of the combined sums ``total`` (V, 4) and abductions ``abd`` (4,) with
-        part ``swap_part``'s sums and angles taken from particle ``q`` instead of ``cur``."""
-        ps = ti.static(self.part_sums)
-        e = 0.0
-        for v in ti.static(range(self.V)):
-            t0 = total[v, 0] - ps[cur, v, swap_part, 0] + ps[q, v, swap_part, 0]
-            t1 = total[v, 1] - ps[cur, v, swap_part, 1] + ps[q, v, swap_part, 1]
-            t2 = total[v, 2] - ps[cur, v, swap_part, 2] + ps[q, v, swap_part, 2]
-            t3 = total[v, 3] - ps[cur, v, swap_part, 3] + ps[q, v, swap_part, 3]
-            e += self.view_weight[v] * view_distance(self.obs_skin_sum[v], t0, self.obs_skin_sum[v] + t1, t2, t3,
-                                                     self.eps, self.lam, self.clamp)
-        a_q = abd
-        for a in ti.static(range(4)):
-            if swap_part == ABDUCTION_PART[a]:
-                a_q[a] = self.x[q, ABDUCTION_INDEX[a]]
-        return e + self.lam_k * kc_penalty(a_q)
-
-    @ti.kernel
-    def _propose(self):
-        self.propose_loop()
-
-    @ti.func
-    def propose_loop(self):
-        # Running sums, choices and abductions are locals: Taichi 1.7's loop-invariant caching of
-        # global loads at constant indices missed the stores of this loop (measured: a stale kc).
-        ps = ti.static(self.part_sums)
-        ti.loop_config(serialize=True)
-        for _ in range(1):
-            b, best = 0, self.E[0]
-            for p in range(self.P):
-                if self.E[p] < best:
-                    b, best = p, self.E[p]
-            total = ti.Matrix.zero(ti.f32, self.V, NUM_SUMS)
-            for v in ti.static(range(self.V)):
-                for k in ti.static(range(NUM_SUMS)):
-                    for g in range(NUM_PARTS):
-                        total[v, k] += ps[b, v, g, k]
-            abd = ti.Vector([self.x[b, ABDUCTION_INDEX[a]] for a in ti.static(range(4))], ti.f32)
+@ti.func
+def propose_loop(sw: ti.template(), scores: ti.template(), obs: ti.template(), rec: ti.template(), params: ti.template(),
+                 active=1):
+    """The proposal from the scores and part sums of the current positions (one serial task;
+    skipped unless ``rec.choice[C_ENABLED]`` and ``active``)."""
+    ps = ti.static(scores.part_sums)
+    P, V = sw.x.shape[0], rec.total.shape[0]
+    ti.loop_config(serialize=True)
+    for _ in range(1):
+        if rec.choice[C_ENABLED] == 1 and active == 1:
+            b, best = 0, scores.E[0]
+            for p in range(P):
+                if scores.E[p] < best:
+                    b, best = p, scores.E[p]
+            for v, k in ti.ndrange(V, NUM_SUMS):
+                t = 0.0
+                for g in range(NUM_PARTS):
+                    t += ps[b, v, g, k]
+                rec.total[v, k] = t
+            # Choices and abductions are locals: Taichi 1.7's loop-invariant caching of global loads
+            # at constant indices missed the stores of this loop (measured: a stale kc).
+            abd = ti.Vector([sw.x[b, ABDUCTION_INDEX[a]] for a in ti.static(range(4))], ti.f32)
             choice = ti.Vector([b] * NUM_PARTS, ti.i32)
-            value = self._approx_E(total, abd, b, 0, b)
+            value = _approx_E(sw, scores, obs, rec, params, abd, b, 0, b)
             changed = 0
             for g in ti.static(range(1, NUM_PARTS)):
                 arg = b
-                for q in range(self.P):
-                    e = self._approx_E(total, abd, b, g, q)
+                for q in range(P):
+                    e = _approx_E(sw, scores, obs, rec, params, abd, b, g, q)
                     if e < value:
                         value, arg = e, q
                 if arg != b:
-                    for v in ti.static(range(self.V)):
-                        for k in ti.static(range(NUM_SUMS)):
-                            total[v, k] += ps[arg, v, g, k] - ps[b, v, g, k]
+                    for v, k in ti.ndrange(V, NUM_SUMS):
+                        rec.total[v, k] += ps[arg, v, g, k] - ps[b, v, g, k]
                     for a in ti.static(range(4)):
                         if ti.static(ABDUCTION_PART[a] == g):
-                            abd[a] = self.x[arg, ABDUCTION_INDEX[a]]
+                            abd[a] = sw.x[arg, ABDUCTION_INDEX[a]]
                     choice[g] = arg
                     changed = 1
-            for d in range(self.D):
-                self.proposal[d] = self.x[b, d]
+            for d in range(sw.x.shape[1]):
+                rec.proposal[d] = sw.x[b, d]
             for g in ti.static(range(1, NUM_PARTS)):
                 for d in ti.static(range(PART_PARAMS[g][0], PART_PARAMS[g][1])):
-                    self.proposal[d] = self.x[choice[g], d]
+                    rec.proposal[d] = sw.x[choice[g], d]
             for g in ti.static(range(NUM_PARTS)):
-                self.choice[g] = choice[g]
-            self.changed[None] = changed
-            self.predicted[None] = value
+                rec.choice[g] = choice[g]
+            rec.choice[C_CHANGED] = changed
+            rec.predicted[0] = value
 
-    @ti.kernel
-    def _inject(self):
-        self.inject_loop()
 
-    @ti.func
-    def inject_loop(self):
-        ti.loop_config(serialize=True)
-        for _ in range(1):
-            if self.changed[None] == 1:
-                # The worst personal best gives its place; never the global best's owner.
-                worst, arg = -1.0, -1
-                for p in range(self.P):
-                    s = self.pbest_score[p]
-                    if s > worst and s > self.gbest_score[None]:
-                        worst, arg = s, p
-                if arg >= 0:
-                    for d in range(self.D):
-                        self.x[arg, d] = ti.min(ti.max(self.proposal[d], self.lower[d]), self.upper[d])
-                        self.v[arg, d] = 0.0
+@ti.func
+def inject_loop(sw: ti.template(), rec: ti.template(), active=1):
+    """The proposal (when it differs from its base particle) replaces the worst personal best,
+    never the global best's owner; velocity zero."""
+    ti.loop_config(serialize=True)
+    for _ in range(1):
+        if rec.choice[C_ENABLED] == 1 and rec.choice[C_CHANGED] == 1 and active == 1:
+            worst, arg = -1.0, -1
+            for p in range(sw.x.shape[0]):
+                s = sw.pbest_score[p]
+                if s > worst and s > sw.best[0]:
+                    worst, arg = s, p
+            if arg >= 0:
+                for d in range(sw.x.shape[1]):
+                    sw.x[arg, d] = ti.min(ti.max(rec.proposal[d], sw.box[1, d]), sw.box[2, d])
+                    sw.v[arg, d] = 0.0
 
-    # The problem protocol of Swarm.run_generation: the objective, then recombination around the step.
-    @ti.func
-    def evaluate_loops(self):
-        self.obj.evaluate_loops()
 
-    @ti.func
-    def before_step(self):
-        self.propose_loop()
+@ti.kernel
+def propose_kernel(x: F32_2D, v: F32_2D, pbest: F32_2D, pbest_score: F32_1D, box: F32_2D, best: F32_1D,
+                   sums: ti.types.ndarray(dtype=ti.f32, ndim=3), part_sums: ti.types.ndarray(dtype=ti.f32, ndim=4),
+                   E: F32_1D, view_stats: F32_2D, params: F32_1D, proposal: F32_1D,
+                   choice: ti.types.ndarray(dtype=ti.i32, ndim=1), predicted: F32_1D, total: F32_2D):
+    propose_loop(ti.static(SwarmBuffers(x, v, pbest, pbest_score, box, best)), ti.static(ScoreBuffers(sums, part_sums, E)),
+                 ti.static(ObservationBuffers(None, None, view_stats)),
+                 ti.static(RecombinationBuffers(proposal, choice, predicted, total)), params)
 
-    @ti.func
-    def after_step(self):
-        self.inject_loop()
+
+@ti.kernel
+def inject_kernel(x: F32_2D, v: F32_2D, pbest: F32_2D, pbest_score: F32_1D, box: F32_2D, best: F32_1D,
+                  proposal: F32_1D, choice: ti.types.ndarray(dtype=ti.i32, ndim=1), predicted: F32_1D, total: F32_2D):
+    inject_loop(ti.static(SwarmBuffers(x, v, pbest, pbest_score, box, best)),
+                ti.static(RecombinationBuffers(proposal, choice, predicted, total)))
+
+
+class FingerRecombination:
+    """Greedy per-finger recombination for one swarm / objective pair (they must share the pose
+    batch). Owns the :class:`RecombinationBuffers`.
+
+    After :meth:`propose`: ``proposal`` (D,), ``choice`` the particle each part was taken from
+    (part 0 = the base particle), ``predicted`` the approximate E of the proposal, ``changed``
+    whether some finger comes from another particle than the base (read back with the properties).
+    """
+
+    def __init__(self, objective: Objective, swarm: Swarm, enabled: bool = True):
+        if not objective.settings.part_sums:
+            raise ValueError("finger recombination needs ObjectiveSettings(part_sums=True)")
+        if swarm.D != NUM_PARAMS or swarm.P != objective.renderer.P or swarm.x is not objective.renderer.kin.poses:
+            raise ValueError("swarm and objective must share the pose batch")
+        self.obj, self.swarm = objective, swarm
+        self.buffers = RecombinationBuffers.allocate(objective.renderer.V)
+        self.set_enabled(enabled)
+
+    def set_enabled(self, enabled: bool) -> None:
+        """Recombination on or off: data for the kernels, no other compiled code."""
+        c = np.zeros(8, np.int32)
+        c[C_ENABLED] = int(bool(enabled))
+        self.buffers.choice.from_numpy(c)
+
+    @property
+    def proposal(self) -> np.ndarray:
+        return self.buffers.proposal.to_numpy()
+
+    @property
+    def choice(self) -> np.ndarray:
+        return self.buffers.choice.to_numpy()[:NUM_PARTS]
+
+    @property
+    def changed(self) -> int:
+        return int(self.buffers.choice.to_numpy()[C_CHANGED])
+
+    @property
+    def predicted(self) -> float:
+        return float(self.buffers.predicted.to_numpy()[0])
 
     def propose(self) -> None:
         """Build the proposal from the scores and part sums of the current positions."""
-        self._propose()
+        propose_kernel(*self.swarm.buffers, *self.obj.result, self.obj.obs.view_stats, self.obj.params, *self.buffers)
 
     def inject(self) -> None:
         """Put the proposal (if it differs from the base particle) in the worst particle's place."""
-        self._inject()
+        inject_kernel(*self.swarm.buffers, *self.buffers)

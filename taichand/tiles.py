@@ -20,16 +20,22 @@ pixels a bilinear sample reads are all beyond it together). Outside the crop and
 is 0 and the distance 1e6 pixels (so clamped), as with OpenCV's constant border.
 """
 import math
-from typing import Sequence
+from typing import NamedTuple, Sequence
 
 import numpy as np
 import taichi as ti
 
-from .backend import current
+from .backend import light_loops_serial
+from .buffers import ObservationBuffers
 from .camera import Camera
 from .cues import crop_margin, crop_rect
 from .objective import Objective
 from .render import view_intrinsics
+
+U8_3D = ti.types.ndarray(dtype=ti.u8, ndim=3)
+I32_3D, I32_4D = ti.types.ndarray(dtype=ti.i32, ndim=3), ti.types.ndarray(dtype=ti.i32, ndim=4)
+F32_1D, F32_2D = ti.types.ndarray(dtype=ti.f32, ndim=1), ti.types.ndarray(dtype=ti.f32, ndim=2)
+F32_3D, F32_4D = ti.types.ndarray(dtype=ti.f32, ndim=3), ti.types.ndarray(dtype=ti.f32, ndim=4)
 
 #: Distance (frame pixels) read beyond the crop / image: far beyond any clamp.
 OUTSIDE_DISTANCE = 1e6
@@ -53,20 +59,190 @@ def stack_maps(maps: Sequence[np.ndarray], shape: tuple[int, int]) -> np.ndarray
     return out
 
 
-@ti.data_oriented
+class SamplerScratch(NamedTuple):
+    """The sampler's device scratch: capped column distances at frame resolution (padded to the
+    largest view), column: (V, Hmax, Wmax) i32; per tile row, the envelopes and distances of the
+    two frame rows its samples read, site: (V, S, 2, Wmax) i32, bound: (V, S, 2, Wmax + 1) f32,
+    row_dist: (V, S, 2, Wmax) f32 (rows shared by neighbouring tile rows are recomputed: no
+    second pass and barrier, and only the rows the samples touch)."""
+
+    column: ti.Ndarray
+    site: ti.Ndarray
+    bound: ti.Ndarray
+    row_dist: ti.Ndarray
+
+    @classmethod
+    def allocate(cls, num_views: int, tile: int, height: int, width: int) -> "SamplerScratch":
+        V, S = num_views, tile
+        return cls(ti.ndarray(ti.i32, (V, height, width)), ti.ndarray(ti.i32, (V, S, 2, width)),
+                   ti.ndarray(ti.f32, (V, S, 2, width + 1)), ti.ndarray(ti.f32, (V, S, 2, width)))
+
+
+@ti.func
+def _rect(params: ti.template(), v):
+    return (ti.cast(params[v, 0], ti.i32), ti.cast(params[v, 1], ti.i32), ti.cast(params[v, 2], ti.i32),
+            ti.cast(params[v, 3], ti.i32))
+
+
+@ti.func
+def _columns_loop(sc: ti.template(), edges: ti.template(), params: ti.template()):
+    """Per crop column: distance to the nearest edge pixel in the column, capped; a task takes
+    a block of columns and walks it row by row (contiguous reads, unlike one column each)."""
+    V, Wmax = sc.column.shape[0], sc.column.shape[2]
+    ti.loop_config(serialize=ti.static(light_loops_serial()))
+    for v, b in ti.ndrange(V, (Wmax + _COLUMN_BLOCK - 1) // _COLUMN_BLOCK):
+        cx0, cy0, cx1, cy1 = _rect(params, v)
+        xa, xb = ti.max(cx0, b * _COLUMN_BLOCK), ti.min(cx1, (b + 1) * _COLUMN_BLOCK)
+        cap = ti.cast(params[v, 4], ti.i32)
+        for y in range(cy0, cy1):  # nearest edge at or above
+            for x in range(xa, xb):
+                d = cap
+                if edges[v, y, x] != 0:
+                    d = 0
+                elif y > cy0:
+                    d = ti.min(sc.column[v, y - 1, x] + 1, cap)
+                sc.column[v, y, x] = d
+        for k in range(cy1 - cy0 - 1):  # or below
+            y = cy1 - 2 - k
+            for x in range(xa, xb):
+                sc.column[v, y, x] = ti.min(sc.column[v, y, x], sc.column[v, y + 1, x] + 1)
+
+
+@ti.func
+def _f(sc: ti.template(), v, y, x):
+    g = sc.column[v, y, x]
+    return ti.cast(g * g, ti.f32)
+
+
+@ti.func
+def _intersection(sc: ti.template(), v, i, r, y, cx0, fq, q, k):
+    """Where the parabola of column q (value fq = f(q) + q^2) overtakes the envelope's k-th."""
+    p = sc.site[v, i, r, k]
+    return (fq - _f(sc, v, y, cx0 + p) - ti.cast(p * p, ti.f32)) / ti.cast(2 * (q - p), ti.f32)
+
+
+@ti.func
+def _row(sc: ti.template(), v, i, r, y, cx0, cx1, cap):
+    """Distances along frame row y of the crop (Felzenszwalb & Huttenlocher's lower envelope
+    of the parabolas f(q') + (q - q')^2) into row_dist[v, i, r, q], q = x - cx0.
+
+    Columns at the cap are left out of the envelope: they can only matter beyond the cap,
+    where distances are clamped anyway, and leaving them out only makes distances larger
+    (so what is clamped stays clamped, and what is exact stays exact)."""
+    n = cx1 - cx0
+    k = -1
+    for q in range(n):
+        g = sc.column[v, y, cx0 + q]
+        if g < cap:
+            fq = ti.cast(g * g + q * q, ti.f32)
+            if k < 0:
+                k = 0
+                sc.site[v, i, r, 0] = q
+                sc.bound[v, i, r, 0] = -_FAR
+            else:
+                s = _intersection(sc, v, i, r, y, cx0, fq, q, k)
+                # Pop the parabolas the new one hides (bound 0 is -inf). A plain while: Taichi
+                # 1.7's SPIR-V code for `while True: ... break` gave wrong envelopes on Vulkan.
+                while s <= sc.bound[v, i, r, k]:
+                    k -= 1
+                    s = _intersection(sc, v, i, r, y, cx0, fq, q, k)
+                k += 1
+                sc.site[v, i, r, k] = q
+                sc.bound[v, i, r, k] = s
+            sc.bound[v, i, r, k + 1] = _FAR
+    if k < 0:  # no edge within the cap of this row
+        for q in range(n):
+            sc.row_dist[v, i, r, q] = OUTSIDE_DISTANCE
+    else:
+        k = 0
+        for q in range(n):
+            while sc.bound[v, i, r, k + 1] < ti.cast(q, ti.f32):
+                k += 1
+            p = sc.site[v, i, r, k]
+            sc.row_dist[v, i, r, q] = ti.sqrt(ti.cast((q - p) * (q - p), ti.f32) + _f(sc, v, y, cx0 + p))
+
+
+@ti.func
+def _skin_at(skin: ti.template(), v, x, y):
+    value = 0.0
+    if x >= 0 and x < skin.shape[2] and y >= 0 and y < skin.shape[1]:
+        value = ti.cast(skin[v, y, x], ti.f32)
+    return value
+
+
+@ti.func
+def _dist_at(sc: ti.template(), v, i, r, inside, x, cx0, cx1):
+    value = OUTSIDE_DISTANCE
+    if inside and x >= cx0 and x < cx1:
+        value = sc.row_dist[v, i, r, x - cx0]
+    return value
+
+
+@ti.func
+def _tiles_loop(sc: ti.template(), obs: ti.template(), skin: ti.template(), params: ti.template(), clamp):
+    """Per tile row: the two frame rows' distances, bilinear samples, threshold / scale and
+    clamp, the row's skin sum."""
+    V, S = obs.skin.shape[0], obs.skin.shape[2]
+    ti.loop_config(serialize=ti.static(light_loops_serial()))
+    for v, i in ti.ndrange(V, S):
+        cx0, cy0, cx1, cy1 = _rect(params, v)
+        step, scale = params[v, 5], params[v, 9]
+        sy = step * ti.cast(i, ti.f32) + params[v, 7]
+        y0 = ti.cast(ti.floor(sy), ti.i32)
+        fy = sy - ti.cast(y0, ti.f32)
+        in0 = y0 >= cy0 and y0 < cy1
+        in1 = y0 + 1 >= cy0 and y0 + 1 < cy1
+        cap = ti.cast(params[v, 4], ti.i32)
+        if in0:
+            _row(sc, v, i, 0, y0, cx0, cx1, cap)
+        if in1:
+            _row(sc, v, i, 1, y0 + 1, cx0, cx1, cap)
+        total = 0.0
+        for j in range(S):
+            sx = step * ti.cast(j, ti.f32) + params[v, 6]
+            x0 = ti.cast(ti.floor(sx), ti.i32)
+            fx = sx - ti.cast(x0, ti.f32)
+            s = ((1.0 - fy) * ((1.0 - fx) * _skin_at(skin, v, x0, y0) + fx * _skin_at(skin, v, x0 + 1, y0))
+                 + fy * ((1.0 - fx) * _skin_at(skin, v, x0, y0 + 1) + fx * _skin_at(skin, v, x0 + 1, y0 + 1)))
+            d = ((1.0 - fy) * ((1.0 - fx) * _dist_at(sc, v, i, 0, in0, x0, cx0, cx1)
+                               + fx * _dist_at(sc, v, i, 0, in0, x0 + 1, cx0, cx1))
+                 + fy * ((1.0 - fx) * _dist_at(sc, v, i, 1, in1, x0, cx0, cx1)
+                         + fx * _dist_at(sc, v, i, 1, in1, x0 + 1, cx0, cx1)))
+            o = 1.0 if s >= 0.5 else 0.0
+            obs.skin[v, i, j] = o
+            obs.dist[v, i, j] = ti.min(d * scale, clamp)
+            total += o
+        ti.atomic_add(obs.view_stats[v, 0], total)
+
+
+@ti.kernel
+def sample_kernel(skin: U8_3D, edges: U8_3D, params: F32_2D, column: I32_3D, site: I32_4D, bound: F32_4D,
+                  row_dist: F32_4D, obs_skin: F32_3D, obs_dist: F32_3D, view_stats: F32_2D, intrinsics: F32_2D,
+                  clamp: ti.f32):
+    """Stage kernel: full-frame maps + per-view parameters -> ObservationBuffers and the tile
+    cameras' ViewBuffers.intrinsics."""
+    sc = ti.static(SamplerScratch(column, site, bound, row_dist))
+    obs = ti.static(ObservationBuffers(obs_skin, obs_dist, view_stats))
+    ti.loop_config(serialize=True)
+    for v in range(params.shape[0]):
+        view_stats[v, 0] = 0.0
+        view_stats[v, 1] = params[v, 8]
+        for c in ti.static(range(6)):
+            intrinsics[v, c] = params[v, 10 + c]
+    _columns_loop(sc, edges, params)
+    _tiles_loop(sc, obs, skin, params, clamp)
+
+
 class TileSampler:
     """Cuts the tiles of one multiframe in one launch: an objective's observation tiles from
     full-frame skin and edge maps, and its renderer's tile cameras (the boxes' zoomed cameras).
 
     Args:
-        objective: whose ``obs_skin``, ``obs_dist``, ``obs_skin_sum`` and ``view_weight`` it fills
-            (its renderer fixes V and the tile size S; its settings the clamp).
+        objective: whose :class:`ObservationBuffers` it fills (its renderer fixes V and the tile
+            size S; its settings the clamp).
         cameras: the V ideal-pinhole cameras the maps belong to (the maps are undistorted first:
             :func:`taichand.cues.observe`); their extrinsics are uploaded to the renderer once,
             each multiframe only the tile intrinsics change.
-
-    Fields (scratch): capped column distances at frame resolution (padded to the largest view),
-    and per tile row the two frame rows' envelope sites, boundaries and distances.
     """
 
     def __init__(self, objective: Objective, cameras: Sequence[Camera]):
@@ -84,18 +260,8 @@ class TileSampler:
         self.V, self.S = r.V, r.W
         self.Wmax, self.Hmax = max(c.width for c in cameras), max(c.height for c in cameras)
         self.clamp = float(objective.settings.dist_clamp)
-        # Column distances at frame resolution; per tile row, the envelopes and distances of the
-        # two frame rows its samples read (rows shared by neighbouring tile rows are recomputed:
-        # no second pass and barrier, and only the rows the samples touch).
-        self.column = ti.field(ti.i32, shape=(self.V, self.Hmax, self.Wmax))
-        self.site = ti.field(ti.i32, shape=(self.V, self.S, 2, self.Wmax))
-        self.bound = ti.field(ti.f32, shape=(self.V, self.S, 2, self.Wmax + 1))
-        self.row_dist = ti.field(ti.f32, shape=(self.V, self.S, 2, self.Wmax))
+        self.scratch = SamplerScratch.allocate(self.V, self.S, self.Hmax, self.Wmax)
         self._views = None  # the renderer's camera list as this sampler last set it
-        # On the CPU backend both loops run on the launching thread: waking the thread pool cost
-        # more than the second core gained (kernel 0.52-0.56 ms serial, 0.63-0.73 ms parallel,
-        # 2 views, 64 px tiles, 2-core box); GPUs run them in parallel.
-        self._serial = current() == "cpu"
 
     def params(self, boxes: Sequence, view_weight) -> tuple[np.ndarray, list]:
         """(V, 16) float32 per-view launch parameters from the boxes (x0, y0, size) and weights,
@@ -134,146 +300,6 @@ class TileSampler:
         if r.cameras is not self._views:  # first call, or someone else set other views: extrinsics too
             r.set_views(zoomed)
         r.cameras = self._views = zoomed
-        self._sample(np.ascontiguousarray(skin), np.ascontiguousarray(edges), params)
+        sample_kernel(np.ascontiguousarray(skin), np.ascontiguousarray(edges), params, *self.scratch,
+                      *self.objective.obs, r.views.intrinsics, self.clamp)
         return zoomed
-
-    @ti.kernel
-    def _sample(self, skin: ti.types.ndarray(dtype=ti.u8, ndim=3), edges: ti.types.ndarray(dtype=ti.u8, ndim=3),
-                params: ti.types.ndarray(dtype=ti.f32, ndim=2)):
-        obj = self.objective
-        r = obj.renderer
-        ti.loop_config(serialize=True)
-        for v in range(self.V):
-            obj.obs_skin_sum[v] = 0.0
-            obj.view_weight[v] = params[v, 8]
-            r.store_intrinsics(v, params, 10)
-        self._columns_loop(edges, params)
-        self._tiles_loop(skin, params)
-
-    @ti.func
-    def _rect(self, params: ti.template(), v):
-        return (ti.cast(params[v, 0], ti.i32), ti.cast(params[v, 1], ti.i32), ti.cast(params[v, 2], ti.i32),
-                ti.cast(params[v, 3], ti.i32))
-
-    @ti.func
-    def _columns_loop(self, edges: ti.template(), params: ti.template()):
-        """Per crop column: distance to the nearest edge pixel in the column, capped; a task takes
-        a block of columns and walks it row by row (contiguous reads, unlike one column each)."""
-        ti.loop_config(serialize=self._serial)
-        for v, b in ti.ndrange(self.V, (self.Wmax + _COLUMN_BLOCK - 1) // _COLUMN_BLOCK):
-            cx0, cy0, cx1, cy1 = self._rect(params, v)
-            xa, xb = ti.max(cx0, b * _COLUMN_BLOCK), ti.min(cx1, (b + 1) * _COLUMN_BLOCK)
-            cap = ti.cast(params[v, 4], ti.i32)
-            for y in range(cy0, cy1):  # nearest edge at or above
-                for x in range(xa, xb):
-                    d = cap
-                    if edges[v, y, x] != 0:
-                        d = 0
-                    elif y > cy0:
-                        d = ti.min(self.column[v, y - 1, x] + 1, cap)
-                    self.column[v, y, x] = d
-            for k in range(cy1 - cy0 - 1):  # or below
-                y = cy1 - 2 - k
-                for x in range(xa, xb):
-                    self.column[v, y, x] = ti.min(self.column[v, y, x], self.column[v, y + 1, x] + 1)
-
-    @ti.func
-    def _f(self, v, y, x):
-        g = self.column[v, y, x]
-        return ti.cast(g * g, ti.f32)
-
-    @ti.func
-    def _intersection(self, v, i, r, y, cx0, fq, q, k):
-        """Where the parabola of column q (value fq = f(q) + q^2) overtakes the envelope's k-th."""
-        p = self.site[v, i, r, k]
-        return (fq - self._f(v, y, cx0 + p) - ti.cast(p * p, ti.f32)) / ti.cast(2 * (q - p), ti.f32)
-
-    @ti.func
-    def _row(self, v, i, r, y, cx0, cx1, cap):
-        """Distances along frame row y of the crop (Felzenszwalb & Huttenlocher's lower envelope
-        of the parabolas f(q') + (q - q')^2) into row_dist[v, i, r, q], q = x - cx0.
-
-        Columns at the cap are left out of the envelope: they can only matter beyond the cap,
-        where distances are clamped anyway, and leaving them out only makes distances larger
-        (so what is clamped stays clamped, and what is exact stays exact)."""
-        n = cx1 - cx0
-        k = -1
-        for q in range(n):
-            g = self.column[v, y, cx0 + q]
-            if g < cap:
-                fq = ti.cast(g * g + q * q, ti.f32)
-                if k < 0:
-                    k = 0
-                    self.site[v, i, r, 0] = q
-                    self.bound[v, i, r, 0] = -_FAR
-                else:
-                    s = self._intersection(v, i, r, y, cx0, fq, q, k)
-                    # Pop the parabolas the new one hides (bound 0 is -inf). A plain while: Taichi
-                    # 1.7's SPIR-V code for `while True: ... break` gave wrong envelopes on Vulkan.
-                    while s <= self.bound[v, i, r, k]:
-                        k -= 1
-                        s = self._intersection(v, i, r, y, cx0, fq, q, k)
-                    k += 1
-                    self.site[v, i, r, k] = q
-                    self.bound[v, i, r, k] = s
-                self.bound[v, i, r, k + 1] = _FAR
-        if k < 0:  # no edge within the cap of this row
-            for q in range(n):
-                self.row_dist[v, i, r, q] = OUTSIDE_DISTANCE
-        else:
-            k = 0
-            for q in range(n):
-                while self.bound[v, i, r, k + 1] < ti.cast(q, ti.f32):
-                    k += 1
-                p = self.site[v, i, r, k]
-                self.row_dist[v, i, r, q] = ti.sqrt(ti.cast((q - p) * (q - p), ti.f32) + self._f(v, y, cx0 + p))
-
-    @ti.func
-    def _skin_at(self, skin: ti.template(), v, x, y):
-        value = 0.0
-        if x >= 0 and x < self.Wmax and y >= 0 and y < self.Hmax:
-            value = ti.cast(skin[v, y, x], ti.f32)
-        return value
-
-    @ti.func
-    def _dist_at(self, v, i, r, inside, x, cx0, cx1):
-        value = OUTSIDE_DISTANCE
-        if inside and x >= cx0 and x < cx1:
-            value = self.row_dist[v, i, r, x - cx0]
-        return value
-
-    @ti.func
-    def _tiles_loop(self, skin: ti.template(), params: ti.template()):
-        """Per tile row: the two frame rows' distances, bilinear samples, threshold / scale and
-        clamp, the row's skin sum."""
-        obj = self.objective
-        ti.loop_config(serialize=self._serial)
-        for v, i in ti.ndrange(self.V, self.S):
-            cx0, cy0, cx1, cy1 = self._rect(params, v)
-            step, scale = params[v, 5], params[v, 9]
-            sy = step * ti.cast(i, ti.f32) + params[v, 7]
-            y0 = ti.cast(ti.floor(sy), ti.i32)
-            fy = sy - ti.cast(y0, ti.f32)
-            in0 = y0 >= cy0 and y0 < cy1
-            in1 = y0 + 1 >= cy0 and y0 + 1 < cy1
-            cap = ti.cast(params[v, 4], ti.i32)
-            if in0:
-                self._row(v, i, 0, y0, cx0, cx1, cap)
-            if in1:
-                self._row(v, i, 1, y0 + 1, cx0, cx1, cap)
-            total = 0.0
-            for j in range(self.S):
-                sx = step * ti.cast(j, ti.f32) + params[v, 6]
-                x0 = ti.cast(ti.floor(sx), ti.i32)
-                fx = sx - ti.cast(x0, ti.f32)
-                s = ((1.0 - fy) * ((1.0 - fx) * self._skin_at(skin, v, x0, y0) + fx * self._skin_at(skin, v, x0 + 1, y0))
-                     + fy * ((1.0 - fx) * self._skin_at(skin, v, x0, y0 + 1) + fx * self._skin_at(skin, v, x0 + 1, y0 + 1)))
-                d = ((1.0 - fy) * ((1.0 - fx) * self._dist_at(v, i, 0, in0, x0, cx0, cx1)
-                                   + fx * self._dist_at(v, i, 0, in0, x0 + 1, cx0, cx1))
-                     + fy * ((1.0 - fx) * self._dist_at(v, i, 1, in1, x0, cx0, cx1)
-                             + fx * self._dist_at(v, i, 1, in1, x0 + 1, cx0, cx1)))
-                o = 1.0 if s >= 0.5 else 0.0
-                obj.obs_skin[v, i, j] = o
-                obj.obs_dist[v, i, j] = ti.min(d * scale, ti.static(self.clamp))
-                total += o
-            ti.atomic_add(obj.obs_skin_sum[v], total)

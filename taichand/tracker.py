@@ -1,7 +1,7 @@
 """The per-multiframe loop (paper Sec. 2.4 "tracking"): ROI, observation tiles, PSO, result.
 
 Temporal continuity: the swarm of multiframe t+1 is the solution of t plus perturbations
-(DESIGN.md standard deviations). Initialization, when no pose is given: skin-blob centroids are
+(docs/design.md, "Sampling"). Initialization, when no pose is given: skin-blob centroids are
 triangulated across views for the position, then a wide PSO search over orientation and finger
 configuration with a larger budget. Loss: when E per seeing view stays above a threshold for a few
 frames, or the hand leaves every view, the estimate says so and the tracker re-initializes.
@@ -21,7 +21,7 @@ from .cues import EdgeSettings, Observation, SkinSettings, Tiles, Undistorter, b
 from .hand import HandModel
 from .objective import Objective, ObjectiveSettings
 from .pso import PSOSettings, Swarm
-from .recombine import FingerRecombination
+from .generation import HandSearch
 from .render import TileRenderer
 from .tiles import TileSampler, stack_maps
 
@@ -33,7 +33,7 @@ class TrackerSettings:
     """The per-frame budget (``particles`` x ``generations``) is the knob that matters.
 
     tile: tile edge in pixels. roi_margin: ROI padding, as a fraction of the box.
-    sigma: per-parameter perturbation std (27,), the paper's sampling (DESIGN.md defaults).
+    sigma: per-parameter perturbation std (27,), the paper's sampling (docs/design.md).
 
     Three additions to the paper's per-frame search, all inside the same budget (measured on the
     synthetic sequence, README "Accuracy"):
@@ -120,7 +120,7 @@ class _Engine:
         self.objective = Objective(self.renderer, obj_settings)
         self.swarm = Swarm(particles, P.NUM_PARAMS, P.LOWER, P.UPPER, settings.pso, max_generations=max_generations,
                            positions=self.renderer.kin.poses)
-        self.recombination = FingerRecombination(self.objective, self.swarm) if recombine else None
+        self.search = HandSearch(self.objective, self.swarm, recombine)
         self.sampler = TileSampler(self.objective, cameras)
 
     def set_observation(self, maps, boxes, weights) -> list:
@@ -134,9 +134,8 @@ class _Engine:
         sw.reset_around(centre, sigma, seed, spread_centre, sigma_alt, split)
         if jumps is not None:
             sw.set_particles(*jumps)
-        problem = self.objective if self.recombination is None else self.recombination
         for g in range(generations):
-            sw.run_generation(problem, step=g < generations - 1)
+            self.search.run_generation(step=g < generations - 1)
         return sw.result()
 
 
@@ -409,4 +408,4 @@ class Tracker:
             return None
         engine, cameras, boxes, in_view = self._last_tiles
         obj = engine.objective
-        return Tiles(obj.obs_skin.to_numpy(), obj.obs_dist.to_numpy(), cameras, boxes, in_view)
+        return Tiles(obj.obs.skin.to_numpy(), obj.obs.dist.to_numpy(), cameras, boxes, in_view)

@@ -140,7 +140,7 @@ def test_fk_numpy_vs_taichi(arch, model, rng):
     kin = BatchedKinematics(model, 32)
     kin.set_poses(x)
     kin.run()
-    T = kin.transforms.to_numpy()
+    T = kin.primitive_transforms()
     ref = model.primitive_transforms(x)
     # Compare the images of the unit primitive's points, in mm.
     pts = np.array([[0, 0, 0, 1], [1, 0, 0, 1], [0, 1, 0, 1], [0, 0, 1, 1], [1, 0, 1, 1]], float)

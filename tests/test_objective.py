@@ -43,7 +43,7 @@ def test_objective_matches_reference(arch, model):
     E = obj.scores()
     buf = obj.renderer.to_numpy()
     E_ref, sums_ref = objective_ref(buf.primitive, buf.normal, buf.depth, tiles.skin, tiles.dist, poses, obj.settings)
-    assert np.allclose(obj.sums.to_numpy(), sums_ref, rtol=1e-4, atol=1e-3)
+    assert np.allclose(obj.result.sums.to_numpy(), sums_ref, rtol=1e-4, atol=1e-3)
     assert np.allclose(E, E_ref, rtol=1e-4)
     assert sums_ref[..., 2].min() > 0  # edges were rendered, so the chamfer term was exercised
 
@@ -219,10 +219,10 @@ def test_fused_evaluation_matches_kernel_by_kernel(arch, model, schedule):
     fused.set_observation(tiles.skin, tiles.dist)
     r.set_poses(sample_poses(rng, 5, centre=true, sigma_scale=1.5))
     fused.evaluate(schedule=schedule)
-    E1, s1, p1 = fused.scores(), fused.sums.to_numpy(), fused.part_sums.to_numpy()
-    fused.E.fill(0.0)
+    E1, s1, p1 = fused.scores(), fused.result.sums.to_numpy(), fused.result.part_sums.to_numpy()
+    fused.E.fill(0.0)  # the kernel-by-kernel path must write E itself
     fused.evaluate_steps(schedule=schedule)
-    s2, p2 = fused.sums.to_numpy(), fused.part_sums.to_numpy()
+    s2, p2 = fused.result.sums.to_numpy(), fused.result.part_sums.to_numpy()
     assert np.array_equal(s1[..., :3], s2[..., :3]) and np.array_equal(p1[..., :3], p2[..., :3])
     assert np.allclose(s1[..., 3], s2[..., 3], rtol=1e-6) and np.allclose(p1[..., 3], p2[..., 3], rtol=1e-6, atol=1e-5)
     assert np.allclose(E1, fused.scores(), rtol=1e-6)

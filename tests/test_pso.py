@@ -48,7 +48,7 @@ def test_bounds_never_left_and_history_monotone(arch):
     rng = np.random.default_rng(0)
     lo, hi = -rng.uniform(0.5, 3, D), rng.uniform(0.5, 3, D)
     sw = Swarm(24, D, lo, hi, max_generations=40)
-    scores = ti.field(ti.f32, 24)
+    scores = ti.ndarray(ti.f32, (24,))
     sw.reset_around(np.zeros(D), np.full(D, 5.0), seed=3)  # wide: clipping at reset
     for g in range(40):
         x = sw.x.to_numpy()
@@ -82,8 +82,8 @@ def test_reproducible_for_a_seed(arch):
 
 def test_device_objective(arch):
     @ti.kernel
-    def f(x: ti.template(), out: ti.template()):
-        for p in out:
+    def f(x: ti.types.ndarray(dtype=ti.f32, ndim=2), out: ti.types.ndarray(dtype=ti.f32, ndim=1)):
+        for p in range(out.shape[0]):
             s = 0.0
             for d in range(x.shape[1]):
                 s += (x[p, d] - 1.0) ** 2

@@ -5,6 +5,7 @@ import pytest
 from taichand import pose as P
 from taichand.camera import CameraRig
 from taichand.objective import ObjectiveSettings
+from taichand.generation import HandSearch
 from taichand.pso import Swarm
 from taichand.recombine import PART_PARAMS, FingerRecombination
 
@@ -31,12 +32,12 @@ def test_part_sums_match_reference_and_add_up(arch, model):
     obj, tiles, _, _ = recombination_setup(model, true, sample_poses(rng, 4, centre=true, sigma_scale=1.5))
     buf = obj.renderer.to_numpy()
     ref = part_sums_ref(buf.primitive, buf.normal, buf.depth, tiles.skin, tiles.dist, model.primitive_part, SETTINGS)
-    got = obj.part_sums.to_numpy()
+    got = obj.result.part_sums.to_numpy()
     assert np.allclose(got, ref, rtol=1e-4, atol=1e-3)
     assert (ref[..., 1:, 0] > 0).sum() > 10  # fingers were seen
     totals = got.sum(axis=2)
-    totals[..., 1] += obj.obs_skin_sum.to_numpy()[None, :]
-    assert np.allclose(totals, obj.sums.to_numpy(), rtol=1e-4, atol=1e-2)
+    totals[..., 1] += obj.obs.view_stats.to_numpy()[:, 0][None, :]
+    assert np.allclose(totals, obj.result.sums.to_numpy(), rtol=1e-4, atol=1e-2)
 
 
 def test_proposal_matches_reference(arch, model):
@@ -45,12 +46,12 @@ def test_proposal_matches_reference(arch, model):
     poses = sample_poses(rng, 7, centre=true, sigma_scale=2.0)
     obj, _, swarm, rec = recombination_setup(model, true, poses)
     rec.propose()
-    prop, choice, value = propose_ref(swarm.x.to_numpy().astype(np.float64), obj.scores(), obj.part_sums.to_numpy(),
-                                      obj.obs_skin_sum.to_numpy(), obj.view_weight.to_numpy(), SETTINGS)
-    assert np.array_equal(rec.choice.to_numpy(), choice)
-    assert np.allclose(rec.proposal.to_numpy(), prop, atol=1e-6)
-    assert rec.predicted[None] == pytest.approx(value, rel=1e-4)
-    assert rec.changed[None] == int(np.any(choice != choice[0]))
+    prop, choice, value = propose_ref(swarm.x.to_numpy().astype(np.float64), obj.scores(), obj.result.part_sums.to_numpy(),
+                                      obj.obs.view_stats.to_numpy()[:, 0], obj.obs.view_stats.to_numpy()[:, 1], SETTINGS)
+    assert np.array_equal(rec.choice, choice)
+    assert np.allclose(rec.proposal, prop, atol=1e-6)
+    assert rec.predicted == pytest.approx(value, rel=1e-4)
+    assert rec.changed == int(np.any(choice != choice[0]))
 
 
 def test_recombination_assembles_the_right_fingers(arch, model):
@@ -69,14 +70,14 @@ def test_recombination_assembles_the_right_fingers(arch, model):
     E = obj.scores()
     swarm.tell(obj.E)
     rec.propose()
-    assert list(rec.choice.to_numpy()[1:]) == [1, 2, 3, 4, 5]
-    assert np.allclose(rec.proposal.to_numpy()[7:], true[7:], atol=1e-6)
+    assert list(rec.choice[1:]) == [1, 2, 3, 4, 5]
+    assert np.allclose(rec.proposal[7:], true[7:], atol=1e-6)
     # Inject: the worst personal best takes the proposal, velocity zero, and it scores best of all.
     swarm.step()
     worst = int(np.argmax(E))
     rec.inject()
     x = swarm.x.to_numpy()
-    assert np.allclose(x[worst], np.clip(rec.proposal.to_numpy(), P.LOWER, P.UPPER), atol=1e-6)
+    assert np.allclose(x[worst], np.clip(rec.proposal, P.LOWER, P.UPPER), atol=1e-6)
     assert np.all(swarm.v.to_numpy()[worst] == 0)
     obj.evaluate()
     assert obj.scores()[worst] < E.min()
@@ -90,7 +91,7 @@ def test_recombination_needs_part_sums(cpu, model):
 
 
 def test_one_launch_generation_matches_separate_calls(arch, model):
-    """Swarm.run_generation (evaluate, tell, propose, step, inject in one kernel) against the same
+    """HandSearch.run_generation (evaluate, tell, propose, step, inject in one kernel) against the same
     steps launched one by one, from the same start: the same swarms after three generations."""
     rng = np.random.default_rng(9)
     true = sample_poses(rng, 1)[0]
@@ -99,10 +100,12 @@ def test_one_launch_generation_matches_separate_calls(arch, model):
     runs = []
     for fused in (True, False):
         obj, _, swarm, rec = recombination_setup(model, true, poses)
+        search = HandSearch(obj, swarm)
+        rec = search.recombination
         swarm.reset_around(true, sigma, seed=5)
         for g in range(3):
             if fused:
-                swarm.run_generation(rec, step=g < 2)
+                search.run_generation(step=g < 2)
             else:
                 obj.evaluate_steps()
                 swarm.tell(obj.E)
@@ -110,7 +113,7 @@ def test_one_launch_generation_matches_separate_calls(arch, model):
                     rec.propose()
                     swarm.step()
                     rec.inject()
-        runs.append((swarm.x.to_numpy(), swarm.pbest_score.to_numpy(), swarm.result().history, rec.changed[None]))
+        runs.append((swarm.x.to_numpy(), swarm.pbest_score.to_numpy(), swarm.result().history, rec.changed))
     for a, b in zip(*runs):  # equal up to the order of the reduction's atomic float additions
         assert np.allclose(a, b, rtol=1e-5, atol=1e-5)
     assert runs[0][2][-1] <= runs[0][2][0]

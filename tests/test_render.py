@@ -219,7 +219,7 @@ def test_screen_boxes_are_tight_and_conservative(cpu, model):
     r = posed_renderer(model, seed=12, n=4, views=4, tile=64, sigma_scale=3.0)
     r.render(cull=False)
     prim = r.to_numpy().primitive
-    rect = r.rect.to_numpy()
+    rect = r.raster.rect.to_numpy()
     ii, jj = np.meshgrid(np.arange(64), np.arange(64), indexing="ij")
     for p in range(4):
         for v in range(4):

@@ -28,7 +28,7 @@ def _sampler(model, rig, tile, clamp):
 def _device_tiles(obj, sampler, obs, boxes, weights):
     shape = (sampler.Hmax, sampler.Wmax)
     sampler.sample(stack_maps([o.skin for o in obs], shape), stack_maps([o.edges for o in obs], shape), boxes, weights)
-    return obj.obs_skin.to_numpy(), obj.obs_dist.to_numpy(), obj.obs_skin_sum.to_numpy(), obj.view_weight.to_numpy()
+    return obj.obs.skin.to_numpy(), obj.obs.dist.to_numpy(), obj.obs.view_stats.to_numpy()[:, 0], obj.obs.view_stats.to_numpy()[:, 1]
 
 
 def test_device_tiles_match_reference(arch, model):
@@ -84,11 +84,11 @@ def test_no_edges_gives_clamp_and_empty_box_no_skin(cpu, model):
     skin[:, 20:40, 30:60] = 1
     edges = np.zeros_like(skin)
     sampler.sample(skin, edges, [(25, 15, 40), (25, 15, 40)], np.ones(2))
-    assert np.all(obj.obs_dist.to_numpy() == 4.0)
-    s = obj.obs_skin.to_numpy()
-    assert s[0].sum() > 0 and obj.obs_skin_sum.to_numpy()[0] == s[0].sum()
+    assert np.all(obj.obs.dist.to_numpy() == 4.0)
+    s = obj.obs.skin.to_numpy()
+    assert s[0].sum() > 0 and obj.obs.view_stats.to_numpy()[:, 0][0] == s[0].sum()
     sampler.sample(skin, edges, [(500, 500, 30), (-200, 10, 30)], np.zeros(2))  # boxes off the image
-    assert obj.obs_skin.to_numpy().sum() == 0 and np.all(obj.obs_dist.to_numpy() == 4.0)
+    assert obj.obs.skin.to_numpy().sum() == 0 and np.all(obj.obs.dist.to_numpy() == 4.0)
 
 
 def test_sampler_rejects_bad_input(cpu, model):
@@ -119,7 +119,7 @@ def test_sampler_sets_the_tile_cameras(arch, model):
     boxes = [(10.5, -3.25, 50.0), (20.0, 5.0, 33.3)]
 
     def views():
-        return r.view_from_world.to_numpy(), r.intrinsics.to_numpy(), r.inv_focal.to_numpy()
+        return r.views.view_from_world.to_numpy(), r.views.intrinsics.to_numpy()
 
     for other in (None, [c.zoom((0, 0, 40), 16) for c in reversed(list(rig))]):
         if other is not None:

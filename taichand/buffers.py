@@ -1,0 +1,202 @@
+"""The device buffers the pipeline stages exchange (docs/design.md, "Device buffers").
+
+Every stage is a module-level Taichi kernel over ``ti.ndarray`` arguments: sizes (particles P,
+views V, tile H x W, generations) are runtime values of the arrays, so each kernel compiles once
+per backend and Taichi's offline cache hits across processes whatever the order objects are made
+in. A stage reads and writes only the buffers it is handed; these named tuples say what each holds (a kernel takes
+their arrays in field order and regroups them with ``ti.static(Buffers(...))``).
+
+Shapes below use P particles (= poses), V views, H x W tile pixels, BY x BX = ceil(H / 8) x
+ceil(W / 8) culling bins, K = 36 primitives, J = 16 joints, D = 27 pose parameters, G the most
+generations one run may take. Lengths are millimetres, angles radians, pixels tile pixels.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+import taichi as ti
+
+from .hand import NUM_JOINTS, NUM_PRIMITIVES, HandModel
+from .pose import NUM_PARAMS
+
+mat4 = ti.math.mat4
+vec3 = ti.math.vec3
+ivec4 = ti.math.ivec4
+vec8 = ti.types.vector(8, ti.f32)
+
+#: Culling bin edge (pixels). A constant of the kernels, not a setting: every bin loop unrolls on it.
+BIN = 8
+#: Sums per (particle, view): sum r_s, sum (o_s XOR r_s), sum r_e, sum o_d r_e (Eq. 4).
+NUM_SUMS = 4
+#: Hand parts: the palm and the five fingers (HandModel.primitive_part).
+NUM_PARTS = 6
+
+# Columns of ModelBuffers.joint_table and .prim_table.
+J_PARENT, J_ABDUCTION, J_FLEXION = 0, 1, 2
+K_JOINT, K_KIND, K_CAPPED, K_PART = 0, 1, 2, 3
+
+# Entries of ObjectiveBuffers.params (objective settings as data: no recompile when they change).
+O_EPS, O_LAM, O_LAM_K, O_CLAMP, O_COS_EDGE, O_DEPTH_EDGE, O_NEAR, O_PART_SUMS = range(8)
+NUM_OBJECTIVE_PARAMS = 8
+
+
+class ModelBuffers(NamedTuple):
+    """The hand model's tables (written once per model; a new model is an upload, not a compile).
+
+    joint_table: (J, 3) i32 parent joint, abduction parameter, flexion parameter (-1: none).
+    joint_fixed: (J,) mat4 fixed local frame F_j of each joint in its parent.
+    prim_table: (K, 4) i32 joint, kind (0 sphere / ellipsoid, 1 cylinder / cone), caps closed,
+        hand part (0 palm, 1 + finger index).
+    prim_shape: (K, 2) mat4 the primitive's C = T_local . Ts (Eq. 1) in its joint frame, and C^-1.
+    """
+
+    joint_table: ti.Ndarray
+    joint_fixed: ti.Ndarray
+    prim_table: ti.Ndarray
+    prim_shape: ti.Ndarray
+
+    @classmethod
+    def allocate(cls) -> "ModelBuffers":
+        return cls(ti.ndarray(ti.i32, (NUM_JOINTS, 3)), ti.ndarray(mat4, (NUM_JOINTS,)),
+                   ti.ndarray(ti.i32, (NUM_PRIMITIVES, 4)), ti.ndarray(mat4, (NUM_PRIMITIVES, 2)))
+
+    def upload(self, model: HandModel) -> None:
+        self.joint_table.from_numpy(np.stack([model.joint_parent, model.joint_abduction_param,
+                                              model.joint_flexion_param], axis=1).astype(np.int32))
+        self.joint_fixed.from_numpy(np.asarray(model.joint_fixed, np.float32))
+        self.set_primitives(model.primitive_kind, model.primitive_shape, model.primitive_joint, model.primitive_capped,
+                            model.primitive_part)
+
+    def set_primitives(self, kinds, shapes, joints, capped, parts) -> None:
+        shapes = np.asarray(shapes, np.float64)
+        self.prim_table.from_numpy(np.stack([joints, kinds, capped, parts], axis=1).astype(np.int32))
+        self.prim_shape.from_numpy(np.stack([shapes, np.linalg.inv(shapes)], axis=1).astype(np.float32))
+
+
+class PoseBuffers(NamedTuple):
+    """poses: (P, D) f32, the particles (the PSO writes them in place). joints: (P, J) mat4
+    joint -> world frames of each pose (forward kinematics, Eq. 2)."""
+
+    poses: ti.Ndarray
+    joints: ti.Ndarray
+
+    @classmethod
+    def allocate(cls, num_poses: int) -> "PoseBuffers":
+        return cls(ti.ndarray(ti.f32, (num_poses, NUM_PARAMS)), ti.ndarray(mat4, (num_poses, NUM_JOINTS)))
+
+
+class ViewBuffers(NamedTuple):
+    """view_from_world: (V,) mat4 camera_from_world of each tile camera. intrinsics: (V, 6) f32
+    fx, fy, cx, cy (tile pixels) and 1/fx, 1/fy (:func:`taichand.render.view_intrinsics`)."""
+
+    view_from_world: ti.Ndarray
+    intrinsics: ti.Ndarray
+
+    @classmethod
+    def allocate(cls, num_views: int) -> "ViewBuffers":
+        return cls(ti.ndarray(mat4, (num_views,)), ti.ndarray(ti.f32, (num_views, 6)))
+
+
+class RasterBuffers(NamedTuple):
+    """Per-generation render state and the atlas of P x V tiles.
+
+    quadric: (P, V, K) mat4 each primitive's quadric in its view's camera frame.
+    zw_rows: (P, V, K) vec8 the z and w rows of the camera -> unit-primitive transform (clipping).
+    rect: (P, V, K) ivec4 the primitive's screen box i0, i1, j0, j1 (inclusive; empty if i0 > i1).
+    bin_count: (P, V, BY, BX) i32 and bin_list: (P, V, BY, BX, K) i32 the primitives whose boxes
+        meet each 8 x 8 bin, in ascending order.
+    depth: (P, V, H, W) f32 mm along the ray (1e30 where empty). normal: (P, V, H, W) vec3 unit
+        world normal (unwritten where empty). prim_id: (P, V, H, W) i32 front primitive, -1 empty.
+    """
+
+    quadric: ti.Ndarray
+    zw_rows: ti.Ndarray
+    rect: ti.Ndarray
+    bin_count: ti.Ndarray
+    bin_list: ti.Ndarray
+    depth: ti.Ndarray
+    normal: ti.Ndarray
+    prim_id: ti.Ndarray
+
+    @classmethod
+    def allocate(cls, num_poses: int, num_views: int, height: int, width: int) -> "RasterBuffers":
+        P, V, H, W, K = num_poses, num_views, height, width, NUM_PRIMITIVES
+        BY, BX = -(-H // BIN), -(-W // BIN)
+        return cls(ti.ndarray(mat4, (P, V, K)), ti.ndarray(vec8, (P, V, K)), ti.ndarray(ivec4, (P, V, K)),
+                   ti.ndarray(ti.i32, (P, V, BY, BX)), ti.ndarray(ti.i32, (P, V, BY, BX, K)),
+                   ti.ndarray(ti.f32, (P, V, H, W)), ti.ndarray(vec3, (P, V, H, W)), ti.ndarray(ti.i32, (P, V, H, W)))
+
+
+class ObservationBuffers(NamedTuple):
+    """The observation tiles of one multiframe.
+
+    skin: (V, H, W) f32 o_s, 0 / 1. dist: (V, H, W) f32 o_d, distance to the nearest observed edge
+    in tile pixels, clamped. view_stats: (V, 2) f32 sum o_s and the view's weight in Eq. 3.
+    """
+
+    skin: ti.Ndarray
+    dist: ti.Ndarray
+    view_stats: ti.Ndarray
+
+    @classmethod
+    def allocate(cls, num_views: int, height: int, width: int) -> "ObservationBuffers":
+        return cls(ti.ndarray(ti.f32, (num_views, height, width)), ti.ndarray(ti.f32, (num_views, height, width)),
+                   ti.ndarray(ti.f32, (num_views, 2)))
+
+
+class ScoreBuffers(NamedTuple):
+    """sums: (P, V, 4) f32 the Eq. 4 sums. part_sums: (P, V, 6, 4) f32 the same split by the hand
+    part seen at each pixel, with the XOR column as sum over r_s of (1 - 2 o_s) (written when the
+    objective's part-sums flag is on). E: (P,) f32 the objective (Eq. 3)."""
+
+    sums: ti.Ndarray
+    part_sums: ti.Ndarray
+    E: ti.Ndarray
+
+    @classmethod
+    def allocate(cls, num_poses: int, num_views: int) -> "ScoreBuffers":
+        return cls(ti.ndarray(ti.f32, (num_poses, num_views, NUM_SUMS)),
+                   ti.ndarray(ti.f32, (num_poses, num_views, NUM_PARTS, NUM_SUMS)), ti.ndarray(ti.f32, (num_poses,)))
+
+
+class SwarmBuffers(NamedTuple):
+    """PSO state (Sec. 2.4). x: (P, D) f32 positions (the pose batch when the swarm drives the
+    objective). v: (P, D) velocities. pbest: (P, D) personal bests. pbest_score: (P,) their scores.
+    box: (3, D) f32 the global best, lower and upper bounds. best: (1 + G,) f32 the global best's
+    score, then the best score after each generation."""
+
+    x: ti.Ndarray
+    v: ti.Ndarray
+    pbest: ti.Ndarray
+    pbest_score: ti.Ndarray
+    box: ti.Ndarray
+    best: ti.Ndarray
+
+    @classmethod
+    def allocate(cls, num_particles: int, dim: int, max_generations: int, positions=None) -> "SwarmBuffers":
+        P, D = num_particles, dim
+        x = positions if positions is not None else ti.ndarray(ti.f32, (P, D))
+        return cls(x, ti.ndarray(ti.f32, (P, D)), ti.ndarray(ti.f32, (P, D)), ti.ndarray(ti.f32, (P,)),
+                   ti.ndarray(ti.f32, (3, D)), ti.ndarray(ti.f32, (1 + max_generations,)))
+
+
+class RecombinationBuffers(NamedTuple):
+    """Finger recombination's proposal. proposal: (D,) f32 the pose. choice: (8,) i32 the particle
+    each part came from (0: palm = base particle, 1..5 fingers), then ``changed`` (1 when a finger
+    comes from another particle) and whether recombination runs at all. predicted: (1,) f32 the
+    approximate E of the proposal. total: (V, 4) f32 scratch (the running sums)."""
+
+    proposal: ti.Ndarray
+    choice: ti.Ndarray
+    predicted: ti.Ndarray
+    total: ti.Ndarray
+
+    @classmethod
+    def allocate(cls, num_views: int) -> "RecombinationBuffers":
+        return cls(ti.ndarray(ti.f32, (NUM_PARAMS,)), ti.ndarray(ti.i32, (8,)), ti.ndarray(ti.f32, (1,)),
+                   ti.ndarray(ti.f32, (num_views, NUM_SUMS)))
+
+
+#: RecombinationBuffers.choice slots after the six parts.
+C_CHANGED, C_ENABLED = 6, 7
