@@ -14,6 +14,7 @@ Examples:
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 import time
@@ -21,7 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-from taichand import pose as P
+# Nothing here imports taichi at module level: its import prints a banner to stdout, which must
+# not land in a --stdout stream (see main).
 
 EXIT_BAD_INPUT = 2
 
@@ -96,6 +98,8 @@ def open_source(args, model):
 
 
 def read_init(arg, default_init, truth):
+    from taichand import pose as P
+
     if arg is None:
         return default_init
     if arg == "auto":
@@ -118,6 +122,16 @@ def read_init(arg, default_init, truth):
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    if getattr(args, "stdout", False):
+        # rerun's --stdout streams the recording on file descriptor 1: anything else printed there
+        # corrupts it. Python-level prints (ours, the summary, Taichi's import banner and its
+        # "Starting on arch" line) go to stderr instead; rerun's sink writes to the descriptor itself.
+        with contextlib.redirect_stdout(sys.stderr):
+            return _main(args)
+    return _main(args)
+
+
+def _main(args) -> int:
     for name in ("particles", "generations", "tile", "log_every"):
         if getattr(args, name) < 1:
             fail(f"--{name.replace('_', '-')} must be >= 1")

@@ -32,7 +32,7 @@ ABDUCTION_PART = (2, 3, 4, 5)
 
 @ti.func
 def _approx_E(sw: ti.template(), scores: ti.template(), obs: ti.template(), rec: ti.template(), params: ti.template(),
-              abd, cur, swap_part: ti.template(), q):
+              abd, cur, swap_part, q):
     """Approximate E of the running sums ``rec.total`` (V, 4) and abductions ``abd`` (4,) with
     part ``swap_part``'s sums and angles taken from particle ``q`` instead of ``cur``."""
     ps = ti.static(scores.part_sums)
@@ -47,7 +47,7 @@ def _approx_E(sw: ti.template(), scores: ti.template(), obs: ti.template(), rec:
                                                   eps, lam, clamp)
     a_q = abd
     for a in ti.static(range(4)):
-        if ti.static(swap_part == ABDUCTION_PART[a]):
+        if swap_part == ABDUCTION_PART[a]:
             a_q[a] = sw.x[q, ABDUCTION_INDEX[a]]
     return e + lam_k * kc_penalty(a_q)
 
@@ -77,7 +77,9 @@ def propose_loop(sw: ti.template(), scores: ti.template(), obs: ti.template(), r
             choice = ti.Vector([b] * NUM_PARTS, ti.i32)
             value = _approx_E(sw, scores, obs, rec, params, abd, b, 0, b)
             changed = 0
-            for g in ti.static(range(1, NUM_PARTS)):
+            # A runtime loop over the fingers (static indices inside): one copy of the search to
+            # compile, not five.
+            for g in range(1, NUM_PARTS):
                 arg = b
                 for q in range(P):
                     e = _approx_E(sw, scores, obs, rec, params, abd, b, g, q)
@@ -87,14 +89,16 @@ def propose_loop(sw: ti.template(), scores: ti.template(), obs: ti.template(), r
                     for v, k in ti.ndrange(V, NUM_SUMS):
                         rec.total[v, k] += ps[arg, v, g, k] - ps[b, v, g, k]
                     for a in ti.static(range(4)):
-                        if ti.static(ABDUCTION_PART[a] == g):
+                        if ABDUCTION_PART[a] == g:
                             abd[a] = sw.x[arg, ABDUCTION_INDEX[a]]
-                    choice[g] = arg
+                    for gg in ti.static(range(1, NUM_PARTS)):
+                        if gg == g:
+                            choice[gg] = arg
                     changed = 1
             for d in range(sw.x.shape[1]):
                 rec.proposal[d] = sw.x[b, d]
             for g in ti.static(range(1, NUM_PARTS)):
-                for d in ti.static(range(PART_PARAMS[g][0], PART_PARAMS[g][1])):
+                for d in range(PART_PARAMS[g][0], PART_PARAMS[g][1]):
                     rec.proposal[d] = sw.x[choice[g], d]
             for g in ti.static(range(NUM_PARTS)):
                 rec.choice[g] = choice[g]

@@ -71,10 +71,23 @@ def view_intrinsics(camera: Camera) -> tuple[float, float, float, float, float, 
 
 # ---------------------------------------------------------------------- per-primitive set-up
 @ti.func
+def quadric_form(M, q2):
+    """``M^T diag(1, 1, q2, -1) M`` written out (a diagonal middle factor: far less code for
+    Taichi to compile than two general 4x4 products)."""
+    out = ti.Matrix.zero(ti.f32, 4, 4)
+    for a, b in ti.static(ti.ndrange(4, 4)):
+        if ti.static(a <= b):
+            out[a, b] = M[0, a] * M[0, b] + M[1, a] * M[1, b] + q2 * (M[2, a] * M[2, b]) - M[3, a] * M[3, b]
+        else:
+            out[a, b] = out[b, a]
+    return out
+
+
+@ti.func
 def dual_box(views: ti.template(), M, v, near):
     """Pixel box (u0, u1, w0, w1) of the ellipsoid ``M . unit sphere`` (camera frame) and its
     state: 0 wholly in front of the near plane, 1 crossing it, 2 wholly behind."""
-    Qd = M @ ti.Matrix([[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, -1.0]], ti.f32) @ M.transpose()
+    Qd = quadric_form(M.transpose(), 1.0)  # the dual quadric M diag(1, 1, 1, -1) M^T
     w = Qd[3, 3]
     state = 1
     box = ti.Vector([0.0, 0.0, 0.0, 0.0], ti.f32)
@@ -102,32 +115,31 @@ def setup_loops(model: ti.template(), joints: ti.template(), views: ti.template(
     for p, v, k in ti.ndrange(P, V, K_PRIM):
         G = views.view_from_world[v] @ joints[p, model.prim_table[k, K_JOINT]]
         Tinv = model.prim_shape[k, 1] @ rigid_inverse(G)
-        kind = model.prim_table[k, K_KIND]
-        Q0 = ti.Matrix([[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, -1.0]], ti.f32)
-        if kind == CYLINDER:
-            Q0[2, 2] = 0.0
-        r.quadric[p, v, k] = Tinv.transpose() @ Q0 @ Tinv
+        cylinder = model.prim_table[k, K_KIND] == CYLINDER
+        r.quadric[p, v, k] = quadric_form(Tinv, 0.0 if cylinder else 1.0)
         r.zw_rows[p, v, k] = ti.Vector([Tinv[2, 0], Tinv[2, 1], Tinv[2, 2], Tinv[2, 3],
                                         Tinv[3, 0], Tinv[3, 1], Tinv[3, 2], Tinv[3, 3]], ti.f32)
         # Screen box: exact for an ellipsoid, from its dual quadric; a frustum is the convex hull
-        # of its two end discs (flat ellipsoids), so its box is the union of theirs.
+        # of its two end discs (flat ellipsoids: the unit frame's z column zeroed, moved to z = end),
+        # so its box is the union of theirs. One loop, so the box code is compiled once.
         Tcam = G @ model.prim_shape[k, 0]
         box = ti.Vector([INF, -INF, INF, -INF], ti.f32)
-        state = 0  # 0: in front, 1: crosses the near plane (whole tile), 2: wholly behind
-        if kind == CYLINDER:
-            n_front, n_behind = 0, 0
-            for end in ti.static(range(2)):
-                S = ti.Matrix([[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 0.0, ti.static(float(end))],
-                               [0.0, 0.0, 0.0, 1.0]], ti.f32)
-                b, st = dual_box(views, Tcam @ S, v, near)
-                box = ti.Vector([ti.min(box[0], b[0]), ti.max(box[1], b[1]), ti.min(box[2], b[2]), ti.max(box[3], b[3])])
-                if st == 0:
-                    n_front += 1
-                elif st == 2:
-                    n_behind += 1
-            state = 0 if n_front == 2 else (2 if n_behind == 2 else 1)
-        else:
-            box, state = dual_box(views, Tcam, v, near)
+        n_ends = 2 if cylinder else 1
+        n_front, n_behind = 0, 0
+        for end in range(n_ends):
+            M = Tcam
+            if cylinder:
+                for a in ti.static(range(4)):
+                    M[a, 3] = Tcam[a, 3] + ti.cast(end, ti.f32) * Tcam[a, 2]
+                    M[a, 2] = 0.0
+            b, st = dual_box(views, M, v, near)
+            box = ti.Vector([ti.min(box[0], b[0]), ti.max(box[1], b[1]), ti.min(box[2], b[2]), ti.max(box[3], b[3])])
+            if st == 0:
+                n_front += 1
+            elif st == 2:
+                n_behind += 1
+        # 0: in front, 1: crosses the near plane (whole tile), 2: wholly behind
+        state = 0 if n_front == n_ends else (2 if n_behind == n_ends else 1)
         i0, i1, j0, j1 = 0, H - 1, 0, W - 1
         if state == 2:
             i0, i1, j0, j1 = 1, 0, 1, 0

@@ -1,3 +1,5 @@
+import os
+
 import numpy as np
 import pytest
 
@@ -23,6 +25,21 @@ def cpu():
     return _init_or_skip("cpu")
 
 
+@pytest.hookimpl(tryfirst=True)
+def pytest_runtest_setup(item):
+    """Put Taichi on the backend a test asks for before its fixtures are set up. `arch` and `cpu`
+    are module-scoped (module fixtures such as a synthetic sequence depend on them), so each runs
+    once per module and is cached: a cpu test that pytest orders after the module's vulkan cases
+    (it does when another cpu test came first) would otherwise run on vulkan, and so would a module
+    fixture it is the first to need. Re-initializing is a no-op when the backend is already right.
+    A test that needs both keeps `arch`'s backend."""
+    callspec = getattr(item, "callspec", None)
+    if callspec is not None and "arch" in callspec.params:
+        _init_or_skip(callspec.params["arch"])
+    elif "cpu" in item.fixturenames:
+        _init_or_skip("cpu")
+
+
 @pytest.fixture
 def rng():
     return np.random.default_rng(1234)
@@ -31,6 +48,38 @@ def rng():
 @pytest.fixture(scope="session")
 def model():
     return taichand.HandModel()
+
+
+# CI guard: with TAICHAND_REQUIRE_VULKAN=1 (.ci/run sets it when Mesa's lavapipe is installed)
+# the session fails unless at least one test parametrized with arch=vulkan passed. Without it a
+# broken Vulkan setup turns every vulkan case into a skip and the run stays green on the CPU alone.
+_VULKAN_PASSED = pytest.StashKey[int]()
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    outcome = yield
+    report = outcome.get_result()
+    callspec = getattr(item, "callspec", None)
+    if report.when == "call" and report.passed and callspec is not None and callspec.params.get("arch") == "vulkan":
+        item.config.stash[_VULKAN_PASSED] = item.config.stash.get(_VULKAN_PASSED, 0) + 1
+
+
+def _vulkan_required_but_none_passed(config) -> bool:
+    return (os.environ.get("TAICHAND_REQUIRE_VULKAN") == "1" and not config.option.collectonly
+            and config.stash.get(_VULKAN_PASSED, 0) == 0)
+
+
+def pytest_sessionfinish(session, exitstatus):
+    if _vulkan_required_but_none_passed(session.config) and session.exitstatus == pytest.ExitCode.OK:
+        session.exitstatus = pytest.ExitCode.TESTS_FAILED
+
+
+def pytest_terminal_summary(terminalreporter, exitstatus, config):
+    if _vulkan_required_but_none_passed(config):
+        terminalreporter.write_sep("=", "TAICHAND_REQUIRE_VULKAN=1 but no vulkan-parametrized test passed", red=True)
+        terminalreporter.write_line("every vulkan case was skipped, failed or deselected: is the Vulkan driver "
+                                    "(mesa-vulkan-drivers, libvulkan1) working?")
 
 
 def sample_poses(rng, n, centre=None, sigma_scale=1.0):

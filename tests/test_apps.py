@@ -117,3 +117,101 @@ def test_help_explains_options():
     for opt in ("--arch", "--particles", "--generations", "--tile", "--seed", "--init", "--save", "--connect", "--serve",
                 "--out", "--realtime", "--live"):
         assert opt in out.stdout, opt
+
+
+# ----------------------------------------------------------------------------- --live cameras
+class StandInCapture:
+    """What --live opens instead of cv2.VideoCapture(index): serves a dataset's frames (BGR, as
+    a camera would) and then ends, read() -> (False, None), like an unplugged camera."""
+
+    def __init__(self, source, frames, opened):
+        opened.append(source)
+        self.queue = list(frames[source]) if isinstance(source, int) and source in frames else None
+
+    def isOpened(self):
+        return self.queue is not None
+
+    def get(self, prop):
+        return 30.0 if prop == cv2.CAP_PROP_FPS else -1.0  # live cameras report no frame count
+
+    def read(self):
+        return (True, self.queue.pop(0)) if self.queue else (False, None)
+
+    def release(self):
+        self.queue = None
+
+
+def live_frames(dataset, n):
+    names = [c["name"] for c in json.loads((dataset / "calibration.json").read_text())["cameras"]]
+    return {i: [cv2.imread(str(dataset / name / "rgb" / f"{k:06d}.png")) for k in range(n)] for i, name in enumerate(names)}
+
+
+def test_track_live_over_a_stand_in_capture(dataset, tmp_path, monkeypatch):
+    # Three live multiframes, then the cameras stop: the run ends there and keeps every pose. The
+    # same RGB frames read as a dataset (masks and edge maps removed, so skin detection and Canny
+    # run on both paths) give the same poses: the live source feeds the tracker what files do.
+    live = 3
+    opened = []
+    frames = live_frames(dataset, live)
+    monkeypatch.setattr(cv2, "VideoCapture", lambda source, *a: StandInCapture(source, frames, opened))
+    poses = tmp_path / "live.jsonl"
+    assert track_app.main(["--live", "0", "1", "--calibration", str(dataset / "calibration.json"),
+                           "--init", str(dataset / "init_pose.json"), "--save", str(tmp_path / "live.rrd"),
+                           "--out", str(poses)] + TRACK) == 0
+    assert opened == [0, 1]
+    lines = [json.loads(l) for l in poses.read_text().splitlines()]
+    assert [l["frame"] for l in lines] == list(range(live))
+    assert all(l["status"] == "tracking" and l["score"] is not None for l in lines), [l["status"] for l in lines]
+    assert subprocess.run([RERUN, "rrd", "verify", str(tmp_path / "live.rrd")], capture_output=True).returncode == 0
+
+    rgb_only = tmp_path / "rgb_only"
+    shutil.copytree(dataset, rgb_only, ignore=shutil.ignore_patterns("mask", "edges"))
+    files = tmp_path / "files.jsonl"
+    assert track_app.main([str(rgb_only), "--frames", str(live), "--save", str(tmp_path / "files.rrd"), "--out", str(files)]
+                          + TRACK) == 0
+    assert [l["pose"] for l in lines] == [json.loads(l)["pose"] for l in files.read_text().splitlines()]
+
+
+@pytest.mark.parametrize("case, match", [
+    ("no_calibration", "--live needs --calibration"),
+    ("unopened", "cannot open camera 7"),
+    ("too_few", "1 sources given but the calibration has 2 cameras"),
+    ("wrong_size", "frame is 48x32 but calibration says 96x72"),
+])
+def test_live_bad_input(dataset, tmp_path, monkeypatch, capsys, case, match):
+    frames = live_frames(dataset, 1)
+    if case == "wrong_size":
+        frames[1] = [cv2.resize(frames[1][0], (48, 32))]
+    monkeypatch.setattr(cv2, "VideoCapture", lambda source, *a: StandInCapture(source, frames, []))
+    argv = {"no_calibration": ["--live", "0", "1"], "unopened": ["--live", "0", "7"], "too_few": ["--live", "0"],
+            "wrong_size": ["--live", "0", "1"]}[case]
+    if case != "no_calibration":
+        argv += ["--calibration", str(dataset / "calibration.json")]
+    with pytest.raises(SystemExit) as e:
+        track_app.main(argv + ["--save", str(tmp_path / "r.rrd")] + TRACK)
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: ") and match in err[0], err
+
+
+# ----------------------------------------------------------------------------- --stdout
+def test_stdout_carries_only_the_recording(tmp_path):
+    rrd_help = subprocess.run([RERUN, "rrd", "--help"], capture_output=True, text=True)
+    if rrd_help.returncode != 0 or "verify" not in rrd_help.stdout:
+        pytest.skip("this rerun CLI has no `rrd verify`")
+    rrd, poses = tmp_path / "stdout.rrd", tmp_path / "poses.jsonl"
+    with open(rrd, "wb") as out:
+        run = subprocess.run([sys.executable, "-m", "apps.track", "--frames", "2", "--views", "2", "--image-size", "96", "72",
+                              "--out", str(poses), "--stdout"] + TRACK,
+                             stdout=out, stderr=subprocess.PIPE, text=True, timeout=600, cwd=Path(__file__).parents[1])
+    assert run.returncode == 0, run.stderr
+    assert rrd.read_bytes()[:4] == b"RRF2", rrd.read_bytes()[:80]  # nothing printed ahead of the stream (Taichi's banner was)
+    verify = subprocess.run([RERUN, "rrd", "verify", str(rrd)], capture_output=True, text=True)
+    # verify exits 0 on text after the stream (the closing summary was printed there) and only logs
+    # "trailing bytes in rrd stream" as an ERROR: check its log too.
+    assert verify.returncode == 0 and "ERROR" not in verify.stdout + verify.stderr, verify.stdout + verify.stderr
+    assert b"multiframes in" not in rrd.read_bytes()
+    assert {"/metrics/E", "/world/hand/estimate/skeleton"} <= entity_paths(rrd)
+    # The human-readable lines went to stderr.
+    assert "2 multiframes in" in run.stderr and f"poses: {poses}" in run.stderr, run.stderr
+    assert [json.loads(l)["frame"] for l in poses.read_text().splitlines()] == [0, 1]

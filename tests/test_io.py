@@ -1,0 +1,233 @@
+"""Inputs: video files through the frame sources, undistortion of distorted cameras, and RGB frames
+(skin detection + Canny, no masks) through the tracker."""
+import cv2
+import numpy as np
+import pytest
+
+from taichand.camera import Camera, CameraRig
+from taichand.cues import Undistorter, observe
+from taichand.io import CaptureSource, Dataset, DatasetError
+
+W, H, FRAMES, FPS = 64, 48, 5, 10.0
+
+
+def small_rig(n=2, width=W, height=H):
+    K = [[60.0, 0, (width - 1) / 2], [0, 60.0, (height - 1) / 2], [0, 0, 1]]
+    return CameraRig([Camera(f"cam{i}", width, height, K, t=[0, 0, 500.0]) for i in range(n)])
+
+
+def frame_rgb(cam: int, n: int, width=W, height=H) -> np.ndarray:
+    """Grey background with a camera-specific tint and a saturated red square whose position encodes
+    the frame index: the colour order and which frame came back can be read off the decoded image."""
+    img = np.empty((height, width, 3), np.uint8)
+    img[:] = (60 + 40 * cam, 90, 120)
+    x0 = 4 + 8 * n
+    img[16:32, x0:x0 + 8] = (230, 20, 20)
+    return img
+
+
+def red_square_x(img: np.ndarray) -> float:
+    red = (img[..., 0].astype(int) - img[..., 2].astype(int)) > 100
+    ys, xs = np.nonzero(red)
+    assert len(xs) > 40, "no red square found in the decoded frame"
+    return float(xs.mean())
+
+
+def write_video(path, frames_rgb, fps=FPS):
+    h, w = frames_rgb[0].shape[:2]
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
+    if not writer.isOpened():
+        pytest.skip("this OpenCV build cannot write mp4v video (no FFMPEG video I/O)")
+    for f in frames_rgb:
+        writer.write(cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
+    writer.release()
+    return path
+
+
+def check_frame(images, n, rig):
+    assert len(images) == len(rig)
+    for v, (img, cam) in enumerate(zip(images, rig)):
+        assert img.shape == (cam.height, cam.width, 3) and img.dtype == np.uint8
+        want = frame_rgb(v, n)
+        # mp4v is lossy: a few grey levels on average, the square's edges worst.
+        assert np.abs(img.astype(int) - want).mean() < 8, (v, n)
+        assert red_square_x(img) == pytest.approx(red_square_x(want), abs=1.0)  # RGB order, frame n
+
+
+# ----------------------------------------------------------------------------- video sources
+def test_capture_source_reads_video_files_in_lockstep(tmp_path):
+    rig = small_rig(2)
+    paths = [write_video(tmp_path / f"cam{v}.mp4", [frame_rgb(v, n) for n in range(FRAMES)]) for v in range(2)]
+    src = CaptureSource(rig, [str(p) for p in paths])
+    assert len(src) == FRAMES and src.fps == pytest.approx(FPS)
+    frames = list(src)
+    assert [f.index for f in frames] == list(range(FRAMES))
+    for f in frames:
+        assert f.masks is None and f.edges is None
+        check_frame(f.images, f.index, rig)
+
+
+def test_dataset_reads_rgb_mp4_with_random_access(tmp_path):
+    rig = small_rig(2)
+    rig.save(tmp_path / "calibration.json")
+    for v, cam in enumerate(rig):
+        (tmp_path / cam.name).mkdir()
+        write_video(tmp_path / cam.name / "rgb.mp4", [frame_rgb(v, n) for n in range(FRAMES)])
+    ds = Dataset(tmp_path)
+    assert len(ds) == FRAMES and ds.fps == pytest.approx(FPS) and ds.has_rgb
+    for n in (3, 1, 4, 0):  # out of order: the reader seeks
+        f = ds.frame(n)
+        assert f.index == n and f.masks is None
+        check_frame(f.images, n, rig)
+    assert [f.index for f in ds] == list(range(FRAMES))
+    with pytest.raises(IndexError, match="out of range"):
+        ds.frame(FRAMES)
+
+
+def test_capture_source_bad_input(tmp_path):
+    rig = small_rig(2)
+    good = write_video(tmp_path / "a.mp4", [frame_rgb(0, n) for n in range(FRAMES)])
+    short = write_video(tmp_path / "b.mp4", [frame_rgb(1, n) for n in range(FRAMES - 2)])
+    big = write_video(tmp_path / "c.mp4", [frame_rgb(1, n, 96, 64) for n in range(FRAMES)])
+    garbage = tmp_path / "d.mp4"
+    garbage.write_bytes(b"not a video" * 100)
+    with pytest.raises(DatasetError, match=r"different frame counts \[5, 3\]"):
+        CaptureSource(rig, [str(good), str(short)])
+    with pytest.raises(DatasetError, match="cannot open video .*missing.mp4"):
+        CaptureSource(rig, [str(good), str(tmp_path / "missing.mp4")])
+    with pytest.raises(DatasetError, match="cannot open video .*d.mp4"):
+        CaptureSource(rig, [str(good), str(garbage)])
+    with pytest.raises(DatasetError, match="1 sources given but the calibration has 2 cameras"):
+        CaptureSource(rig, [str(good)])
+    src = CaptureSource(rig, [str(good), str(big)])
+    with pytest.raises(DatasetError, match="camera 'cam1': frame is 96x64 but calibration says 64x48"):
+        next(iter(src))
+
+
+def test_dataset_video_bad_input(tmp_path):
+    rig = small_rig(2)
+    rig.save(tmp_path / "calibration.json")
+    for v, cam in enumerate(rig):
+        (tmp_path / cam.name).mkdir()
+        write_video(tmp_path / cam.name / "rgb.mp4", [frame_rgb(v, n) for n in range(FRAMES - v)])
+    with pytest.raises(DatasetError, match="camera 'cam1' has 4 frames, others have 5"):
+        Dataset(tmp_path)
+    (tmp_path / "cam1" / "rgb.mp4").write_bytes(b"\0" * 1000)
+    with pytest.raises(DatasetError, match="cannot open video .*cam1.*rgb.mp4"):
+        Dataset(tmp_path)
+    write_video(tmp_path / "cam1" / "rgb.mp4", [frame_rgb(1, n, 96, 64) for n in range(FRAMES)])
+    ds = Dataset(tmp_path)
+    with pytest.raises(DatasetError, match="camera 'cam1' frame 0: image is 96x64 but calibration says 64x48"):
+        ds.frame(0)
+
+
+# ----------------------------------------------------------------------------- undistortion
+DIST = np.array([-0.28, 0.09, 0.0015, -0.001, 0.0])
+
+
+def distorted_camera(dist=DIST):
+    K = np.array([[250.0, 0, 159.5], [0, 250.0, 119.5], [0, 0, 1]])
+    return Camera("d", 320, 240, K, dist=dist)
+
+
+IDEAL_PX = np.array([[40.0, 30.0], [283.3, 41.7], [57.2, 211.4], [270.0, 200.5], [159.5, 119.5], [105.6, 150.2]])
+
+
+def projections(cam):
+    """Ideal-pinhole pixels IDEAL_PX and where the distorted camera sees the same rays (cv2.projectPoints)."""
+    K = cam.K
+    rays = np.c_[(IDEAL_PX - K[:2, 2]) / np.diag(K)[:2], np.ones(len(IDEAL_PX))]  # camera frame, z = 1
+    zero = np.zeros(3)
+    ideal = cv2.projectPoints(rays, zero, zero, K, np.zeros(5))[0].reshape(-1, 2)
+    dist = cv2.projectPoints(rays, zero, zero, K, cam.dist)[0].reshape(-1, 2)
+    assert np.allclose(ideal, IDEAL_PX, atol=1e-6)
+    assert np.allclose(cam.project(rays), dist, atol=1e-6)  # the project's model is OpenCV's
+    return ideal, dist
+
+
+def gaussian_dot(shape, centre, sigma=1.2):
+    yy, xx = np.mgrid[:shape[0], :shape[1]]
+    return np.exp(-((xx - centre[0]) ** 2 + (yy - centre[1]) ** 2) / (2 * sigma * sigma)).astype(np.float32)
+
+
+def centroid(img, near, r=6):
+    x0, y0 = int(round(near[0])), int(round(near[1]))
+    win = img[y0 - r:y0 + r + 1, x0 - r:x0 + r + 1].astype(np.float64)
+    yy, xx = np.mgrid[y0 - r:y0 + r + 1, x0 - r:x0 + r + 1]
+    assert win.sum() > 0, f"nothing near {near}"
+    return np.array([(win * xx).sum(), (win * yy).sum()]) / win.sum()
+
+
+def test_undistorter_moves_distorted_points_to_the_ideal_pinhole():
+    cam = distorted_camera()
+    ideal, dist = projections(cam)
+    shift = np.linalg.norm(dist - ideal, axis=1)
+    assert shift[[0, 1, 2, 3]].min() > 8  # the corners move a lot (centre barely): the check has teeth
+    und = Undistorter(cam)
+    for p_ideal, p_dist, s in zip(ideal, dist, shift):
+        out = und(gaussian_dot((cam.height, cam.width), p_dist))
+        got = centroid(out, p_ideal)
+        # Measured at most 0.04 px over these points (bilinear remap of a smooth dot); shifts 0-13 px.
+        assert np.linalg.norm(got - p_ideal) < 0.25, (p_ideal, p_dist, got)
+        if s > 8:
+            assert out[int(round(p_dist[1])), int(round(p_dist[0]))] < 0.05  # nothing left where it was
+
+
+def test_observe_undistorts_masks_of_distorted_cameras():
+    cam = distorted_camera()
+    ideal, dist = projections(cam)
+    mask = np.zeros((cam.height, cam.width), np.uint8)
+    for p in dist:  # discs of radius 3 at sub-pixel centres (fixed point, 4 fractional bits)
+        cv2.circle(mask, tuple(int(c) for c in np.round(p * 16)), 3 * 16, 255, -1, cv2.LINE_8, 4)
+    obs = observe(cam, mask=mask, edges=np.zeros_like(mask))
+    assert set(np.unique(obs.skin)) == {0, 1}
+    for p in ideal:  # nearest-neighbour resampling of the discs: measured at most 0.3 px off
+        assert np.linalg.norm(centroid(obs.skin, p) - p) < 1.0, p
+
+
+def test_zero_distortion_gives_the_image_back():
+    cam = distorted_camera(np.zeros(5))
+    assert not cam.has_distortion
+    img = np.random.default_rng(0).integers(0, 256, (cam.height, cam.width, 3)).astype(np.uint8)
+    und = Undistorter(cam)
+    assert np.array_equal(und(img), img) and np.array_equal(und(img[..., 0], nearest=True), img[..., 0])
+    mask = (img[..., 0] > 128).astype(np.uint8)
+    assert np.array_equal(observe(cam, mask=mask, edges=mask).skin, mask)
+
+
+# ----------------------------------------------------------------------------- RGB frames -> tracker
+# An excerpt where the hand moves fast (about 5-6 mm per frame at the reference points), so that
+# standing still at the first pose would be far off by its end.
+RGB_START, RGB_FRAMES = 96, 6
+
+
+@pytest.fixture(scope="module")
+def rgb_sequence(cpu, model):
+    from taichand.synth import SyntheticSequence, default_rig
+
+    seq = SyntheticSequence(model, default_rig(4, 160, 120), num_frames=360)
+    return seq, [seq.scene.rgb(seq.poses[RGB_START + n]) for n in range(RGB_FRAMES)]
+
+
+def test_tracker_tracks_rgb_frames(rgb_sequence, model):
+    """Tracker.track(images=...): skin detection and Canny on shaded synthetic frames over textured
+    backgrounds, no masks, at a small budget from the true first pose."""
+    from taichand.cues import skin_map
+    from taichand.tracker import TRACKING, Tracker, TrackerSettings
+
+    seq, frames = rgb_sequence
+    truth = seq.poses[RGB_START:RGB_START + RGB_FRAMES]
+    for img, cam in zip(frames[0], seq.rig):
+        assert img.shape == (cam.height, cam.width, 3) and skin_map(img).sum() > 200  # the skin box finds the hand
+    tr = Tracker(model, seq.rig, TrackerSettings(particles=16, generations=8, tile=32), init_pose=truth[0])
+    est = [tr.track(images=f) for f in frames]
+    assert [e.status for e in est] == [TRACKING] * RGB_FRAMES
+    assert all(e.score is not None and np.isfinite(e.score) and "observe" in e.timings for e in est)
+    ref = model.reference_points(truth)
+    err = np.array([np.linalg.norm(e.reference_points - r, axis=-1).mean() for e, r in zip(est, ref)])
+    hold = np.linalg.norm(ref - ref[0], axis=-1).mean(axis=1)  # error of never moving off the first pose
+    # Measured (mm, frames 96-101): seed 0 (this test) 0.4 3.4 4.7 5.1 6.6 4.5; seeds 0-2 at most 7.9;
+    # standing still 0 4.8 10.2 16.1 22.4 28.8. The bound is about 2x the worst seed and half of
+    # standing still at the end, so a tracker that does not follow the frames fails it.
+    assert err.max() < 15.0, err
+    assert err[-1] < 0.5 * hold[-1], (err, hold)
