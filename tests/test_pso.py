@@ -44,6 +44,30 @@ def test_matches_numpy_reference_in_distribution(arch, f, bound):
     assert ours.min() < ref.max() and ref.min() < ours.max()
 
 
+@pytest.mark.parametrize("f, bound", [(sphere, 5.12), (rastrigin, 5.12)])
+def test_matches_numpy_reference_exactly(arch, f, bound):
+    """The same equations and the same counter-based random stream in numpy float32
+    (tests/reference/pso_ref.py): the same swarm, generation by generation."""
+    rng = np.random.default_rng(3)
+    lo, hi = -bound * rng.uniform(0.5, 1.0, D), bound * rng.uniform(0.5, 1.0, D)
+    Pn, G, seed = 16, 12, 9
+    gx, gscore, history, trail = pso_ref.minimize_same_stream(f, lo, hi, Pn, G, seed)
+    sw = Swarm(Pn, D, lo, hi, max_generations=G)
+    scores = ti.ndarray(ti.f32, (Pn,))
+    sw.reset_uniform(seed)
+    for g in range(G):
+        scores.from_numpy(np.asarray(f(sw.x.to_numpy().astype(np.float64)), np.float32))
+        sw.tell(scores)
+        if g < G - 1:
+            sw.step()
+            np.testing.assert_allclose(sw.x.to_numpy(), trail[g], rtol=1e-5, atol=1e-5, err_msg=f"generation {g}")
+    res = sw.result()
+    np.testing.assert_allclose(res.history, history, rtol=1e-5)
+    np.testing.assert_allclose(res.x, gx, rtol=1e-5, atol=1e-5)
+    assert res.score == pytest.approx(float(gscore), rel=1e-5)
+    assert not np.allclose(trail[0], trail[-1])  # the swarm moved: the comparison covered real steps
+
+
 def test_bounds_never_left_and_history_monotone(arch):
     rng = np.random.default_rng(0)
     lo, hi = -rng.uniform(0.5, 3, D), rng.uniform(0.5, 3, D)

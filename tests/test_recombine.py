@@ -113,7 +113,15 @@ def test_one_launch_generation_matches_separate_calls(arch, model):
                     rec.propose()
                     swarm.step()
                     rec.inject()
-        runs.append((swarm.x.to_numpy(), swarm.pbest_score.to_numpy(), swarm.result().history, rec.changed))
+        res = swarm.result()
+        runs.append((swarm.x.to_numpy(), swarm.pbest_score.to_numpy(), res.history, rec.changed))
+        # The global best's position scores what the swarm says it scored.
+        x = swarm.x.to_numpy()
+        x[0] = res.x
+        obj.renderer.set_poses(x)
+        obj.evaluate()
+        assert obj.scores()[0] == pytest.approx(res.score, rel=1e-5)
     for a, b in zip(*runs):  # equal up to the order of the reduction's atomic float additions
         assert np.allclose(a, b, rtol=1e-5, atol=1e-5)
-    assert runs[0][2][-1] <= runs[0][2][0]
+    assert runs[0][2][-1] < runs[0][2][0]  # three generations improved on the start
+    assert runs[0][3] == 1  # and recombination took a finger from another particle (the path ran)

@@ -5,6 +5,8 @@ import pytest
 from taichand import pose as P
 from taichand.cues import Observation
 from taichand.metrics import summarize
+from taichand.objective import Objective
+from taichand.render import TileRenderer
 from taichand.synth import SyntheticSequence, default_rig, motion, view_subset
 from taichand.tracker import LOST, REINITIALIZED, TRACKING, Tracker, TrackerSettings, triangulate
 
@@ -32,13 +34,23 @@ def test_tracks_excerpt_from_true_start(seq, model):
     assert (tiles.skin != host.skin).mean() < 0.01 and np.abs(tiles.dist - host.dist).max() < 0.1
     assert tiles.skin.sum() > 0.1 * V * S * S  # the hand fills its boxes
     err = summarize(np.array([e.reference_points for e in est]), model.reference_points(seq.poses[:25]))
-    # Measured 2.0-2.1 mm over seeds 0-2 at this budget (2.6-3.1 before the search additions); the bound leaves margin.
-    assert err.mean_mm < 6.0, err.mean_mm
+    # Measured 1.87, 2.05, 2.37, 1.96 mm for seeds 0-3 at this budget (commit 206334d, after the
+    # buffer rewrite); 4 mm is 1.7x the worst of them.
+    assert err.mean_mm < 4.0, err.mean_mm
     assert all(e.status == TRACKING for e in est)
     e = est[-1]
     assert e.pose.shape == (27,) and e.keypoints.shape == (21, 3) and e.reference_points.shape == (6, 3)
     assert len(e.generation_scores) == 12 and np.all(np.diff(e.generation_scores) <= 0)
     assert e.score == pytest.approx(e.generation_scores[-1])
+    # The reported score is E of the reported pose: scored again, alone, against the same tiles
+    # (catches a global best whose position and score come from different particles).
+    r = TileRenderer(model, 1, V, S)
+    r.set_views(tiles.cameras)
+    obj = Objective(r, tr.settings.objective)
+    obj.set_observation(tiles.skin, tiles.dist, tiles.in_view.astype(np.float32))
+    r.set_poses(e.pose[None])
+    obj.evaluate()
+    assert obj.scores()[0] == pytest.approx(e.score, rel=2e-3, abs=1e-3)
     assert {"roi", "optimize", "total"} <= set(e.timings)
     assert np.isclose(np.linalg.norm(e.pose[3:7]), 1.0)
 

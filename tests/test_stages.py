@@ -1,0 +1,66 @@
+"""Stages run alone on buffers a test fills (taichand/buffers.py), against the numpy references.
+
+No renderer or objective object is involved: the test writes the arrays a stage reads and calls
+the stage's module-level kernel, as any replacement of a neighbouring stage would."""
+import numpy as np
+import taichi as ti
+
+from taichand import fk
+from taichand.buffers import ModelBuffers, ObservationBuffers, PoseBuffers, RasterBuffers, ScoreBuffers
+from taichand.camera import CameraRig
+from taichand.objective import ObjectiveSettings, reduce_kernel
+
+from .conftest import sample_poses, tile_cameras
+from .reference.objective_ref import objective as objective_ref, part_sums as part_sums_ref
+from .reference.render_ref import render_batch
+
+
+def test_forward_kinematics_alone(arch, model):
+    poses = sample_poses(np.random.default_rng(4), 5, sigma_scale=2.0)
+    tables, batch = ModelBuffers.allocate(), PoseBuffers.allocate(5)
+    tables.upload(model)
+    batch.poses.from_numpy(poses.astype(np.float32))
+    fk.forward_kinematics(tables.joint_table, tables.joint_fixed, *batch)
+    np.testing.assert_allclose(batch.joints.to_numpy(), model.joint_transforms(poses), atol=2e-3)
+
+
+def test_reduction_alone_on_the_reference_renderers_atlas(arch, model):
+    """Sums, part sums and E from an atlas the numpy ray caster drew, written into the buffers by
+    hand (every bin marked non-empty, since no set-up stage ran)."""
+    rng = np.random.default_rng(17)
+    P_, S = 3, 24
+    poses = sample_poses(rng, P_, sigma_scale=1.5)
+    cams = tile_cameras(model, poses[0], CameraRig.ring(2, width=160, height=120), S)
+    depth, normal, prim = render_batch(model, poses, cams)
+    V = len(cams)
+    skin = (rng.uniform(size=(V, S, S)) < 0.4).astype(np.float32)
+    skin[:, 6:18, 6:18] = 1.0
+    dist = rng.uniform(0, 8, (V, S, S)).astype(np.float32)
+    settings = ObjectiveSettings(part_sums=True)
+
+    tables = ModelBuffers.allocate()
+    tables.upload(model)
+    raster = RasterBuffers.allocate(P_, V, S, S)
+    raster.depth.from_numpy(np.where(np.isfinite(depth), depth, 1e30).astype(np.float32))
+    raster.normal.from_numpy(normal.astype(np.float32))
+    raster.prim_id.from_numpy(prim.astype(np.int32))
+    raster.bin_count.from_numpy(np.ones(raster.bin_count.shape, np.int32))
+    obs = ObservationBuffers.allocate(V, S, S)
+    obs.skin.from_numpy(skin)
+    obs.dist.from_numpy(np.minimum(dist, settings.dist_clamp))
+    obs.view_stats.from_numpy(np.stack([skin.sum(axis=(1, 2)), np.ones(V)], axis=1).astype(np.float32))
+    scores = ScoreBuffers.allocate(P_, V)
+    pose_batch = PoseBuffers.allocate(P_)
+    pose_batch.poses.from_numpy(poses.astype(np.float32))
+    params = np.asarray(settings.params(1.0))
+    params_nd = ti.ndarray(ti.f32, params.shape)
+    params_nd.from_numpy(params)
+    reduce_kernel(tables.prim_table, raster.bin_count, raster.depth, raster.normal, raster.prim_id, *obs, *scores,
+                  pose_batch.poses, params_nd)
+
+    E_ref, sums_ref = objective_ref(prim, normal, depth, skin, dist, poses, settings)
+    parts_ref = part_sums_ref(prim, normal, depth, skin, dist, model.primitive_part, settings)
+    assert sums_ref[..., 2].min() > 0 and (prim >= 0).sum() > 300  # edges and silhouettes were there
+    np.testing.assert_allclose(scores.sums.to_numpy(), sums_ref, rtol=1e-4, atol=1e-3)
+    np.testing.assert_allclose(scores.part_sums.to_numpy(), parts_ref, rtol=1e-4, atol=1e-3)
+    np.testing.assert_allclose(scores.E.to_numpy(), E_ref, rtol=1e-4)
