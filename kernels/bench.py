@@ -323,20 +323,25 @@ def bench_startup(arch):
     sizes in the same process; then the 2-frame ``apps.track`` command, cold and warm."""
     import tempfile
 
+    from kernels.startup import cache_entries
+
     out = []
     root = Path(__file__).resolve().parents[1]
     with tempfile.TemporaryDirectory(prefix="taichand-startup-") as tmp:
         env = {**os.environ, "TI_OFFLINE_CACHE_FILE_PATH": str(Path(tmp) / "cache"), "PYTHONUNBUFFERED": "1"}
         for cache in ("empty", "warm"):
             res = Path(tmp) / f"{cache}.json"
+            before = cache_entries(Path(tmp) / "cache")
             t0 = time.perf_counter()
             subprocess.run([sys.executable, "-m", "kernels.startup", "--arch", arch, "--out", str(res)], cwd=root,
                            env=env, check=True)
             rec = json.loads(res.read_text())
+            rec["kernels_compiled"] = cache_entries(Path(tmp) / "cache") - before
             out.append({"kernel": "startup", "arch": arch, "cache": cache, "process_s": time.perf_counter() - t0,
                         "tiles_per_second": None, **rec})
             print(f"  startup   {arch:6s} {cache} cache: process start to first frame {rec['process_to_first_frame_s']:.1f} s "
-                  f"(import {rec['import_s']:.2f} s, init {rec['init_s']:.2f} s)", flush=True)
+                  f"(import {rec['import_s']:.2f} s, init {rec['init_s']:.2f} s); the process compiled "
+                  f"{rec['kernels_compiled']} kernels", flush=True)
         cmd = [sys.executable, "-m", "apps.track", "--arch", arch, "--frames", "2", "--particles", "32", "--generations",
                "10", "--views", "4", "--save", str(Path(tmp) / "run.rrd"), "--out", str(Path(tmp) / "poses.jsonl")]
         env["TI_OFFLINE_CACHE_FILE_PATH"] = str(Path(tmp) / "cache-command")

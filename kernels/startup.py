@@ -4,8 +4,9 @@ Times, in this process: importing taichand, initializing the backend, making the
 observations, building a tracker and tracking its first multiframe; then, in the same process, a
 tracker with each size changed (particles, generations, tile, views, hand dimensions) and its
 first multiframe. For each step it counts the kernels Taichi instantiated (``Kernel.materialize``
-of a new signature: a compile, or a load from the offline cache) and the kernels it compiled
-(new entries in the offline cache directory, which Taichi writes for every kernel it compiles).
+of a new signature: a compile, or a load from the offline cache; none means nothing was even
+looked up). How many of a process's kernels were compiled rather than loaded shows in the offline
+cache, which Taichi writes when the process ends: the parent counts its entries around each run.
 
   python -m kernels.startup --arch cpu --out startup.json   # TI_OFFLINE_CACHE_FILE_PATH picks the cache
 """
@@ -33,13 +34,17 @@ CHANGES = (
 )
 
 
-class KernelCounter:
-    """Counts kernel instantiations (Kernel.materialize of a new key) and offline-cache entries."""
+def cache_entries(cache_dir: Path) -> int:
+    """Compiled kernels in a Taichi offline cache directory (one .tic file each)."""
+    return len(list(Path(cache_dir).glob("**/*.tic"))) if Path(cache_dir).exists() else 0
 
-    def __init__(self, cache_dir: Path):
+
+class KernelCounter:
+    """Counts kernel instantiations (Kernel.materialize of a new key)."""
+
+    def __init__(self):
         from taichi.lang import kernel_impl
 
-        self.cache_dir = cache_dir
         self.instantiated = 0
         original = kernel_impl.Kernel.materialize
         counter = self
@@ -51,12 +56,6 @@ class KernelCounter:
             return original(kernel, key, args, arg_features)
 
         kernel_impl.Kernel.materialize = materialize
-
-    def cache_entries(self) -> int:
-        return len(list(self.cache_dir.glob("**/*.tic"))) if self.cache_dir.exists() else 0
-
-    def mark(self) -> tuple[int, int, float]:
-        return self.instantiated, self.cache_entries(), time.perf_counter()
 
 
 def track_first_frame(settings: dict, model_kwargs: dict | None = None) -> dict:
@@ -98,20 +97,18 @@ def main(argv=None) -> int:
     import taichi as ti
 
     cache_dir = Path(ti.lang.impl.current_cfg().offline_cache_file_path)
-    counter = KernelCounter(cache_dir)
-    result = {"arch": args.arch, "cache_dir": str(cache_dir), "cache_entries_at_start": counter.cache_entries(),
-              "import_s": t_import, "init_s": t_init, "steps": []}
+    counter = KernelCounter()
+    result = {"arch": args.arch, "cache_dir": str(cache_dir), "import_s": t_import, "init_s": t_init, "steps": []}
 
     def step(name, settings, hand=None):
-        n0, c0, _ = counter.mark()
+        n0 = counter.instantiated
         rec = {"name": name, **{k: v for k, v in settings.items()}, "hand": hand}
         rec.update(track_first_frame(settings, hand))
-        n1, c1, _ = counter.mark()
-        rec.update(kernels_instantiated=n1 - n0, kernels_compiled=c1 - c0)
+        rec["kernels_instantiated"] = counter.instantiated - n0
         result["steps"].append(rec)
         print(f"  {name:48s} tracker + first frame {rec['tracker_and_first_frame_s']:6.2f} s "
-              f"(synthetic frames {rec['synth_s']:.2f} s): {rec['kernels_instantiated']} kernels instantiated, "
-              f"{rec['kernels_compiled']} compiled", flush=True)
+              f"(synthetic frames {rec['synth_s']:.2f} s): {rec['kernels_instantiated']} kernels instantiated",
+              flush=True)
 
     step("first tracker " + ", ".join(f"{k} {v}" for k, v in BASE.items()), BASE)
     result["process_to_first_frame_s"] = time.perf_counter() - T_START
@@ -119,7 +116,6 @@ def main(argv=None) -> int:
         for name, change in CHANGES:
             settings = {**BASE, **{k: v for k, v in change.items() if k != "hand"}}
             step(name, settings, change.get("hand"))
-    result["cache_entries_at_end"] = counter.cache_entries()
     args.out.write_text(json.dumps(result, indent=1))
     return 0
 

@@ -25,6 +25,13 @@ vec3 = ti.math.vec3
 ivec4 = ti.math.ivec4
 vec8 = ti.types.vector(8, ti.f32)
 
+@ti.func
+def pixel(V, H, W, p, v, i, j):
+    """Flat index of atlas pixel (p, v, i, j) in RasterBuffers' depth / normal / prim_id, from the
+    atlas size (``RasterBuffers.dims``, read once into locals by the caller)."""
+    return ((p * V + v) * H + i) * W + j
+
+
 #: Culling bin edge (pixels). A constant of the kernels, not a setting: every bin loop unrolls on it.
 BIN = 8
 #: Sums per (particle, view): sum r_s, sum (o_s XOR r_s), sum r_e, sum o_d r_e (Eq. 4).
@@ -37,8 +44,8 @@ J_PARENT, J_ABDUCTION, J_FLEXION = 0, 1, 2
 K_JOINT, K_KIND, K_CAPPED, K_PART = 0, 1, 2, 3
 
 # Entries of ObjectiveBuffers.params (objective settings as data: no recompile when they change).
-O_EPS, O_LAM, O_LAM_K, O_CLAMP, O_COS_EDGE, O_DEPTH_EDGE, O_NEAR, O_PART_SUMS = range(8)
-NUM_OBJECTIVE_PARAMS = 8
+O_EPS, O_LAM, O_LAM_K, O_CLAMP, O_COS_EDGE, O_DEPTH_EDGE, O_NEAR = range(7)
+NUM_OBJECTIVE_PARAMS = 7
 
 
 class ModelBuffers(NamedTuple):
@@ -106,8 +113,13 @@ class RasterBuffers(NamedTuple):
     rect: (P, V, K) ivec4 the primitive's screen box i0, i1, j0, j1 (inclusive; empty if i0 > i1).
     bin_count: (P, V, BY, BX) i32 and bin_list: (P, V, BY, BX, K) i32 the primitives whose boxes
         meet each 8 x 8 bin, in ascending order.
-    depth: (P, V, H, W) f32 mm along the ray (1e30 where empty). normal: (P, V, H, W) vec3 unit
-        world normal (unwritten where empty). prim_id: (P, V, H, W) i32 front primitive, -1 empty.
+    dims: (4,) i32 the atlas size P, V, H, W.
+    depth: (P V H W,) f32 mm along the ray (1e30 where empty). normal: (P V H W,) vec3 unit world
+        normal (unwritten where empty). prim_id: (P V H W,) i32 front primitive, -1 where empty.
+        The atlas is stored flat, pixel (p, v, i, j) at ((p V + v) H + i) W + j (:func:`pixel`);
+        with the strides in locals a 4-neighbour is one add away, where a 4-D ndarray recomputes
+        the index from its runtime shape at every access (a stencil read 7.1-7.3 ms as 4-D ndarray,
+        2.9-3.0 ms flat, 1.2-1.5 ms as a fixed-size field; 128 x 4 x 64 x 64, this machine).
     """
 
     quadric: ti.Ndarray
@@ -115,6 +127,7 @@ class RasterBuffers(NamedTuple):
     rect: ti.Ndarray
     bin_count: ti.Ndarray
     bin_list: ti.Ndarray
+    dims: ti.Ndarray
     depth: ti.Ndarray
     normal: ti.Ndarray
     prim_id: ti.Ndarray
@@ -123,16 +136,23 @@ class RasterBuffers(NamedTuple):
     def allocate(cls, num_poses: int, num_views: int, height: int, width: int) -> "RasterBuffers":
         P, V, H, W, K = num_poses, num_views, height, width, NUM_PRIMITIVES
         BY, BX = -(-H // BIN), -(-W // BIN)
+        N = P * V * H * W
+        dims = ti.ndarray(ti.i32, (4,))
+        dims.from_numpy(np.array([P, V, H, W], np.int32))
         return cls(ti.ndarray(mat4, (P, V, K)), ti.ndarray(vec8, (P, V, K)), ti.ndarray(ivec4, (P, V, K)),
-                   ti.ndarray(ti.i32, (P, V, BY, BX)), ti.ndarray(ti.i32, (P, V, BY, BX, K)),
-                   ti.ndarray(ti.f32, (P, V, H, W)), ti.ndarray(vec3, (P, V, H, W)), ti.ndarray(ti.i32, (P, V, H, W)))
+                   ti.ndarray(ti.i32, (P, V, BY, BX)), ti.ndarray(ti.i32, (P, V, BY, BX, K)), dims,
+                   ti.ndarray(ti.f32, (N,)), ti.ndarray(vec3, (N,)), ti.ndarray(ti.i32, (N,)))
+
+    def atlas_shape(self) -> tuple[int, int, int, int]:
+        return tuple(int(x) for x in self.dims.to_numpy())
 
 
 class ObservationBuffers(NamedTuple):
     """The observation tiles of one multiframe.
 
-    skin: (V, H, W) f32 o_s, 0 / 1. dist: (V, H, W) f32 o_d, distance to the nearest observed edge
-    in tile pixels, clamped. view_stats: (V, 2) f32 sum o_s and the view's weight in Eq. 3.
+    skin: (V H W,) f32 o_s, 0 / 1. dist: (V H W,) f32 o_d, distance to the nearest observed edge
+    in tile pixels, clamped; both flat like the atlas, tile pixel (v, i, j) at (v H + i) W + j.
+    view_stats: (V, 2) f32 sum o_s and the view's weight in Eq. 3.
     """
 
     skin: ti.Ndarray
@@ -141,8 +161,8 @@ class ObservationBuffers(NamedTuple):
 
     @classmethod
     def allocate(cls, num_views: int, height: int, width: int) -> "ObservationBuffers":
-        return cls(ti.ndarray(ti.f32, (num_views, height, width)), ti.ndarray(ti.f32, (num_views, height, width)),
-                   ti.ndarray(ti.f32, (num_views, 2)))
+        n = num_views * height * width
+        return cls(ti.ndarray(ti.f32, (n,)), ti.ndarray(ti.f32, (n,)), ti.ndarray(ti.f32, (num_views, 2)))
 
 
 class ScoreBuffers(NamedTuple):

@@ -25,15 +25,15 @@ def generation_kernel(joint_table: I32_2D, joint_fixed: ti.types.ndarray(dtype=m
                       view_from_world: ti.types.ndarray(dtype=mat4, ndim=1), intrinsics: F32_2D,
                       quadric: ti.types.ndarray(dtype=mat4, ndim=3), zw_rows: ti.types.ndarray(dtype=vec8, ndim=3),
                       rect: ti.types.ndarray(dtype=ivec4, ndim=3), bin_count: ti.types.ndarray(dtype=ti.i32, ndim=4),
-                      bin_list: ti.types.ndarray(dtype=ti.i32, ndim=5), depth: ti.types.ndarray(dtype=ti.f32, ndim=4),
-                      normal: ti.types.ndarray(dtype=vec3, ndim=4), prim_id: ti.types.ndarray(dtype=ti.i32, ndim=4),
-                      skin: ti.types.ndarray(dtype=ti.f32, ndim=3), dist: ti.types.ndarray(dtype=ti.f32, ndim=3),
+                      bin_list: ti.types.ndarray(dtype=ti.i32, ndim=5), dims: I32_1D,
+                      depth: F32_1D, normal: ti.types.ndarray(dtype=vec3, ndim=1), prim_id: I32_1D,
+                      skin: F32_1D, dist: F32_1D,
                       view_stats: F32_2D, sums: ti.types.ndarray(dtype=ti.f32, ndim=3),
                       part_sums: ti.types.ndarray(dtype=ti.f32, ndim=4), E: F32_1D, params: F32_1D,
                       v: F32_2D, pbest: F32_2D, pbest_score: F32_1D, box: F32_2D, best: F32_1D,
                       proposal: F32_1D, choice: I32_1D, predicted: F32_1D, total: F32_2D,
                       g: ti.i32, seed: ti.u32, K: ti.f32, c1: ti.f32, c2: ti.f32, step: ti.i32,
-                      cull: ti.template(), bins: ti.template()):
+                      cull: ti.template(), bins: ti.template(), parts: ti.template()):
     """Evaluate, tell and (``step`` = 1) propose, Eq. 6-7 and inject. Arguments: the objective's
     :func:`taichand.objective.evaluation_args`, the swarm's buffers but ``x`` (= ``poses``),
     the recombination buffers, then the step's scalars (:meth:`Swarm.step_args`)."""
@@ -43,8 +43,8 @@ def generation_kernel(joint_table: I32_2D, joint_fixed: ti.types.ndarray(dtype=m
     rec = ti.static(RecombinationBuffers(proposal, choice, predicted, total))
     evaluation_loops(ti.static(ModelBuffers(joint_table, joint_fixed, prim_table, prim_shape)),
                      ti.static(PoseBuffers(poses, joints)), ti.static(ViewBuffers(view_from_world, intrinsics)),
-                     ti.static(RasterBuffers(quadric, zw_rows, rect, bin_count, bin_list, depth, normal, prim_id)),
-                     obs, scores, params, cull, bins)
+                     ti.static(RasterBuffers(quadric, zw_rows, rect, bin_count, bin_list, dims, depth, normal, prim_id)),
+                     obs, scores, params, cull, bins, parts)
     tell_loops(sw, E, g)
     propose_loop(sw, scores, obs, rec, params, step)
     step_loop(sw, seed, g, K, c1, c2, step)
@@ -77,6 +77,6 @@ class HandSearch:
         sw = self.swarm
         sw.check_generation()
         generation_kernel(*self.objective.args(), *sw.buffers[1:], *self._rec, *sw.step_args(), int(bool(step)),
-                          self._cull, self._bins)
+                          self._cull, self._bins, bool(self.objective.settings.part_sums))
         if step:
             sw.generation += 1

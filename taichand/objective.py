@@ -20,8 +20,8 @@ import taichi as ti
 
 from .backend import light_loops_serial
 from .buffers import (BIN, K_PART, NUM_OBJECTIVE_PARAMS, NUM_PARTS, NUM_SUMS, O_CLAMP, O_COS_EDGE, O_DEPTH_EDGE,
-                      O_EPS, O_LAM, O_LAM_K, O_NEAR, O_PART_SUMS, ModelBuffers, ObservationBuffers, PoseBuffers, RasterBuffers,
-                      ScoreBuffers, ViewBuffers, ivec4, mat4, vec3, vec8)
+                      O_EPS, O_LAM, O_LAM_K, O_NEAR, ModelBuffers, ObservationBuffers, PoseBuffers, RasterBuffers,
+                      ScoreBuffers, ViewBuffers, ivec4, mat4, pixel, vec3, vec8)
 from .fk import joints_loop
 from .pose import index as pose_index
 from .render import TileRenderer, render_loops, setup_loops
@@ -81,42 +81,44 @@ class ObjectiveSettings:
     def params(self, near: float) -> np.ndarray:
         """The settings as the kernels read them (:data:`taichand.buffers.O_EPS` ...)."""
         out = np.zeros(NUM_OBJECTIVE_PARAMS, np.float32)
-        out[[O_EPS, O_LAM, O_LAM_K, O_CLAMP, O_COS_EDGE, O_DEPTH_EDGE, O_NEAR, O_PART_SUMS]] = (
+        out[[O_EPS, O_LAM, O_LAM_K, O_CLAMP, O_COS_EDGE, O_DEPTH_EDGE, O_NEAR]] = (
             self.eps, self.lam, self.lam_k, self.dist_clamp, math.cos(math.radians(self.edge_angle_deg)),
-            self.edge_depth_mm, near, float(self.part_sums))
+            self.edge_depth_mm, near)
         return out
 
 
 # ---------------------------------------------------------------------- rendered edges
 @ti.func
-def is_edge(r: ti.template(), p, v, i, j, cos_t, depth_t) -> ti.i32:
-    """Whether atlas pixel (p, v, i, j) is a rendered edge r_e."""
-    H, W = r.prim_id.shape[2], r.prim_id.shape[3]
-    k = r.prim_id[p, v, i, j]
+def is_edge(r: ti.template(), H, W, q, i, j, cos_t, depth_t) -> ti.i32:
+    """Whether atlas pixel (i, j) of a tile, at flat index q (:func:`taichand.buffers.pixel`), is a
+    rendered edge r_e; H x W the tile size."""
+    k = r.prim_id[q]
     e = 0
     if k >= 0:
-        n = r.normal[p, v, i, j]
-        d = r.depth[p, v, i, j]
+        n = r.normal[q]
+        d = r.depth[q]
         for t in ti.static(range(4)):
             ni = i + ti.static(_NEIGHBOURS[t][0])
             nj = j + ti.static(_NEIGHBOURS[t][1])
             if ni >= 0 and ni < H and nj >= 0 and nj < W:
-                kn = r.prim_id[p, v, ni, nj]
+                qn = q + ti.static(_NEIGHBOURS[t][0]) * W + ti.static(_NEIGHBOURS[t][1])
+                kn = r.prim_id[qn]
                 if kn < 0:
                     e = 1
                 elif kn != k:
-                    if n.dot(r.normal[p, v, ni, nj]) < cos_t or ti.abs(d - r.depth[p, v, ni, nj]) > depth_t:
+                    if n.dot(r.normal[qn]) < cos_t or ti.abs(d - r.depth[qn]) > depth_t:
                         e = 1
     return e
 
 
 @ti.kernel
-def _edge_map(depth: ti.types.ndarray(dtype=ti.f32, ndim=4), normal: ti.types.ndarray(dtype=vec3, ndim=4),
-              prim_id: ti.types.ndarray(dtype=ti.i32, ndim=4), out: ti.types.ndarray(dtype=ti.u8, ndim=4),
-              cos_t: ti.f32, depth_t: ti.f32):
-    r = ti.static(RasterBuffers(None, None, None, None, None, depth, normal, prim_id))
+def _edge_map(dims: ti.types.ndarray(dtype=ti.i32, ndim=1), depth: ti.types.ndarray(dtype=ti.f32, ndim=1),
+              normal: ti.types.ndarray(dtype=vec3, ndim=1), prim_id: ti.types.ndarray(dtype=ti.i32, ndim=1),
+              out: ti.types.ndarray(dtype=ti.u8, ndim=4), cos_t: ti.f32, depth_t: ti.f32):
+    r = ti.static(RasterBuffers(None, None, None, None, None, dims, depth, normal, prim_id))
+    V, H, W = dims[1], dims[2], dims[3]
     for p, v, i, j in ti.ndrange(out.shape[0], out.shape[1], out.shape[2], out.shape[3]):
-        out[p, v, i, j] = ti.u8(is_edge(r, p, v, i, j, cos_t, depth_t))
+        out[p, v, i, j] = ti.u8(is_edge(r, H, W, pixel(V, H, W, p, v, i, j), i, j, cos_t, depth_t))
 
 
 class EdgeDetector:
@@ -133,7 +135,7 @@ class EdgeDetector:
         r = self.r
         if self._map is None:
             self._map = ti.ndarray(ti.u8, (r.P, r.V, r.H, r.W))
-        _edge_map(r.raster.depth, r.raster.normal, r.raster.prim_id, self._map, self.cos_t, self.depth_t)
+        _edge_map(r.raster.dims, r.raster.depth, r.raster.normal, r.raster.prim_id, self._map, self.cos_t, self.depth_t)
         return self._map.to_numpy()
 
 
@@ -141,7 +143,7 @@ class EdgeDetector:
 @ti.kernel
 def _upload_observation(skin: ti.types.ndarray(dtype=ti.f32, ndim=3), dist: ti.types.ndarray(dtype=ti.f32, ndim=3),
                         weight: ti.types.ndarray(dtype=ti.f32, ndim=1),
-                        obs_skin: ti.types.ndarray(dtype=ti.f32, ndim=3), obs_dist: ti.types.ndarray(dtype=ti.f32, ndim=3),
+                        obs_skin: ti.types.ndarray(dtype=ti.f32, ndim=1), obs_dist: ti.types.ndarray(dtype=ti.f32, ndim=1),
                         view_stats: ti.types.ndarray(dtype=ti.f32, ndim=2), clamp: ti.f32):
     # One launch per multiframe: tiles thresholded and clamped, weights, per-view sum o_s, one
     # serial pass per view summing in a local (no atomics, no result that depends on their order).
@@ -151,8 +153,9 @@ def _upload_observation(skin: ti.types.ndarray(dtype=ti.f32, ndim=3), dist: ti.t
         for i in range(skin.shape[1]):
             for j in range(skin.shape[2]):
                 s = 1.0 if skin[v, i, j] > 0.5 else 0.0
-                obs_skin[v, i, j] = s
-                obs_dist[v, i, j] = ti.min(dist[v, i, j], clamp)
+                q = (v * skin.shape[1] + i) * skin.shape[2] + j
+                obs_skin[q] = s
+                obs_dist[q] = ti.min(dist[v, i, j], clamp)
                 total += s
         view_stats[v, 0] = total
         view_stats[v, 1] = weight[v]
@@ -160,24 +163,24 @@ def _upload_observation(skin: ti.types.ndarray(dtype=ti.f32, ndim=3), dist: ti.t
 
 # ---------------------------------------------------------------------- reduction and score
 @ti.func
-def reduce_loops(model: ti.template(), obs: ti.template(), r: ti.template(), scores: ti.template(), params: ti.template()):
-    """The Eq. 4 sums of every (pose, view) tile of the atlas (and per hand part when
-    ``params[O_PART_SUMS]`` is set).
+def reduce_loops(model: ti.template(), obs: ti.template(), r: ti.template(), scores: ti.template(), params: ti.template(),
+                 parts: ti.template()):
+    """The Eq. 4 sums of every (pose, view) tile of the atlas (and per hand part with ``parts``:
+    a compile-time switch, since the split costs the plain sums about a fifth of their time).
 
     Only silhouette pixels contribute once sum(o_s XOR r_s) is written as sum(o_s) +
     sum over r_s of (1 - 2 o_s), and only bins that some primitive's box meets can hold
     silhouette, so a thread takes one 8 x 8 bin, skips it when empty, and adds its partial
     sums atomically."""
-    P, V, H, W = r.depth.shape[0], r.depth.shape[1], r.depth.shape[2], r.depth.shape[3]
+    P, V, H, W = r.dims[0], r.dims[1], r.dims[2], r.dims[3]
     cos_t, depth_t = params[O_COS_EDGE], params[O_DEPTH_EDGE]
-    parts = params[O_PART_SUMS] > 0.5
     ti.loop_config(serialize=ti.static(light_loops_serial()))
     for p, v in ti.ndrange(P, V):
         scores.sums[p, v, 0] = 0.0
         scores.sums[p, v, 1] = obs.view_stats[v, 0]
         scores.sums[p, v, 2] = 0.0
         scores.sums[p, v, 3] = 0.0
-        if parts:
+        if ti.static(parts):
             for g, k in ti.ndrange(NUM_PARTS, NUM_SUMS):
                 scores.part_sums[p, v, g, k] = 0.0
     for p, v, by, bx in ti.ndrange(P, V, r.bin_count.shape[2], r.bin_count.shape[3]):
@@ -185,25 +188,28 @@ def reduce_loops(model: ti.template(), obs: ti.template(), r: ti.template(), sco
             rs, xo, re, ch = 0.0, 0.0, 0.0, 0.0
             acc = ti.Matrix.zero(ti.f32, NUM_PARTS, NUM_SUMS)
             y0, x0 = by * BIN, bx * BIN
+            tile = pixel(V, H, W, p, v, 0, 0)
             for i in range(y0, ti.min(y0 + BIN, H)):
                 for j in range(x0, ti.min(x0 + BIN, W)):
-                    k = r.prim_id[p, v, i, j]
+                    q = tile + i * W + j
+                    k = r.prim_id[q]
                     if k >= 0:
-                        x1 = 1.0 - 2.0 * obs.skin[v, i, j]
+                        o = (v * H + i) * W + j
+                        x1 = 1.0 - 2.0 * obs.skin[o]
                         e1, c1 = 0.0, 0.0
-                        if is_edge(r, p, v, i, j, cos_t, depth_t):
-                            e1, c1 = 1.0, obs.dist[v, i, j]
+                        if is_edge(r, H, W, q, i, j, cos_t, depth_t):
+                            e1, c1 = 1.0, obs.dist[o]
                         rs += 1.0
                         xo += x1
                         re += e1
                         ch += c1
-                        if parts:
+                        if ti.static(parts):
                             g = model.prim_table[k, K_PART]
                             acc[g, 0] += 1.0
                             acc[g, 1] += x1
                             acc[g, 2] += e1
                             acc[g, 3] += c1
-            if parts:
+            if ti.static(parts):
                 for g, m in ti.static(ti.ndrange(NUM_PARTS, NUM_SUMS)):
                     if acc[g, m] != 0.0:
                         scores.part_sums[p, v, g, m] += acc[g, m]
@@ -229,7 +235,7 @@ def score_loop(poses: ti.template(), obs: ti.template(), scores: ti.template(), 
 @ti.func
 def evaluation_loops(model: ti.template(), pose: ti.template(), views: ti.template(), r: ti.template(),
                      obs: ti.template(), scores: ti.template(), params: ti.template(), cull: ti.template(),
-                     bins: ti.template()):
+                     bins: ti.template(), parts: ti.template()):
     """The whole evaluation as top-level loops of the calling kernel: joint frames, set-up,
     cast, reduce, E. One launch instead of a dozen: on CPUs a launch costs tens of microseconds
     of Python, as much as a small batch's pixels."""
@@ -237,7 +243,7 @@ def evaluation_loops(model: ti.template(), pose: ti.template(), views: ti.templa
     joints_loop(model.joint_table, model.joint_fixed, pose.poses, pose.joints)
     setup_loops(model, pose.joints, views, r, near)
     render_loops(model, views, r, near, cull, bins)
-    reduce_loops(model, obs, r, scores, params)
+    reduce_loops(model, obs, r, scores, params, parts)
     score_loop(pose.poses, obs, scores, params)
 
 
@@ -254,34 +260,36 @@ def evaluate_kernel(joint_table: ti.types.ndarray(dtype=ti.i32, ndim=2), joint_f
                     view_from_world: ti.types.ndarray(dtype=mat4, ndim=1), intrinsics: ti.types.ndarray(dtype=ti.f32, ndim=2),
                     quadric: ti.types.ndarray(dtype=mat4, ndim=3), zw_rows: ti.types.ndarray(dtype=vec8, ndim=3),
                     rect: ti.types.ndarray(dtype=ivec4, ndim=3), bin_count: ti.types.ndarray(dtype=ti.i32, ndim=4),
-                    bin_list: ti.types.ndarray(dtype=ti.i32, ndim=5), depth: ti.types.ndarray(dtype=ti.f32, ndim=4),
-                    normal: ti.types.ndarray(dtype=vec3, ndim=4), prim_id: ti.types.ndarray(dtype=ti.i32, ndim=4),
-                    skin: ti.types.ndarray(dtype=ti.f32, ndim=3), dist: ti.types.ndarray(dtype=ti.f32, ndim=3),
+                    bin_list: ti.types.ndarray(dtype=ti.i32, ndim=5), dims: ti.types.ndarray(dtype=ti.i32, ndim=1),
+                    depth: ti.types.ndarray(dtype=ti.f32, ndim=1), normal: ti.types.ndarray(dtype=vec3, ndim=1),
+                    prim_id: ti.types.ndarray(dtype=ti.i32, ndim=1),
+                    skin: ti.types.ndarray(dtype=ti.f32, ndim=1), dist: ti.types.ndarray(dtype=ti.f32, ndim=1),
                     view_stats: ti.types.ndarray(dtype=ti.f32, ndim=2), sums: ti.types.ndarray(dtype=ti.f32, ndim=3),
                     part_sums: ti.types.ndarray(dtype=ti.f32, ndim=4), E: ti.types.ndarray(dtype=ti.f32, ndim=1),
-                    params: ti.types.ndarray(dtype=ti.f32, ndim=1), cull: ti.template(), bins: ti.template()):
+                    params: ti.types.ndarray(dtype=ti.f32, ndim=1), cull: ti.template(), bins: ti.template(),
+                    parts: ti.template()):
     """Stage kernel: the objective of every pose (arguments as :func:`evaluation_args`)."""
     evaluation_loops(ti.static(ModelBuffers(joint_table, joint_fixed, prim_table, prim_shape)),
                      ti.static(PoseBuffers(poses, joints)), ti.static(ViewBuffers(view_from_world, intrinsics)),
-                     ti.static(RasterBuffers(quadric, zw_rows, rect, bin_count, bin_list, depth, normal, prim_id)),
+                     ti.static(RasterBuffers(quadric, zw_rows, rect, bin_count, bin_list, dims, depth, normal, prim_id)),
                      ti.static(ObservationBuffers(skin, dist, view_stats)), ti.static(ScoreBuffers(sums, part_sums, E)),
-                     params, cull, bins)
+                     params, cull, bins, parts)
 
 
 @ti.kernel
 def reduce_kernel(prim_table: ti.types.ndarray(dtype=ti.i32, ndim=2), bin_count: ti.types.ndarray(dtype=ti.i32, ndim=4),
-                  depth: ti.types.ndarray(dtype=ti.f32, ndim=4), normal: ti.types.ndarray(dtype=vec3, ndim=4),
-                  prim_id: ti.types.ndarray(dtype=ti.i32, ndim=4), skin: ti.types.ndarray(dtype=ti.f32, ndim=3),
-                  dist: ti.types.ndarray(dtype=ti.f32, ndim=3), view_stats: ti.types.ndarray(dtype=ti.f32, ndim=2),
+                  dims: ti.types.ndarray(dtype=ti.i32, ndim=1), depth: ti.types.ndarray(dtype=ti.f32, ndim=1),
+                  normal: ti.types.ndarray(dtype=vec3, ndim=1), prim_id: ti.types.ndarray(dtype=ti.i32, ndim=1), skin: ti.types.ndarray(dtype=ti.f32, ndim=1),
+                  dist: ti.types.ndarray(dtype=ti.f32, ndim=1), view_stats: ti.types.ndarray(dtype=ti.f32, ndim=2),
                   sums: ti.types.ndarray(dtype=ti.f32, ndim=3), part_sums: ti.types.ndarray(dtype=ti.f32, ndim=4),
                   E: ti.types.ndarray(dtype=ti.f32, ndim=1), poses: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                  params: ti.types.ndarray(dtype=ti.f32, ndim=1)):
+                  params: ti.types.ndarray(dtype=ti.f32, ndim=1), parts: ti.template()):
     """Stage kernel: sums and E from a rendered atlas and the observation tiles."""
     model = ti.static(ModelBuffers(None, None, prim_table, None))
-    r = ti.static(RasterBuffers(None, None, None, bin_count, None, depth, normal, prim_id))
+    r = ti.static(RasterBuffers(None, None, None, bin_count, None, dims, depth, normal, prim_id))
     obs = ti.static(ObservationBuffers(skin, dist, view_stats))
     scores = ti.static(ScoreBuffers(sums, part_sums, E))
-    reduce_loops(model, obs, r, scores, params)
+    reduce_loops(model, obs, r, scores, params, parts)
     score_loop(poses, obs, scores, params)
 
 
@@ -323,6 +331,11 @@ class Objective:
         _upload_observation(np.ascontiguousarray(skin), np.ascontiguousarray(dist), w, *self.obs,
                             float(self.settings.dist_clamp))
 
+    def observation_tiles(self) -> tuple[np.ndarray, np.ndarray]:
+        """The observation tiles on the device, read back: skin and distance, (V, H, W) each."""
+        r = self.renderer
+        return (self.obs.skin.to_numpy().reshape(r.V, r.H, r.W), self.obs.dist.to_numpy().reshape(r.V, r.H, r.W))
+
     def args(self) -> tuple:
         """This objective's :func:`evaluation_args`."""
         r = self.renderer
@@ -331,15 +344,16 @@ class Objective:
     def evaluate(self, cull: bool | None = None, schedule: str | None = None) -> None:
         """Render and score every pose in ``renderer.kin.poses``; results in ``result.E`` (device).
         ``schedule``: as :meth:`TileRenderer.render` ("bins" for CPUs, "pixels" for GPUs)."""
-        evaluate_kernel(*self.args(), *self.renderer.resolve(cull, schedule))
+        evaluate_kernel(*self.args(), *self.renderer.resolve(cull, schedule), bool(self.settings.part_sums))
 
     def evaluate_steps(self, cull: bool | None = None, schedule: str | None = None) -> None:
         """:meth:`evaluate` as two launches (FK + set-up + render, then reduce + score), for
         profiling the stages and for checking the fused launch against them."""
         r = self.renderer
         r.render(cull, schedule)
-        reduce_kernel(r.kin.tables.prim_table, r.raster.bin_count, r.raster.depth, r.raster.normal, r.raster.prim_id,
-                      *self.obs, *self.result, r.kin.poses, self.params)
+        reduce_kernel(r.kin.tables.prim_table, r.raster.bin_count, r.raster.dims, r.raster.depth, r.raster.normal,
+                      r.raster.prim_id,
+                      *self.obs, *self.result, r.kin.poses, self.params, bool(self.settings.part_sums))
 
     def scores(self) -> np.ndarray:
         """E (P,) read back to the host."""

@@ -1,10 +1,10 @@
 """The 27-parameter pose vector.
 
-Layout (DESIGN.md): ``[tx, ty, tz, qw, qx, qy, qz]`` (mm; unit quaternion mapping hand to world,
+Layout (docs/design.md): ``[tx, ty, tz, qw, qx, qy, qz]`` (mm; unit quaternion mapping hand to world,
 ``p_world = t + R(q) p_hand``) then for thumb, index, middle, ring, little:
 ``[base flexion, base abduction, middle flexion, distal flexion]`` in radians.
 
-Finger bounds are DESIGN.md's. Thumb bounds are approximate active ranges of motion of the CMC
+Finger bounds are the original brief's (docs/design.md, section 2). Thumb bounds are approximate active ranges of motion of the CMC
 (flexion/extension, abduction), MCP and IP joints as summarized in the hand-model literature
 (Albrecht, Haber & Seidel 2003, the paper's [15], and the clinical range-of-motion tables it cites),
 rounded to 0.05 rad.
@@ -41,7 +41,7 @@ UPPER = np.array(
 LOWER.setflags(write=False)
 UPPER.setflags(write=False)
 
-#: Default per-parameter standard deviations of the per-multiframe perturbation (DESIGN.md).
+#: Default per-parameter standard deviations of the per-multiframe perturbation (docs/design.md, section 4).
 DEFAULT_SIGMA = np.array([10.0] * 3 + [0.1] * 4 + [0.1] * 20, dtype=np.float64)
 DEFAULT_SIGMA.setflags(write=False)
 

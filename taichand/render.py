@@ -29,7 +29,7 @@ import numpy as np
 import taichi as ti
 
 from .backend import current
-from .buffers import (BIN, K_CAPPED, K_JOINT, K_KIND, ModelBuffers, PoseBuffers, RasterBuffers, ViewBuffers, ivec4,
+from .buffers import (BIN, K_CAPPED, pixel, K_JOINT, K_KIND, ModelBuffers, PoseBuffers, RasterBuffers, ViewBuffers, ivec4,
                       mat4, vec3, vec8)
 from .camera import Camera
 from .fk import BatchedKinematics, joints_loop, rigid_inverse
@@ -111,7 +111,7 @@ def dual_box(views: ti.template(), M, v, near):
 def setup_loops(model: ti.template(), joints: ti.template(), views: ti.template(), r: ti.template(), near):
     """Per (pose, view, primitive) quadrics and screen boxes, then the bin lists (two top-level
     loops of the calling kernel). Reads ``joints`` (P, 16); writes ``r``'s set-up buffers."""
-    P, V, H, W = r.quadric.shape[0], r.quadric.shape[1], r.depth.shape[2], r.depth.shape[3]
+    P, V, H, W = r.dims[0], r.dims[1], r.dims[2], r.dims[3]
     for p, v, k in ti.ndrange(P, V, K_PRIM):
         G = views.view_from_world[v] @ joints[p, model.prim_table[k, K_JOINT]]
         Tinv = model.prim_shape[k, 1] @ rigid_inverse(G)
@@ -262,7 +262,7 @@ def ray_y(views: ti.template(), v, i):
 def cast_loop(model: ti.template(), views: ti.template(), r: ti.template(), near, cull: ti.template()):
     """GPU schedule: one thread per pixel; writes ``hit = 3 k + surface`` (or -1) into prim_id and
     the ray parameter s into depth (then :func:`shade_loop`)."""
-    P, V, H, W = r.depth.shape[0], r.depth.shape[1], r.depth.shape[2], r.depth.shape[3]
+    P, V, H, W = r.dims[0], r.dims[1], r.dims[2], r.dims[3]
     for p, v, i, j in ti.ndrange(P, V, H, W):
         dx, dy = ray_x(views, v, j), ray_y(views, v, i)
         best, best_hit = INF, -1
@@ -282,8 +282,9 @@ def cast_loop(model: ti.template(), views: ti.template(), r: ti.template(), near
                                  row_coeffs(r, p, v, k, dy), dx, near)
                 if s < best:
                     best, best_hit = s, 3 * k + surf
-        r.prim_id[p, v, i, j] = best_hit
-        r.depth[p, v, i, j] = best
+        q = pixel(V, H, W, p, v, i, j)
+        r.prim_id[q] = best_hit
+        r.depth[q] = best
 
 
 @ti.func
@@ -292,48 +293,53 @@ def cast_bins_loop(model: ti.template(), views: ti.template(), r: ti.template(),
     over its box within the bin, row coefficients hoisted, then the bin is shaded while hot.
     Per pixel the primitives are still met in ascending order with the same arithmetic, so
     the result is bit-identical to ``cast_loop`` + ``shade_loop``."""
-    P, V, H, W = r.depth.shape[0], r.depth.shape[1], r.depth.shape[2], r.depth.shape[3]
+    P, V, H, W = r.dims[0], r.dims[1], r.dims[2], r.dims[3]
     for p, v, by, bx in ti.ndrange(P, V, r.bin_count.shape[2], r.bin_count.shape[3]):
         y0, x0 = by * BIN, bx * BIN
         y1, x1 = ti.min(y0 + BIN, H) - 1, ti.min(x0 + BIN, W) - 1
+        cx, cy = views.intrinsics[v, 2], views.intrinsics[v, 3]
+        ifx, ify = views.intrinsics[v, 4], views.intrinsics[v, 5]
+        tile = pixel(V, H, W, p, v, 0, 0)
         for i in range(y0, y1 + 1):
             for j in range(x0, x1 + 1):
-                r.prim_id[p, v, i, j] = -1
-                r.depth[p, v, i, j] = INF
+                r.prim_id[tile + i * W + j] = -1
+                r.depth[tile + i * W + j] = INF
         n = r.bin_count[p, v, by, bx]
         for m in range(n):
             k = r.bin_list[p, v, by, bx, m]
             rc = r.rect[p, v, k]
             kind, capped = model.prim_table[k, K_KIND], model.prim_table[k, K_CAPPED]
             for i in range(ti.max(rc[0], y0), ti.min(rc[1], y1) + 1):
-                R = row_coeffs(r, p, v, k, ray_y(views, v, i))
+                R = row_coeffs(r, p, v, k, (ti.f32(i) - cy) * ify)  # = ray_y, hoisted
+                row = tile + i * W
                 for j in range(ti.max(rc[2], x0), ti.min(rc[3], x1) + 1):
-                    s, surf = hit_at(kind, capped, R, ray_x(views, v, j), near)
-                    if s < r.depth[p, v, i, j]:
-                        r.depth[p, v, i, j] = s
-                        r.prim_id[p, v, i, j] = 3 * k + surf
+                    s, surf = hit_at(kind, capped, R, (ti.f32(j) - cx) * ifx, near)  # = ray_x
+                    if s < r.depth[row + j]:
+                        r.depth[row + j] = s
+                        r.prim_id[row + j] = 3 * k + surf
         if n > 0:
             for i in range(y0, y1 + 1):
                 for j in range(x0, x1 + 1):
-                    shade_pixel(views, r, p, v, i, j)
+                    shade_pixel(views, r, p, v, i, j, tile + i * W + j)
 
 
 @ti.func
-def shade_pixel(views: ti.template(), r: ti.template(), p, v, i, j):
-    """Hit -> primitive id, world normal and depth along the ray (one code path for any cast)."""
-    hit = r.prim_id[p, v, i, j]
+def shade_pixel(views: ti.template(), r: ti.template(), p, v, i, j, q):
+    """Hit -> primitive id, world normal and depth along the ray of atlas pixel (p, v, i, j) at
+    flat index q (one code path for either cast)."""
+    hit = r.prim_id[q]
     if hit >= 0:
         k, surf = hit // 3, hit % 3
         dx, dy = ray_x(views, v, j), ray_y(views, v, i)
-        s = r.depth[p, v, i, j]
+        s = r.depth[q]
         n_cam = surface_normal(r, p, v, k, surf, dx, dy, s)
         M = views.view_from_world[v]
-        r.normal[p, v, i, j] = ti.Vector([
+        r.normal[q] = ti.Vector([
             M[0, 0] * n_cam[0] + M[1, 0] * n_cam[1] + M[2, 0] * n_cam[2],
             M[0, 1] * n_cam[0] + M[1, 1] * n_cam[1] + M[2, 1] * n_cam[2],
             M[0, 2] * n_cam[0] + M[1, 2] * n_cam[1] + M[2, 2] * n_cam[2]], ti.f32)
-        r.depth[p, v, i, j] = s * ti.sqrt(dx * dx + dy * dy + 1.0)
-        r.prim_id[p, v, i, j] = k
+        r.depth[q] = s * ti.sqrt(dx * dx + dy * dy + 1.0)
+        r.prim_id[q] = k
 
 
 @ti.func
@@ -341,13 +347,13 @@ def shade_loop(views: ti.template(), r: ti.template()):
     """Shading after the pixel-schedule cast. Only bins that some primitive's box meets can
     hold a hit (the boxes are conservative), so empty bins are skipped; background normals
     are left unwritten (never read; :meth:`TileRenderer.to_numpy` zeroes them)."""
-    H, W = r.depth.shape[2], r.depth.shape[3]
-    for p, v, by, bx in ti.ndrange(r.depth.shape[0], r.depth.shape[1], r.bin_count.shape[2], r.bin_count.shape[3]):
+    P, V, H, W = r.dims[0], r.dims[1], r.dims[2], r.dims[3]
+    for p, v, by, bx in ti.ndrange(P, V, r.bin_count.shape[2], r.bin_count.shape[3]):
         if r.bin_count[p, v, by, bx] > 0:
             y0, x0 = by * BIN, bx * BIN
             for i in range(y0, ti.min(y0 + BIN, H)):
                 for j in range(x0, ti.min(x0 + BIN, W)):
-                    shade_pixel(views, r, p, v, i, j)
+                    shade_pixel(views, r, p, v, i, j, pixel(V, H, W, p, v, i, j))
 
 
 @ti.func
@@ -369,14 +375,14 @@ def render_kernel(joint_table: ti.types.ndarray(dtype=ti.i32, ndim=2), joint_fix
                   view_from_world: ti.types.ndarray(dtype=mat4, ndim=1), intrinsics: ti.types.ndarray(dtype=ti.f32, ndim=2),
                   quadric: ti.types.ndarray(dtype=mat4, ndim=3), zw_rows: ti.types.ndarray(dtype=vec8, ndim=3),
                   rect: ti.types.ndarray(dtype=ivec4, ndim=3), bin_count: ti.types.ndarray(dtype=ti.i32, ndim=4),
-                  bin_list: ti.types.ndarray(dtype=ti.i32, ndim=5), depth: ti.types.ndarray(dtype=ti.f32, ndim=4),
-                  normal: ti.types.ndarray(dtype=vec3, ndim=4), prim_id: ti.types.ndarray(dtype=ti.i32, ndim=4),
-                  near: ti.f32, cull: ti.template(), bins: ti.template()):
+                  bin_list: ti.types.ndarray(dtype=ti.i32, ndim=5), dims: ti.types.ndarray(dtype=ti.i32, ndim=1),
+                  depth: ti.types.ndarray(dtype=ti.f32, ndim=1), normal: ti.types.ndarray(dtype=vec3, ndim=1),
+                  prim_id: ti.types.ndarray(dtype=ti.i32, ndim=1), near: ti.f32, cull: ti.template(), bins: ti.template()):
     """Stage kernel: poses -> joint frames -> set-up -> the atlas (ModelBuffers, PoseBuffers,
     ViewBuffers, RasterBuffers in their field order)."""
     model = ti.static(ModelBuffers(joint_table, joint_fixed, prim_table, prim_shape))
     views = ti.static(ViewBuffers(view_from_world, intrinsics))
-    r = ti.static(RasterBuffers(quadric, zw_rows, rect, bin_count, bin_list, depth, normal, prim_id))
+    r = ti.static(RasterBuffers(quadric, zw_rows, rect, bin_count, bin_list, dims, depth, normal, prim_id))
     joints_loop(joint_table, joint_fixed, poses, joints)
     setup_loops(model, joints, views, r, near)
     render_loops(model, views, r, near, cull, bins)
@@ -454,9 +460,10 @@ class TileRenderer:
                       float(self.settings.near), *self.resolve(cull, schedule))
 
     def to_numpy(self) -> RenderOutput:
-        depth = self.raster.depth.to_numpy()
+        shape = (self.P, self.V, self.H, self.W)
+        depth = self.raster.depth.to_numpy().reshape(shape)
         depth[depth >= INF * 0.5] = np.inf
-        prim = self.raster.prim_id.to_numpy()
-        normal = self.raster.normal.to_numpy()
+        prim = self.raster.prim_id.to_numpy().reshape(shape)
+        normal = self.raster.normal.to_numpy().reshape(shape + (3,))
         normal[prim < 0] = 0.0
         return RenderOutput(depth, normal, prim, prim >= 0)

@@ -182,7 +182,7 @@ def _dist_at(sc: ti.template(), v, i, r, inside, x, cx0, cx1):
 def _tiles_loop(sc: ti.template(), obs: ti.template(), skin: ti.template(), params: ti.template(), clamp):
     """Per tile row: the two frame rows' distances, bilinear samples, threshold / scale and
     clamp, the row's skin sum."""
-    V, S = obs.skin.shape[0], obs.skin.shape[2]
+    V, S = sc.site.shape[0], sc.site.shape[1]
     ti.loop_config(serialize=ti.static(light_loops_serial()))
     for v, i in ti.ndrange(V, S):
         cx0, cy0, cx1, cy1 = _rect(params, v)
@@ -209,15 +209,16 @@ def _tiles_loop(sc: ti.template(), obs: ti.template(), skin: ti.template(), para
                  + fy * ((1.0 - fx) * _dist_at(sc, v, i, 1, in1, x0, cx0, cx1)
                          + fx * _dist_at(sc, v, i, 1, in1, x0 + 1, cx0, cx1)))
             o = 1.0 if s >= 0.5 else 0.0
-            obs.skin[v, i, j] = o
-            obs.dist[v, i, j] = ti.min(d * scale, clamp)
+            q = (v * S + i) * S + j
+            obs.skin[q] = o
+            obs.dist[q] = ti.min(d * scale, clamp)
             total += o
         ti.atomic_add(obs.view_stats[v, 0], total)
 
 
 @ti.kernel
 def sample_kernel(skin: U8_3D, edges: U8_3D, params: F32_2D, column: I32_3D, site: I32_4D, bound: F32_4D,
-                  row_dist: F32_4D, obs_skin: F32_3D, obs_dist: F32_3D, view_stats: F32_2D, intrinsics: F32_2D,
+                  row_dist: F32_4D, obs_skin: F32_1D, obs_dist: F32_1D, view_stats: F32_2D, intrinsics: F32_2D,
                   clamp: ti.f32):
     """Stage kernel: full-frame maps + per-view parameters -> ObservationBuffers and the tile
     cameras' ViewBuffers.intrinsics."""

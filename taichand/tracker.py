@@ -116,7 +116,9 @@ class _Engine:
     def __init__(self, model, cameras: Sequence[Camera], particles: int, tile: int, settings: TrackerSettings,
                  max_generations: int, recombine: bool = False):
         self.renderer = TileRenderer(model, particles, len(cameras), tile)
-        obj_settings = replace(settings.objective, part_sums=settings.objective.part_sums or recombine)
+        # Part sums on for every engine (the wide initial search does not recombine): the main and
+        # the wide search then share one compiled generation kernel.
+        obj_settings = replace(settings.objective, part_sums=True)
         self.objective = Objective(self.renderer, obj_settings)
         self.swarm = Swarm(particles, P.NUM_PARAMS, P.LOWER, P.UPPER, settings.pso, max_generations=max_generations,
                            positions=self.renderer.kin.poses)
@@ -408,4 +410,4 @@ class Tracker:
             return None
         engine, cameras, boxes, in_view = self._last_tiles
         obj = engine.objective
-        return Tiles(obj.obs.skin.to_numpy(), obj.obs.dist.to_numpy(), cameras, boxes, in_view)
+        return Tiles(*obj.observation_tiles(), cameras, boxes, in_view)

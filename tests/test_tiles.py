@@ -28,7 +28,7 @@ def _sampler(model, rig, tile, clamp):
 def _device_tiles(obj, sampler, obs, boxes, weights):
     shape = (sampler.Hmax, sampler.Wmax)
     sampler.sample(stack_maps([o.skin for o in obs], shape), stack_maps([o.edges for o in obs], shape), boxes, weights)
-    return obj.obs.skin.to_numpy(), obj.obs.dist.to_numpy(), obj.obs.view_stats.to_numpy()[:, 0], obj.obs.view_stats.to_numpy()[:, 1]
+    return *obj.observation_tiles(), obj.obs.view_stats.to_numpy()[:, 0], obj.obs.view_stats.to_numpy()[:, 1]
 
 
 def test_device_tiles_match_reference(arch, model):
@@ -84,11 +84,11 @@ def test_no_edges_gives_clamp_and_empty_box_no_skin(cpu, model):
     skin[:, 20:40, 30:60] = 1
     edges = np.zeros_like(skin)
     sampler.sample(skin, edges, [(25, 15, 40), (25, 15, 40)], np.ones(2))
-    assert np.all(obj.obs.dist.to_numpy() == 4.0)
-    s = obj.obs.skin.to_numpy()
+    assert np.all(obj.observation_tiles()[1] == 4.0)
+    s = obj.observation_tiles()[0]
     assert s[0].sum() > 0 and obj.obs.view_stats.to_numpy()[:, 0][0] == s[0].sum()
     sampler.sample(skin, edges, [(500, 500, 30), (-200, 10, 30)], np.zeros(2))  # boxes off the image
-    assert obj.obs.skin.to_numpy().sum() == 0 and np.all(obj.obs.dist.to_numpy() == 4.0)
+    assert obj.observation_tiles()[0].sum() == 0 and np.all(obj.observation_tiles()[1] == 4.0)
 
 
 def test_sampler_rejects_bad_input(cpu, model):
