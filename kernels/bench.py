@@ -7,6 +7,7 @@
   python -m kernels.bench track --arch cpu              # the paper's Table 1 grid, frames per second
   python -m kernels.bench memory --frames 10000         # resident set over a long run
   python -m kernels.bench startup --arch cpu            # fresh processes, empty / warm kernel cache
+  python -m kernels.bench profile --arch cpu            # per-task kernel profile of one evaluation (P 128, V 4, S 64)
   python -m kernels.bench all --arch all --quick
 
 Each timed region runs after a warm-up that excludes compilation and is bracketed by ti.sync();
@@ -317,6 +318,35 @@ def bench_memory(arch, frames):
              "generations": 15, "frames": frames, "rss_mib_at_frame": marks, "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}]
 
 
+def bench_profile(arch, scenes, particles, views, tile, repeats=30):
+    """Taichi's kernel profiler over ``repeats`` evaluations (Objective.evaluate, one launch):
+    the time of each offloaded task (set-up, bin lists, cast, reduction, ...). Needs
+    ``taichand.init(arch, kernel_profiler=True)``, which main() does for this benchmark."""
+    import taichi as ti
+
+    from taichand.objective import Objective
+    from taichand.render import TileRenderer
+
+    sc = scenes(views)
+    tiles = sc.tiles(tile)
+    r = TileRenderer(sc.model, particles, views, tile)
+    r.set_views(tiles.cameras)
+    r.set_poses(sc.poses(particles))
+    obj = Objective(r)
+    obj.set_observation(tiles.skin, tiles.dist)
+    for _ in range(3):
+        obj.evaluate()
+    ti.sync()
+    ti.profiler.clear_kernel_profiler_info()
+    for _ in range(repeats):
+        obj.evaluate()
+    ti.sync()
+    print(f"  profile   {arch:6s} P={particles} V={views} S={tile}, {repeats} evaluations:")
+    ti.profiler.print_kernel_profiler_info()
+    return [{"kernel": "profile", "arch": arch, "particles": particles, "views": views, "tile": tile,
+             "tiles_per_second": None, "repeats": repeats}]
+
+
 def bench_startup(arch):
     """Start-up in fresh processes: an empty offline cache, then the same cache warm. Each child
     (kernels/startup.py) builds a tracker and tracks its first multiframe, then trackers of other
@@ -387,7 +417,7 @@ def table1(records) -> str:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m kernels.bench", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("what", nargs="?", default="all", choices=["render", "objective", "pso", "tiles", "track", "memory", "startup", "all"])
+    p.add_argument("what", nargs="?", default="all", choices=["render", "objective", "pso", "tiles", "track", "memory", "startup", "profile", "all"])
     p.add_argument("--arch", default="cpu", help="cpu, vulkan, cuda or all (missing backends are reported as skipped)")
     p.add_argument("--particles", type=int, nargs="+", default=[16, 64, 128])
     p.add_argument("--views", type=int, nargs="+", default=[2, 4, 8])
@@ -398,7 +428,7 @@ def main(argv=None) -> int:
     p.add_argument("--track-generations", type=int, nargs="+", default=list(TABLE1_GENERATIONS))
     p.add_argument("--frames", type=int, default=10000, help="memory run length")
     p.add_argument("--quick", action="store_true", help="a reduced grid (P 16 64, V 2 8, S 64; Table 1 at 15 and 40 generations)")
-    p.add_argument("--json", type=Path, default=None, help="output file (default kernels/results/<what>-<arch>-<date>.json)")
+    p.add_argument("--json", type=Path, default=None, help="output file (default kernels/results/<what>-<arch>.json; the README cites these)")
     args = p.parse_args(argv)
     if args.quick:
         args.particles, args.views, args.tiles = [16, 64], [2, 8], [64]
@@ -415,7 +445,7 @@ def main(argv=None) -> int:
     records, skipped, meta = [], [], None
     for arch in archs:
         try:
-            taichand.init(arch)
+            taichand.init(arch, **({"kernel_profiler": True} if args.what == "profile" else {}))
         except taichand.BackendUnavailable as e:
             print(f"[{arch}] skipped: {e}")
             skipped.append({"arch": arch, "reason": str(e)})
@@ -445,8 +475,10 @@ def main(argv=None) -> int:
             records += bench_memory(arch, args.frames)
         if "startup" in what:
             records += bench_startup(arch)
+        if "profile" in what:
+            records += bench_profile(arch, scenes, args.particles[-1], args.views[len(args.views) // 2], args.tiles[len(args.tiles) // 2])
     print(table1(records))
-    out = args.json or Path(__file__).parent / "results" / f"{args.what}-{args.arch}-{datetime.date.today().isoformat()}.json"
+    out = args.json or Path(__file__).parent / "results" / f"{args.what}-{args.arch}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"machine": meta or machine(), "skipped": skipped, "records": records}, indent=1))
     print(f"results: {out}")
