@@ -191,7 +191,7 @@ def main(argv=None) -> int:
             add("noise", run_sequence(cache, model, 8, Pn, G, noise, seed=args.seed, label=f"noise {noise:.2f}"))
     table = []
     if "table1" in args.only:
-        from kernels.bench import PAPER_TABLE1, bench_track, table1
+        from kernels.bench import bench_track, table1
 
         cells = [(Pn, G, V) for Pn in (16, 128) for G in ((15, 40) if q else (15, 20, 25, 35, 40)) for V in (2, 4, 8)]
         table = bench_track(arch, cells, 3 if q else 8, 64)

@@ -29,7 +29,7 @@ import numpy as np
 import taichi as ti
 
 from .backend import current
-from .buffers import (BIN, K_CAPPED, pixel, K_JOINT, K_KIND, ModelBuffers, PoseBuffers, RasterBuffers, ViewBuffers, ivec4,
+from .buffers import (BIN, K_CAPPED, K_JOINT, K_KIND, ModelBuffers, RasterBuffers, ViewBuffers, ivec4, pixel,
                       mat4, vec3, vec8)
 from .camera import Camera
 from .fk import BatchedKinematics, joints_loop, rigid_inverse

@@ -4,11 +4,11 @@ import pytest
 
 from taichand import pose as P
 from taichand.camera import CameraRig
-from taichand.cues import (Observation, add_disc_noise, distance_transform, edge_map, make_tiles, observe,
+from taichand.cues import (Observation, add_disc_noise, distance_transform, make_tiles, observe,
                            roi_box, skin_map)
 from taichand.objective import Objective, ObjectiveSettings
 from taichand.render import TileRenderer
-from taichand.synth import SceneRenderer, backgrounds
+from taichand.synth import SceneRenderer
 
 from .conftest import sample_poses
 from .reference.objective_ref import kc as kc_ref, objective as objective_ref, rendered_edges
