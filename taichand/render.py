@@ -389,7 +389,7 @@ def render_kernel(joint_table: ti.types.ndarray(dtype=ti.i32, ndim=2), joint_fix
 
 
 def default_schedule() -> str:
-    """"bins" on the CPU backend, "pixels" on GPUs (Taichi must be initialized)."""
+    """The default schedule: "bins" on the CPU backend, "pixels" on GPUs (Taichi must be initialized)."""
     return "bins" if current() == "cpu" else "pixels"
 
 
