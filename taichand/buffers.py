@@ -143,9 +143,6 @@ class RasterBuffers(NamedTuple):
                    ti.ndarray(ti.i32, (P, V, BY, BX)), ti.ndarray(ti.i32, (P, V, BY, BX, K)), dims,
                    ti.ndarray(ti.f32, (N,)), ti.ndarray(vec3, (N,)), ti.ndarray(ti.i32, (N,)))
 
-    def atlas_shape(self) -> tuple[int, int, int, int]:
-        return tuple(int(x) for x in self.dims.to_numpy())
-
 
 class ObservationBuffers(NamedTuple):
     """The observation tiles of one multiframe.
