@@ -25,6 +25,15 @@ vec3 = ti.math.vec3
 ivec4 = ti.math.ivec4
 vec8 = ti.types.vector(8, ti.f32)
 
+# Kernel argument annotations of the buffers (element type, dimensions), shared by every stage.
+F32_1D, F32_2D, F32_3D, F32_4D = (ti.types.ndarray(dtype=ti.f32, ndim=n) for n in (1, 2, 3, 4))
+I32_1D, I32_2D, I32_3D, I32_4D, I32_5D = (ti.types.ndarray(dtype=ti.i32, ndim=n) for n in (1, 2, 3, 4, 5))
+U8_3D, U8_4D = (ti.types.ndarray(dtype=ti.u8, ndim=n) for n in (3, 4))
+MAT4_1D, MAT4_2D, MAT4_3D = (ti.types.ndarray(dtype=mat4, ndim=n) for n in (1, 2, 3))
+VEC3_1D = ti.types.ndarray(dtype=vec3, ndim=1)
+VEC8_3D = ti.types.ndarray(dtype=vec8, ndim=3)
+IVEC4_3D = ti.types.ndarray(dtype=ivec4, ndim=3)
+
 @ti.func
 def pixel(V, H, W, p, v, i, j):
     """Flat index of atlas pixel (p, v, i, j) in RasterBuffers' depth / normal / prim_id, from the

@@ -8,8 +8,9 @@ model, a new batch size or a new primitive table never recompiles anything.
 import numpy as np
 import taichi as ti
 
+from .buffers import (F32_2D, I32_2D, J_ABDUCTION, J_FLEXION, J_PARENT, K_JOINT, MAT4_1D, MAT4_2D,
+                      ModelBuffers, PoseBuffers, mat4)
 from .backend import light_loops_serial
-from .buffers import J_ABDUCTION, J_FLEXION, J_PARENT, K_JOINT, ModelBuffers, PoseBuffers, mat4
 from .hand import NUM_JOINTS, NUM_PRIMITIVES, HandModel
 from .pose import NUM_PARAMS, check_poses
 
@@ -77,17 +78,17 @@ def joints_loop(joint_table: ti.template(), joint_fixed: ti.template(), poses: t
 
 
 @ti.kernel
-def forward_kinematics(joint_table: ti.types.ndarray(dtype=ti.i32, ndim=2),
-                       joint_fixed: ti.types.ndarray(dtype=mat4, ndim=1),
-                       poses: ti.types.ndarray(dtype=ti.f32, ndim=2), joints: ti.types.ndarray(dtype=mat4, ndim=2)):
+def forward_kinematics(joint_table: I32_2D,
+                       joint_fixed: MAT4_1D,
+                       poses: F32_2D, joints: MAT4_2D):
     """Stage kernel: ModelBuffers' joint tables + PoseBuffers.poses -> PoseBuffers.joints."""
     joints_loop(joint_table, joint_fixed, poses, joints)
 
 
 @ti.kernel
-def _primitive_transforms(prim_table: ti.types.ndarray(dtype=ti.i32, ndim=2),
-                          prim_shape: ti.types.ndarray(dtype=mat4, ndim=2),
-                          joints: ti.types.ndarray(dtype=mat4, ndim=2), out: ti.types.ndarray(dtype=mat4, ndim=2)):
+def _primitive_transforms(prim_table: I32_2D,
+                          prim_shape: MAT4_2D,
+                          joints: MAT4_2D, out: MAT4_2D):
     for p, k in ti.ndrange(joints.shape[0], NUM_PRIMITIVES):
         out[p, k] = joints[p, prim_table[k, K_JOINT]] @ prim_shape[k, 0]
 

@@ -8,28 +8,28 @@ large part of a small swarm's generation; nothing returns to the host between ge
 """
 import taichi as ti
 
-from .buffers import (ModelBuffers, ObservationBuffers, PoseBuffers, RasterBuffers, RecombinationBuffers,
-                      ScoreBuffers, SwarmBuffers, ViewBuffers, ivec4, mat4, vec3, vec8)
+from .buffers import (F32_1D, F32_2D, F32_3D, F32_4D, I32_1D, I32_2D, I32_4D, I32_5D, IVEC4_3D, MAT4_1D,
+                      MAT4_2D, MAT4_3D, ModelBuffers, ObservationBuffers, PoseBuffers, RasterBuffers,
+                      RecombinationBuffers, ScoreBuffers, SwarmBuffers, VEC3_1D, VEC8_3D, ViewBuffers)
 from .objective import Objective, evaluation_loops
 from .pose import NUM_PARAMS
-from .pso import F32_1D, F32_2D, Swarm, step_loop, tell_loops
+from .pso import Swarm, step_loop, tell_loops
 from .recombine import FingerRecombination, inject_loop, propose_loop
 
-I32_1D, I32_2D = ti.types.ndarray(dtype=ti.i32, ndim=1), ti.types.ndarray(dtype=ti.i32, ndim=2)
 
 
 @ti.kernel
-def generation_kernel(joint_table: I32_2D, joint_fixed: ti.types.ndarray(dtype=mat4, ndim=1), prim_table: I32_2D,
-                      prim_shape: ti.types.ndarray(dtype=mat4, ndim=2),
-                      poses: F32_2D, joints: ti.types.ndarray(dtype=mat4, ndim=2),
-                      view_from_world: ti.types.ndarray(dtype=mat4, ndim=1), intrinsics: F32_2D,
-                      quadric: ti.types.ndarray(dtype=mat4, ndim=3), zw_rows: ti.types.ndarray(dtype=vec8, ndim=3),
-                      rect: ti.types.ndarray(dtype=ivec4, ndim=3), bin_count: ti.types.ndarray(dtype=ti.i32, ndim=4),
-                      bin_list: ti.types.ndarray(dtype=ti.i32, ndim=5), dims: I32_1D,
-                      depth: F32_1D, normal: ti.types.ndarray(dtype=vec3, ndim=1), prim_id: I32_1D,
+def generation_kernel(joint_table: I32_2D, joint_fixed: MAT4_1D, prim_table: I32_2D,
+                      prim_shape: MAT4_2D,
+                      poses: F32_2D, joints: MAT4_2D,
+                      view_from_world: MAT4_1D, intrinsics: F32_2D,
+                      quadric: MAT4_3D, zw_rows: VEC8_3D,
+                      rect: IVEC4_3D, bin_count: I32_4D,
+                      bin_list: I32_5D, dims: I32_1D,
+                      depth: F32_1D, normal: VEC3_1D, prim_id: I32_1D,
                       skin: F32_1D, dist: F32_1D,
-                      view_stats: F32_2D, sums: ti.types.ndarray(dtype=ti.f32, ndim=3),
-                      part_sums: ti.types.ndarray(dtype=ti.f32, ndim=4), E: F32_1D, params: F32_1D,
+                      view_stats: F32_2D, sums: F32_3D,
+                      part_sums: F32_4D, E: F32_1D, params: F32_1D,
                       v: F32_2D, pbest: F32_2D, pbest_score: F32_1D, box: F32_2D, best: F32_1D,
                       proposal: F32_1D, choice: I32_1D, predicted: F32_1D, total: F32_2D,
                       g: ti.i32, seed: ti.u32, K: ti.f32, c1: ti.f32, c2: ti.f32, step: ti.i32,
@@ -60,12 +60,9 @@ class HandSearch:
     def __init__(self, objective: Objective, swarm: Swarm, recombine: bool = True):
         if swarm.x is not objective.renderer.kin.poses or swarm.D != NUM_PARAMS:
             raise ValueError("the swarm must drive the objective's pose batch (positions=renderer.kin.poses)")
-        if recombine and not objective.settings.part_sums:
-            raise ValueError("finger recombination needs ObjectiveSettings(part_sums=True)")
         self.objective, self.swarm = objective, swarm
-        self.recombination = FingerRecombination(objective, swarm, enabled=recombine) if objective.settings.part_sums \
-            else None
-        if self.recombination is None:  # a disabled stand-in: the kernel takes the buffers regardless
+        self.recombination = FingerRecombination(objective, swarm) if recombine else None
+        if self.recombination is None:  # disabled stand-in buffers: the kernel takes them regardless
             self._rec = RecombinationBuffers.allocate(objective.renderer.V)
             self._rec.choice.fill(0)
         else:

@@ -18,10 +18,11 @@ from dataclasses import dataclass
 import numpy as np
 import taichi as ti
 
+from .buffers import (BIN, F32_1D, F32_2D, F32_3D, F32_4D, I32_1D, I32_2D, I32_4D, I32_5D, IVEC4_3D, K_PART,
+                      MAT4_1D, MAT4_2D, MAT4_3D, ModelBuffers, NUM_OBJECTIVE_PARAMS, NUM_PARTS, NUM_SUMS,
+                      O_CLAMP, O_COS_EDGE, O_DEPTH_EDGE, O_EPS, O_LAM, O_LAM_K, O_NEAR, ObservationBuffers,
+                      PoseBuffers, RasterBuffers, ScoreBuffers, U8_4D, VEC3_1D, VEC8_3D, ViewBuffers, pixel)
 from .backend import light_loops_serial
-from .buffers import (BIN, K_PART, NUM_OBJECTIVE_PARAMS, NUM_PARTS, NUM_SUMS, O_CLAMP, O_COS_EDGE, O_DEPTH_EDGE,
-                      O_EPS, O_LAM, O_LAM_K, O_NEAR, ModelBuffers, ObservationBuffers, PoseBuffers, RasterBuffers,
-                      ScoreBuffers, ViewBuffers, ivec4, mat4, pixel, vec3, vec8)
 from .fk import joints_loop
 from .pose import index as pose_index
 from .render import TileRenderer, render_loops, setup_loops
@@ -112,9 +113,9 @@ def is_edge(r: ti.template(), H, W, q, i, j, cos_t, depth_t) -> ti.i32:
 
 
 @ti.kernel
-def _edge_map(dims: ti.types.ndarray(dtype=ti.i32, ndim=1), depth: ti.types.ndarray(dtype=ti.f32, ndim=1),
-              normal: ti.types.ndarray(dtype=vec3, ndim=1), prim_id: ti.types.ndarray(dtype=ti.i32, ndim=1),
-              out: ti.types.ndarray(dtype=ti.u8, ndim=4), cos_t: ti.f32, depth_t: ti.f32):
+def _edge_map(dims: I32_1D, depth: F32_1D,
+              normal: VEC3_1D, prim_id: I32_1D,
+              out: U8_4D, cos_t: ti.f32, depth_t: ti.f32):
     r = ti.static(RasterBuffers(None, None, None, None, None, dims, depth, normal, prim_id))
     V, H, W = dims[1], dims[2], dims[3]
     for p, v, i, j in ti.ndrange(out.shape[0], out.shape[1], out.shape[2], out.shape[3]):
@@ -141,10 +142,10 @@ class EdgeDetector:
 
 # ---------------------------------------------------------------------- observation upload (host path)
 @ti.kernel
-def _upload_observation(skin: ti.types.ndarray(dtype=ti.f32, ndim=3), dist: ti.types.ndarray(dtype=ti.f32, ndim=3),
-                        weight: ti.types.ndarray(dtype=ti.f32, ndim=1),
-                        obs_skin: ti.types.ndarray(dtype=ti.f32, ndim=1), obs_dist: ti.types.ndarray(dtype=ti.f32, ndim=1),
-                        view_stats: ti.types.ndarray(dtype=ti.f32, ndim=2), clamp: ti.f32):
+def _upload_observation(skin: F32_3D, dist: F32_3D,
+                        weight: F32_1D,
+                        obs_skin: F32_1D, obs_dist: F32_1D,
+                        view_stats: F32_2D, clamp: ti.f32):
     # One launch per multiframe: tiles thresholded and clamped, weights, per-view sum o_s, one
     # serial pass per view summing in a local (no atomics, no result that depends on their order).
     ti.loop_config(serialize=ti.static(light_loops_serial()))
@@ -254,19 +255,19 @@ def evaluation_args(model, pose, views, raster, obs, scores, params) -> tuple:
 
 
 @ti.kernel
-def evaluate_kernel(joint_table: ti.types.ndarray(dtype=ti.i32, ndim=2), joint_fixed: ti.types.ndarray(dtype=mat4, ndim=1),
-                    prim_table: ti.types.ndarray(dtype=ti.i32, ndim=2), prim_shape: ti.types.ndarray(dtype=mat4, ndim=2),
-                    poses: ti.types.ndarray(dtype=ti.f32, ndim=2), joints: ti.types.ndarray(dtype=mat4, ndim=2),
-                    view_from_world: ti.types.ndarray(dtype=mat4, ndim=1), intrinsics: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                    quadric: ti.types.ndarray(dtype=mat4, ndim=3), zw_rows: ti.types.ndarray(dtype=vec8, ndim=3),
-                    rect: ti.types.ndarray(dtype=ivec4, ndim=3), bin_count: ti.types.ndarray(dtype=ti.i32, ndim=4),
-                    bin_list: ti.types.ndarray(dtype=ti.i32, ndim=5), dims: ti.types.ndarray(dtype=ti.i32, ndim=1),
-                    depth: ti.types.ndarray(dtype=ti.f32, ndim=1), normal: ti.types.ndarray(dtype=vec3, ndim=1),
-                    prim_id: ti.types.ndarray(dtype=ti.i32, ndim=1),
-                    skin: ti.types.ndarray(dtype=ti.f32, ndim=1), dist: ti.types.ndarray(dtype=ti.f32, ndim=1),
-                    view_stats: ti.types.ndarray(dtype=ti.f32, ndim=2), sums: ti.types.ndarray(dtype=ti.f32, ndim=3),
-                    part_sums: ti.types.ndarray(dtype=ti.f32, ndim=4), E: ti.types.ndarray(dtype=ti.f32, ndim=1),
-                    params: ti.types.ndarray(dtype=ti.f32, ndim=1), cull: ti.template(), bins: ti.template(),
+def evaluate_kernel(joint_table: I32_2D, joint_fixed: MAT4_1D,
+                    prim_table: I32_2D, prim_shape: MAT4_2D,
+                    poses: F32_2D, joints: MAT4_2D,
+                    view_from_world: MAT4_1D, intrinsics: F32_2D,
+                    quadric: MAT4_3D, zw_rows: VEC8_3D,
+                    rect: IVEC4_3D, bin_count: I32_4D,
+                    bin_list: I32_5D, dims: I32_1D,
+                    depth: F32_1D, normal: VEC3_1D,
+                    prim_id: I32_1D,
+                    skin: F32_1D, dist: F32_1D,
+                    view_stats: F32_2D, sums: F32_3D,
+                    part_sums: F32_4D, E: F32_1D,
+                    params: F32_1D, cull: ti.template(), bins: ti.template(),
                     parts: ti.template()):
     """Stage kernel: the objective of every pose (arguments as :func:`evaluation_args`)."""
     evaluation_loops(ti.static(ModelBuffers(joint_table, joint_fixed, prim_table, prim_shape)),
@@ -277,13 +278,13 @@ def evaluate_kernel(joint_table: ti.types.ndarray(dtype=ti.i32, ndim=2), joint_f
 
 
 @ti.kernel
-def reduce_kernel(prim_table: ti.types.ndarray(dtype=ti.i32, ndim=2), bin_count: ti.types.ndarray(dtype=ti.i32, ndim=4),
-                  dims: ti.types.ndarray(dtype=ti.i32, ndim=1), depth: ti.types.ndarray(dtype=ti.f32, ndim=1),
-                  normal: ti.types.ndarray(dtype=vec3, ndim=1), prim_id: ti.types.ndarray(dtype=ti.i32, ndim=1), skin: ti.types.ndarray(dtype=ti.f32, ndim=1),
-                  dist: ti.types.ndarray(dtype=ti.f32, ndim=1), view_stats: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                  sums: ti.types.ndarray(dtype=ti.f32, ndim=3), part_sums: ti.types.ndarray(dtype=ti.f32, ndim=4),
-                  E: ti.types.ndarray(dtype=ti.f32, ndim=1), poses: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                  params: ti.types.ndarray(dtype=ti.f32, ndim=1), parts: ti.template()):
+def reduce_kernel(prim_table: I32_2D, bin_count: I32_4D,
+                  dims: I32_1D, depth: F32_1D,
+                  normal: VEC3_1D, prim_id: I32_1D, skin: F32_1D,
+                  dist: F32_1D, view_stats: F32_2D,
+                  sums: F32_3D, part_sums: F32_4D,
+                  E: F32_1D, poses: F32_2D,
+                  params: F32_1D, parts: ti.template()):
     """Stage kernel: sums and E from a rendered atlas and the observation tiles."""
     model = ti.static(ModelBuffers(None, None, prim_table, None))
     r = ti.static(RasterBuffers(None, None, None, bin_count, None, dims, depth, normal, prim_id))

@@ -21,7 +21,7 @@ import numpy as np
 import taichi as ti
 
 from .backend import light_loops_serial
-from .buffers import SwarmBuffers
+from .buffers import F32_1D, F32_2D, I32_1D, SwarmBuffers
 
 
 def constriction(c1: float, c2: float) -> float:
@@ -77,8 +77,6 @@ class PSOResult(NamedTuple):
     history: np.ndarray  # (G,) best score after each generation
 
 
-F32_2D = ti.types.ndarray(dtype=ti.f32, ndim=2)
-F32_1D = ti.types.ndarray(dtype=ti.f32, ndim=1)
 #: Scores above every real one: a fresh personal best loses to any score but NaN.
 _WORST = 3.0e38
 
@@ -181,7 +179,7 @@ def step_kernel(x: F32_2D, v: F32_2D, pbest: F32_2D, pbest_score: F32_1D, box: F
 
 
 @ti.kernel
-def _set_rows(x: F32_2D, v: F32_2D, box: F32_2D, rows: ti.types.ndarray(dtype=ti.i32, ndim=1), values: F32_2D):
+def _set_rows(x: F32_2D, v: F32_2D, box: F32_2D, rows: I32_1D, values: F32_2D):
     for r, d in ti.ndrange(rows.shape[0], x.shape[1]):
         p = rows[r]
         x[p, d] = ti.min(ti.max(values[r, d], box[1, d]), box[2, d])

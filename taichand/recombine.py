@@ -18,11 +18,12 @@ change: the proposal takes one particle's evaluation. All on the device, one ser
 import numpy as np
 import taichi as ti
 
-from .buffers import (C_CHANGED, C_ENABLED, NUM_PARTS, NUM_SUMS, O_CLAMP, O_EPS, O_LAM, O_LAM_K, ObservationBuffers,
-                      RecombinationBuffers, ScoreBuffers, SwarmBuffers)
+from .buffers import (C_CHANGED, C_ENABLED, F32_1D, F32_2D, F32_3D, F32_4D, I32_1D, NUM_PARTS, NUM_SUMS,
+                      O_CLAMP, O_EPS, O_LAM, O_LAM_K, ObservationBuffers, RecombinationBuffers, ScoreBuffers,
+                      SwarmBuffers)
 from .objective import ABDUCTION_INDEX, Objective, kc_penalty, view_distance
 from .pose import FINGERS, NUM_PARAMS, finger_slice
-from .pso import F32_1D, F32_2D, Swarm
+from .pso import Swarm
 
 #: Pose-parameter range of each part: part 0 (palm) carries the global pose, parts 1..5 the fingers.
 PART_PARAMS = ((0, 7),) + tuple((finger_slice(f).start, finger_slice(f).stop) for f in FINGERS)
@@ -126,9 +127,9 @@ def inject_loop(sw: ti.template(), rec: ti.template(), active=1):
 
 @ti.kernel
 def propose_kernel(x: F32_2D, v: F32_2D, pbest: F32_2D, pbest_score: F32_1D, box: F32_2D, best: F32_1D,
-                   sums: ti.types.ndarray(dtype=ti.f32, ndim=3), part_sums: ti.types.ndarray(dtype=ti.f32, ndim=4),
+                   sums: F32_3D, part_sums: F32_4D,
                    E: F32_1D, view_stats: F32_2D, params: F32_1D, proposal: F32_1D,
-                   choice: ti.types.ndarray(dtype=ti.i32, ndim=1), predicted: F32_1D, total: F32_2D):
+                   choice: I32_1D, predicted: F32_1D, total: F32_2D):
     propose_loop(ti.static(SwarmBuffers(x, v, pbest, pbest_score, box, best)), ti.static(ScoreBuffers(sums, part_sums, E)),
                  ti.static(ObservationBuffers(None, None, view_stats)),
                  ti.static(RecombinationBuffers(proposal, choice, predicted, total)), params)
@@ -136,7 +137,7 @@ def propose_kernel(x: F32_2D, v: F32_2D, pbest: F32_2D, pbest_score: F32_1D, box
 
 @ti.kernel
 def inject_kernel(x: F32_2D, v: F32_2D, pbest: F32_2D, pbest_score: F32_1D, box: F32_2D, best: F32_1D,
-                  proposal: F32_1D, choice: ti.types.ndarray(dtype=ti.i32, ndim=1), predicted: F32_1D, total: F32_2D):
+                  proposal: F32_1D, choice: I32_1D, predicted: F32_1D, total: F32_2D):
     inject_loop(ti.static(SwarmBuffers(x, v, pbest, pbest_score, box, best)),
                 ti.static(RecombinationBuffers(proposal, choice, predicted, total)))
 
@@ -150,19 +151,15 @@ class FingerRecombination:
     whether some finger comes from another particle than the base (read back with the properties).
     """
 
-    def __init__(self, objective: Objective, swarm: Swarm, enabled: bool = True):
+    def __init__(self, objective: Objective, swarm: Swarm):
         if not objective.settings.part_sums:
             raise ValueError("finger recombination needs ObjectiveSettings(part_sums=True)")
         if swarm.D != NUM_PARAMS or swarm.P != objective.renderer.P or swarm.x is not objective.renderer.kin.poses:
             raise ValueError("swarm and objective must share the pose batch")
         self.obj, self.swarm = objective, swarm
         self.buffers = RecombinationBuffers.allocate(objective.renderer.V)
-        self.set_enabled(enabled)
-
-    def set_enabled(self, enabled: bool) -> None:
-        """Recombination on or off: data for the kernels, no other compiled code."""
         c = np.zeros(8, np.int32)
-        c[C_ENABLED] = int(bool(enabled))
+        c[C_ENABLED] = 1  # the kernels skip recombination where this flag is 0 (HandSearch without it)
         self.buffers.choice.from_numpy(c)
 
     @property

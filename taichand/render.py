@@ -28,9 +28,10 @@ from typing import NamedTuple, Sequence
 import numpy as np
 import taichi as ti
 
+from .buffers import (BIN, F32_1D, F32_2D, I32_1D, I32_2D, I32_4D, I32_5D, IVEC4_3D, K_CAPPED, K_JOINT,
+                      K_KIND, MAT4_1D, MAT4_2D, MAT4_3D, ModelBuffers, RasterBuffers, VEC3_1D, VEC8_3D,
+                      ViewBuffers, pixel)
 from .backend import current
-from .buffers import (BIN, K_CAPPED, K_JOINT, K_KIND, ModelBuffers, RasterBuffers, ViewBuffers, ivec4, pixel,
-                      mat4, vec3, vec8)
 from .camera import Camera
 from .fk import BatchedKinematics, joints_loop, rigid_inverse
 from .hand import CYLINDER, NUM_PRIMITIVES, HandModel
@@ -369,15 +370,15 @@ def render_loops(model: ti.template(), views: ti.template(), r: ti.template(), n
 
 
 @ti.kernel
-def render_kernel(joint_table: ti.types.ndarray(dtype=ti.i32, ndim=2), joint_fixed: ti.types.ndarray(dtype=mat4, ndim=1),
-                  prim_table: ti.types.ndarray(dtype=ti.i32, ndim=2), prim_shape: ti.types.ndarray(dtype=mat4, ndim=2),
-                  poses: ti.types.ndarray(dtype=ti.f32, ndim=2), joints: ti.types.ndarray(dtype=mat4, ndim=2),
-                  view_from_world: ti.types.ndarray(dtype=mat4, ndim=1), intrinsics: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                  quadric: ti.types.ndarray(dtype=mat4, ndim=3), zw_rows: ti.types.ndarray(dtype=vec8, ndim=3),
-                  rect: ti.types.ndarray(dtype=ivec4, ndim=3), bin_count: ti.types.ndarray(dtype=ti.i32, ndim=4),
-                  bin_list: ti.types.ndarray(dtype=ti.i32, ndim=5), dims: ti.types.ndarray(dtype=ti.i32, ndim=1),
-                  depth: ti.types.ndarray(dtype=ti.f32, ndim=1), normal: ti.types.ndarray(dtype=vec3, ndim=1),
-                  prim_id: ti.types.ndarray(dtype=ti.i32, ndim=1), near: ti.f32, cull: ti.template(), bins: ti.template()):
+def render_kernel(joint_table: I32_2D, joint_fixed: MAT4_1D,
+                  prim_table: I32_2D, prim_shape: MAT4_2D,
+                  poses: F32_2D, joints: MAT4_2D,
+                  view_from_world: MAT4_1D, intrinsics: F32_2D,
+                  quadric: MAT4_3D, zw_rows: VEC8_3D,
+                  rect: IVEC4_3D, bin_count: I32_4D,
+                  bin_list: I32_5D, dims: I32_1D,
+                  depth: F32_1D, normal: VEC3_1D,
+                  prim_id: I32_1D, near: ti.f32, cull: ti.template(), bins: ti.template()):
     """Stage kernel: poses -> joint frames -> set-up -> the atlas (ModelBuffers, PoseBuffers,
     ViewBuffers, RasterBuffers in their field order)."""
     model = ti.static(ModelBuffers(joint_table, joint_fixed, prim_table, prim_shape))

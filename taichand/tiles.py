@@ -25,17 +25,13 @@ from typing import NamedTuple, Sequence
 import numpy as np
 import taichi as ti
 
+from .buffers import (F32_1D, F32_2D, F32_4D, I32_3D, I32_4D, ObservationBuffers, U8_3D)
 from .backend import light_loops_serial
-from .buffers import ObservationBuffers
 from .camera import Camera
 from .cues import crop_margin, crop_rect
 from .objective import Objective
 from .render import view_intrinsics
 
-U8_3D = ti.types.ndarray(dtype=ti.u8, ndim=3)
-I32_3D, I32_4D = ti.types.ndarray(dtype=ti.i32, ndim=3), ti.types.ndarray(dtype=ti.i32, ndim=4)
-F32_1D, F32_2D = ti.types.ndarray(dtype=ti.f32, ndim=1), ti.types.ndarray(dtype=ti.f32, ndim=2)
-F32_3D, F32_4D = ti.types.ndarray(dtype=ti.f32, ndim=3), ti.types.ndarray(dtype=ti.f32, ndim=4)
 
 #: Distance (frame pixels) read beyond the crop / image: far beyond any clamp.
 OUTSIDE_DISTANCE = 1e6
