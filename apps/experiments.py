@@ -7,8 +7,11 @@ Studies (--only picks some; default all):
   views     error and mean E against the number of views                      (Fig. 3 e-f)
   noise     error and mean E against segmentation noise, 8 views              (Fig. 3 g-h)
   table1    multiframes per second for every Table 1 cell, beside the paper's
+  depth     RGB-D views (docs/design.md, "Depth views"): 1 and 2 views at 64x25, noise-free and
+            with the sensor model, the edge term kept or dropped, from the true and from an
+            automatic first pose; 1 and 2 colour-only views beside them
 
-Every run starts from the true first pose. Writes results.csv, table.md, one PNG per study
+Every run but the depth study's "auto" ones starts from the true first pose. Writes results.csv, table.md, one PNG per study
 (needs matplotlib: pip install 'taichand[plots]') and experiments.rrd (per-frame error and E of
 every run) into --out. --quick runs a reduced grid on fewer frames in a few minutes.
 """
@@ -23,7 +26,9 @@ from pathlib import Path
 
 import numpy as np
 
-STUDIES = ("targets", "budget", "views", "noise", "table1")
+STUDIES = ("targets", "budget", "views", "noise", "table1", "depth")
+#: Cameras of the 8-ring that carry a depth sensor in the depth study (view_subset(1) and (2)).
+DEPTH_CAMERAS = (0, 5)
 
 
 class ObservationCache:
@@ -36,32 +41,40 @@ class ObservationCache:
         self.seq = SyntheticSequence(model, self.rig8, num_frames=frames)
         self.frames = frames
         self._maps = None
+        self._z = None  # per frame, the hand's z maps of DEPTH_CAMERAS (mm, inf off the hand)
 
     def maps(self):
         if self._maps is None:
             from tqdm import tqdm
 
-            self._maps = []
+            self._maps, self._z = [], []
             for n in tqdm(range(self.frames), desc="rendering observations", unit="frame", leave=False):
                 obs = self.seq.frame(n).observations
                 self._maps.append([(o.skin, o.edges) for o in obs])
+                self._z.append({v: self.seq.scene.last_z[v] for v in DEPTH_CAMERAS})
         return self._maps
 
-    def observations(self, n: int, views: list[int], noise: float, seed: int = 0):
+    def observations(self, n: int, views: list[int], noise: float, seed: int = 0, depth=None):
+        """The views' observations of frame n; ``depth``: a DepthSensor for the views in
+        DEPTH_CAMERAS (seeded per frame and view)."""
         from taichand.cues import Observation, distance_transform, noisy_observation
 
         out = []
+        maps = self.maps()
         for v in views:
-            skin, edges = self.maps()[n][v]
+            skin, edges = maps[n][v]
             o = Observation(skin, edges, distance_transform(edges))
             if noise > 0:
                 o = noisy_observation(o, noise, np.random.default_rng([seed, n, v]))
+            if depth is not None and v in DEPTH_CAMERAS:
+                z = depth.measure(self._z[n][v], np.random.default_rng([seed, n, v, 7]))
+                o = o._replace(depth=z.astype(np.float32))
             out.append(o)
         return out
 
 
 def run_sequence(cache, model, views: int, particles: int, generations: int, noise: float = 0.0, tile: int = 64,
-                 seed: int = 0, label: str = "") -> dict:
+                 seed: int = 0, label: str = "", depth=None, objective=None, init: str = "true") -> dict:
     from tqdm import tqdm
 
     from taichand.metrics import summarize
@@ -70,20 +83,25 @@ def run_sequence(cache, model, views: int, particles: int, generations: int, noi
 
     idx = view_subset(views)
     rig = cache.rig8.subset(idx)
-    tr = Tracker(model, rig, TrackerSettings(particles=particles, generations=generations, tile=tile, seed=seed),
-                 init_pose=cache.seq.poses[0])
-    est, scores = [], []
+    extra = {} if objective is None else {"objective": objective}
+    tr = Tracker(model, rig, TrackerSettings(particles=particles, generations=generations, tile=tile, seed=seed, **extra),
+                 init_pose=cache.seq.poses[0] if init == "true" else None)
+    est, scores, statuses = [], [], []
     t0 = time.perf_counter()
     for n in tqdm(range(cache.frames), desc=label, unit="frame", leave=False):
-        e = tr.step(cache.observations(n, idx, noise, seed))
+        e = tr.step(cache.observations(n, idx, noise, seed, depth))
         est.append(e.reference_points)
         scores.append(e.score if e.score is not None else np.nan)
+        statuses.append(e.status)
     wall = time.perf_counter() - t0
     s = summarize(np.array(est), model.reference_points(cache.seq.poses[:cache.frames]))
     return {"seed": seed, "views": views, "particles": particles, "generations": generations, "noise": noise, "tile": tile,
             "frames": cache.frames, "mean_error_mm": s.mean_mm, "mean_E": float(np.nanmean(scores)),
             "share_under_10mm": s.share_under_10mm, "share_under_20mm": s.share_under_20mm,
-            "fps": cache.frames / wall, "per_frame_error_mm": s.per_frame_mm.tolist(), "per_frame_E": scores}
+            "fps": cache.frames / wall, "per_frame_error_mm": s.per_frame_mm.tolist(), "per_frame_E": scores,
+            "depth": "none" if depth is None else ("noise-free" if depth.noise_scale == 0 else "sensor"),
+            "depth_view_edges": float(tr.settings.objective.depth_view_edges), "init": init,
+            "lost_frames": int(sum(st in ("lost",) for st in statuses))}
 
 
 def plot(rows, study, x, series, path):
@@ -154,17 +172,20 @@ def main(argv=None) -> int:
         r = {"study": study, "arch": arch, **r}
         rows.append(r)
         name = f"{study}/V{r['views']}_P{r['particles']}_G{r['generations']}_N{int(100 * r['noise'])}_S{r['seed']}"
+        if study == "depth":
+            name += f"_{r['depth']}_edges{r['depth_view_edges']:g}_{r['init']}"
         for n, (e, s) in enumerate(zip(r["per_frame_error_mm"], r["per_frame_E"])):
             rec.set_time("frame", sequence=n)
             rec.log(f"experiments/{name}/error_mm", rr.Scalars(e))
             rec.log(f"experiments/{name}/E", rr.Scalars(float(s)))
-        print(f"  {study:8s} seed={r['seed']} V={r['views']} P={r['particles']:3d} G={r['generations']:2d} noise={100 * r['noise']:4.1f}%: "
+        print(f"  {study:8s} seed={r['seed']} V={r['views']} P={r['particles']:3d} G={r['generations']:2d} noise={100 * r['noise']:4.1f}% "
+              f"depth={r['depth']} edges={r['depth_view_edges']:g} init={r['init']}: "
               f"error {r['mean_error_mm']:6.2f} mm, E {r['mean_E']:7.2f}, {r['fps']:.2f} fps", flush=True)
         write()
 
     def write():
-        keys = ["study", "arch", "seed", "views", "particles", "generations", "noise", "tile", "frames", "mean_error_mm", "mean_E",
-                "share_under_10mm", "share_under_20mm", "fps"]
+        keys = ["study", "arch", "seed", "views", "particles", "generations", "noise", "tile", "frames", "depth",
+                "depth_view_edges", "init", "mean_error_mm", "mean_E", "share_under_10mm", "share_under_20mm", "lost_frames", "fps"]
         with open(args.out / "results.csv", "w", newline="") as f:
             w = csv.DictWriter(f, fieldnames=keys, extrasaction="ignore")
             w.writeheader()
@@ -189,6 +210,20 @@ def main(argv=None) -> int:
         Pn, G = (32, 15) if q else (128, 35)
         for noise in ((0.0, 0.1, 0.3) if q else (0.0, 0.05, 0.1, 0.2, 0.3, 0.4)):
             add("noise", run_sequence(cache, model, 8, Pn, G, noise, seed=args.seed, label=f"noise {noise:.2f}"))
+    if "depth" in args.only:
+        from taichand.objective import ObjectiveSettings
+        from taichand.synth import DepthSensor
+
+        sensors = {"noise-free": DepthSensor(noise_scale=0.0), "sensor": DepthSensor()}
+        runs = [(V, None, 1.0, "true") for V in (1, 2)]  # colour only, for comparison
+        runs += [(V, d, e, "true") for V in (1, 2) for d in ("noise-free", "sensor") for e in (0.0, 1.0)]
+        runs += [(1, "sensor", e, "auto") for e in (0.0, 1.0)]
+        if q:
+            runs = [r for r in runs if r[0] == 1]
+        for V, d, e, init in runs:
+            add("depth", run_sequence(cache, model, V, 64, 25, seed=args.seed, depth=None if d is None else sensors[d],
+                                      objective=ObjectiveSettings(depth_view_edges=e), init=init,
+                                      label=f"depth V{V} {d} edges {e:g} {init}"))
     table = []
     if "table1" in args.only:
         from kernels.bench import bench_track, table1
@@ -203,10 +238,12 @@ def main(argv=None) -> int:
     plot(rows, "noise", "noise", [(lambda r: True, "8 views")], args.out / "noise.png")
 
     md = [f"# taichand experiments ({arch}, {frames} frames of the synthetic sequence)\n",
-          "| study | seed | views | particles | generations | noise | mean error (mm) | mean E | fps |",
-          "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+          "| study | seed | views | particles | generations | noise | depth | depth-view edges | init | mean error (mm) "
+          "| mean E | lost frames | fps |",
+          "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     md += [f"| {r['study']} | {r['seed']} | {r['views']} | {r['particles']} | {r['generations']} | {100 * r['noise']:.0f} % | "
-           f"{r['mean_error_mm']:.2f} | {r['mean_E']:.2f} | {r['fps']:.2f} |" for r in rows]
+           f"{r['depth']} | {r['depth_view_edges'] if r['depth'] != 'none' else '-'} | {r['init']} | "
+           f"{r['mean_error_mm']:.2f} | {r['mean_E']:.2f} | {r['lost_frames']} | {r['fps']:.2f} |" for r in rows]
     groups = {}
     for r in rows:
         groups.setdefault((r["study"], r["views"], r["particles"], r["generations"], r["noise"]), []).append(r["mean_error_mm"])

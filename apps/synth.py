@@ -1,18 +1,24 @@
 """Write the synthetic sequence (paper Sec. 3.1) as a dataset folder the tracker can read.
 
 Per camera: shaded skin-coloured RGB frames over a textured background, and (unless --rgb-only)
-the exact skin masks and rendered edge maps; plus calibration.json, groundtruth.json (poses) and
-init_pose.json (the true first pose).
+the exact skin masks and rendered edge maps; with --depth, 16-bit depth maps (mm of z, 0 = no
+measurement) from the sensor model of taichand.synth.DepthSensor (noise growing with z^2, 1 mm
+steps, dropouts at depth jumps and at random, a wall behind the hand); plus calibration.json,
+groundtruth.json (poses) and init_pose.json (the true first pose).
 
-Example:
+Examples:
   python -m apps.synth out/synth8 --views 8 --frames 360
   python -m apps.track out/synth8
+  python -m apps.synth out/rgbd1 --views 1 --depth          # one RGB-D camera
+  python -m apps.synth out/rgbd2 --views 2 --depth --depth-noise 0   # two, noise-free depth
 """
 from __future__ import annotations
 
 import argparse
 import sys
 from pathlib import Path
+
+import numpy as np
 
 
 
@@ -26,6 +32,12 @@ def build_parser():
     p.add_argument("--image-size", type=int, nargs=2, default=(320, 240), metavar=("W", "H"))
     p.add_argument("--seed", type=int, default=0, help="motion variation and noise seed (0 = canonical motion)")
     p.add_argument("--rgb-only", action="store_true", help="write RGB only (the tracker then detects skin and edges itself)")
+    p.add_argument("--depth", action="store_true", help="also write depth maps (every camera, or those of --depth-views)")
+    p.add_argument("--depth-views", type=int, nargs="+", default=None, metavar="V",
+                   help="with --depth: only these cameras (0-based indices into the written rig) get depth")
+    p.add_argument("--depth-noise", type=float, default=1.0,
+                   help="with --depth: scale of the sensor's noise and dropouts (default 1; 0 = exact depth, 1 mm steps)")
+    p.add_argument("--wall", type=float, default=250.0, help="with --depth: the background wall's distance behind the hand (mm)")
     p.add_argument("--overwrite", action="store_true", help="write into a non-empty folder")
     p.add_argument("--arch", default=None, help="Taichi backend (default: $TAICHAND_ARCH or auto)")
     p.add_argument("--no-progress", action="store_true")
@@ -37,29 +49,40 @@ def main(argv=None) -> int:
     if args.frames < 1 or not 1 <= args.views <= 8 or not 0 <= args.noise < 1 or min(args.image_size) < 16:
         print("error: need --frames >= 1, 1 <= --views <= 8, 0 <= --noise < 1 and an image at least 16 x 16", file=sys.stderr)
         return 2
+    if args.depth_views is not None and (not args.depth or any(not 0 <= v < args.views for v in args.depth_views)):
+        print(f"error: --depth-views needs --depth and indices in 0..{args.views - 1}", file=sys.stderr)
+        return 2
+    if not (args.depth_noise >= 0 and args.wall >= 0):
+        print("error: --depth-noise and --wall must be >= 0", file=sys.stderr)
+        return 2
     from tqdm import tqdm
 
     import taichand
     from taichand.hand import HandModel
     from taichand.io import DatasetError, DatasetWriter
-    from taichand.synth import SyntheticSequence, backgrounds, default_rig
+    from taichand.synth import DepthSensor, SyntheticSequence, backgrounds, default_rig
 
     try:
         taichand.init(args.arch)
         rig = default_rig(args.views, *args.image_size)
-        writer = DatasetWriter(args.out, rig, overwrite=args.overwrite)
+        depth_views = tuple(range(args.views) if args.depth_views is None else args.depth_views) if args.depth else ()
+        writer = DatasetWriter(args.out, rig, overwrite=args.overwrite, depth_cameras=[rig[v].name for v in depth_views])
+        sensor = DepthSensor(noise_scale=args.depth_noise, wall_mm=args.wall) if args.depth else None
     except (ValueError, DatasetError, taichand.BackendUnavailable) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    seq = SyntheticSequence(HandModel(), rig, num_frames=args.frames, noise=args.noise, seed=args.seed)
+    seq = SyntheticSequence(HandModel(), rig, num_frames=args.frames, noise=args.noise, seed=args.seed, depth=sensor,
+                            depth_views=depth_views or None)
     bgs = backgrounds(rig, seed=args.seed)
     for n in tqdm(range(args.frames), unit="frame", disable=args.no_progress, desc="synthesizing"):
+        f = seq.frame(n)
         rgb = seq.scene.rgb(seq.poses[n], bgs)
+        depths = [None if o.depth is None else o.depth.astype(np.uint16) for o in f.observations] if sensor else None
         if args.rgb_only:
-            writer.write(n, images=rgb)
+            writer.write(n, images=rgb, depths=depths)
         else:
-            f = seq.frame(n)
-            writer.write(n, images=rgb, masks=[o.skin for o in f.observations], edges=[o.edges for o in f.observations])
+            writer.write(n, images=rgb, masks=[o.skin for o in f.observations], edges=[o.edges for o in f.observations],
+                         depths=depths)
     writer.finish(poses=seq.poses, init_pose=seq.poses[0])
     print(f"wrote {args.frames} multiframes x {len(rig)} views to {args.out}")
     return 0

@@ -5,11 +5,20 @@ Sources (pick one):
   DATASET                     a dataset folder (see README, "Dataset format")
   VIDEO VIDEO ...             one video file per camera, with --calibration
   --live INDEX [INDEX ...]    live OpenCV cameras, with --calibration
+  --realsense [SERIAL]        a live Intel RealSense camera: colour + depth aligned to it, the
+                              intrinsics read from the device (pip install 'taichand[realsense]')
+  --realsense-bag FILE        a RealSense .bag recording, played back
+
+A dataset camera with a depth/ folder, the RealSense, and the synthetic source with --depth are
+depth views: they are scored with BMVC 2011's depth discrepancy (docs/design.md, "Depth views").
+One camera is a legal rig.
 
 Examples:
   python -m apps.track                                    # synthetic demo -> recordings/track.rrd
+  python -m apps.track --views 1 --depth --init auto      # one synthetic RGB-D camera, found automatically
   python -m apps.track data/seq1 --out poses.jsonl --save recordings/seq1.rrd
   python -m apps.track --live 0 1 --calibration calib.json --connect
+  python -m apps.track --realsense --connect
 """
 from __future__ import annotations
 
@@ -35,6 +44,11 @@ def build_parser() -> argparse.ArgumentParser:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("sources", nargs="*", help="a dataset folder, or one video file per camera (default: synthetic)")
     p.add_argument("--live", nargs="+", type=int, metavar="INDEX", help="live OpenCV camera indices, one per calibrated camera")
+    p.add_argument("--realsense", nargs="?", const="", default=None, metavar="SERIAL",
+                   help="live RealSense camera (optionally its serial number); needs pyrealsense2")
+    p.add_argument("--realsense-bag", type=Path, default=None, metavar="FILE", help="a RealSense .bag recording to play back")
+    p.add_argument("--rs-size", type=int, nargs=2, default=(640, 480), metavar=("W", "H"),
+                   help="RealSense colour / depth stream size (default 640 480)")
     p.add_argument("--calibration", type=Path, help="calibration.json for video files or live cameras")
     p.add_argument("--out", type=Path, help="pose file: one JSON object per multiframe (default: beside the recording)")
     p.add_argument("--arch", default=None, help="Taichi backend: auto, cpu, vulkan, cuda (default: $TAICHAND_ARCH or auto)")
@@ -48,6 +62,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frames", type=int, default=None, help="process at most this many multiframes")
     p.add_argument("--views", type=int, default=4, help="synthetic source: number of cameras of the 8-camera ring (default 4)")
     p.add_argument("--noise", type=float, default=0.0, help="synthetic source: fraction of skin pixels flipped (default 0)")
+    p.add_argument("--depth", action="store_true", help="synthetic source: every camera is an RGB-D camera (sensor model "
+                   "of taichand.synth.DepthSensor)")
+    p.add_argument("--depth-noise", type=float, default=1.0, help="synthetic source with --depth: scale of the depth "
+                   "sensor's noise and dropouts (default 1; 0 = exact)")
+    p.add_argument("--depth-view-edges", type=float, default=None, metavar="W",
+                   help="weight of Eq. 4's edge term in depth views (default: ObjectiveSettings'; 0 drops it)")
     p.add_argument("--image-size", type=int, nargs=2, default=(320, 240), metavar=("W", "H"), help="synthetic image size")
     p.add_argument("--realtime", action="store_true", help="pace to the source frame rate; frames that arrive while "
                    "the tracker is busy are dropped (and counted)")
@@ -68,6 +88,14 @@ def open_source(args, model):
     from taichand.camera import CameraRig
     from taichand.io import CaptureSource, Dataset
 
+    if args.realsense is not None or args.realsense_bag is not None:
+        from taichand.realsense import RealSenseSource
+
+        if args.realsense_bag is not None and not args.realsense_bag.is_file():
+            fail(f"--realsense-bag: file not found: {args.realsense_bag}")
+        src = RealSenseSource(serial=args.realsense or None, width=args.rs_size[0], height=args.rs_size[1],
+                              playback=args.realsense_bag)
+        return src.rig, src, src.num_frames, None, None, src.fps, "realsense"
     if args.live:
         if args.calibration is None:
             fail("--live needs --calibration")
@@ -92,8 +120,15 @@ def open_source(args, model):
         fail(f"--views must be between 1 and 8, got {args.views}")
     if not 0 <= args.noise < 1:
         fail(f"--noise must be in [0, 1), got {args.noise}")
+    if not args.depth_noise >= 0:
+        fail(f"--depth-noise must be >= 0, got {args.depth_noise}")
     rig = default_rig(args.views, *args.image_size)
-    seq = SyntheticSequence(model, rig, num_frames=360, noise=args.noise, seed=args.seed)
+    sensor = None
+    if args.depth:
+        from taichand.synth import DepthSensor
+
+        sensor = DepthSensor(noise_scale=args.depth_noise)
+    seq = SyntheticSequence(model, rig, num_frames=360, noise=args.noise, seed=args.seed, depth=sensor)
     return rig, seq, len(seq), {"poses": seq.poses}, seq.poses[0], 30.0, "synthetic"
 
 
@@ -178,7 +213,13 @@ def run(args) -> int:
         Path(args.save).parent.mkdir(parents=True, exist_ok=True)
     out = args.out or (Path(args.save).with_suffix(".jsonl") if args.save else Path("recordings") / f"{name}.jsonl")
 
+    from dataclasses import replace
+
     settings = TrackerSettings(particles=args.particles, generations=args.generations, tile=args.tile, seed=args.seed)
+    if args.depth_view_edges is not None:
+        if not args.depth_view_edges >= 0:
+            fail(f"--depth-view-edges must be >= 0, got {args.depth_view_edges}")
+        settings = replace(settings, objective=replace(settings.objective, depth_view_edges=args.depth_view_edges))
     tracker = Tracker(model, rig, settings, init_pose=init_pose)
     preview = TileRenderer(model, 1, len(rig), args.tile)
     preview_edges = EdgeDetector(preview, settings.objective)
@@ -213,7 +254,7 @@ def run(args) -> int:
                 est = tracker.step(item.observations)
                 images = [o.skin * 255 for o in item.observations]
             else:
-                est = tracker.track(item.images, item.masks, item.edges)
+                est = tracker.track(item.images, item.masks, item.edges, item.depths)
                 images = item.images if item.images is not None else item.masks
             dt = time.perf_counter() - t0
             truth_kp = None

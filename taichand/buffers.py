@@ -43,8 +43,11 @@ def pixel(V, H, W, p, v, i, j):
 
 #: Culling bin edge (pixels). A constant of the kernels, not a setting: every bin loop unrolls on it.
 BIN = 8
-#: Sums per (particle, view): sum r_s, sum (o_s XOR r_s), sum r_e, sum o_d r_e (Eq. 4).
-NUM_SUMS = 4
+#: Sums per (particle, view): sum r_s, sum (o_s XOR r_s), sum r_e, sum o_d r_e (Eq. 4), then the
+#: depth term's sums over rendered pixels with a depth measurement (docs/design.md, "Depth views"):
+#: sum min(|o_z - r_z|, d_M), the number of them that are also observed hand, the number of them.
+NUM_SUMS = 7
+S_RS, S_XOR, S_RE, S_CH, S_DSUM, S_DBOTH, S_DVALID = range(NUM_SUMS)
 #: Hand parts: the palm and the five fingers (HandModel.primitive_part).
 NUM_PARTS = 6
 
@@ -53,8 +56,14 @@ J_PARENT, J_ABDUCTION, J_FLEXION = 0, 1, 2
 K_JOINT, K_KIND, K_CAPPED, K_PART = 0, 1, 2, 3
 
 # Entries of ObjectiveBuffers.params (objective settings as data: no recompile when they change).
-O_EPS, O_LAM, O_LAM_K, O_CLAMP, O_COS_EDGE, O_DEPTH_EDGE, O_NEAR = range(7)
-NUM_OBJECTIVE_PARAMS = 7
+(O_EPS, O_LAM, O_LAM_K, O_CLAMP, O_COS_EDGE, O_DEPTH_EDGE, O_NEAR, O_DEPTH_CLAMP, O_LAM_D,
+ O_DEPTH_VIEW_EDGES) = range(10)
+NUM_OBJECTIVE_PARAMS = 10
+
+# Columns of ObservationBuffers.view_stats.
+V_SKIN, V_WEIGHT, V_KIND, V_HAND_DEPTH = range(4)
+#: View kinds (ObservationBuffers.view_stats[:, V_KIND]): colour only (Eq. 4), colour + depth (BMVC 2011).
+KIND_RGB, KIND_DEPTH = 0, 1
 
 
 class ModelBuffers(NamedTuple):
@@ -156,23 +165,29 @@ class RasterBuffers(NamedTuple):
 class ObservationBuffers(NamedTuple):
     """The observation tiles of one multiframe.
 
-    skin: (V H W,) f32 o_s, 0 / 1. dist: (V H W,) f32 o_d, distance to the nearest observed edge
-    in tile pixels, clamped; both flat like the atlas, tile pixel (v, i, j) at (v H + i) W + j.
-    view_stats: (V, 2) f32 sum o_s and the view's weight in Eq. 3.
+    skin: (V H W,) f32 o_s, 0 / 1 (in a depth view the hand mask o_m: skin within the depth band).
+    dist: (V H W,) f32 o_d, distance to the nearest observed edge in tile pixels, clamped.
+    depth: (V H W,) f32 observed depth o_z, mm of z along the view's optical axis, 0 = no
+    measurement (all 0 in a colour-only view). All three flat like the atlas, tile pixel (v, i, j)
+    at (v H + i) W + j.
+    view_stats: (V, 4) f32 sum o_s, the view's weight in Eq. 3, its kind (KIND_RGB / KIND_DEPTH)
+    and the number of hand pixels with a depth measurement, sum (o_m AND o_z > 0).
     """
 
     skin: ti.Ndarray
     dist: ti.Ndarray
+    depth: ti.Ndarray
     view_stats: ti.Ndarray
 
     @classmethod
     def allocate(cls, num_views: int, height: int, width: int) -> "ObservationBuffers":
         n = num_views * height * width
-        return cls(ti.ndarray(ti.f32, (n,)), ti.ndarray(ti.f32, (n,)), ti.ndarray(ti.f32, (num_views, 2)))
+        return cls(ti.ndarray(ti.f32, (n,)), ti.ndarray(ti.f32, (n,)), ti.ndarray(ti.f32, (n,)),
+                   ti.ndarray(ti.f32, (num_views, 4)))
 
 
 class ScoreBuffers(NamedTuple):
-    """sums: (P, V, 4) f32 the Eq. 4 sums. part_sums: (P, V, 6, 4) f32 the same split by the hand
+    """sums: (P, V, NUM_SUMS) f32 the Eq. 4 and depth sums. part_sums: (P, V, 6, NUM_SUMS) f32 the same split by the hand
     part seen at each pixel, with the XOR column as sum over r_s of (1 - 2 o_s) (written when the
     objective's part-sums flag is on). E: (P,) f32 the objective (Eq. 3)."""
 
@@ -211,7 +226,7 @@ class RecombinationBuffers(NamedTuple):
     """Finger recombination's proposal. proposal: (D,) f32 the pose. choice: (8,) i32 the particle
     each part came from (0: palm = base particle, 1..5 fingers), then ``changed`` (1 when a finger
     comes from another particle) and whether recombination runs at all. predicted: (1,) f32 the
-    approximate E of the proposal. total: (V, 4) f32 scratch (the running sums)."""
+    approximate E of the proposal. total: (V, NUM_SUMS) f32 scratch (the running sums)."""
 
     proposal: ti.Ndarray
     choice: ti.Ndarray

@@ -39,11 +39,13 @@ class Observation(NamedTuple):
     """One view's cues at camera resolution: skin (H, W) uint8 0/1, edges (H, W) uint8 0/1 and
     dist (H, W) float32 distance (pixels) to the nearest edge pixel, or None: then
     :func:`make_tiles` computes it around each box only (the tracker's default, exact within the
-    clamp and several times cheaper than the whole frame)."""
+    clamp and several times cheaper than the whole frame). depth: (H, W) float32 mm of z along
+    the camera's optical axis, 0 = no measurement, or None for a view without depth."""
 
     skin: np.ndarray
     edges: np.ndarray
     dist: np.ndarray
+    depth: np.ndarray | None = None
 
 
 def _check_image(image: np.ndarray, camera: Camera | None, what: str, channels: int | None) -> np.ndarray:
@@ -103,23 +105,97 @@ class Undistorter:
         return cv2.remap(image, *self.maps, cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR)
 
 
+def check_depth(depth: np.ndarray, camera: Camera | None, what: str = "depth map") -> np.ndarray:
+    """A depth map (H, W), uint16 or float mm of z along the optical axis, 0 = no measurement ->
+    float32 mm; raises ValueError naming ``what`` for a wrong shape, type or value."""
+    a = np.asarray(depth)
+    if a.ndim != 2:
+        raise ValueError(f"{what} must be an (H, W) map, got shape {a.shape}")
+    if camera is not None and a.shape != (camera.height, camera.width):
+        raise ValueError(f"{what} is {a.shape[1]}x{a.shape[0]} but camera {camera.name!r} is {camera.width}x{camera.height}")
+    if a.dtype == np.uint16:
+        return a.astype(np.float32)
+    if not np.issubdtype(a.dtype, np.floating):
+        raise ValueError(f"{what} must be uint16 or float millimetres, got {a.dtype}")
+    a = a.astype(np.float32)
+    if not np.isfinite(a).all() or (a < 0).any():
+        raise ValueError(f"{what} must be finite and >= 0 mm (0 = no measurement)")
+    return a
+
+
 def observe(camera: Camera, rgb: np.ndarray | None = None, mask: np.ndarray | None = None,
             edges: np.ndarray | None = None, skin: SkinSettings = SkinSettings(),
             edge: EdgeSettings = EdgeSettings(), undistorter: Undistorter | None = None,
-            distance: bool = True) -> Observation:
+            distance: bool = True, depth: np.ndarray | None = None) -> Observation:
     """One view's observation cues. ``mask`` / ``edges`` (0/1 or 0/255) replace skin detection /
     Canny; ``rgb`` is needed for whichever is not given. Distorted cameras are undistorted first.
-    ``distance=False`` leaves ``dist`` None (computed per tile by :func:`make_tiles`)."""
+    ``distance=False`` leaves ``dist`` None (computed per tile by :func:`make_tiles`). ``depth``:
+    the view's depth map registered to ``rgb`` (:func:`check_depth`), resampled nearest when
+    undistorted (no value mixes a measurement with a hole)."""
     if rgb is None and (mask is None or edges is None):
         raise ValueError(f"camera {camera.name!r}: need an RGB image unless both a mask and an edge map are given")
     if rgb is not None:
         rgb = _check_image(rgb, camera, f"camera {camera.name!r}: image", 3)
     s = (_check_image(mask, camera, f"camera {camera.name!r}: mask", 1) > 0).astype(np.uint8) if mask is not None else skin_map(rgb, skin)
     e = (_check_image(edges, camera, f"camera {camera.name!r}: edge map", 1) > 0).astype(np.uint8) if edges is not None else edge_map(rgb, edge)
+    z = None if depth is None else check_depth(depth, camera, f"camera {camera.name!r}: depth map")
     if camera.has_distortion:
         und = undistorter or Undistorter(camera)
         s, e = und(s, nearest=True), und(e, nearest=True)
-    return Observation(s, e, distance_transform(e) if distance else None)
+        z = None if z is None else und(z, nearest=True)
+    return Observation(s, e, distance_transform(e) if distance else None, z)
+
+
+# ----------------------------------------------------------------------------- depth views
+@dataclass(frozen=True)
+class DepthSettings:
+    """How a depth view's hand mask o_m is cut from its skin map (docs/design.md, "Depth views").
+
+    band_margin_mm: while tracking, skin counts as hand where its depth lies within the estimated
+    hand's depth range (its surface points, z in that camera, over the pose and its prediction)
+    grown by this margin. init_band_mm: at (re)initialization, within this of the skin blob's
+    median depth. forearm_margin_mm: skin with depth more than this behind the plane through the
+    estimated wrist, normal to the palm's long axis, is forearm (skin, and as near as the hand)
+    and is dropped; 0 disables the cut. Skin without a measurement stays hand (a hole in the
+    depth is not evidence against it)."""
+
+    band_margin_mm: float = 60.0
+    init_band_mm: float = 150.0
+    forearm_margin_mm: float = 25.0
+
+    def __post_init__(self):
+        for name in ("band_margin_mm", "init_band_mm", "forearm_margin_mm"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"DepthSettings.{name} must be a finite number >= 0, got {v!r}")
+
+
+def hand_mask(skin: np.ndarray, depth: np.ndarray, z_range, camera: Camera | None = None, wrist=None,
+              axis=None, forearm_margin_mm: float = 0.0) -> np.ndarray:
+    """A depth view's hand mask o_m (H, W) uint8 0/1: skin whose depth is missing or within
+    ``z_range`` = (z_min, z_max) mm, less the forearm: skin whose back-projected point lies more than
+    ``forearm_margin_mm`` behind the plane through ``wrist`` (3,) world mm with normal ``axis`` (3,)
+    (wrist -> fingers), when both are given with the ideal-pinhole ``camera``."""
+    z0, z1 = z_range
+    valid = depth > 0
+    keep = (skin > 0) & (~valid | ((depth >= z0) & (depth <= z1)))
+    if wrist is not None and axis is not None and camera is not None and forearm_margin_mm > 0:
+        ys, xs = np.nonzero(keep & valid)
+        if len(xs):
+            z = depth[ys, xs].astype(np.float64)
+            K = camera.K
+            pts = np.stack([(xs - K[0, 2]) / K[0, 0] * z, (ys - K[1, 2]) / K[1, 1] * z, z], axis=1)
+            w_cam = camera.R @ np.asarray(wrist, np.float64) + camera.t
+            a_cam = camera.R @ np.asarray(axis, np.float64)
+            behind = (pts - w_cam) @ a_cam < -forearm_margin_mm
+            keep[ys[behind], xs[behind]] = False
+    return keep.astype(np.uint8)
+
+
+def depth_of_blob(depth: np.ndarray, blob: np.ndarray) -> float | None:
+    """Median measured depth (mm) over a blob's pixels, or None when none has a measurement."""
+    z = depth[blob & (depth > 0)]
+    return float(np.median(z)) if len(z) else None
 
 
 # ----------------------------------------------------------------------------- noise (Sec. 3.1)
@@ -155,7 +231,7 @@ def noisy_observation(obs: Observation, skin_fraction: float, rng: np.random.Gen
     """Skin map flipped at ``skin_fraction``, edge map at a third of it (the paper's protocol)."""
     s = add_disc_noise(obs.skin, skin_fraction, rng)
     e = add_disc_noise(obs.edges, skin_fraction / 3.0, rng, max_radius=2.0)
-    return Observation(s, e, distance_transform(e))
+    return Observation(s, e, distance_transform(e), obs.depth)
 
 
 # ----------------------------------------------------------------------------- ROI and tiles

@@ -27,7 +27,7 @@ def generation_kernel(joint_table: I32_2D, joint_fixed: MAT4_1D, prim_table: I32
                       rect: IVEC4_3D, bin_count: I32_4D,
                       bin_list: I32_5D, dims: I32_1D,
                       depth: F32_1D, normal: VEC3_1D, prim_id: I32_1D,
-                      skin: F32_1D, dist: F32_1D,
+                      skin: F32_1D, dist: F32_1D, obs_depth: F32_1D,
                       view_stats: F32_2D, sums: F32_3D,
                       part_sums: F32_4D, E: F32_1D, params: F32_1D,
                       v: F32_2D, pbest: F32_2D, pbest_score: F32_1D, box: F32_2D, best: F32_1D,
@@ -38,7 +38,7 @@ def generation_kernel(joint_table: I32_2D, joint_fixed: MAT4_1D, prim_table: I32
     :func:`taichand.objective.evaluation_args`, the swarm's buffers but ``x`` (= ``poses``),
     the recombination buffers, then the step's scalars (:meth:`Swarm.step_args`)."""
     sw = ti.static(SwarmBuffers(poses, v, pbest, pbest_score, box, best))
-    obs = ti.static(ObservationBuffers(skin, dist, view_stats))
+    obs = ti.static(ObservationBuffers(skin, dist, obs_depth, view_stats))
     scores = ti.static(ScoreBuffers(sums, part_sums, E))
     rec = ti.static(RecombinationBuffers(proposal, choice, predicted, total))
     evaluation_loops(ti.static(ModelBuffers(joint_table, joint_fixed, prim_table, prim_shape)),

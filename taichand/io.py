@@ -6,10 +6,13 @@ Dataset layout::
     <dataset>/<camera>/rgb/000000.png ...       # colour frames (or <camera>/rgb.mp4)
     <dataset>/<camera>/mask/000000.png ...      # optional skin masks 0/255 (replace skin detection)
     <dataset>/<camera>/edges/000000.png ...     # optional edge maps 0/255 (replace Canny)
+    <dataset>/<camera>/depth/000000.png ...     # optional 16-bit depth: mm of z along the camera's
+                                                # optical axis, 0 = no measurement, registered to rgb/
     <dataset>/init_pose.json                    # optional {"pose": [27 numbers]}
     <dataset>/groundtruth.json                  # optional {"poses": [[27] ...]} or {"keypoints": [[[x,y,z] x 21] ...]}
 
-A camera needs rgb or mask; every camera must have the same number of frames.
+A camera needs rgb or mask; every camera must have the same number of frames. A rig may mix
+cameras with and without depth.
 """
 from __future__ import annotations
 
@@ -30,18 +33,32 @@ class DatasetError(ValueError):
 
 
 class Multiframe(NamedTuple):
-    """One synchronized set of per-camera inputs (lists aligned with the rig; entries may be None)."""
+    """One synchronized set of per-camera inputs (lists aligned with the rig; entries may be None).
+    depths: per camera (H, W) uint16 depth in mm of z along the camera's optical axis, registered
+    to its colour image (same K, same size), 0 = no measurement; None for a camera without depth."""
 
     index: int
     images: list | None
     masks: list | None
     edges: list | None
+    depths: list | None = None
 
 
 def _frames_in(folder: Path) -> list[Path]:
     if not folder.is_dir():
         return []
     return sorted(p for p in folder.iterdir() if p.suffix.lower() in (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff"))
+
+
+def read_depth(path: Path) -> np.ndarray:
+    """A 16-bit depth PNG -> (H, W) uint16 mm; DatasetError unless it is single-channel 16-bit."""
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise DatasetError(f"cannot read depth image {path}")
+    if img.dtype != np.uint16 or img.ndim != 2:
+        kind = f"{img.dtype}, {img.shape[2] if img.ndim == 3 else 1} channel(s)"
+        raise DatasetError(f"depth image {path} is {kind}: depth must be a single-channel 16-bit PNG of millimetres")
+    return img
 
 
 def read_image(path: Path, grey: bool = False) -> np.ndarray:
@@ -85,7 +102,7 @@ class Dataset:
             self.rig = CameraRig.load(calib)
         except (ValueError, FileNotFoundError) as e:
             raise DatasetError(str(e)) from None
-        self.rgb, self.mask, self.edges, self.videos = {}, {}, {}, {}
+        self.rgb, self.mask, self.edges, self.depth, self.videos = {}, {}, {}, {}, {}
         counts = {}
         for cam in self.rig:
             d = self.root / cam.name
@@ -94,15 +111,20 @@ class Dataset:
             self.rgb[cam.name] = _frames_in(d / "rgb")
             self.mask[cam.name] = _frames_in(d / "mask")
             self.edges[cam.name] = _frames_in(d / "edges")
+            self.depth[cam.name] = _frames_in(d / "depth")
+            if any(p.suffix.lower() != ".png" for p in self.depth[cam.name]):
+                raise DatasetError(f"camera {cam.name!r}: depth frames must be 16-bit PNGs ({d / 'depth'})")
             if not self.rgb[cam.name] and (d / "rgb.mp4").is_file():
                 self.videos[cam.name] = _VideoReader(d / "rgb.mp4")
             n_rgb = len(self.rgb[cam.name]) or (self.videos[cam.name].count if cam.name in self.videos else 0)
             n_mask = len(self.mask[cam.name])
             if n_rgb == 0 and n_mask == 0:
                 raise DatasetError(f"camera {cam.name!r}: no frames (need {d}/rgb/*.png, {d}/rgb.mp4 or {d}/mask/*.png)")
-            for what, n in (("rgb", n_rgb), ("mask", n_mask), ("edges", len(self.edges[cam.name]))):
-                if n and n_rgb and n != n_rgb:
-                    raise DatasetError(f"camera {cam.name!r}: {what} has {n} frames but rgb has {n_rgb}")
+            for what, n in (("rgb", n_rgb), ("mask", n_mask), ("edges", len(self.edges[cam.name])),
+                            ("depth", len(self.depth[cam.name]))):
+                ref, ref_name = (n_rgb, "rgb") if n_rgb else (n_mask, "mask")
+                if n and n != ref:
+                    raise DatasetError(f"camera {cam.name!r}: {what} has {n} frames but {ref_name} has {ref}")
             counts[cam.name] = n_rgb or n_mask
         if len(set(counts.values())) != 1:
             lo = min(counts, key=counts.get)
@@ -110,6 +132,8 @@ class Dataset:
                                f"every camera needs the same frame count ({counts})")
         self.num_frames = next(iter(counts.values()))
         self.has_rgb = all(self.rgb[c.name] or c.name in self.videos for c in self.rig)
+        #: Names of the cameras with depth frames.
+        self.depth_cameras = [c.name for c in self.rig if self.depth[c.name]]
         self.init_pose = self._read_init_pose()
         self.groundtruth = self._read_groundtruth()
         self.fps = next((v.fps for v in self.videos.values() if v.fps), 30.0)
@@ -165,12 +189,15 @@ class Dataset:
             masks = [read_image(self.mask[c.name][n], grey=True) for c in self.rig]
         if all(self.edges[c.name] for c in self.rig):
             edges = [read_image(self.edges[c.name][n], grey=True) for c in self.rig]
-        for lst, what in ((images, "image"), (masks, "mask"), (edges, "edge map")):
+        depths = None
+        if self.depth_cameras:
+            depths = [read_depth(self.depth[c.name][n]) if self.depth[c.name] else None for c in self.rig]
+        for lst, what in ((images, "image"), (masks, "mask"), (edges, "edge map"), (depths, "depth image")):
             for c, img in zip(self.rig, lst or []):
-                if img.shape[:2] != (c.height, c.width):
+                if img is not None and img.shape[:2] != (c.height, c.width):
                     raise DatasetError(f"camera {c.name!r} frame {n}: {what} is {img.shape[1]}x{img.shape[0]} "
                                        f"but calibration says {c.width}x{c.height}")
-        return Multiframe(n, images, masks, edges)
+        return Multiframe(n, images, masks, edges, depths)
 
     def __iter__(self) -> Iterator[Multiframe]:
         for n in range(self.num_frames):
@@ -219,7 +246,7 @@ class CaptureSource:
 class DatasetWriter:
     """Writes a dataset folder frame by frame (used by ``apps.synth``)."""
 
-    def __init__(self, root: str | os.PathLike, rig: CameraRig, overwrite: bool = False):
+    def __init__(self, root: str | os.PathLike, rig: CameraRig, overwrite: bool = False, depth_cameras=()):
         self.root = Path(root)
         if self.root.exists() and any(self.root.iterdir()) and not overwrite:
             raise DatasetError(f"{self.root} exists and is not empty (pass overwrite to replace its frames)")
@@ -227,12 +254,20 @@ class DatasetWriter:
         self.rig = rig
         rig.save(self.root / "calibration.json")
         for cam in rig:
-            for sub in ("rgb", "mask", "edges"):
+            for sub in ("rgb", "mask", "edges") + (("depth",) if cam.name in depth_cameras else ()):
                 (self.root / cam.name / sub).mkdir(parents=True, exist_ok=True)
 
-    def write(self, n: int, images=None, masks=None, edges=None) -> None:
+    def write(self, n: int, images=None, masks=None, edges=None, depths=None) -> None:
+        """One multiframe; ``depths``: per camera (H, W) uint16 mm or None (no depth there)."""
         for v, cam in enumerate(self.rig):
             d = self.root / cam.name
+            if depths is not None and depths[v] is not None:
+                z = np.asarray(depths[v])
+                if z.dtype != np.uint16:
+                    raise DatasetError(f"camera {cam.name!r}: depth to write must be uint16 mm, got {z.dtype}")
+                (d / "depth").mkdir(exist_ok=True)
+                if not cv2.imwrite(str(d / "depth" / f"{n:06d}.png"), z):
+                    raise DatasetError(f"cannot write {d / 'depth' / f'{n:06d}.png'}")
             if images is not None:
                 cv2.imwrite(str(d / "rgb" / f"{n:06d}.png"), cv2.cvtColor(images[v], cv2.COLOR_RGB2BGR))
             if masks is not None:

@@ -19,13 +19,15 @@ import numpy as np
 import taichi as ti
 
 from .buffers import (BIN, F32_1D, F32_2D, F32_3D, F32_4D, I32_1D, I32_2D, I32_4D, I32_5D, IVEC4_3D, K_PART,
-                      MAT4_1D, MAT4_2D, MAT4_3D, ModelBuffers, NUM_OBJECTIVE_PARAMS, NUM_PARTS, NUM_SUMS,
-                      O_CLAMP, O_COS_EDGE, O_DEPTH_EDGE, O_EPS, O_LAM, O_LAM_K, O_NEAR, ObservationBuffers,
-                      PoseBuffers, RasterBuffers, ScoreBuffers, U8_4D, VEC3_1D, VEC8_3D, ViewBuffers, pixel)
+                      KIND_DEPTH, KIND_RGB, MAT4_1D, MAT4_2D, MAT4_3D, ModelBuffers, NUM_OBJECTIVE_PARAMS, NUM_PARTS,
+                      NUM_SUMS, O_CLAMP, O_COS_EDGE, O_DEPTH_CLAMP, O_DEPTH_EDGE, O_DEPTH_VIEW_EDGES, O_EPS, O_LAM,
+                      O_LAM_D, O_LAM_K, O_NEAR, ObservationBuffers, PoseBuffers, RasterBuffers, S_CH, S_DBOTH, S_DSUM,
+                      S_DVALID, S_RE, S_RS, S_XOR, ScoreBuffers, U8_4D, V_HAND_DEPTH, V_KIND, V_SKIN, V_WEIGHT,
+                      VEC3_1D, VEC8_3D, ViewBuffers, pixel)
 from .backend import light_loops_serial
 from .fk import joints_loop
 from .pose import index as pose_index
-from .render import TileRenderer, render_loops, setup_loops
+from .render import TileRenderer, ray_x, ray_y, render_loops, setup_loops
 
 #: Pose indices of the base abduction of index, middle, ring, little (kc pairs are neighbours).
 ABDUCTION_INDEX = tuple(pose_index(f"{f}_base_abduction") for f in ("index", "middle", "ring", "little"))
@@ -36,10 +38,51 @@ _NEIGHBOURS = ((1, 0), (-1, 0), (0, 1), (0, -1))
 def view_distance(obs_skin_sum, rs, xor, re, ch, eps, lam, clamp):
     """Eq. 4 for one view from its sums: sum o_s, sum r_s, sum (o_s XOR r_s), sum r_e, sum o_d r_e.
     No rendered edge where skin is seen costs the clamp as chamfer mean (see ObjectiveSettings)."""
+    return xor / (obs_skin_sum + rs + eps) + lam * chamfer_mean(obs_skin_sum, re, ch, eps, clamp)
+
+
+@ti.func
+def chamfer_mean(obs_skin_sum, re, ch, eps, clamp):
     chamfer = ch / (re + eps)
     if re < 0.5 and obs_skin_sum > 0.0:
         chamfer = clamp
-    return xor / (obs_skin_sum + rs + eps) + lam * chamfer
+    return chamfer
+
+
+@ti.func
+def depth_view_distance(obs_hand_sum, obs_hand_depth, rs, xor, re, ch, dsum, dboth, dvalid, eps, lam, clamp,
+                        d_max, lam_d, edge_weight):
+    """BMVC 2011's D for one depth view from its sums (docs/design.md, "Depth views"): the clamped
+    depth difference averaged over the pixels with a measurement that are hand in either map,
+    plus lam_d (1 - Dice) of the masks, plus ``edge_weight`` x Eq. 4's edge term.
+
+    Observed hand with a measurement that no hypothesis pixel covers costs d_max each
+    (obs_hand_depth - dboth of them); pixels without a measurement carry no depth and are left
+    out of both the depth numerator and its denominator (they keep their vote in the masks)."""
+    both = 0.5 * (obs_hand_sum + rs - xor)
+    either = 0.5 * (obs_hand_sum + rs + xor)
+    unmatched = ti.max(obs_hand_depth - dboth, 0.0)
+    depth_term = (dsum + d_max * unmatched) / (dvalid + unmatched + eps)
+    dice = 1.0 - 2.0 * both / (both + either + eps)
+    e = depth_term + lam_d * dice
+    if edge_weight > 0.0:
+        e += edge_weight * lam * chamfer_mean(obs_hand_sum, re, ch, eps, clamp)
+    return e
+
+
+@ti.func
+def view_score(obs: ti.template(), params: ti.template(), v, s):
+    """The unweighted distance of view v from its sums ``s`` (a NUM_SUMS vector; S_XOR holds
+    sum (o_s XOR r_s)): Eq. 4 for a colour view, BMVC 2011's D for a depth view."""
+    eps, lam, clamp = params[O_EPS], params[O_LAM], params[O_CLAMP]
+    e = 0.0
+    if obs.view_stats[v, V_KIND] == KIND_DEPTH:
+        e = depth_view_distance(obs.view_stats[v, V_SKIN], obs.view_stats[v, V_HAND_DEPTH], s[S_RS], s[S_XOR],
+                                s[S_RE], s[S_CH], s[S_DSUM], s[S_DBOTH], s[S_DVALID], eps, lam, clamp,
+                                params[O_DEPTH_CLAMP], params[O_LAM_D], params[O_DEPTH_VIEW_EDGES])
+    else:
+        e = view_distance(obs.view_stats[v, V_SKIN], s[S_RS], s[S_XOR], s[S_RE], s[S_CH], eps, lam, clamp)
+    return e
 
 
 @ti.func
@@ -78,13 +121,23 @@ class ObjectiveSettings:
     edge_depth_mm: float = 10.0
     dist_clamp: float = 5.0
     part_sums: bool = False
+    depth_clamp_mm: float = 40.0
+    lam_d: float = 20.0
+    depth_view_edges: float = 0.0
+
+    def __post_init__(self):
+        for name in ("lam", "lam_k", "eps", "edge_depth_mm", "dist_clamp", "depth_clamp_mm", "lam_d", "depth_view_edges"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float, np.floating, np.integer)) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"ObjectiveSettings.{name} must be a finite number >= 0, got {v!r}")
 
     def params(self, near: float) -> np.ndarray:
         """The settings as the kernels read them (:data:`taichand.buffers.O_EPS` ...)."""
         out = np.zeros(NUM_OBJECTIVE_PARAMS, np.float32)
-        out[[O_EPS, O_LAM, O_LAM_K, O_CLAMP, O_COS_EDGE, O_DEPTH_EDGE, O_NEAR]] = (
+        out[[O_EPS, O_LAM, O_LAM_K, O_CLAMP, O_COS_EDGE, O_DEPTH_EDGE, O_NEAR, O_DEPTH_CLAMP, O_LAM_D,
+             O_DEPTH_VIEW_EDGES]] = (
             self.eps, self.lam, self.lam_k, self.dist_clamp, math.cos(math.radians(self.edge_angle_deg)),
-            self.edge_depth_mm, near)
+            self.edge_depth_mm, near, self.depth_clamp_mm, self.lam_d, self.depth_view_edges)
         return out
 
 
@@ -142,52 +195,58 @@ class EdgeDetector:
 
 # ---------------------------------------------------------------------- observation upload (host path)
 @ti.kernel
-def _upload_observation(skin: F32_3D, dist: F32_3D,
-                        weight: F32_1D,
-                        obs_skin: F32_1D, obs_dist: F32_1D,
+def _upload_observation(skin: F32_3D, dist: F32_3D, depth: F32_3D,
+                        weight: F32_1D, kind: F32_1D,
+                        obs_skin: F32_1D, obs_dist: F32_1D, obs_depth: F32_1D,
                         view_stats: F32_2D, clamp: ti.f32):
     # One launch per multiframe: tiles thresholded and clamped, weights, per-view sum o_s, one
     # serial pass per view summing in a local (no atomics, no result that depends on their order).
     ti.loop_config(serialize=ti.static(light_loops_serial()))
     for v in range(skin.shape[0]):
-        total = 0.0
+        total, hand_depth = 0.0, 0.0
         for i in range(skin.shape[1]):
             for j in range(skin.shape[2]):
                 s = 1.0 if skin[v, i, j] > 0.5 else 0.0
+                z = ti.max(depth[v, i, j], 0.0)
                 q = (v * skin.shape[1] + i) * skin.shape[2] + j
                 obs_skin[q] = s
                 obs_dist[q] = ti.min(dist[v, i, j], clamp)
+                obs_depth[q] = z
                 total += s
-        view_stats[v, 0] = total
-        view_stats[v, 1] = weight[v]
+                if z > 0.0:
+                    hand_depth += s
+        view_stats[v, V_SKIN] = total
+        view_stats[v, V_WEIGHT] = weight[v]
+        view_stats[v, V_KIND] = kind[v]
+        view_stats[v, V_HAND_DEPTH] = hand_depth
 
 
 # ---------------------------------------------------------------------- reduction and score
 @ti.func
-def reduce_loops(model: ti.template(), obs: ti.template(), r: ti.template(), scores: ti.template(), params: ti.template(),
-                 parts: ti.template()):
-    """The Eq. 4 sums of every (pose, view) tile of the atlas (and per hand part with ``parts``:
-    a compile-time switch, since the split costs the plain sums about a fifth of their time).
+def reduce_loops(model: ti.template(), views: ti.template(), obs: ti.template(), r: ti.template(), scores: ti.template(),
+                 params: ti.template(), parts: ti.template()):
+    """The sums of every (pose, view) tile of the atlas (and per hand part with ``parts``: a
+    compile-time switch, since the split costs the plain sums about a fifth of their time).
 
     Only silhouette pixels contribute once sum(o_s XOR r_s) is written as sum(o_s) +
     sum over r_s of (1 - 2 o_s), and only bins that some primitive's box meets can hold
     silhouette, so a thread takes one 8 x 8 bin, skips it when empty, and adds its partial
-    sums atomically."""
+    sums atomically. The depth sums are the same kind of sum over the silhouette, taken in depth
+    views only (the rendered depth along the ray turned into z along the optical axis)."""
     P, V, H, W = r.dims[0], r.dims[1], r.dims[2], r.dims[3]
-    cos_t, depth_t = params[O_COS_EDGE], params[O_DEPTH_EDGE]
+    cos_t, depth_t, d_max = params[O_COS_EDGE], params[O_DEPTH_EDGE], params[O_DEPTH_CLAMP]
     ti.loop_config(serialize=ti.static(light_loops_serial()))
     for p, v in ti.ndrange(P, V):
-        scores.sums[p, v, 0] = 0.0
-        scores.sums[p, v, 1] = obs.view_stats[v, 0]
-        scores.sums[p, v, 2] = 0.0
-        scores.sums[p, v, 3] = 0.0
+        for k in ti.static(range(NUM_SUMS)):
+            scores.sums[p, v, k] = obs.view_stats[v, V_SKIN] if ti.static(k == S_XOR) else 0.0
         if ti.static(parts):
             for g, k in ti.ndrange(NUM_PARTS, NUM_SUMS):
                 scores.part_sums[p, v, g, k] = 0.0
     for p, v, by, bx in ti.ndrange(P, V, r.bin_count.shape[2], r.bin_count.shape[3]):
         if r.bin_count[p, v, by, bx] > 0:
-            rs, xo, re, ch = 0.0, 0.0, 0.0, 0.0
-            acc = ti.Matrix.zero(ti.f32, NUM_PARTS, NUM_SUMS)
+            with_depth = obs.view_stats[v, V_KIND] == KIND_DEPTH
+            acc = ti.Vector.zero(ti.f32, NUM_SUMS)
+            part_acc = ti.Matrix.zero(ti.f32, NUM_PARTS, NUM_SUMS)
             y0, x0 = by * BIN, bx * BIN
             tile = pixel(V, H, W, p, v, 0, 0)
             for i in range(y0, ti.min(y0 + BIN, H)):
@@ -196,40 +255,49 @@ def reduce_loops(model: ti.template(), obs: ti.template(), r: ti.template(), sco
                     k = r.prim_id[q]
                     if k >= 0:
                         o = (v * H + i) * W + j
-                        x1 = 1.0 - 2.0 * obs.skin[o]
-                        e1, c1 = 0.0, 0.0
+                        x = ti.Vector.zero(ti.f32, NUM_SUMS)
+                        x[S_RS] = 1.0
+                        x[S_XOR] = 1.0 - 2.0 * obs.skin[o]
                         if is_edge(r, H, W, q, i, j, cos_t, depth_t):
-                            e1, c1 = 1.0, obs.dist[o]
-                        rs += 1.0
-                        xo += x1
-                        re += e1
-                        ch += c1
+                            x[S_RE] = 1.0
+                            x[S_CH] = obs.dist[o]
+                        if with_depth:
+                            oz = obs.depth[o]
+                            if oz > 0.0:
+                                dx, dy = ray_x(views, v, j), ray_y(views, v, i)
+                                rz = r.depth[q] / ti.sqrt(1.0 + dx * dx + dy * dy)
+                                x[S_DSUM] = ti.min(ti.abs(oz - rz), d_max)
+                                x[S_DBOTH] = obs.skin[o]
+                                x[S_DVALID] = 1.0
+                        acc += x
                         if ti.static(parts):
                             g = model.prim_table[k, K_PART]
-                            acc[g, 0] += 1.0
-                            acc[g, 1] += x1
-                            acc[g, 2] += e1
-                            acc[g, 3] += c1
+                            for m in ti.static(range(NUM_SUMS)):
+                                part_acc[g, m] += x[m]
             if ti.static(parts):
-                for g, m in ti.static(ti.ndrange(NUM_PARTS, NUM_SUMS)):
-                    if acc[g, m] != 0.0:
-                        scores.part_sums[p, v, g, m] += acc[g, m]
-            scores.sums[p, v, 0] += rs
-            scores.sums[p, v, 1] += xo
-            scores.sums[p, v, 2] += re
-            scores.sums[p, v, 3] += ch
+                for g in ti.static(range(NUM_PARTS)):
+                    for m in ti.static(range(NUM_SUMS)):
+                        if part_acc[g, m] != 0.0:
+                            scores.part_sums[p, v, g, m] += part_acc[g, m]
+            for m in ti.static(range(NUM_SUMS)):
+                scores.sums[p, v, m] += acc[m]
+
+
+@ti.func
+def sums_of(sums: ti.template(), p, v):
+    """The NUM_SUMS vector of tile (p, v)."""
+    return ti.Vector([sums[p, v, m] for m in ti.static(range(NUM_SUMS))], ti.f32)
 
 
 @ti.func
 def score_loop(poses: ti.template(), obs: ti.template(), scores: ti.template(), params: ti.template()):
     """E[p] (Eq. 3) from the sums and the poses' abductions (Eq. 5)."""
-    eps, lam, lam_k, clamp = params[O_EPS], params[O_LAM], params[O_LAM_K], params[O_CLAMP]
+    lam_k = params[O_LAM_K]
     ti.loop_config(serialize=ti.static(light_loops_serial()))
     for p in range(scores.E.shape[0]):
         e = 0.0
         for v in range(scores.sums.shape[1]):
-            e += obs.view_stats[v, 1] * view_distance(obs.view_stats[v, 0], scores.sums[p, v, 0], scores.sums[p, v, 1],
-                                                      scores.sums[p, v, 2], scores.sums[p, v, 3], eps, lam, clamp)
+            e += obs.view_stats[v, V_WEIGHT] * view_score(obs, params, v, sums_of(scores.sums, p, v))
         scores.E[p] = e + lam_k * kc_of(poses, p)
 
 
@@ -244,7 +312,7 @@ def evaluation_loops(model: ti.template(), pose: ti.template(), views: ti.templa
     joints_loop(model.joint_table, model.joint_fixed, pose.poses, pose.joints)
     setup_loops(model, pose.joints, views, r, near)
     render_loops(model, views, r, near, cull, bins)
-    reduce_loops(model, obs, r, scores, params, parts)
+    reduce_loops(model, views, obs, r, scores, params, parts)
     score_loop(pose.poses, obs, scores, params)
 
 
@@ -264,7 +332,7 @@ def evaluate_kernel(joint_table: I32_2D, joint_fixed: MAT4_1D,
                     bin_list: I32_5D, dims: I32_1D,
                     depth: F32_1D, normal: VEC3_1D,
                     prim_id: I32_1D,
-                    skin: F32_1D, dist: F32_1D,
+                    skin: F32_1D, dist: F32_1D, obs_depth: F32_1D,
                     view_stats: F32_2D, sums: F32_3D,
                     part_sums: F32_4D, E: F32_1D,
                     params: F32_1D, cull: ti.template(), bins: ti.template(),
@@ -273,24 +341,25 @@ def evaluate_kernel(joint_table: I32_2D, joint_fixed: MAT4_1D,
     evaluation_loops(ti.static(ModelBuffers(joint_table, joint_fixed, prim_table, prim_shape)),
                      ti.static(PoseBuffers(poses, joints)), ti.static(ViewBuffers(view_from_world, intrinsics)),
                      ti.static(RasterBuffers(quadric, zw_rows, rect, bin_count, bin_list, dims, depth, normal, prim_id)),
-                     ti.static(ObservationBuffers(skin, dist, view_stats)), ti.static(ScoreBuffers(sums, part_sums, E)),
-                     params, cull, bins, parts)
+                     ti.static(ObservationBuffers(skin, dist, obs_depth, view_stats)),
+                     ti.static(ScoreBuffers(sums, part_sums, E)), params, cull, bins, parts)
 
 
 @ti.kernel
-def reduce_kernel(prim_table: I32_2D, bin_count: I32_4D,
+def reduce_kernel(prim_table: I32_2D, intrinsics: F32_2D, bin_count: I32_4D,
                   dims: I32_1D, depth: F32_1D,
                   normal: VEC3_1D, prim_id: I32_1D, skin: F32_1D,
-                  dist: F32_1D, view_stats: F32_2D,
+                  dist: F32_1D, obs_depth: F32_1D, view_stats: F32_2D,
                   sums: F32_3D, part_sums: F32_4D,
                   E: F32_1D, poses: F32_2D,
                   params: F32_1D, parts: ti.template()):
     """Stage kernel: sums and E from a rendered atlas and the observation tiles."""
     model = ti.static(ModelBuffers(None, None, prim_table, None))
+    views = ti.static(ViewBuffers(None, intrinsics))
     r = ti.static(RasterBuffers(None, None, None, bin_count, None, dims, depth, normal, prim_id))
-    obs = ti.static(ObservationBuffers(skin, dist, view_stats))
+    obs = ti.static(ObservationBuffers(skin, dist, obs_depth, view_stats))
     scores = ti.static(ScoreBuffers(sums, part_sums, E))
-    reduce_loops(model, obs, r, scores, params, parts)
+    reduce_loops(model, views, obs, r, scores, params, parts)
     score_loop(poses, obs, scores, params)
 
 
@@ -316,9 +385,12 @@ class Objective:
     def E(self):
         return self.result.E
 
-    def set_observation(self, skin: np.ndarray, dist: np.ndarray, view_weight=None) -> None:
+    def set_observation(self, skin: np.ndarray, dist: np.ndarray, view_weight=None, depth=None) -> None:
         """Upload (V, H, W) skin 0/1 and distance (tile pixels) tiles; ``view_weight`` (V,) lets
-        views that cannot see the hand drop out of Eq. 3 (default: all 1)."""
+        views that cannot see the hand drop out of Eq. 3 (default: all 1). ``depth``: (V, H, W)
+        observed depth tiles, mm of z along each view's optical axis, 0 = no measurement, NaN =
+        a view without depth (Eq. 4); None = no view has depth. In a depth view ``skin`` is the
+        hand mask o_m."""
         r = self.renderer
         skin = np.asarray(skin, np.float32)
         dist = np.asarray(dist, np.float32)
@@ -329,13 +401,31 @@ class Objective:
         w = np.ones(r.V, np.float32) if view_weight is None else np.asarray(view_weight, np.float32)
         if w.shape != (r.V,):
             raise ValueError(f"view_weight must have shape ({r.V},), got {w.shape}")
-        _upload_observation(np.ascontiguousarray(skin), np.ascontiguousarray(dist), w, *self.obs,
-                            float(self.settings.dist_clamp))
+        if depth is None:
+            depth = np.full((r.V, r.H, r.W), np.nan, np.float32)
+        depth = np.asarray(depth, np.float32)
+        if depth.shape != (r.V, r.H, r.W):
+            raise ValueError(f"depth tiles must be {(r.V, r.H, r.W)}, got {depth.shape}")
+        kind = np.where(np.isnan(depth).all(axis=(1, 2)), KIND_RGB, KIND_DEPTH).astype(np.float32)
+        depth = np.nan_to_num(depth, nan=0.0)
+        if np.isinf(depth).any() or (depth < 0).any():
+            raise ValueError("depth tiles must be finite and >= 0 (0 = no measurement)")
+        _upload_observation(np.ascontiguousarray(skin), np.ascontiguousarray(dist), np.ascontiguousarray(depth), w, kind,
+                            *self.obs, float(self.settings.dist_clamp))
 
     def observation_tiles(self) -> tuple[np.ndarray, np.ndarray]:
         """The observation tiles on the device, read back: skin and distance, (V, H, W) each."""
         r = self.renderer
         return (self.obs.skin.to_numpy().reshape(r.V, r.H, r.W), self.obs.dist.to_numpy().reshape(r.V, r.H, r.W))
+
+    def observed_depth_tiles(self) -> np.ndarray:
+        """The observed depth tiles on the device, read back: (V, H, W) mm, 0 = no measurement."""
+        r = self.renderer
+        return self.obs.depth.to_numpy().reshape(r.V, r.H, r.W)
+
+    def view_kinds(self) -> np.ndarray:
+        """(V,) int KIND_RGB / KIND_DEPTH of the current observation."""
+        return self.obs.view_stats.to_numpy()[:, V_KIND].astype(int)
 
     def args(self) -> tuple:
         """This objective's :func:`evaluation_args`."""
@@ -352,8 +442,8 @@ class Objective:
         profiling the stages and for checking the fused launch against them."""
         r = self.renderer
         r.render(cull, schedule)
-        reduce_kernel(r.kin.tables.prim_table, r.raster.bin_count, r.raster.dims, r.raster.depth, r.raster.normal,
-                      r.raster.prim_id,
+        reduce_kernel(r.kin.tables.prim_table, r.views.intrinsics, r.raster.bin_count, r.raster.dims, r.raster.depth,
+                      r.raster.normal, r.raster.prim_id,
                       *self.obs, *self.result, r.kin.poses, self.params, bool(self.settings.part_sums))
 
     def scores(self) -> np.ndarray:

@@ -19,9 +19,9 @@ import numpy as np
 import taichi as ti
 
 from .buffers import (C_CHANGED, C_ENABLED, F32_1D, F32_2D, F32_3D, F32_4D, I32_1D, NUM_PARTS, NUM_SUMS,
-                      O_CLAMP, O_EPS, O_LAM, O_LAM_K, ObservationBuffers, RecombinationBuffers, ScoreBuffers,
-                      SwarmBuffers)
-from .objective import ABDUCTION_INDEX, Objective, kc_penalty, view_distance
+                      O_LAM_K, ObservationBuffers, RecombinationBuffers, S_XOR, ScoreBuffers, SwarmBuffers, V_SKIN,
+                      V_WEIGHT)
+from .objective import ABDUCTION_INDEX, Objective, kc_penalty, view_score
 from .pose import FINGERS, NUM_PARAMS, finger_slice
 from .pso import Swarm
 
@@ -34,23 +34,20 @@ ABDUCTION_PART = (2, 3, 4, 5)
 @ti.func
 def _approx_E(sw: ti.template(), scores: ti.template(), obs: ti.template(), rec: ti.template(), params: ti.template(),
               abd, cur, swap_part, q):
-    """Approximate E of the running sums ``rec.total`` (V, 4) and abductions ``abd`` (4,) with
-    part ``swap_part``'s sums and angles taken from particle ``q`` instead of ``cur``."""
+    """Approximate E of the running sums ``rec.total`` (V, NUM_SUMS) and abductions ``abd`` (4,)
+    with part ``swap_part``'s sums and angles taken from particle ``q`` instead of ``cur``."""
     ps = ti.static(scores.part_sums)
-    eps, lam, lam_k, clamp = params[O_EPS], params[O_LAM], params[O_LAM_K], params[O_CLAMP]
     e = 0.0
     for v in range(rec.total.shape[0]):
-        t0 = rec.total[v, 0] - ps[cur, v, swap_part, 0] + ps[q, v, swap_part, 0]
-        t1 = rec.total[v, 1] - ps[cur, v, swap_part, 1] + ps[q, v, swap_part, 1]
-        t2 = rec.total[v, 2] - ps[cur, v, swap_part, 2] + ps[q, v, swap_part, 2]
-        t3 = rec.total[v, 3] - ps[cur, v, swap_part, 3] + ps[q, v, swap_part, 3]
-        e += obs.view_stats[v, 1] * view_distance(obs.view_stats[v, 0], t0, obs.view_stats[v, 0] + t1, t2, t3,
-                                                  eps, lam, clamp)
+        t = ti.Vector([rec.total[v, m] - ps[cur, v, swap_part, m] + ps[q, v, swap_part, m]
+                       for m in ti.static(range(NUM_SUMS))], ti.f32)
+        t[S_XOR] += obs.view_stats[v, V_SKIN]  # part sums hold sum over r_s of (1 - 2 o_s)
+        e += obs.view_stats[v, V_WEIGHT] * view_score(obs, params, v, t)
     a_q = abd
     for a in ti.static(range(4)):
         if swap_part == ABDUCTION_PART[a]:
             a_q[a] = sw.x[q, ABDUCTION_INDEX[a]]
-    return e + lam_k * kc_penalty(a_q)
+    return e + params[O_LAM_K] * kc_penalty(a_q)
 
 
 @ti.func
@@ -131,7 +128,7 @@ def propose_kernel(x: F32_2D, v: F32_2D, pbest: F32_2D, pbest_score: F32_1D, box
                    E: F32_1D, view_stats: F32_2D, params: F32_1D, proposal: F32_1D,
                    choice: I32_1D, predicted: F32_1D, total: F32_2D):
     propose_loop(ti.static(SwarmBuffers(x, v, pbest, pbest_score, box, best)), ti.static(ScoreBuffers(sums, part_sums, E)),
-                 ti.static(ObservationBuffers(None, None, view_stats)),
+                 ti.static(ObservationBuffers(None, None, None, view_stats)),
                  ti.static(RecombinationBuffers(proposal, choice, predicted, total)), params)
 
 

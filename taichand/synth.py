@@ -60,6 +60,7 @@ class SceneRenderer:
         """Skin = rendered silhouette, edges = rendered edges, their distance transform."""
         buf = self.render(pose)
         edges = self.edges.edge_map()[0]
+        self.last_z = [z_along_axis(buf.depth[0, v], cam) for v, cam in enumerate(self.rig)]
         return [Observation(buf.silhouette[0, v].astype(np.uint8), edges[v], distance_transform(edges[v]))
                 for v in range(len(self.rig))]
 
@@ -74,6 +75,85 @@ class SceneRenderer:
             img = np.where(buf.silhouette[0, v][..., None], SKIN_RGB * shade, bgs[v])
             out.append(np.clip(img, 0, 255).astype(np.uint8))
         return out
+
+
+def z_along_axis(depth_along_ray: np.ndarray, camera) -> np.ndarray:
+    """(H, W) depth along each pixel's ray (mm, inf where empty) -> z along the optical axis."""
+    H, W = depth_along_ray.shape
+    K = camera.K
+    x = (np.arange(W) - K[0, 2]) / K[0, 0]
+    y = (np.arange(H) - K[1, 2]) / K[1, 1]
+    return (depth_along_ray / np.sqrt(1.0 + x[None, :] ** 2 + y[:, None] ** 2)).astype(np.float32)
+
+
+@dataclass(frozen=True)
+class DepthSensor:
+    """The synthetic depth camera (docs/design.md, "Synthetic depth"), registered to the colour
+    camera it belongs to (same K, same pixels).
+
+    Scene: the hand in front of a plane ``wall_mm`` behind the hand's median depth, tilted so its
+    depth grows by ``wall_slope`` mm per image row (a wall leaning back, or a table top).
+    Noise: Gaussian with sigma = noise_k z^2 (z in mm), the structured-light / stereo law
+    (Khoshelham & Elberink 2012 measured about 1.4e-6 / mm for the Kinect; 1.5 mm at 1 m);
+    ``noise_scale`` multiplies it (0 = noise-free). Quantization: ``quantum_mm`` (1 mm, the unit
+    of the 16-bit PNGs). Dropouts: pixels within ``border_px`` of a depth jump above
+    ``border_jump_mm`` (the hand's silhouette, fingers over the palm) vanish with probability
+    ``border_dropout``; elsewhere small holes cover ``random_dropout`` of the image. Beyond
+    ``max_range_mm`` nothing is measured. Dropouts follow ``noise_scale`` (off when it is 0).
+    """
+
+    wall_mm: float = 250.0
+    wall_slope: float = 0.5
+    noise_k: float = 1.5e-6
+    noise_scale: float = 1.0
+    quantum_mm: float = 1.0
+    border_px: int = 1
+    border_jump_mm: float = 30.0
+    border_dropout: float = 0.6
+    random_dropout: float = 0.01
+    max_range_mm: float = 4000.0
+
+    def __post_init__(self):
+        for name in ("wall_mm", "noise_k", "noise_scale", "quantum_mm", "border_jump_mm", "max_range_mm"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v >= 0):
+                raise ValueError(f"DepthSensor.{name} must be a finite number >= 0, got {v!r}")
+        for name in ("border_dropout", "random_dropout"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise ValueError(f"DepthSensor.{name} must be in [0, 1], got {getattr(self, name)!r}")
+
+    def measure(self, hand_z: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """(H, W) z of the hand (mm, inf where the hand is not) -> the sensor's (H, W) uint16 mm,
+        0 = no measurement."""
+        import cv2
+
+        hand = np.isfinite(hand_z)
+        H, W = hand_z.shape
+        base = float(np.median(hand_z[hand])) if hand.any() else 600.0
+        wall = base + self.wall_mm + self.wall_slope * (np.arange(H)[:, None] - H / 2.0)
+        z = np.where(hand, hand_z, np.broadcast_to(wall, (H, W))).astype(np.float64)
+        if self.noise_scale > 0:
+            z = z + rng.normal(size=z.shape) * (self.noise_scale * self.noise_k) * z * z
+        q = max(self.quantum_mm, 1e-6)
+        out = np.round(z / q) * q
+        out[(out <= 0) | (out > self.max_range_mm)] = 0
+        if self.noise_scale > 0:
+            jump = np.zeros((H, W), bool)
+            for axis in (0, 1):
+                d = np.abs(np.diff(z, axis=axis)) > self.border_jump_mm
+                if axis == 0:
+                    jump[1:] |= d
+                    jump[:-1] |= d
+                else:
+                    jump[:, 1:] |= d
+                    jump[:, :-1] |= d
+            if self.border_px > 1:
+                jump = cv2.dilate(jump.astype(np.uint8), np.ones((2 * self.border_px - 1,) * 2, np.uint8)) > 0
+            out[jump & (rng.uniform(size=(H, W)) < self.border_dropout)] = 0
+            if self.random_dropout > 0:  # holes of a few pixels, not salt: seeds dilated by 3 x 3
+                seeds = rng.uniform(size=(H, W)) < self.random_dropout / 9.0
+                out[cv2.dilate(seeds.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0] = 0
+        return np.clip(out, 0, 65535).astype(np.uint16)
 
 
 def backgrounds(rig: CameraRig, seed: int = 0) -> list[np.ndarray]:
@@ -194,6 +274,8 @@ class SyntheticSequence:
         num_frames: length (360 in the paper).
         noise: fraction of skin-map pixels flipped (edges: a third of it); 0 = clean.
         seed: motion variation and noise seed.
+        depth: the depth sensor of the cameras that have one (None: colour only).
+        depth_views: which cameras (indices into the rig) have depth; None = all, when ``depth``.
     """
 
     model: HandModel
@@ -201,6 +283,8 @@ class SyntheticSequence:
     num_frames: int = 360
     noise: float = 0.0
     seed: int = 0
+    depth: DepthSensor | None = None
+    depth_views: tuple | None = None
 
     def __post_init__(self):
         self.poses = motion(self.num_frames, self.seed)
@@ -220,6 +304,11 @@ class SyntheticSequence:
         if self.noise > 0:
             rng = np.random.default_rng([self.seed, n])
             obs = [noisy_observation(o, self.noise, rng) for o in obs]
+        if self.depth is not None:
+            views = range(len(self.rig)) if self.depth_views is None else self.depth_views
+            rng = np.random.default_rng([self.seed, n, 7])
+            obs = [o._replace(depth=self.depth.measure(self.scene.last_z[v], rng).astype(np.float32)) if v in views else o
+                   for v, o in enumerate(obs)]
         return SyntheticFrame(n, self.poses[n], obs)
 
     def __iter__(self):

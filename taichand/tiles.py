@@ -25,7 +25,8 @@ from typing import NamedTuple, Sequence
 import numpy as np
 import taichi as ti
 
-from .buffers import (F32_1D, F32_2D, F32_4D, I32_3D, I32_4D, ObservationBuffers, U8_3D)
+from .buffers import (F32_1D, F32_2D, F32_3D, F32_4D, I32_3D, I32_4D, KIND_DEPTH, KIND_RGB, ObservationBuffers, U8_3D,
+                      V_HAND_DEPTH, V_KIND, V_SKIN, V_WEIGHT)
 from .backend import light_loops_serial
 from .camera import Camera
 from .cues import crop_margin, crop_rect
@@ -37,9 +38,9 @@ from .render import view_intrinsics
 OUTSIDE_DISTANCE = 1e6
 _FAR = 1e12  # the envelope's bounds at +-infinity
 _COLUMN_BLOCK = 32  # columns per task of the column pass
-# per view: crop x0, y0, x1, y1, cap, pixel step, sample origin x, y, weight, tile/frame scale, and the
-# tile camera's render.view_intrinsics (columns 10-15)
-_NUM_PARAMS = 16
+# per view: crop x0, y0, x1, y1, cap, pixel step, sample origin x, y, weight, tile/frame scale, the
+# tile camera's render.view_intrinsics (columns 10-15) and the view's kind (KIND_RGB / KIND_DEPTH)
+_NUM_PARAMS = 17
 
 
 def stack_maps(maps: Sequence[np.ndarray], shape: tuple[int, int]) -> np.ndarray:
@@ -167,6 +168,18 @@ def _skin_at(skin: ti.template(), v, x, y):
 
 
 @ti.func
+def _depth_at(depth: ti.template(), v, sx, sy):
+    """Observed depth at the frame pixel nearest to (sx, sy): nearest, so that no sample mixes a
+    measurement with a hole or the hand with the wall behind it."""
+    x = ti.cast(ti.floor(sx + 0.5), ti.i32)
+    y = ti.cast(ti.floor(sy + 0.5), ti.i32)
+    value = 0.0
+    if x >= 0 and x < depth.shape[2] and y >= 0 and y < depth.shape[1]:
+        value = ti.max(depth[v, y, x], 0.0)
+    return value
+
+
+@ti.func
 def _dist_at(sc: ti.template(), v, i, r, inside, x, cx0, cx1):
     value = OUTSIDE_DISTANCE
     if inside and x >= cx0 and x < cx1:
@@ -175,9 +188,10 @@ def _dist_at(sc: ti.template(), v, i, r, inside, x, cx0, cx1):
 
 
 @ti.func
-def _tiles_loop(sc: ti.template(), obs: ti.template(), skin: ti.template(), params: ti.template(), clamp):
+def _tiles_loop(sc: ti.template(), obs: ti.template(), skin: ti.template(), depth: ti.template(), params: ti.template(),
+                clamp):
     """Per tile row: the two frame rows' distances, bilinear samples, threshold / scale and
-    clamp, the row's skin sum."""
+    clamp, the nearest depth samples of a depth view, the row's skin and hand-with-depth sums."""
     V, S = sc.site.shape[0], sc.site.shape[1]
     ti.loop_config(serialize=ti.static(light_loops_serial()))
     for v, i in ti.ndrange(V, S):
@@ -193,7 +207,8 @@ def _tiles_loop(sc: ti.template(), obs: ti.template(), skin: ti.template(), para
             _row(sc, v, i, 0, y0, cx0, cx1, cap)
         if in1:
             _row(sc, v, i, 1, y0 + 1, cx0, cx1, cap)
-        total = 0.0
+        with_depth = params[v, 16] == KIND_DEPTH
+        total, hand_depth = 0.0, 0.0
         for j in range(S):
             sx = step * ti.cast(j, ti.f32) + params[v, 6]
             x0 = ti.cast(ti.floor(sx), ti.i32)
@@ -206,28 +221,37 @@ def _tiles_loop(sc: ti.template(), obs: ti.template(), skin: ti.template(), para
                          + fx * _dist_at(sc, v, i, 1, in1, x0 + 1, cx0, cx1)))
             o = 1.0 if s >= 0.5 else 0.0
             q = (v * S + i) * S + j
+            z = 0.0
+            if with_depth:
+                z = _depth_at(depth, v, sx, sy)
             obs.skin[q] = o
             obs.dist[q] = ti.min(d * scale, clamp)
+            obs.depth[q] = z
             total += o
-        ti.atomic_add(obs.view_stats[v, 0], total)
+            if z > 0.0:
+                hand_depth += o
+        ti.atomic_add(obs.view_stats[v, V_SKIN], total)
+        ti.atomic_add(obs.view_stats[v, V_HAND_DEPTH], hand_depth)
 
 
 @ti.kernel
-def sample_kernel(skin: U8_3D, edges: U8_3D, params: F32_2D, column: I32_3D, site: I32_4D, bound: F32_4D,
-                  row_dist: F32_4D, obs_skin: F32_1D, obs_dist: F32_1D, view_stats: F32_2D, intrinsics: F32_2D,
-                  clamp: ti.f32):
+def sample_kernel(skin: U8_3D, edges: U8_3D, depth: F32_3D, params: F32_2D, column: I32_3D, site: I32_4D,
+                  bound: F32_4D, row_dist: F32_4D, obs_skin: F32_1D, obs_dist: F32_1D, obs_depth: F32_1D,
+                  view_stats: F32_2D, intrinsics: F32_2D, clamp: ti.f32):
     """Stage kernel: full-frame maps + per-view parameters -> ObservationBuffers and the tile
     cameras' ViewBuffers.intrinsics."""
     sc = ti.static(SamplerScratch(column, site, bound, row_dist))
-    obs = ti.static(ObservationBuffers(obs_skin, obs_dist, view_stats))
+    obs = ti.static(ObservationBuffers(obs_skin, obs_dist, obs_depth, view_stats))
     ti.loop_config(serialize=True)
     for v in range(params.shape[0]):
-        view_stats[v, 0] = 0.0
-        view_stats[v, 1] = params[v, 8]
+        view_stats[v, V_SKIN] = 0.0
+        view_stats[v, V_WEIGHT] = params[v, 8]
+        view_stats[v, V_KIND] = params[v, 16]
+        view_stats[v, V_HAND_DEPTH] = 0.0
         for c in ti.static(range(6)):
             intrinsics[v, c] = params[v, 10 + c]
     _columns_loop(sc, edges, params)
-    _tiles_loop(sc, obs, skin, params, clamp)
+    _tiles_loop(sc, obs, skin, depth, params, clamp)
 
 
 class TileSampler:
@@ -258,16 +282,20 @@ class TileSampler:
         self.Wmax, self.Hmax = max(c.width for c in cameras), max(c.height for c in cameras)
         self.clamp = float(objective.settings.dist_clamp)
         self.scratch = SamplerScratch.allocate(self.V, self.S, self.Hmax, self.Wmax)
+        self._no_depth = None  # a device zero depth map for multiframes without depth (made once)
         self._views = None  # the renderer's camera list as this sampler last set it
 
-    def params(self, boxes: Sequence, view_weight) -> tuple[np.ndarray, list]:
-        """(V, 16) float32 per-view launch parameters from the boxes (x0, y0, size) and weights,
-        and the boxes' zoomed cameras."""
+    def params(self, boxes: Sequence, view_weight, with_depth=None) -> tuple[np.ndarray, list]:
+        """(V, 17) float32 per-view launch parameters from the boxes (x0, y0, size), weights and
+        (V,) bools ``with_depth`` (None: no view has depth), and the boxes' zoomed cameras."""
         if len(boxes) != self.V:
             raise ValueError(f"expected {self.V} boxes (one per view), got {len(boxes)}")
         w = np.asarray(view_weight, np.float64)
         if w.shape != (self.V,) or not np.all(np.isfinite(w)):
             raise ValueError(f"view_weight must be {self.V} finite numbers, got {view_weight!r}")
+        kinds = np.zeros(self.V, bool) if with_depth is None else np.asarray(with_depth, bool)
+        if kinds.shape != (self.V,):
+            raise ValueError(f"with_depth must be {self.V} booleans (one per view), got {with_depth!r}")
         out = np.zeros((self.V, _NUM_PARAMS), np.float32)
         zoomed = []
         for v, (box, cam) in enumerate(zip(boxes, self.cameras)):
@@ -278,25 +306,45 @@ class TileSampler:
             step = size / self.S  # frame pixels per tile pixel; tile pixel j's centre at step * j + origin
             z = cam.zoom(box, self.S)
             out[v] = (*crop_rect(box, cam.width, cam.height, m), m, step, x0 - 0.5 + 0.5 * step,
-                      y0 - 0.5 + 0.5 * step, w[v], self.S / size, *view_intrinsics(z))
+                      y0 - 0.5 + 0.5 * step, w[v], self.S / size, *view_intrinsics(z),
+                      KIND_DEPTH if kinds[v] else KIND_RGB)
             zoomed.append(z)
         return out, zoomed
 
-    def sample(self, skin: np.ndarray, edges: np.ndarray, boxes: Sequence, view_weight) -> list:
+    def sample(self, skin: np.ndarray, edges: np.ndarray, boxes: Sequence, view_weight, depth: np.ndarray | None = None,
+               with_depth=None) -> list:
         """Fill the objective's tiles from (V, H, W) uint8 0/1 skin and edge maps (H, W: the
         largest view, smaller ones zero-padded, see :func:`stack_maps`), the V boxes (x0, y0,
         size) in frame pixels and the (V,) view weights of Eq. 3, and set the renderer's views to
-        the boxes' zoomed cameras, which it returns."""
+        the boxes' zoomed cameras, which it returns.
+
+        depth: (V, H, W) float32 depth maps, mm of z along each camera's optical axis, 0 = no
+        measurement, with ``with_depth`` (V,) bools naming the views that have one (the others'
+        maps are ignored); None = colour only. In a depth view ``skin`` is the hand mask."""
         shape = (self.V, self.Hmax, self.Wmax)
         for name, a in (("skin", skin), ("edges", edges)):
             if not isinstance(a, np.ndarray) or a.shape != shape or a.dtype != np.uint8:
                 got = f"{a.dtype} {a.shape}" if isinstance(a, np.ndarray) else type(a).__name__
                 raise ValueError(f"{name} maps must be a uint8 array of shape {shape}, got {got}")
-        params, zoomed = self.params(boxes, view_weight)
+        if depth is None:
+            if with_depth is not None and np.any(with_depth):
+                raise ValueError("with_depth names depth views but no depth maps were given")
+            if self._no_depth is None:
+                self._no_depth = ti.ndarray(ti.f32, shape)
+                self._no_depth.fill(0.0)
+            depth_arg, with_depth = self._no_depth, None
+        else:
+            if not isinstance(depth, np.ndarray) or depth.shape != shape or depth.dtype != np.float32:
+                got = f"{depth.dtype} {depth.shape}" if isinstance(depth, np.ndarray) else type(depth).__name__
+                raise ValueError(f"depth maps must be a float32 array of shape {shape} (mm), got {got}")
+            if with_depth is None:
+                raise ValueError("depth maps given without with_depth (which views have depth)")
+            depth_arg = np.ascontiguousarray(depth)
+        params, zoomed = self.params(boxes, view_weight, with_depth)
         r = self.objective.renderer
         if r.cameras is not self._views:  # first call, or someone else set other views: extrinsics too
             r.set_views(zoomed)
         r.cameras = self._views = zoomed
-        sample_kernel(np.ascontiguousarray(skin), np.ascontiguousarray(edges), params, *self.scratch,
+        sample_kernel(np.ascontiguousarray(skin), np.ascontiguousarray(edges), depth_arg, params, *self.scratch,
                       *self.objective.obs, r.views.intrinsics, self.clamp)
         return zoomed

@@ -17,7 +17,8 @@ import numpy as np
 
 from . import pose as P
 from .camera import Camera, CameraRig
-from .cues import EdgeSettings, Observation, SkinSettings, Tiles, Undistorter, box_from_mask, observe, roi_boxes, tile_boxes
+from .cues import (DepthSettings, EdgeSettings, Observation, SkinSettings, Tiles, Undistorter, box_from_mask, depth_of_blob,
+                   hand_mask, observe, roi_boxes, tile_boxes)
 from .hand import HandModel
 from .objective import Objective, ObjectiveSettings
 from .pso import PSOSettings, Swarm
@@ -50,7 +51,7 @@ class TrackerSettings:
     angles (hidden behind the others, say) then has candidates to come back from, which
     recombination can take; one number per finger covers the curl range in a few frames.
     lost_score: E per seeing view above which a frame counts as bad; lost_frames: that many bad
-    frames in a row = lost. init_*: the wide search.
+    frames in a row = lost. init_*: the wide search. depth: how depth views cut the hand mask.
     """
 
     particles: int = 64
@@ -74,6 +75,7 @@ class TrackerSettings:
     refine_finger_scale: float = 0.5
     recombine: bool = True
     jump_particles: int = 2
+    depth: DepthSettings = field(default_factory=DepthSettings)
 
     def __post_init__(self):
         for name in ("particles", "generations", "tile", "init_particles", "init_generations", "init_restarts", "lost_frames"):
@@ -126,9 +128,10 @@ class _Engine:
         self.sampler = TileSampler(self.objective, cameras)
 
     def set_observation(self, maps, boxes, weights) -> list:
-        """The observation tiles cut from ``maps`` (skin, edges) at ``boxes`` and the tile cameras
-        (returned)."""
-        return self.sampler.sample(*maps, boxes, weights)
+        """The observation tiles cut from ``maps`` (skin, edges, depth, with_depth) at ``boxes`` and
+        the tile cameras (returned)."""
+        skin, edges, depth, with_depth = maps
+        return self.sampler.sample(skin, edges, boxes, weights, depth, with_depth)
 
     def run(self, centre, sigma, seed: int, generations: int, spread_centre=None, sigma_alt=None, split=None,
             jumps=None):
@@ -197,6 +200,7 @@ class Tracker:
         self._bad = 0
         self._last_tiles = None  # (engine, zoomed cameras, boxes, in_view) of the last optimization
         self._roi_joints = None  # (poses (2, 27), their joint frames) for the next ROI
+        self._keypoints = None  # (21, 3) of the last tracked estimate (a depth view's forearm cut)
         self.reset(init_pose)
 
     def reset(self, pose=None) -> None:
@@ -208,26 +212,30 @@ class Tracker:
         self.pose = None if pose is None else normalize_pose(pose)
         self._previous = None
         self._roi_joints = None
+        self._keypoints = None
         self._bad = 0
 
     # ------------------------------------------------------------------ observations
     def observe(self, images=None, masks=None, edges=None, skin: SkinSettings = SkinSettings(),
-                edge: EdgeSettings = EdgeSettings()) -> list[Observation]:
-        """Cues for one multiframe from per-camera RGB images and / or masks and edge maps."""
+                edge: EdgeSettings = EdgeSettings(), depths=None) -> list[Observation]:
+        """Cues for one multiframe from per-camera RGB images and / or masks and edge maps (and
+        depth maps, entries None for cameras without one)."""
         V = len(self.rig)
         lists = {}
-        for name, val in (("images", images), ("masks", masks), ("edges", edges)):
+        for name, val in (("images", images), ("masks", masks), ("edges", edges), ("depths", depths)):
             if val is not None and len(val) != V:
                 raise ValueError(f"{name}: expected {V} (one per camera), got {len(val)}")
             lists[name] = val if val is not None else [None] * V
         # Distances are left to make_tiles, which computes them around each ROI only.
         return [observe(c, lists["images"][v], lists["masks"][v], lists["edges"][v], skin, edge, self._undistort.get(c.name),
-                        distance=False)
+                        distance=False, depth=lists["depths"][v])
                 for v, c in enumerate(self.rig)]
 
-    def track(self, images=None, masks=None, edges=None) -> Estimate:
+    def track(self, images=None, masks=None, edges=None, depths=None) -> Estimate:
+        """Observe and :meth:`step` one multiframe; ``depths``: per camera a depth map registered
+        to its image (uint16 / float mm of z, 0 = none) or None for a camera without depth."""
         t0 = time.perf_counter()
-        obs = self.observe(images, masks, edges)
+        obs = self.observe(images, masks, edges, depths=depths)
         t_obs = time.perf_counter() - t0
         est = self.step(obs)
         est.timings["observe"] = t_obs
@@ -240,8 +248,10 @@ class Tracker:
         if len(observations) != len(self.rig):
             raise ValueError(f"expected {len(self.rig)} observations (one per camera), got {len(observations)}")
         for c, o in zip(self.rig, observations):
-            for name in ("skin", "edges"):
+            for name in ("skin", "edges", "depth"):
                 m = getattr(o, name)
+                if name == "depth" and m is None:
+                    continue
                 if np.shape(m) != (c.height, c.width):
                     raise ValueError(f"camera {c.name!r}: observation {name} map has shape {np.shape(m)}, "
                                      f"calibration says {c.width}x{c.height} (expected ({c.height}, {c.width}))")
@@ -256,19 +266,23 @@ class Tracker:
             return self._estimate(frame, self.pose, None, np.zeros(0), timings, LOST, [None] * len(self.rig), t_start)
         t0 = time.perf_counter()
         shape = (self.engine.sampler.Hmax, self.engine.sampler.Wmax)
-        maps = (stack_maps([o.skin for o in observations], shape), stack_maps([o.edges for o in observations], shape))
+        edges = stack_maps([o.edges for o in observations], shape)
+        depth, with_depth = self._depth_maps(observations, shape)
         timings["roi"] = time.perf_counter() - t0
         if self.pose is None or self._bad >= self.settings.lost_frames:
             status = INITIALIZED if self.pose is None else REINITIALIZED
-            found = self._initialize(observations, maps, frame, timings)
+            found = self._initialize(observations, edges, depth, with_depth, frame, timings)
             if found is None:
                 return self._estimate(frame, self.pose, None, np.zeros(0), timings, LOST, [None] * len(self.rig), t_start)
             self.pose = found
             self._bad = 0
+            self._keypoints = None  # no forearm cut from a pose the wide search just found
         else:
             status = TRACKING
         t0 = time.perf_counter()
-        predicted, boxes = self._tracking_roi()
+        predicted, boxes, points = self._tracking_roi()
+        maps = (self._skin_maps(observations, shape, self._tracking_bands(points), self._keypoints), edges, depth,
+                with_depth)
         timings["roi"] += time.perf_counter() - t0
         pose, score, history, boxes, weights = self._optimize(self.engine, self.pose, maps, frame, timings,
                                                               self.settings.generations, np.asarray(self.settings.sigma),
@@ -299,7 +313,49 @@ class Tracker:
             pair, joints = cached
         else:
             pair, joints = np.stack([self.pose, self._predict()]), None
-        return pair[1], roi_boxes(self.ideal, self.model.surface_points(pair, joints), self.settings.roi_margin)
+        points = self.model.surface_points(pair, joints)
+        return pair[1], roi_boxes(self.ideal, points, self.settings.roi_margin), points
+
+    # ------------------------------------------------------------------ depth views
+    def _depth_maps(self, observations, shape):
+        """(V, H, W) float32 depth maps (zero-padded) and the (V,) flags of views with depth, or
+        (None, None) when no view has depth."""
+        with_depth = np.array([o.depth is not None for o in observations])
+        if not with_depth.any():
+            return None, None
+        out = np.zeros((len(observations),) + shape, np.float32)
+        for v, o in enumerate(observations):
+            if o.depth is not None:
+                out[v, :o.depth.shape[0], :o.depth.shape[1]] = o.depth
+        return out, with_depth
+
+    def _tracking_bands(self, points):
+        """Per view the depth band (z_min, z_max) mm of the hand mask from the model's surface
+        points (the pose and its prediction), None for views without depth."""
+        m = self.settings.depth.band_margin_mm
+        p = np.asarray(points).reshape(-1, 3)
+        out = []
+        for c in self.ideal:
+            z = p @ c.R[2] + c.t[2]
+            out.append((float(z.min()) - m, float(z.max()) + m))
+        return out
+
+    def _skin_maps(self, observations, shape, bands, keypoints=None):
+        """The stacked skin maps, each depth view's cut to its hand mask (skin in the depth band,
+        less the forearm behind the estimated wrist when ``keypoints`` (21, 3) are known)."""
+        maps = []
+        fm = self.settings.depth.forearm_margin_mm
+        wrist = axis = None
+        if keypoints is not None:
+            wrist = keypoints[0]
+            a = keypoints[9] - keypoints[0]  # wrist -> middle finger base: the palm's long axis
+            axis = a / max(np.linalg.norm(a), 1e-9)
+        for o, cam, band in zip(observations, self.ideal, bands):
+            if o.depth is None or band is None:
+                maps.append(o.skin)
+            else:
+                maps.append(hand_mask(o.skin, o.depth, band, cam, wrist, axis, fm))
+        return stack_maps(maps, shape)
 
     def _optimize(self, engine: _Engine, centre, maps, frame, timings, generations, sigma, boxes, salt=0,
                   spread_centre=None):
@@ -342,29 +398,43 @@ class Tracker:
             jumps = (np.arange(split - k, split), values)
         return (split if sigma_alt is not None else None), sigma_alt, jumps
 
-    def _initialize(self, observations, maps, frame, timings):
-        """Find the hand: triangulate skin blobs, then a wide PSO over orientation and fingers."""
+    def _initialize(self, observations, edges, depth, with_depth, frame, timings):
+        """Find the hand: the skin blobs' centre (triangulated across views, or back-projected at
+        the blob's measured depth in a single depth view), then a wide PSO over orientation and
+        fingers."""
         t0 = time.perf_counter()
         s = self.settings
-        cams, cents, boxes = [], [], []
+        cams, cents, boxes, bands, located = [], [], [], [], []
         for cam, o in zip(self.ideal, observations):
             blob = largest_blob(o.skin)
+            band = None
             if blob is None or blob[0] < s.min_blob_pixels:
                 boxes.append(None)
+                bands.append((0.0, np.inf) if o.depth is not None else None)
                 continue
             cams.append(cam)
             cents.append(blob[1])
             boxes.append(box_from_mask(blob[2], margin=s.roi_margin))
+            z = depth_of_blob(o.depth, blob[2]) if o.depth is not None else None
+            if z is not None:
+                band = (z - s.depth.init_band_mm, z + s.depth.init_band_mm)
+                ray = np.linalg.solve(cam.K, [blob[1][0], blob[1][1], 1.0])
+                located.append(cam.R.T @ (ray * z - cam.t))
+            bands.append(band if o.depth is None or band is not None else (0.0, np.inf))
         if not cams:
             return None
         if len(cams) >= 2:
             position = triangulate(cams, cents)
+        elif located:  # one view with depth: the blob's centre at its median measured depth
+            position = located[0]
         else:  # one view: depth from the blob's size against a typical hand extent
             cam, (u, v) = cams[0], cents[0]
             size = [b for b in boxes if b is not None][0][2]
             z = cam.K[0, 0] * 200.0 * self.model.scale / size
             ray = np.linalg.solve(cam.K, [u, v, 1.0])
             position = cam.R.T @ (ray * z - cam.t)
+        shape = (self.engine.sampler.Hmax, self.engine.sampler.Wmax)
+        maps = (self._skin_maps(observations, shape, bands), edges, depth, with_depth)
         # Views that see no blob still constrain the search (absence of skin), via the predicted box.
         guess = P.rest_pose(position)
         guess[7:] = np.clip([0.3, 0.0, 0.3, 0.2] * 5, P.LOWER[7:], P.UPPER[7:])  # a relaxed hand
@@ -398,6 +468,7 @@ class Tracker:
         self._roi_joints = (pair, joints)
         kp = self.model.keypoints(pose, joints[0])
         ref = self.model.reference_points(pose, kp)
+        self._keypoints = kp if score is not None else None
         timings["finish"] = time.perf_counter() - t0
         timings["total"] = time.perf_counter() - t_start
         return Estimate(frame, pose, None if score is None else float(score), kp, ref, np.asarray(history), timings, status,
@@ -411,3 +482,14 @@ class Tracker:
         engine, cameras, boxes, in_view = self._last_tiles
         obj = engine.objective
         return Tiles(*obj.observation_tiles(), cameras, boxes, in_view)
+
+    def observed_depth_tiles(self) -> np.ndarray | None:
+        """The observed depth tiles of the last step's final optimization, (V, S, S) mm of z along
+        each tile camera's axis (0 = no measurement; all 0 in a view without depth), or None when
+        the last step scored nothing or no view has depth."""
+        if self._last_tiles is None:
+            return None
+        obj = self._last_tiles[0].objective
+        if not (obj.view_kinds() == 1).any():
+            return None
+        return obj.observed_depth_tiles()

@@ -3,20 +3,37 @@ import numpy as np
 
 from taichand.recombine import PART_PARAMS
 
-from .objective_ref import kc, view_distance
+from .objective_ref import chamfer_mean, kc, view_distance
 
 
-def approx_E(total, obs_skin_sum, weights, pose, settings):
-    """E of combined sums total (V, 4) (XOR sum without sum o_s) and a pose's abductions."""
+def depth_view_distance_from_sums(o_sum, o_depth, rs, xor, re, ch, dsum, dboth, dvalid, settings):
+    """BMVC 2011's D of a depth view from its sums (objective_ref.depth_view_distance per pixel)."""
+    e = settings.eps
+    both, either = 0.5 * (o_sum + rs - xor), 0.5 * (o_sum + rs + xor)
+    unmatched = max(o_depth - dboth, 0.0)
+    out = (dsum + settings.depth_clamp_mm * unmatched) / (dvalid + unmatched + e)
+    out += settings.lam_d * (1.0 - 2.0 * both / (both + either + e))
+    if settings.depth_view_edges > 0:
+        out += settings.depth_view_edges * settings.lam * chamfer_mean(o_sum, round(re), ch, settings)
+    return out
+
+
+def approx_E(total, obs_skin_sum, weights, pose, settings, kinds=None, hand_depth=None):
+    """E of combined sums total (V, 7) (XOR sum without sum o_s) and a pose's abductions;
+    ``kinds`` (V,) 1 for a depth view, ``hand_depth`` its sum (o_m AND o_z > 0)."""
     e = 0.0
     for v in range(len(weights)):
-        rs, xo, re, ch = total[v]
-        e += weights[v] * view_distance(obs_skin_sum[v], rs, obs_skin_sum[v] + xo, round(re), ch, settings)
+        rs, xo, re, ch, dsum, dboth, dvalid = total[v]
+        if kinds is not None and kinds[v] == 1:
+            e += weights[v] * depth_view_distance_from_sums(obs_skin_sum[v], hand_depth[v], rs, obs_skin_sum[v] + xo, re,
+                                                            ch, dsum, dboth, dvalid, settings)
+        else:
+            e += weights[v] * view_distance(obs_skin_sum[v], rs, obs_skin_sum[v] + xo, round(re), ch, settings)
     return e + settings.lam_k * kc(pose)
 
 
-def propose(x, E, part_sums, obs_skin_sum, weights, settings):
-    """x (P, D), E (P,), part_sums (P, V, 6, 4) -> proposal (D,), choice (6,), predicted E.
+def propose(x, E, part_sums, obs_skin_sum, weights, settings, kinds=None, hand_depth=None):
+    """x (P, D), E (P,), part_sums (P, V, 6, 7) -> proposal (D,), choice (6,), predicted E.
 
     Start from the best particle; for each finger in turn take the particle whose finger sums
     (and angles) give the lowest approximate E of the combination so far."""
@@ -24,14 +41,15 @@ def propose(x, E, part_sums, obs_skin_sum, weights, settings):
     choice = [b] * 6
     prop = x[b].copy()
     total = part_sums[b].sum(axis=1)
-    value = approx_E(total, obs_skin_sum, weights, prop, settings)
+    value = approx_E(total, obs_skin_sum, weights, prop, settings, kinds, hand_depth)
     for g in range(1, 6):
         lo, hi = PART_PARAMS[g]
         arg = choice[g]
         for q in range(len(x)):
             cand = prop.copy()
             cand[lo:hi] = x[q, lo:hi]
-            e = approx_E(total - part_sums[choice[g], :, g] + part_sums[q, :, g], obs_skin_sum, weights, cand, settings)
+            e = approx_E(total - part_sums[choice[g], :, g] + part_sums[q, :, g], obs_skin_sum, weights, cand, settings, kinds,
+                         hand_depth)
             if e < value:
                 value, arg = e, q
         if arg != choice[g]:
