@@ -73,6 +73,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "the tracker is busy are dropped (and counted)")
     p.add_argument("--fps", type=float, default=None, help="source frame rate for --realtime (default: the source's, or 30)")
     p.add_argument("--log-every", type=int, default=1, help="log images and tiles every N frames (scalars always)")
+    p.add_argument("--raw-images", action="store_true", help="log camera images and tiles uncompressed (default: JPEG "
+                   "colour frames, PNG masks and tiles; depth is always lossless uint16)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     rr.script_add_args(p)
     return p
@@ -225,7 +227,7 @@ def run(args) -> int:
     preview_edges = EdgeDetector(preview, settings.objective)
 
     rec = rr.script_setup(args, "taichand_track", default_blueprint=blueprint(rig))
-    logger = RerunLogger(model, rig, rec)
+    logger = RerunLogger(model, rig, rec, raw_images=args.raw_images, depth_clamp_mm=settings.objective.depth_clamp_mm)
     logger.log_rig()
     rr.log("world", rr.AnyValues(arch=arch, particles=args.particles, generations=args.generations, tile=args.tile),
            static=True, recording=rec)
@@ -269,8 +271,10 @@ def run(args) -> int:
                 errors.append(err)
             writer.write(est)
             heavy = done % args.log_every == 0
-            obs_tiles = rendered = None
+            obs_tiles = rendered = depths = obs_depth = rendered_depth = tile_cams = None
             tiles = tracker.observation_tiles() if heavy else None
+            if heavy:
+                depths = [o.depth for o in item.observations] if isinstance(item, SyntheticFrame) else item.depths
             if tiles is not None:
                 preview.set_views(tiles.cameras)
                 preview.set_poses(est.pose[None])
@@ -278,7 +282,16 @@ def run(args) -> int:
                 buf = preview.to_numpy()
                 obs_tiles = tiles.skin
                 rendered = tile_overlay(tiles.skin, buf.silhouette[0], preview_edges.edge_map()[0])
-            logger.log_frame(est, images if heavy else None, obs_tiles, rendered, truth_kp, err, 1.0 / dt if dt > 0 else None)
+                obs_depth = tracker.observed_depth_tiles()
+                if obs_depth is not None:
+                    from taichand.synth import z_along_axis
+
+                    tile_cams = tiles.cameras
+                    rendered_depth = np.stack([np.where(buf.silhouette[0, v], z_along_axis(buf.depth[0, v], cam), 0.0)
+                                               for v, cam in enumerate(tile_cams)])
+            logger.log_frame(est, images if heavy else None, obs_tiles, rendered, truth_kp, err, 1.0 / dt if dt > 0 else None,
+                             depths=depths, observed_depth_tiles=obs_depth, rendered_depth_tiles=rendered_depth,
+                             tile_cameras=tile_cams)
             done += 1
             post = {"fps": f"{1.0 / dt:.1f}", "status": est.status}
             if err is not None:

@@ -289,6 +289,78 @@ def bench_track(arch, cells, frames, tile):
     return out
 
 
+def bench_depth(arch, grid, repeats, frames, image_sizes=((320, 240), (640, 480))):
+    """Depth views (docs/design.md, "Depth views"). The objective on the same atlas and tiles
+    scored as colour views (Eq. 4) and as depth views (BMVC 2011's D), tiles/s each; and the
+    whole tracker on one RGB-D camera at 64 x 25 (colour + 16-bit depth in, as from a dataset or
+    a RealSense), per image size."""
+    from taichand.hand import HandModel
+    from taichand.metrics import summarize
+    from taichand.objective import Objective
+    from taichand.render import TileRenderer
+    from taichand.synth import DepthSensor, SyntheticSequence, default_rig
+    from taichand.tiles import TileSampler, stack_maps
+    from taichand.tracker import Tracker, TrackerSettings
+    from taichand.cues import roi_box
+
+    model = HandModel()
+    out = []
+    rng = np.random.default_rng(0)
+    for V in grid["views"]:
+        rig = default_rig(V)
+        seq = SyntheticSequence(model, rig, num_frames=360, depth=DepthSensor())
+        f = seq.frame(100)
+        shape = (rig[0].height, rig[0].width)
+        maps = (stack_maps([o.skin for o in f.observations], shape), stack_maps([o.edges for o in f.observations], shape))
+        depth = np.stack([o.depth for o in f.observations])
+        pts = model.surface_points(f.pose)
+        boxes = [roi_box(c, pts, 0.15) for c in rig]
+        for S in grid["tiles"]:
+            for Pn in grid["particles"]:
+                r = TileRenderer(model, Pn, V, S)
+                obj = Objective(r)
+                sampler = TileSampler(obj, list(rig))
+                from taichand import pose as P
+
+                x = P.clip_to_bounds(f.pose + rng.normal(0, 1, (Pn, 27)) * P.DEFAULT_SIGMA)
+                r.set_poses(x)
+                rates = {}
+                for kind, flags in (("rgb", np.zeros(V, bool)), ("depth", np.ones(V, bool))):
+                    sampler.sample(*maps, boxes, np.ones(V), depth, flags)
+                    t = timed(obj.evaluate, repeats)
+                    rec = record(f"objective-{kind}", arch, Pn, V, S, t, Pn * V)
+                    rates[kind] = rec["tiles_per_second"]
+                    out.append(rec)
+                out[-1]["depth_to_rgb"] = rates["depth"] / rates["rgb"]
+                print(f"  objective {arch:6s} P={Pn:3d} V={V} S={S:3d}: colour {rates['rgb']:9.0f} tiles/s, depth "
+                      f"{rates['depth']:9.0f} tiles/s ({100 * rates['depth'] / rates['rgb']:.0f} %)", flush=True)
+    for W, H in image_sizes:
+        rig = default_rig(1, W, H)
+        seq = SyntheticSequence(model, rig, num_frames=360, depth=DepthSensor())
+        data = []
+        for n in range(frames + 1):
+            fr = seq.frame(n)
+            data.append((seq.scene.rgb(seq.poses[n]), [fr.observations[0].depth.astype(np.uint16)]))
+        tr = Tracker(model, rig, TrackerSettings(particles=64, generations=25), init_pose=seq.poses[0])
+        tr.track(images=data[0][0], depths=data[0][1])  # warm-up
+        per_frame, ests = [], []
+        for n in range(1, frames + 1):
+            t1 = time.perf_counter()
+            e = tr.track(images=data[n][0], depths=data[n][1])
+            per_frame.append(time.perf_counter() - t1)
+            ests.append(e.reference_points)
+        fps = 1.0 / statistics.median(per_frame)
+        err = summarize(np.array(ests), model.reference_points(seq.poses[1:frames + 1])).mean_mm
+        out.append({"kernel": "track-rgbd", "arch": arch, "particles": 64, "generations": 25, "views": 1, "tile": 64,
+                    "image": [W, H], "frames_per_second": fps, "frames_per_second_min": 1.0 / max(per_frame),
+                    "frames_per_second_max": 1.0 / min(per_frame), "frames": frames, "mean_error_mm": err,
+                    "bmvc2011_fps": 15.0})
+        print(f"  track     {arch:6s} 1 RGB-D view {W}x{H}, 64 x 25: {fps:.2f} fps median "
+              f"({1.0 / max(per_frame):.2f}-{1.0 / min(per_frame):.2f}; BMVC 2011: 15 on a GPU), err {err:.1f} mm "
+              f"(over {frames} frames)", flush=True)
+    return out
+
+
 def rss_mb() -> float:
     with open("/proc/self/status") as f:
         for line in f:
@@ -417,7 +489,7 @@ def table1(records) -> str:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m kernels.bench", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("what", nargs="?", default="all", choices=["render", "objective", "pso", "tiles", "track", "memory", "startup", "profile", "all"])
+    p.add_argument("what", nargs="?", default="all", choices=["render", "objective", "pso", "tiles", "track", "depth", "memory", "startup", "profile", "all"])
     p.add_argument("--arch", default="cpu", help="cpu, vulkan, cuda or all (missing backends are reported as skipped)")
     p.add_argument("--particles", type=int, nargs="+", default=[16, 64, 128])
     p.add_argument("--views", type=int, nargs="+", default=[2, 4, 8])
@@ -441,7 +513,7 @@ def main(argv=None) -> int:
     import taichand
 
     grid = {"particles": args.particles, "views": args.views, "tiles": args.tiles}
-    what = ["render", "objective", "pso", "tiles", "track"] if args.what == "all" else [args.what]
+    what = ["render", "objective", "pso", "tiles", "track", "depth"] if args.what == "all" else [args.what]
     records, skipped, meta = [], [], None
     for arch in archs:
         try:
@@ -471,6 +543,8 @@ def main(argv=None) -> int:
         if "track" in what:
             cells = [(Pn, G, V) for Pn in args.track_particles for G in args.track_generations for V in args.views]
             records += bench_track(arch, cells, args.track_frames, 64)
+        if "depth" in what:
+            records += bench_depth(arch, grid, args.repeats, args.track_frames)
         if "memory" in what:
             records += bench_memory(arch, args.frames)
         if "startup" in what:

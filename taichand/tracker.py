@@ -50,8 +50,11 @@ class TrackerSettings:
     uniform in [0, 1], the rest of the pose at the centre. A finger lost far from its true
     angles (hidden behind the others, say) then has candidates to come back from, which
     recombination can take; one number per finger covers the curl range in a few frames.
-    lost_score: E per seeing view above which a frame counts as bad; lost_frames: that many bad
-    frames in a row = lost. init_*: the wide search. depth: how depth views cut the hand mask.
+    lost_score: E per seeing view above which a frame counts as bad; lost_ratio: a frame is bad
+    too when its E per seeing view exceeds lost_ratio x the median of the last lost_window good
+    frames' (once lost_min_history of them exist; 0 disables): a fixed threshold alone misses a
+    fit that degrades from a low score, and what E a good fit reaches depends on the rig, the
+    views' kinds and the data. lost_frames: that many bad frames in a row = lost. init_*: the wide search. depth: how depth views cut the hand mask.
     """
 
     particles: int = 64
@@ -63,6 +66,9 @@ class TrackerSettings:
     objective: ObjectiveSettings = field(default_factory=ObjectiveSettings)
     pso: PSOSettings = field(default_factory=PSOSettings)
     lost_score: float = 25.0
+    lost_ratio: float = 3.0
+    lost_window: int = 30
+    lost_min_history: int = 10
     lost_frames: int = 3
     init_particles: int = 128
     init_generations: int = 40
@@ -78,7 +84,8 @@ class TrackerSettings:
     depth: DepthSettings = field(default_factory=DepthSettings)
 
     def __post_init__(self):
-        for name in ("particles", "generations", "tile", "init_particles", "init_generations", "init_restarts", "lost_frames"):
+        for name in ("particles", "generations", "tile", "init_particles", "init_generations", "init_restarts", "lost_frames",
+                     "lost_window", "lost_min_history"):
             v = getattr(self, name)
             if not isinstance(v, (int, np.integer)) or v < 1:
                 raise ValueError(f"TrackerSettings.{name} must be a positive integer, got {v!r}")
@@ -86,7 +93,7 @@ class TrackerSettings:
             raise ValueError(f"TrackerSettings.jump_particles must be an integer >= 0, got {self.jump_particles!r}")
         if not 0.0 <= self.refine_share <= 1.0:
             raise ValueError(f"TrackerSettings.refine_share must be in [0, 1], got {self.refine_share!r}")
-        for name in ("predict", "refine_global_scale", "refine_finger_scale"):
+        for name in ("predict", "refine_global_scale", "refine_finger_scale", "lost_score", "lost_ratio"):
             v = getattr(self, name)
             if not np.isfinite(v) or v < 0:
                 raise ValueError(f"TrackerSettings.{name} must be a finite number >= 0, got {v!r}")
@@ -201,6 +208,7 @@ class Tracker:
         self._last_tiles = None  # (engine, zoomed cameras, boxes, in_view) of the last optimization
         self._roi_joints = None  # (poses (2, 27), their joint frames) for the next ROI
         self._keypoints = None  # (21, 3) of the last tracked estimate (a depth view's forearm cut)
+        self._good_scores: list[float] = []  # E per seeing view of the last good frames
         self.reset(init_pose)
 
     def reset(self, pose=None) -> None:
@@ -213,6 +221,7 @@ class Tracker:
         self._previous = None
         self._roi_joints = None
         self._keypoints = None
+        self._good_scores = []
         self._bad = 0
 
     # ------------------------------------------------------------------ observations
@@ -288,12 +297,28 @@ class Tracker:
                                                               self.settings.generations, np.asarray(self.settings.sigma),
                                                               boxes, spread_centre=predicted)
         per_view = score / max(float(weights.sum()), 1.0)
-        self._bad = self._bad + 1 if per_view > self.settings.lost_score else 0
+        bad = self._is_bad(per_view, status)
+        self._bad = self._bad + 1 if bad else 0
         if status == TRACKING and self._bad >= self.settings.lost_frames:
             status = LOST
         self._previous = self.pose if status == TRACKING else None
         self.pose = pose
         return self._estimate(frame, pose, score, history, timings, status, boxes, t_start)
+
+    def _is_bad(self, per_view: float, status: str) -> bool:
+        """Whether a frame's E per seeing view says the fit failed (TrackerSettings.lost_*); good
+        frames feed the running history, which a (re)initialization restarts."""
+        s = self.settings
+        if status != TRACKING:
+            self._good_scores.clear()
+        hist = self._good_scores
+        bad = per_view > s.lost_score
+        if s.lost_ratio > 0 and len(hist) >= s.lost_min_history:
+            bad = bad or per_view > s.lost_ratio * float(np.median(hist))
+        if not bad:
+            hist.append(per_view)
+            del hist[:-s.lost_window]
+        return bad
 
     def _predict(self):
         """Constant-velocity prediction x_t + k (x_t - x_(t-1)), clipped to the bounds."""

@@ -4,17 +4,32 @@ Entity paths follow the physical hierarchy::
 
     world/cameras/<cam>                 camera pose (static)
     world/cameras/<cam>/image           pinhole (static) + the frame, projected skeleton on top
+    world/cameras/<cam>/depth           a depth camera's pinhole (static, logged when its first depth
+                                        map arrives) + its depth map (DepthImage, uint16 mm, meter 1000)
     world/hand/estimate/{skeleton,keypoints,primitives}
     world/hand/truth/{skeleton,keypoints}
+    world/hand/observed_points          the depth views' observed hand pixels back-projected (mm, world)
     tiles/<cam>/{observed,rendered}     observation tile / best hypothesis over it
+    tiles/<cam>/depth/{observed,rendered}   a depth view's observed / best rendered depth tile
+                                        (DepthImage, uint16 mm of z, 0 = none, one colour range)
+    tiles/<cam>/depth/residual          min(|observed - rendered|, depth clamp) where both exist, as a
+                                        colour image (turbo: 0 mm dark blue .. clamp dark red; black
+                                        where either depth is missing)
     metrics/{E,error_mm,fps,E_per_generation}, timings/<stage>_ms
 
 Time lines: ``frame`` (multiframe index) and ``generation`` (global PSO generation count).
+
+Image encoding (``RerunLogger(raw_images=False)``, the default): colour frames as JPEG
+(``jpeg_quality`` 85), masks and tiles as lossless PNG, depth as raw uint16 (the file sink's LZ4
+halves it; PNG-16 gains 1.7x more for ~35 ms per 640 x 480 frame, and rerun's EncodedDepthImage is
+marked unstable, so recordings kept for later stay on the stable DepthImage). ``raw_images=True``
+logs every image uncompressed (``rr.Image``), as before.
 """
 from __future__ import annotations
 
 from typing import Sequence
 
+import cv2
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
@@ -26,12 +41,33 @@ from .hand import CYLINDER, HandModel
 SKELETON = [[0, 1, 2, 3, 4], [0, 5, 6, 7, 8], [0, 9, 10, 11, 12], [0, 13, 14, 15, 16], [0, 17, 18, 19, 20], [5, 9, 13, 17]]
 ESTIMATE_COLOUR = (255, 140, 40)
 TRUTH_COLOUR = (60, 200, 90)
+OBSERVED_POINTS_COLOUR = (70, 160, 255)
+#: JPEG quality of compressed colour frames: PSNR about 43 dB on the synthetic 640 x 480 frames,
+#: ~15-25 KiB each against 830 KiB raw (LZ4); 90 costs ~1.25x and 95 ~2x the bytes for no
+#: difference visible at viewing scale. The tracker never reads these back (cues come first).
+JPEG_QUALITY = 85
+#: Depth-tile colour range: the hand's rendered (else observed) z range widened by this (mm).
+DEPTH_RANGE_MARGIN_MM = 40.0
+DEPTH_TILE_KINDS = ("observed", "rendered", "residual")
 
 
-def blueprint(rig: CameraRig) -> rrb.Blueprint:
-    """3D view + a grid of camera views + tiles + plots."""
-    cams = [rrb.Spatial2DView(origin=f"world/cameras/{c.name}/image", name=c.name) for c in rig]
-    tiles = [rrb.Spatial2DView(origin=f"tiles/{c.name}", name=f"tile {c.name}") for c in rig]
+def blueprint(rig: CameraRig, depth_cameras: Sequence[str] = ()) -> rrb.Blueprint:
+    """3D view + a grid of camera views + tiles + plots. Cameras named in ``depth_cameras`` get a
+    depth view beside their image and, in the tiles grid, their observed / rendered / residual depth
+    tiles in a row beside the tile."""
+    depth = set(depth_cameras)
+    cams, tiles = [], []
+    for c in rig:
+        cams.append(rrb.Spatial2DView(origin=f"world/cameras/{c.name}/image", name=c.name))
+        if c.name in depth:
+            cams.append(rrb.Spatial2DView(origin=f"world/cameras/{c.name}/depth", name=f"{c.name} depth"))
+        tile = rrb.Spatial2DView(origin=f"tiles/{c.name}", contents=["$origin/observed", "$origin/rendered"],
+                                 name=f"tile {c.name}")
+        if c.name in depth:
+            tiles.append(rrb.Horizontal(tile, *[rrb.Spatial2DView(origin=f"tiles/{c.name}/depth/{k}", name=f"{c.name} depth {k}")
+                                               for k in DEPTH_TILE_KINDS], name=f"tiles {c.name}"))
+        else:
+            tiles.append(tile)
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(rrb.Spatial3DView(origin="world", name="3D"),
@@ -63,13 +99,95 @@ def _unit_meshes(n: int = 12):
     return (np.array(sv), np.array(sf)), (np.array(cv), np.array(cf))
 
 
-class RerunLogger:
-    """Streams a tracking run to a rerun recording (file, viewer or server, set up by the caller)."""
+# ----------------------------------------------------------------------------- image encoding
+def mask_u8(mask: np.ndarray) -> np.ndarray:
+    """Any (H, W) map -> uint8 0 / 255 (nonzero = set)."""
+    return (np.asarray(mask) > 0).astype(np.uint8) * 255
 
-    def __init__(self, model: HandModel, rig: CameraRig, recording: rr.RecordingStream | None = None):
+
+def png_image(img: np.ndarray) -> rr.EncodedImage:
+    """Lossless PNG of an (H, W) grey or (H, W, 3) RGB uint8 image (masks: ~1 KiB at 640 x 480)."""
+    a = np.ascontiguousarray(img, np.uint8)
+    if a.ndim == 3:
+        a = cv2.cvtColor(a, cv2.COLOR_RGB2BGR)
+    ok, buf = cv2.imencode(".png", a)
+    if not ok:
+        raise ValueError(f"PNG encoding failed for an image of shape {img.shape}")
+    return rr.EncodedImage(contents=buf.tobytes(), media_type="image/png")
+
+
+def camera_image(img: np.ndarray, raw: bool = False, jpeg_quality: int = JPEG_QUALITY):
+    """A camera frame as a rerun archetype: (H, W) maps are masks (0 / 255, PNG), (H, W, 3) uint8
+    colour is JPEG; anything else, or ``raw``, is an uncompressed ``rr.Image``."""
+    img = np.asarray(img)
+    if img.ndim == 2:
+        m = mask_u8(img)
+        return rr.Image(m) if raw else png_image(m)
+    if raw or img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
+        return rr.Image(img)
+    return rr.Image(img).compress(jpeg_quality=jpeg_quality)
+
+
+def depth_u16(depth: np.ndarray) -> np.ndarray:
+    """Depth in mm (any dtype; <= 0, nan and inf = none) -> uint16 mm, 0 = none."""
+    d = np.asarray(depth)
+    if d.dtype == np.uint16:
+        return d
+    d = np.where(np.isfinite(d) & (d > 0), d, 0.0)
+    return np.clip(np.rint(d), 0, 65535).astype(np.uint16)
+
+
+def depth_residual(observed: np.ndarray, rendered: np.ndarray, clamp_mm: float) -> np.ndarray:
+    """(S, S) min(|o - r|, clamp) in mm where both depths exist (> 0, finite), NaN elsewhere."""
+    o = np.asarray(observed, np.float64)
+    r = np.asarray(rendered, np.float64)
+    both = np.isfinite(o) & (o > 0) & np.isfinite(r) & (r > 0)
+    with np.errstate(invalid="ignore"):
+        return np.where(both, np.minimum(np.abs(o - r), clamp_mm), np.nan)
+
+
+def residual_colours(residual: np.ndarray, clamp_mm: float) -> np.ndarray:
+    """(S, S) residual mm (NaN = none) -> (S, S, 3) uint8 RGB: turbo over [0, clamp], black where NaN."""
+    valid = np.isfinite(residual)
+    level = np.where(valid, np.clip(np.nan_to_num(residual) / clamp_mm, 0.0, 1.0) * 255.0, 0.0)
+    rgb = cv2.cvtColor(cv2.applyColorMap(np.rint(level).astype(np.uint8), cv2.COLORMAP_TURBO), cv2.COLOR_BGR2RGB)
+    rgb[~valid] = 0
+    return rgb
+
+
+def back_project(mask: np.ndarray, depth: np.ndarray, camera) -> np.ndarray:
+    """World points (N, 3) mm of the pixels where ``mask`` is set and ``depth`` (mm of z along the
+    optical axis) > 0, through the pinhole ``camera`` (OpenCV: pixel centres at integers,
+    p_camera = R p_world + t; distortion ignored, as tile cameras have none)."""
+    d = np.asarray(depth, np.float64)
+    sel = (np.asarray(mask) > 0) & np.isfinite(d) & (d > 0)
+    i, j = np.nonzero(sel)
+    z = d[i, j]
+    K = camera.K
+    y = (i - K[1, 2]) / K[1, 1] * z
+    x = (j - K[0, 2]) / K[0, 0] * z  # K has no skew (Camera checks it)
+    p = np.stack([x, y, z], axis=1)
+    return (p - camera.t) @ camera.R  # R^T (p - t), row-wise
+
+
+class RerunLogger:
+    """Streams a tracking run to a rerun recording (file, viewer or server, set up by the caller).
+
+    raw_images: log every image uncompressed (default: JPEG colour, PNG masks and tiles).
+    jpeg_quality: of the compressed colour frames. depth_clamp_mm: the residual tiles' clamp (the
+    objective's ``depth_clamp_mm``). update_blueprint: when depth cameras first appear, send
+    :func:`blueprint` again with their depth views (as the active and default blueprint).
+    """
+
+    def __init__(self, model: HandModel, rig: CameraRig, recording: rr.RecordingStream | None = None,
+                 raw_images: bool = False, jpeg_quality: int = JPEG_QUALITY, depth_clamp_mm: float = 40.0,
+                 update_blueprint: bool = True):
         self.model, self.rig, self.rec = model, rig, recording
+        self.raw_images, self.jpeg_quality, self.depth_clamp_mm = raw_images, jpeg_quality, depth_clamp_mm
+        self.update_blueprint = update_blueprint
         self._meshes = _unit_meshes()
         self._generation = 0
+        self._depth_cameras: list[str] = []  # cameras whose depth pinhole is logged (in rig order)
 
     def _log(self, path, *args, **kwargs):
         rr.log(path, *args, recording=self.rec, **kwargs)
@@ -83,6 +201,24 @@ class RerunLogger:
                                                                  camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=120.0),
                       static=True)
             self._log(f"world/cameras/{c.name}", rr.AnyValues(dist=c.dist.tolist()), static=True)
+
+    def _note_depth_cameras(self, views: Sequence[int], shapes: dict) -> None:
+        """Static pinholes for cameras seen with depth for the first time; a new blueprint if any."""
+        new = [v for v in views if self.rig[v].name not in self._depth_cameras]
+        if not new:
+            return
+        for v in new:
+            c = self.rig[v]
+            h, w = shapes.get(v, (c.height, c.width))
+            # A depth map is registered to its colour image (same K, same pixels): the same pinhole.
+            self._log(f"world/cameras/{c.name}/depth", rr.Pinhole(image_from_camera=c.K, resolution=[w, h],
+                                                                 camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=120.0),
+                      static=True)
+            self._depth_cameras.append(c.name)
+        self._depth_cameras = [c.name for c in self.rig if c.name in self._depth_cameras]
+        if self.update_blueprint:
+            rr.send_blueprint(blueprint(self.rig, self._depth_cameras), make_active=True, make_default=True,
+                              recording=self.rec)
 
     def set_frame(self, frame: int) -> None:
         rr.set_time("frame", sequence=int(frame), recording=self.rec)
@@ -110,30 +246,71 @@ class RerunLogger:
             v, t, c = self.primitives_mesh(pose)
             self._log(f"{path}/primitives", rr.Mesh3D(vertex_positions=v, triangle_indices=t, vertex_colors=c))
 
+    def _tile(self, img: np.ndarray):
+        """A small tile image: raw, or lossless PNG (JPEG would smear one-pixel edges)."""
+        return rr.Image(img) if self.raw_images else png_image(img)
+
+    def log_depth_tiles(self, views: Sequence[int], observed: np.ndarray, rendered: np.ndarray | None) -> None:
+        """Per depth view the observed and rendered depth tiles (one colour range) and their residual."""
+        for v in views:
+            name = self.rig[v].name
+            o = np.asarray(observed[v], np.float64)
+            r = None if rendered is None else np.where(np.isfinite(rendered[v]) & (rendered[v] > 0), rendered[v], 0.0)
+            ref = r[r > 0] if r is not None and (r > 0).any() else o[o > 0]
+            rng = None
+            if ref.size:
+                rng = [max(float(ref.min()) - DEPTH_RANGE_MARGIN_MM, 0.0), float(ref.max()) + DEPTH_RANGE_MARGIN_MM]
+            self._log(f"tiles/{name}/depth/observed", rr.DepthImage(depth_u16(o), meter=1000.0, depth_range=rng))
+            if r is not None:
+                self._log(f"tiles/{name}/depth/rendered", rr.DepthImage(depth_u16(r), meter=1000.0, depth_range=rng))
+                res = depth_residual(o, r, self.depth_clamp_mm)
+                self._log(f"tiles/{name}/depth/residual", self._tile(residual_colours(res, self.depth_clamp_mm)))
+
     def log_frame(self, estimate, images: Sequence[np.ndarray] | None = None, observed_tiles: np.ndarray | None = None,
                   rendered_tiles: np.ndarray | None = None, truth_keypoints: np.ndarray | None = None,
-                  error_mm: float | None = None, fps: float | None = None) -> None:
-        """One multiframe: images with the projected estimate, tiles, 3D hand, truth, scalars."""
+                  error_mm: float | None = None, fps: float | None = None, depths: Sequence[np.ndarray | None] | None = None,
+                  observed_depth_tiles: np.ndarray | None = None, rendered_depth_tiles: np.ndarray | None = None,
+                  tile_cameras: Sequence | None = None) -> None:
+        """One multiframe: images with the projected estimate, tiles, 3D hand, truth, scalars.
+
+        Depth (all optional): ``depths`` per camera (H, W) mm of z (uint16 or float, 0 = none) or
+        None for a camera without depth; ``observed_depth_tiles`` / ``rendered_depth_tiles`` (V, S, S)
+        mm of z along each tile camera's axis (0, or inf for a rendered miss, = none). A view's
+        depth tiles are logged when it has a depth map (or, without ``depths``, when its observed
+        tile has any depth). With ``observed_tiles`` (the hand masks) and ``tile_cameras`` the
+        masked depth pixels of those views go to ``world/hand/observed_points``."""
         self.set_frame(estimate.frame)
         self.log_hand("world/hand/estimate", estimate.keypoints, ESTIMATE_COLOUR, estimate.pose)
         if truth_keypoints is not None:
             self.log_hand("world/hand/truth", truth_keypoints, TRUTH_COLOUR)
+        depth_views = []
+        if depths is not None:
+            depth_views = [v for v in range(len(self.rig)) if depths[v] is not None]
+        elif observed_depth_tiles is not None:
+            depth_views = [v for v in range(len(self.rig)) if np.any(observed_depth_tiles[v] > 0)]
+        self._note_depth_cameras(depth_views, {v: np.shape(depths[v])[:2] for v in depth_views} if depths is not None else {})
         for v, c in enumerate(self.rig):
             base = f"world/cameras/{c.name}/image"
             if images is not None and images[v] is not None:
-                img = images[v]
-                if img.ndim == 2:
-                    img = (img > 0).astype(np.uint8) * 255
-                self._log(base, rr.Image(img))
+                self._log(base, camera_image(images[v], self.raw_images, self.jpeg_quality))
+            if depths is not None and depths[v] is not None:
+                self._log(f"world/cameras/{c.name}/depth", rr.DepthImage(depth_u16(depths[v]), meter=1000.0))
             uv = c.project(estimate.keypoints)
             self._log(f"{base}/estimate", rr.LineStrips2D([uv[s] for s in SKELETON], colors=ESTIMATE_COLOUR, radii=1.0))
             if truth_keypoints is not None:
                 tv = c.project(truth_keypoints)
                 self._log(f"{base}/truth", rr.LineStrips2D([tv[s] for s in SKELETON], colors=TRUTH_COLOUR, radii=0.7))
             if observed_tiles is not None:
-                self._log(f"tiles/{c.name}/observed", rr.Image((observed_tiles[v] > 0).astype(np.uint8) * 255))
+                self._log(f"tiles/{c.name}/observed", self._tile(mask_u8(observed_tiles[v])))
             if rendered_tiles is not None:
-                self._log(f"tiles/{c.name}/rendered", rr.Image(rendered_tiles[v]))
+                self._log(f"tiles/{c.name}/rendered", self._tile(rendered_tiles[v]))
+        if observed_depth_tiles is not None:
+            self.log_depth_tiles(depth_views, observed_depth_tiles, rendered_depth_tiles)
+            if observed_tiles is not None and tile_cameras is not None:
+                pts = [back_project(observed_tiles[v], observed_depth_tiles[v], tile_cameras[v]) for v in depth_views]
+                pts = np.concatenate(pts) if pts else np.zeros((0, 3))
+                # Logged empty too: the last frame's cloud must not linger where no hand was seen.
+                self._log("world/hand/observed_points", rr.Points3D(pts, colors=OBSERVED_POINTS_COLOUR, radii=1.0))
         if estimate.score is not None:
             self._log("metrics/E", rr.Scalars(estimate.score))
         if error_mm is not None:

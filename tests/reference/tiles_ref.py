@@ -50,3 +50,19 @@ def tiles(skin, edges, box, tile, clamp, dist=None):
             s_tile[i, j] = 1.0 if bilinear(skin, x, y, 0.0) >= 0.5 else 0.0
             d_tile[i, j] = min(bilinear(d, x, y, OUTSIDE_DISTANCE) * tile / size, clamp)
     return s_tile, d_tile
+
+
+def depth_tile(depth, box, tile):
+    """One view's (tile, tile) observed depth tile: tile pixel (i, j) takes the frame pixel nearest
+    to its sample point (as in :func:`tiles`), 0 outside the frame (no measurement)."""
+    x0, y0, size = box
+    H, W = depth.shape
+    out = np.zeros((tile, tile), np.float32)
+    for i in range(tile):
+        for j in range(tile):
+            x = (j + 0.5) * size / tile + x0 - 0.5
+            y = (i + 0.5) * size / tile + y0 - 0.5
+            xi, yi = int(np.floor(x + 0.5)), int(np.floor(y + 0.5))
+            if 0 <= xi < W and 0 <= yi < H:
+                out[i, j] = depth[yi, xi]
+    return out

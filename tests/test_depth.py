@@ -1,0 +1,215 @@
+"""Depth views (docs/design.md, "Depth views"): tiles, the BMVC 2011 objective and recombination
+against their numpy references, the hand mask, the synthetic sensor, and tracking from RGB-D."""
+import numpy as np
+import pytest
+
+from taichand.buffers import KIND_DEPTH, KIND_RGB, V_HAND_DEPTH, V_KIND
+from taichand.camera import CameraRig
+from taichand.cues import hand_mask, roi_box
+from taichand.metrics import summarize
+from taichand.objective import Objective, ObjectiveSettings
+from taichand.pso import Swarm
+from taichand.recombine import FingerRecombination
+from taichand.render import TileRenderer
+from taichand.synth import DepthSensor, SceneRenderer, SyntheticSequence, default_rig, z_along_axis
+from taichand.tiles import TileSampler, stack_maps
+from taichand.tracker import Tracker, TrackerSettings
+
+from .conftest import sample_poses
+from .reference.objective_ref import objective as objective_ref, part_sums as part_sums_ref
+from .reference.recombine_ref import propose as propose_ref
+from .reference.tiles_ref import depth_tile, tiles as tiles_ref
+
+
+def _scene(model, rig, pose, rng):
+    """Observations of ``pose`` with sensor depth in view 1 (view 0 colour only)."""
+    scene = SceneRenderer(model, rig)
+    obs = scene.observations(pose)
+    z = DepthSensor().measure(scene.last_z[1], rng).astype(np.float32)
+    return obs, z
+
+
+def test_depth_tiles_match_reference(arch, model):
+    """Nearest-sample depth tiles, the hand-with-depth sums and view kinds, boxes inside and off
+    the image; the colour view's tile stays 0 and its kind RGB."""
+    rng = np.random.default_rng(3)
+    rig = CameraRig.ring(2, width=96, height=72)
+    tile = 20
+    r = TileRenderer(model, 1, 2, tile)
+    obj = Objective(r, ObjectiveSettings())
+    sampler = TileSampler(obj, list(rig))
+    for pose in sample_poses(rng, 2):
+        obs, z = _scene(model, rig, pose, rng)
+        depth = np.zeros((2, 72, 96), np.float32)
+        depth[1] = z
+        pts = model.surface_points(pose)
+        for shift in (0, 15, -400):
+            boxes = [(b[0] + shift, b[1], b[2]) for b in (roi_box(c, pts, 0.15) for c in rig)]
+            sampler.sample(stack_maps([o.skin for o in obs], (72, 96)), stack_maps([o.edges for o in obs], (72, 96)),
+                           boxes, np.ones(2), depth, np.array([False, True]))
+            got = obj.observed_depth_tiles()
+            skin = obj.observation_tiles()[0]
+            stats = obj.obs.view_stats.to_numpy()
+            np.testing.assert_array_equal(got[1], depth_tile(z, boxes[1], tile))
+            assert np.all(got[0] == 0)
+            assert list(stats[:, V_KIND]) == [KIND_RGB, KIND_DEPTH]
+            assert stats[1, V_HAND_DEPTH] == ((skin[1] > 0.5) & (got[1] > 0)).sum()
+            assert stats[0, V_HAND_DEPTH] == 0
+            s_ref, _ = tiles_ref(obs[1].skin, obs[1].edges, boxes[1], tile, 5.0)
+            assert (skin[1] != s_ref).sum() <= 1
+            if shift == 0:
+                assert stats[1, V_HAND_DEPTH] > 20  # the hand was in the tile, with depth
+
+
+@pytest.mark.parametrize("depth_view_edges", [0.0, 1.0])
+def test_depth_objective_and_recombination_match_reference(arch, model, depth_view_edges):
+    """The fused evaluation on a mixed rig (view 0 colour, view 1 depth) against the per-pixel
+    numpy objective, the part sums against theirs, and the recombination proposal against the
+    numpy greedy search on the same sums."""
+    rng = np.random.default_rng(5)
+    true = sample_poses(rng, 1)[0]
+    rig = CameraRig.ring(2, width=160, height=120)
+    obs, z = _scene(model, rig, true, rng)
+    tile, P_ = 24, 6
+    settings = ObjectiveSettings(part_sums=True, depth_view_edges=depth_view_edges)
+    r = TileRenderer(model, P_, 2, tile)
+    obj = Objective(r, settings)
+    sampler = TileSampler(obj, list(rig))
+    pts = model.surface_points(true)
+    boxes = [roi_box(c, pts, 0.15) for c in rig]
+    depth = np.stack([np.zeros_like(z), z])
+    sampler.sample(stack_maps([o.skin for o in obs], (120, 160)), stack_maps([o.edges for o in obs], (120, 160)),
+                   boxes, np.ones(2), depth, np.array([False, True]))
+    swarm = Swarm(P_, 27, *model_bounds(), positions=r.kin.poses)
+    poses = sample_poses(rng, P_, centre=true, sigma_scale=1.5)
+    r.set_poses(poses)
+    obj.evaluate()
+    buf = r.to_numpy()
+    skin, dist = obj.observation_tiles()
+    obs_depth = obj.observed_depth_tiles().astype(np.float64)
+    obs_depth[0] = np.nan  # the colour view
+    E_ref, sums_ref = objective_ref(buf.primitive, buf.normal, buf.depth, skin, dist, poses, settings, obs_depth=obs_depth,
+                                    cameras=r.cameras)
+    assert sums_ref[:, 1, 6].min() > 30 and sums_ref[:, 1, 4].max() > 0  # depth compared in view 1
+    np.testing.assert_allclose(obj.result.sums.to_numpy(), sums_ref, rtol=1e-4, atol=2e-2)
+    np.testing.assert_allclose(obj.scores(), E_ref, rtol=1e-4)
+    parts = part_sums_ref(buf.primitive, buf.normal, buf.depth, skin, dist, model.primitive_part, settings, obs_depth,
+                          r.cameras)
+    np.testing.assert_allclose(obj.result.part_sums.to_numpy(), parts, rtol=1e-4, atol=2e-2)
+
+    rec = FingerRecombination(obj, swarm)
+    rec.propose()
+    stats = obj.obs.view_stats.to_numpy()
+    prop, choice, value = propose_ref(poses, obj.scores(), obj.result.part_sums.to_numpy(), stats[:, 0], stats[:, 1],
+                                      settings, kinds=stats[:, V_KIND], hand_depth=stats[:, V_HAND_DEPTH])
+    np.testing.assert_array_equal(rec.choice, choice)
+    np.testing.assert_allclose(rec.predicted, value, rtol=1e-4)
+
+
+def model_bounds():
+    from taichand import pose as P
+
+    return P.LOWER, P.UPPER
+
+
+def test_true_depth_scores_best(arch, model):
+    """With depth, the true pose beats poses a few mm deeper or nearer along the camera's axis,
+    which a single colour view cannot tell apart (its silhouette barely changes)."""
+    rng = np.random.default_rng(8)
+    true = sample_poses(rng, 1)[0]
+    rig = CameraRig.ring(1, width=160, height=120)
+    scene = SceneRenderer(model, rig)
+    obs = scene.observations(true)
+    z = DepthSensor(noise_scale=0.0).measure(scene.last_z[0], rng).astype(np.float32)
+    r = TileRenderer(model, 5, 1, 32)
+    obj = Objective(r, ObjectiveSettings())
+    sampler = TileSampler(obj, list(rig))
+    box = roi_box(rig[0], model.surface_points(true), 0.3)
+    poses = np.repeat(true[None], 5, axis=0)
+    axis = rig[0].R[2]  # the optical axis in world
+    for k, dz in enumerate((0.0, -20.0, 20.0, -40.0, 40.0)):
+        poses[k, :3] += dz * axis
+    r.set_poses(poses)
+    maps = [stack_maps([o.skin for o in obs], (120, 160)), stack_maps([o.edges for o in obs], (120, 160))]
+    sampler.sample(*maps, [box], np.ones(1), z[None], np.array([True]))
+    obj.evaluate()
+    E_depth = obj.scores()
+    assert np.argmin(E_depth) == 0 and E_depth[1:].min() > E_depth[0] + 5.0
+    sampler.sample(*maps, [box], np.ones(1))  # colour only: the same poses are much closer in E
+    obj.evaluate()
+    E_rgb = obj.scores()
+    assert (E_depth[1:] - E_depth[0]).min() > 3 * (E_rgb[1:] - E_rgb[0]).min()
+
+
+def test_hand_mask_band_holes_and_forearm():
+    cam = CameraRig.ring(1, width=40, height=30)[0]
+    skin = np.ones((30, 40), np.uint8)
+    depth = np.full((30, 40), 600.0, np.float32)
+    depth[:, :5] = 1500.0  # a wall: skin-coloured but far
+    depth[10, 10] = 0.0  # a hole: stays hand
+    m = hand_mask(skin, depth, (500.0, 700.0))
+    assert m[:, :5].sum() == 0 and m[10, 10] == 1 and m[:, 5:].all()
+    # The forearm: in the camera frame the wrist at the image centre, fingers towards +x.
+    z = 600.0
+    wrist_cam = np.array([0.0, 0.0, z])
+    wrist = cam.R.T @ (wrist_cam - cam.t)
+    axis = cam.R.T @ np.array([1.0, 0.0, 0.0])
+    m = hand_mask(skin, np.full((30, 40), z, np.float32), (500.0, 700.0), cam, wrist, axis, forearm_margin_mm=20.0)
+    x_mm = (np.arange(40) - cam.K[0, 2]) / cam.K[0, 0] * z
+    np.testing.assert_array_equal(m[0], (x_mm >= -20.0).astype(np.uint8))
+    assert 0 < m.sum() < m.size
+
+
+def test_depth_sensor_model():
+    rng = np.random.default_rng(0)
+    flat = lambda z: np.full((200, 200), z, np.float64)
+    s = DepthSensor(random_dropout=0.0, wall_mm=0.0)
+    near, far = s.measure(flat(500.0), rng), s.measure(flat(2000.0), rng)
+    assert near.dtype == np.uint16
+    ratio = far[far > 0].astype(float).std() / max(near[near > 0].astype(float).std(), 1e-9)
+    assert 8.0 < ratio < 25.0  # sigma ~ z^2: 16x from 0.5 to 2 m (quantization blurs the near one)
+    assert abs(far[far > 0].mean() - 2000.0) < 1.0
+    clean = DepthSensor(noise_scale=0.0).measure(flat(700.4), rng)
+    assert np.all(clean == 700)  # 1 mm steps, no noise, no holes
+    hand = np.full((60, 60), np.inf)
+    hand[20:40, 20:40] = 600.0
+    out = DepthSensor(random_dropout=0.0).measure(hand, rng)
+    assert np.all(out[:10, :10] > 800)  # the wall behind the hand
+    border = np.zeros((60, 60), bool)
+    border[19:41, 19:41] = True
+    border[21:39, 21:39] = False
+    assert 0.3 < (out[border] == 0).mean() < 0.9 and (out[25:35, 25:35] > 0).all()
+    holes = DepthSensor(random_dropout=0.05, border_dropout=0.0).measure(flat(800.0), rng)
+    assert 0.02 < (holes == 0).mean() < 0.08
+
+
+@pytest.fixture(scope="module")
+def rgbd_clip(cpu, model):
+    seq = SyntheticSequence(model, default_rig(1), num_frames=12, depth=DepthSensor())
+    return seq, [seq.frame(n).observations for n in range(12)]
+
+
+def test_tracking_one_rgbd_view(cpu, model, rgbd_clip):
+    """One RGB-D camera, true first pose, a short excerpt at a small budget: measured 2.95 /
+    5.47 / 3.82 mm over seeds 0-2 (the same clip without its depth: 8.85 / 6.29 / 11.82 mm);
+    bound 8 mm (2.7x seed 0's, the seed run here)."""
+    seq, frames = rgbd_clip
+    tr = Tracker(model, seq.rig, TrackerSettings(particles=24, generations=12, seed=0), init_pose=seq.poses[0])
+    est = [tr.step(o) for o in frames]
+    s = summarize(np.array([e.reference_points for e in est]), model.reference_points(seq.poses[:12]))
+    assert all(e.status == "tracking" for e in est)
+    assert s.mean_mm < 8.0, s.per_frame_mm
+
+
+def test_automatic_initialization_from_one_rgbd_view(cpu, model, rgbd_clip):
+    """No first pose: the position comes from the skin blob's measured depth; the wide search
+    then lands near the truth. Measured over seeds 0-2: position 2.7 / 8.0 / 7.1 mm off on frame
+    0, error on frame 3 8.3 / 13.4 / 7.3 mm; bounds 30 mm and 20 mm (seed 0 runs here)."""
+    seq, frames = rgbd_clip
+    s = TrackerSettings(particles=24, generations=12, init_particles=48, init_generations=20, init_restarts=2, seed=0)
+    tr = Tracker(model, seq.rig, s)
+    est = [tr.step(o) for o in frames[:4]]
+    assert est[0].status == "initialized"
+    err = summarize(np.array([e.reference_points for e in est]), model.reference_points(seq.poses[:4]))
+    assert np.linalg.norm(est[0].pose[:3] - seq.poses[0, :3]) < 30.0
+    assert err.per_frame_mm[-1] < 20.0, err.per_frame_mm
