@@ -20,8 +20,8 @@ Entity paths follow the physical hierarchy::
 Time lines: ``frame`` (multiframe index) and ``generation`` (global PSO generation count).
 
 Image encoding (``RerunLogger(raw_images=False)``, the default): colour frames as JPEG
-(``jpeg_quality`` 85), masks and tiles as lossless PNG, depth as raw uint16 (the file sink's LZ4
-halves it; PNG-16 gains 1.7x more for ~35 ms per 640 x 480 frame, and rerun's EncodedDepthImage is
+(``jpeg_quality`` 85), masks and tiles as lossless PNG, depth as raw uint16, full frames decimated
+to at most 320 pixels wide (the file sink's LZ4 halves the rest; PNG-16 gains 1.7x more for ~35 ms per 640 x 480 frame, and rerun's EncodedDepthImage is
 marked unstable, so recordings kept for later stay on the stable DepthImage). ``raw_images=True``
 logs every image uncompressed (``rr.Image``), as before.
 """
@@ -202,6 +202,13 @@ class RerunLogger:
                       static=True)
             self._log(f"world/cameras/{c.name}", rr.AnyValues(dist=c.dist.tolist()), static=True)
 
+    def _depth_step(self, width: int) -> int:
+        """The full-frame depth maps' decimation: every k-th pixel (nearest, no mixing of holes and
+        values) so a logged map is at most 320 wide (a 640 x 480 map is 600 KiB raw per frame, the
+        tracker's depth tiles and the hand's point cloud are logged at full detail); 1 with
+        ``raw_images``."""
+        return 1 if self.raw_images else max(1, int(width) // 320)
+
     def _note_depth_cameras(self, views: Sequence[int], shapes: dict) -> None:
         """Static pinholes for cameras seen with depth for the first time; a new blueprint if any."""
         new = [v for v in views if self.rig[v].name not in self._depth_cameras]
@@ -210,8 +217,11 @@ class RerunLogger:
         for v in new:
             c = self.rig[v]
             h, w = shapes.get(v, (c.height, c.width))
-            # A depth map is registered to its colour image (same K, same pixels): the same pinhole.
-            self._log(f"world/cameras/{c.name}/depth", rr.Pinhole(image_from_camera=c.K, resolution=[w, h],
+            # A depth map is registered to its colour image (same K, same pixels): the same pinhole,
+            # scaled to the logged map's decimation.
+            k = self._depth_step(w)
+            K = np.diag([1.0 / k, 1.0 / k, 1.0]) @ c.K
+            self._log(f"world/cameras/{c.name}/depth", rr.Pinhole(image_from_camera=K, resolution=[-(-w // k), -(-h // k)],
                                                                  camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=120.0),
                       static=True)
             self._depth_cameras.append(c.name)
@@ -294,7 +304,8 @@ class RerunLogger:
             if images is not None and images[v] is not None:
                 self._log(base, camera_image(images[v], self.raw_images, self.jpeg_quality))
             if depths is not None and depths[v] is not None:
-                self._log(f"world/cameras/{c.name}/depth", rr.DepthImage(depth_u16(depths[v]), meter=1000.0))
+                k = self._depth_step(np.shape(depths[v])[1])
+                self._log(f"world/cameras/{c.name}/depth", rr.DepthImage(depth_u16(depths[v])[::k, ::k], meter=1000.0))
             uv = c.project(estimate.keypoints)
             self._log(f"{base}/estimate", rr.LineStrips2D([uv[s] for s in SKELETON], colors=ESTIMATE_COLOUR, radii=1.0))
             if truth_keypoints is not None:

@@ -215,3 +215,50 @@ def test_stdout_carries_only_the_recording(tmp_path):
     # The human-readable lines went to stderr.
     assert "2 multiframes in" in run.stderr and f"poses: {poses}" in run.stderr, run.stderr
     assert [json.loads(l)["frame"] for l in poses.read_text().splitlines()] == [0, 1]
+
+
+@pytest.fixture(scope="module")
+def depth_dataset(cpu, tmp_path_factory):
+    """A mixed rig: cam0 colour only, cam5 RGB-D (the sensor model's depth)."""
+    out = tmp_path_factory.mktemp("data") / "rgbd"
+    assert synth_app.main([str(out), "--views", "2", "--frames", "3", "--image-size", "96", "72", "--arch", "cpu",
+                           "--depth", "--depth-views", "1", "--rgb-only", "--no-progress"]) == 0
+    return out
+
+
+def test_synth_depth_and_tracking_a_mixed_rig(depth_dataset, tmp_path):
+    assert not (depth_dataset / "cam0" / "depth").exists()
+    z = cv2.imread(str(depth_dataset / "cam5" / "depth" / "000000.png"), cv2.IMREAD_UNCHANGED)
+    assert z.dtype == np.uint16 and z.shape == (72, 96)
+    assert 400 < np.median(z[z > 0]) < 1200 and (z == 0).any()  # mm at the ring's 650 mm, some holes
+    rrd, poses = tmp_path / "run.rrd", tmp_path / "poses.jsonl"
+    assert track_app.main([str(depth_dataset), "--save", str(rrd), "--out", str(poses)] + TRACK) == 0
+    assert len(poses.read_text().splitlines()) == 3
+    paths = entity_paths(rrd)
+    expected = {"/world/cameras/cam5/depth", "/tiles/cam5/depth/observed", "/tiles/cam5/depth/rendered",
+                "/tiles/cam5/depth/residual", "/world/hand/observed_points"}
+    assert expected <= paths, expected - paths
+    assert "/world/cameras/cam0/depth" not in paths and "/tiles/cam0/depth/observed" not in paths
+
+
+@pytest.mark.parametrize("case, match", [
+    ("eight_bit", "single-channel 16-bit"),
+    ("wrong_size", "depth image is 10x10 but calibration says 96x72"),
+    ("fewer_frames", "depth has 2 frames but rgb has 3"),
+])
+def test_bad_depth_is_one_line_and_nonzero(depth_dataset, tmp_path, capsys, case, match):
+    d = tmp_path / "ds"
+    shutil.copytree(depth_dataset, d)
+    f = d / "cam5" / "depth" / "000000.png"
+    if case == "eight_bit":
+        cv2.imwrite(str(f), np.full((72, 96), 100, np.uint8))
+    elif case == "wrong_size":
+        cv2.imwrite(str(f), np.full((10, 10), 600, np.uint16))
+    elif case == "fewer_frames":
+        (d / "cam5" / "depth" / "000002.png").unlink()
+    rrd, poses = tmp_path / "r.rrd", tmp_path / "p.jsonl"
+    with pytest.raises(SystemExit) as e:
+        track_app.main([str(d), "--save", str(rrd), "--out", str(poses)] + TRACK)
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: ") and re.search(match, err[0]), err

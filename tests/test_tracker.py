@@ -117,3 +117,26 @@ def test_motion_prefix_and_ping_pong():
     full = motion(360)
     assert np.allclose(motion(20), full[:20])
     assert np.allclose(motion(400)[360], full[358])
+
+
+def test_loss_from_the_score_history(cpu, model):
+    """A hand that jumps 80 mm beyond the swarm's reach leaves E per view at 11-15, below the
+    fixed threshold (25) but above 3x the good frames' median (about 3): measured, the tracker
+    says lost on the third such frame and re-initializes; with lost_ratio=0 it says tracking
+    throughout."""
+    from taichand.synth import SyntheticSequence
+
+    rig = default_rig(2)
+    seq = SyntheticSequence(model, rig, num_frames=20)
+    jumped = seq.poses.copy()
+    jumped[:, 0] += 70.0
+    jumped[:, 1] -= 40.0
+    statuses = {}
+    for ratio in (3.0, 0.0):
+        s = TrackerSettings(particles=16, generations=10, lost_ratio=ratio, init_particles=32, init_generations=10,
+                            init_restarts=1, seed=0)
+        tr = Tracker(model, rig, s, init_pose=seq.poses[0])
+        statuses[ratio] = [tr.step(seq.scene.observations(seq.poses[n] if n < 14 else jumped[n])).status for n in range(19)]
+    assert statuses[3.0][:14] == ["tracking"] * 14
+    assert "lost" in statuses[3.0][14:18] and "reinitialized" in statuses[3.0][15:]
+    assert statuses[0.0] == ["tracking"] * 19
