@@ -148,7 +148,10 @@ def main(argv=None) -> int:
     p.add_argument("--targets", nargs="+", choices=("8", "2", "8noise"), default=["8", "2", "8noise"],
                    help="targets study: which of its settings (8 views 64x25, 2 views 16x20, 8 views with noise)")
     p.add_argument("--seeds", type=int, nargs="+", default=None,
-                   help="targets study: run each setting once per seed (default: --seed); table.md gives the mean")
+                   help="targets and depth studies: run each setting once per seed (default: --seed); table.md gives the mean")
+    p.add_argument("--depth-set", choices=("all", "targets"), default="all",
+                   help="depth study: every variant (edge term on / off, colour-only beside), or only the targets' "
+                        "settings at the default edge weight")
     args = p.parse_args(argv)
     frames = args.frames or (40 if args.quick else 360)
     if frames < 2:
@@ -215,15 +218,20 @@ def main(argv=None) -> int:
         from taichand.synth import DepthSensor
 
         sensors = {"noise-free": DepthSensor(noise_scale=0.0), "sensor": DepthSensor()}
-        runs = [(V, None, 1.0, "true") for V in (1, 2)]  # colour only, for comparison
-        runs += [(V, d, e, "true") for V in (1, 2) for d in ("noise-free", "sensor") for e in (0.0, 1.0)]
-        runs += [(1, "sensor", e, "auto") for e in (0.0, 1.0)]
+        if args.depth_set == "all":  # the edge term kept (1) or dropped (0), colour-only beside
+            runs = [(V, None, 1.0, "true") for V in (1, 2)]
+            runs += [(V, d, e, "true") for V in (1, 2) for d in ("noise-free", "sensor") for e in (0.0, 1.0)]
+            runs += [(1, "sensor", e, "auto") for e in (0.0, 1.0)]
+        else:  # the issue's targets at the default edge weight
+            e = ObjectiveSettings().depth_view_edges
+            runs = [(1, "sensor", e, "true"), (1, "sensor", e, "auto"), (2, "noise-free", e, "true"), (2, "sensor", e, "true")]
         if q:
             runs = [r for r in runs if r[0] == 1]
         for V, d, e, init in runs:
-            add("depth", run_sequence(cache, model, V, 64, 25, seed=args.seed, depth=None if d is None else sensors[d],
-                                      objective=ObjectiveSettings(depth_view_edges=e), init=init,
-                                      label=f"depth V{V} {d} edges {e:g} {init}"))
+            for sd in args.seeds or [args.seed]:
+                add("depth", run_sequence(cache, model, V, 64, 25, seed=sd, depth=None if d is None else sensors[d],
+                                          objective=ObjectiveSettings(depth_view_edges=e), init=init,
+                                          label=f"depth V{V} {d} edges {e:g} {init} seed {sd}"))
     table = []
     if "table1" in args.only:
         from kernels.bench import bench_track, table1
@@ -246,13 +254,16 @@ def main(argv=None) -> int:
            f"{r['mean_error_mm']:.2f} | {r['mean_E']:.2f} | {r['lost_frames']} | {r['fps']:.2f} |" for r in rows]
     groups = {}
     for r in rows:
-        groups.setdefault((r["study"], r["views"], r["particles"], r["generations"], r["noise"]), []).append(r["mean_error_mm"])
+        key = (r["study"], r["views"], r["particles"], r["generations"], r["noise"])
+        if r["study"] == "depth":
+            key += (r["depth"], r["depth_view_edges"], r["init"])
+        groups.setdefault(key, []).append(r["mean_error_mm"])
     multi = {k: v for k, v in groups.items() if len(v) > 1}
     if multi:
         md += ["\nOver seeds:\n", "| study | views | particles | generations | noise | seeds | mean error (mm) | min | max |",
                "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
-        md += [f"| {k[0]} | {k[1]} | {k[2]} | {k[3]} | {100 * k[4]:.0f} % | {len(v)} | {np.mean(v):.2f} | {min(v):.2f} | {max(v):.2f} |"
-               for k, v in multi.items()]
+        md += [f"| {k[0]}{' (' + ', '.join(str(x) for x in k[5:]) + ')' if len(k) > 5 else ''} | {k[1]} | {k[2]} | {k[3]} | "
+               f"{100 * k[4]:.0f} % | {len(v)} | {np.mean(v):.2f} | {min(v):.2f} | {max(v):.2f} |" for k, v in multi.items()]
     if table:
         md.append(table1(table))
     (args.out / "table.md").write_text("\n".join(md) + "\n")
