@@ -10,6 +10,8 @@ Studies (--only picks some; default all):
   depth     RGB-D views (docs/design.md, "Depth views"): 1 and 2 views at 64x25, noise-free and
             with the sensor model, the edge term kept or dropped, from the true and from an
             automatic first pose; 1 and 2 colour-only views beside them
+  stereo    a short-baseline pair (12 cm apart, 62 cm from the hand, both facing the back of the
+            hand) at 64x25, colour only and with the sensor model's depth in both
 
 Every run but the depth study's "auto" ones starts from the true first pose. Writes results.csv, table.md, one PNG per study
 (needs matplotlib: pip install 'taichand[plots]') and experiments.rrd (per-frame error and E of
@@ -26,9 +28,31 @@ from pathlib import Path
 
 import numpy as np
 
-STUDIES = ("targets", "budget", "views", "noise", "table1", "depth")
+STUDIES = ("targets", "budget", "views", "noise", "table1", "depth", "stereo")
 #: Cameras of the 8-ring that carry a depth sensor in the depth study (view_subset(1) and (2)).
 DEPTH_CAMERAS = (0, 5)
+
+
+class PairCache:
+    """The short-baseline pair of the stereo study, with the same interface as ObservationCache
+    (rendered per frame: two views are cheap)."""
+
+    def __init__(self, model, frames: int):
+        from taichand.camera import Camera, CameraRig
+        from taichand.synth import SyntheticSequence
+
+        self.rig8 = CameraRig([Camera.look_at("left", (-60.0, -150.0, 620.0), (0.0, 0.0, 0.0), 320, 240),
+                               Camera.look_at("right", (60.0, -150.0, 620.0), (0.0, 0.0, 0.0), 320, 240)])
+        self.seq = SyntheticSequence(model, self.rig8, num_frames=frames)
+        self.frames = frames
+
+    def observations(self, n: int, views, noise: float, seed: int = 0, depth=None):
+        obs = self.seq.frame(n).observations
+        if depth is not None:
+            rng = np.random.default_rng([seed, n, 7])
+            obs = [o._replace(depth=depth.measure(self.seq.scene.last_z[v], rng).astype(np.float32))
+                   for v, o in enumerate(obs)]
+        return [obs[v] for v in views]
 
 
 class ObservationCache:
@@ -81,7 +105,7 @@ def run_sequence(cache, model, views: int, particles: int, generations: int, noi
     from taichand.synth import view_subset
     from taichand.tracker import Tracker, TrackerSettings
 
-    idx = view_subset(views)
+    idx = view_subset(views) if isinstance(views, int) else list(views)
     rig = cache.rig8.subset(idx)
     extra = {} if objective is None else {"objective": objective}
     tr = Tracker(model, rig, TrackerSettings(particles=particles, generations=generations, tile=tile, seed=seed, **extra),
@@ -95,7 +119,7 @@ def run_sequence(cache, model, views: int, particles: int, generations: int, noi
         statuses.append(e.status)
     wall = time.perf_counter() - t0
     s = summarize(np.array(est), model.reference_points(cache.seq.poses[:cache.frames]))
-    return {"seed": seed, "views": views, "particles": particles, "generations": generations, "noise": noise, "tile": tile,
+    return {"seed": seed, "views": len(idx), "particles": particles, "generations": generations, "noise": noise, "tile": tile,
             "frames": cache.frames, "mean_error_mm": s.mean_mm, "mean_E": float(np.nanmean(scores)),
             "share_under_10mm": s.share_under_10mm, "share_under_20mm": s.share_under_20mm,
             "fps": cache.frames / wall, "per_frame_error_mm": s.per_frame_mm.tolist(), "per_frame_E": scores,
@@ -175,7 +199,7 @@ def main(argv=None) -> int:
         r = {"study": study, "arch": arch, **r}
         rows.append(r)
         name = f"{study}/V{r['views']}_P{r['particles']}_G{r['generations']}_N{int(100 * r['noise'])}_S{r['seed']}"
-        if study == "depth":
+        if study in ("depth", "stereo"):
             name += f"_{r['depth']}_edges{r['depth_view_edges']:g}_{r['init']}"
         for n, (e, s) in enumerate(zip(r["per_frame_error_mm"], r["per_frame_E"])):
             rec.set_time("frame", sequence=n)
@@ -232,6 +256,14 @@ def main(argv=None) -> int:
                 add("depth", run_sequence(cache, model, V, 64, 25, seed=sd, depth=None if d is None else sensors[d],
                                           objective=ObjectiveSettings(depth_view_edges=e), init=init,
                                           label=f"depth V{V} {d} edges {e:g} {init} seed {sd}"))
+    if "stereo" in args.only:
+        from taichand.synth import DepthSensor
+
+        pair = PairCache(model, frames)
+        for d in (None, DepthSensor()):
+            for sd in args.seeds or [args.seed]:
+                add("stereo", run_sequence(pair, model, [0, 1], 64, 25, seed=sd, depth=d,
+                                           label=f"stereo {'rgb-d' if d else 'rgb'} seed {sd}"))
     table = []
     if "table1" in args.only:
         from kernels.bench import bench_track, table1
@@ -255,7 +287,7 @@ def main(argv=None) -> int:
     groups = {}
     for r in rows:
         key = (r["study"], r["views"], r["particles"], r["generations"], r["noise"])
-        if r["study"] == "depth":
+        if r["study"] in ("depth", "stereo"):
             key += (r["depth"], r["depth_view_edges"], r["init"])
         groups.setdefault(key, []).append(r["mean_error_mm"])
     multi = {k: v for k, v in groups.items() if len(v) > 1}

@@ -1,0 +1,1224 @@
+"""Batch tracking: many sequences, one task each, in this process or on Ray workers.
+
+Two layers (docs/batch.md has the whole story and the measured overheads):
+
+* A generic runner. A :class:`Task` is a function named ``"module:function"`` (resolved in the
+  worker) applied to one picklable ``spec``; :class:`Runner` runs tasks in this process
+  (``workers=1``, the default, and whenever Ray is not installed: no Ray import at all) or on Ray
+  workers (``workers=N`` starts a local Ray instance, ``address="auto" | "HOST:PORT"`` joins a
+  cluster). A Ray worker is one actor; it initializes the Taichi backend a task names once
+  (:func:`ensure_backend`) and keeps it, and with it Taichi's in-process kernel cache, for every
+  task it runs. A task that raises, or whose worker dies, comes back as a failed
+  :class:`TaskResult` with a one-line error; the others go on. ``Runner.run`` yields results as
+  they finish and draws one progress bar over the tasks (done / running / failed, frames per
+  second overall from :func:`report_progress`).
+* Sequence tracking on top of it. :func:`track_sequence` tracks one dataset folder exactly as
+  ``apps.track`` does and writes ``<out>/<name>/poses.jsonl``, ``recording.rrd`` and
+  ``summary.json``, each under a temporary name first and moved into place with ``os.replace``,
+  ``summary.json`` last: its presence means the task completed. :func:`track_batch` plans the
+  tasks (:func:`find_datasets` for folders and manifests, :func:`plan`), skips the sequences
+  whose summary.json records the same settings, runs the rest and writes ``<out>/summary.csv``
+  and ``summary.md`` over all of them.
+
+Nothing here initializes Taichi at import; tasks do, through :func:`ensure_backend`.
+"""
+from __future__ import annotations
+
+import collections
+import csv
+import dataclasses
+import importlib
+import io
+import json
+import math
+import os
+import socket
+import sys
+import threading
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterable, Iterator, Sequence
+
+SUMMARY, POSES, RECORDING, ERROR = "summary.json", "poses.jsonl", "recording.rrd", "error.txt"
+PARTIAL = ".partial"  # suffix of an output being written; os.replace drops it when complete
+LOG_MODES = ("full", "scalars", "none")
+#: Statuses an estimate can have (taichand.tracker), in the order the summaries list them.
+STATUSES = ("tracking", "initialized", "reinitialized", "lost")
+#: The columns of summary.csv.
+CSV_COLUMNS = ("name", "result", "frames", "fps", "mean_error_mm", "mean_E", *STATUSES, "wall_s", "worker", "dataset", "error")
+
+
+# --------------------------------------------------------------------------------------------
+# The generic runner
+# --------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Task:
+    """One unit of work: ``fn(spec)`` in some worker process.
+
+    fn: ``"package.module:function"`` (imported in the worker; what apps.experiments and this
+    module use) or a picklable callable. spec: its one argument, picklable (a dataclass, a dict).
+    arch: the Taichi backend to have initialized before ``fn`` runs (once per worker process;
+    None = the task does not use Taichi). num_gpus: GPUs the task's worker asks Ray for (None:
+    the Runner's ``gpus_per_worker``, which defaults to 1 for ``arch="cuda"``).
+    The value ``fn`` returns travels back to the caller, so keep it small (a dict of numbers)."""
+
+    name: str
+    fn: str | Callable
+    spec: Any = None
+    arch: str | None = None
+    num_gpus: float | None = None
+
+
+@dataclass
+class TaskResult:
+    """What came back from one task. ok: fn returned (value is its return value); otherwise
+    error is one line (``ExceptionType: message``, or ``worker died: ...``) and traceback the
+    whole story where there is one. worker: pid, host, tasks it had run before. timings (s, wall
+    clock): queue_s (submitted -> started in the worker), init_s (Taichi init for this task:
+    0 after the worker's first), run_s (fn), total_s (submitted -> result back)."""
+
+    name: str
+    ok: bool
+    value: Any = None
+    error: str | None = None
+    traceback: str | None = None
+    worker: dict = field(default_factory=dict)
+    timings: dict = field(default_factory=dict)
+
+
+_PROCESS_STARTED = time.time()
+_tasks_run = 0  # tasks this process has run (a worker's count)
+_progress_sink: Callable[[int], None] | None = None
+_context: dict = {}
+
+
+def worker_info() -> dict:
+    return {"pid": os.getpid(), "host": socket.gethostname(), "tasks_before": _tasks_run,
+            "process_started_at": _PROCESS_STARTED}
+
+
+def ensure_backend(arch: str | None) -> float:
+    """Initialize Taichi on ``arch`` in this process unless it already is; seconds it took (0 when
+    nothing was done). ``arch`` None: nothing (the task does not use Taichi). Like
+    :func:`taichand.init` (the same names; "auto" keeps whatever backend is up)."""
+    if arch is None:
+        return 0.0
+    from . import backend
+
+    cur = backend.current()
+    if cur is not None and (arch == cur or arch == "auto"):
+        return 0.0
+    t0 = time.perf_counter()
+    backend.init(arch)
+    return time.perf_counter() - t0
+
+
+def report_progress(frames: int = 1) -> None:
+    """Called from inside a task: ``frames`` more frames done. Feeds the progress bar's overall
+    frames per second (throttled to a few messages a second on Ray); a no-op outside a task."""
+    sink = _progress_sink
+    if sink is not None:
+        sink(int(frames))
+
+
+def task_context() -> dict:
+    """Inside a task: what the runner knows of it (name, worker, queue_s, init_s, started_at)."""
+    return dict(_context)
+
+
+def resolve(fn: str | Callable) -> Callable:
+    if callable(fn):
+        return fn
+    mod, sep, name = str(fn).partition(":")
+    if not sep or not mod or not name:
+        raise ValueError(f"task function {fn!r}: expected 'package.module:function'")
+    obj = importlib.import_module(mod)
+    for part in name.split("."):
+        obj = getattr(obj, part)
+    return obj
+
+
+def one_line(e: BaseException) -> str:
+    msg = str(e).strip().splitlines()
+    text = f"{type(e).__name__}: {msg[0]}" if msg and msg[0] else type(e).__name__
+    return text if len(text) <= 300 else text[:297] + "..."
+
+
+def execute(task: Task, submitted_at: float | None = None, progress: Callable[[int], None] | None = None) -> TaskResult:
+    """Run one task here (what a worker does): the backend once, then ``fn(spec)``; exceptions
+    become a failed result. KeyboardInterrupt is not caught."""
+    global _tasks_run, _progress_sink, _context
+    started = time.time()
+    info = worker_info()
+    res = TaskResult(task.name, False, worker=info)
+    queue_s = max(0.0, started - submitted_at) if submitted_at is not None else 0.0
+    res.timings = {"submitted_at": submitted_at, "started_at": started, "queue_s": queue_s, "init_s": 0.0}
+    _progress_sink, _context = progress, {"name": task.name, "worker": info, "queue_s": queue_s, "started_at": started}
+    try:
+        res.timings["init_s"] = _context["init_s"] = ensure_backend(task.arch)
+        t0 = time.perf_counter()
+        res.value = resolve(task.fn)(task.spec)
+        res.timings["run_s"] = time.perf_counter() - t0
+        res.ok = True
+    except (Exception, SystemExit) as e:  # SystemExit: a helper that exits (apps' fail()) fails its task only
+        res.error, res.traceback = one_line(e), traceback.format_exc()
+    finally:
+        _tasks_run += 1
+        _progress_sink, _context = None, {}
+    res.timings["finished_at"] = time.time()
+    return res
+
+
+class _Throttle:
+    """Sums report_progress calls and forwards them at most every ``period`` seconds."""
+
+    def __init__(self, send: Callable[[int], None], period: float = 0.5):
+        self.send, self.period, self.pending, self.last = send, period, 0, 0.0
+
+    def __call__(self, n: int) -> None:
+        self.pending += n
+        now = time.monotonic()
+        if now - self.last >= self.period:
+            self.flush(now)
+
+    def flush(self, now: float | None = None) -> None:
+        if self.pending:
+            self.send(self.pending)
+            self.pending = 0
+        self.last = time.monotonic() if now is None else now
+
+
+class _Worker:
+    """A Ray actor: one per worker process, so the backend and the compiled kernels persist."""
+
+    def __init__(self, progress=None):
+        self.progress = progress
+
+    def ready(self) -> dict:
+        return worker_info()
+
+    def run(self, task: Task, submitted_at: float) -> TaskResult:
+        throttle = None
+        if self.progress is not None:
+            progress = self.progress
+            throttle = _Throttle(lambda n: progress.add.remote(n))
+        try:
+            return execute(task, submitted_at, throttle)
+        finally:
+            if throttle is not None:
+                throttle.flush()
+
+
+class _ProgressCounter:
+    """A Ray actor the workers send frame counts to (no CPU reserved)."""
+
+    def __init__(self):
+        self.frames = 0
+
+    def add(self, n: int) -> None:
+        self.frames += n
+
+    def total(self) -> int:
+        return self.frames
+
+
+def ray_available() -> bool:
+    try:
+        import ray  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+class _Bar:
+    """The one progress bar over tasks: done / running / failed, frames per second overall."""
+
+    def __init__(self, total: int, enabled: bool, desc: str, skipped: int = 0):
+        from tqdm import tqdm
+
+        self.t0 = time.perf_counter()
+        self.bar = tqdm(total=total + skipped, initial=skipped, unit="task", desc=desc, disable=not enabled,
+                        dynamic_ncols=True)
+        self.done = self.failed = self.running = self.frames = 0
+        self.skipped = skipped
+        self.last = 0.0
+
+    def refresh(self, force: bool = False, draw: bool = True) -> None:
+        now = time.perf_counter()
+        if not force and now - self.last < 0.5:
+            return
+        self.last = now
+        post = {"done": self.done, "running": self.running, "failed": self.failed}
+        if self.skipped:
+            post["skipped"] = self.skipped
+        post["fps"] = f"{self.frames / max(now - self.t0, 1e-9):.2f}"
+        self.bar.set_postfix(post, refresh=draw)
+
+    def add_frames(self, n: int) -> None:
+        self.frames += n
+        self.refresh()
+
+    def finished(self, res: TaskResult) -> None:
+        if res.ok:
+            self.done += 1
+        else:
+            self.failed += 1
+            self.bar.write(f"failed: {res.name}: {res.error}", file=sys.stderr)
+        self.refresh(force=True, draw=False)
+        self.bar.update(1)
+
+    def close(self) -> None:
+        self.refresh(force=True)
+        self.bar.close()
+
+
+class Runner:
+    """Runs :class:`Task` s in this process or on Ray workers.
+
+    workers: 1 = in this process (no Ray import); N > 1 = N Ray worker processes, on a local Ray
+    instance started here (``ray.init(num_cpus=N * cpus_per_worker)``) unless Ray is already
+    initialized in this process or ``address`` names a cluster ("auto" or "HOST:PORT"); with an
+    address and workers None, as many workers as the cluster's CPUs (GPUs for cuda tasks) allow.
+    use_ray: True runs on Ray even with one worker (the tracking then runs in a worker process:
+    a crash there fails its task, not the caller); None = Ray when workers > 1 or address is set.
+    Without Ray installed, Ray falls back to this process with a warning; an address is an
+    error. cpus_per_worker / gpus_per_worker: Ray resources each worker reserves (gpus default: 1
+    when the first task's arch is "cuda", else 0; fractions share a GPU). threads_per_worker:
+    Taichi CPU threads per worker (``TI_CPU_MAX_NUM_THREADS``; the kernel cache is keyed on it,
+    so a new value compiles once). Use as a context manager, or call close().
+
+    >>> with Runner(workers=2) as r:                                          # doctest: +SKIP
+    ...     for res in r.run([Task("a", "math:sqrt", 4.0), Task("b", "math:sqrt", -1.0)]):
+    ...         print(res.name, res.ok, res.value, res.error)
+    """
+
+    def __init__(self, workers: int | None = 1, address: str | None = None, cpus_per_worker: float = 1,
+                 gpus_per_worker: float | None = None, threads_per_worker: int | None = None, progress: bool = True,
+                 desc: str = "tasks", use_ray: bool | None = None):
+        if workers is not None and workers < 1:
+            raise ValueError(f"workers must be >= 1, got {workers}")
+        if cpus_per_worker <= 0 or (gpus_per_worker is not None and gpus_per_worker < 0):
+            raise ValueError("cpus_per_worker must be > 0 and gpus_per_worker >= 0")
+        if threads_per_worker is not None and threads_per_worker < 1:
+            raise ValueError(f"threads_per_worker must be >= 1, got {threads_per_worker}")
+        self.address, self.cpus, self.gpus, self.threads = address, cpus_per_worker, gpus_per_worker, threads_per_worker
+        self.progress, self.desc = progress, desc
+        self.warning = None
+        self.use_ray = (address is not None or (workers or 1) > 1) if use_ray is None else bool(use_ray)
+        if self.use_ray and not ray_available():
+            if address is not None:
+                raise RuntimeError("joining a Ray cluster needs Ray: pip install 'taichand[ray]'")
+            self.warning = "Ray is not installed: running every task in this process " \
+                           "(pip install 'taichand[ray]' for parallel workers)"
+            print(f"warning: {self.warning}", file=sys.stderr)
+            self.use_ray = False
+        self.workers = (workers or 1) if not self.use_ray else workers
+        self._ray = None
+        self._started_ray = False
+        self._actors: list = []
+        self._actor_class = None
+        self._counter = None
+        self.stats = {"ray_init_s": 0.0, "workers_started": 0}
+
+    # -- Ray plumbing --------------------------------------------------------------------------
+    def _connect(self):
+        if self._ray is not None:
+            return self._ray
+        import logging
+
+        import ray
+
+        t0 = time.perf_counter()
+        if not ray.is_initialized():
+            kw = dict(include_dashboard=False, log_to_driver=False, logging_level=logging.WARNING)
+            if self.address is not None:
+                ray.init(address=self.address, **kw)
+            else:
+                ray.init(num_cpus=int(math.ceil(self.workers * self.cpus)), **kw)
+            self._started_ray = True
+        self.stats["ray_init_s"] = time.perf_counter() - t0
+        self._ray = ray
+        return ray
+
+    def _gpus_for(self, tasks: Sequence[Task]) -> float:
+        if self.gpus is not None:
+            return self.gpus
+        first = next(iter(tasks), None)
+        if first is not None and first.num_gpus is not None:
+            return first.num_gpus
+        return 1.0 if first is not None and first.arch == "cuda" else 0.0
+
+    def _new_actor(self, gpus: float):
+        ray = self._ray
+        opts = dict(num_cpus=self.cpus, num_gpus=gpus, max_restarts=0, max_task_retries=0)
+        if self.threads is not None:
+            opts["runtime_env"] = {"env_vars": {"TI_CPU_MAX_NUM_THREADS": str(self.threads)}}
+        self.stats["workers_started"] += 1
+        if self._actor_class is None:
+            self._actor_class = ray.remote(_Worker)
+        return self._actor_class.options(**opts).remote(self._counter)
+
+    def _start_workers(self, tasks: Sequence[Task]) -> float:
+        ray = self._connect()
+        gpus = self._gpus_for(tasks)
+        res = ray.cluster_resources()
+        if gpus > 0 and res.get("GPU", 0) < gpus:
+            raise RuntimeError(f"the tasks need {gpus:g} GPU per worker but the Ray cluster has {res.get('GPU', 0):g} "
+                               "GPUs (arch cuda asks for one; --gpus-per-worker 0 to run without)")
+        if res.get("CPU", 0) < self.cpus:
+            raise RuntimeError(f"a worker needs {self.cpus:g} CPUs but the Ray cluster has {res.get('CPU', 0):g}")
+        if self.workers is None:  # joined a cluster: as many workers as it holds
+            n = int(res.get("CPU", 0) // self.cpus)
+            if gpus > 0:
+                n = min(n, int(res.get("GPU", 0) // gpus))
+            self.workers = max(1, n)
+        if self._counter is None:
+            self._counter = ray.remote(_ProgressCounter).options(num_cpus=0).remote()
+        want = min(self.workers, max(1, len(tasks)))
+        while len(self._actors) < want:
+            self._actors.append(self._new_actor(gpus))
+        return gpus
+
+    def close(self) -> None:
+        """Ends the Ray workers this runner started (and Ray, if it started it)."""
+        if self._ray is None:
+            return
+        ray = self._ray
+        for a in self._actors + ([self._counter] if self._counter is not None else []):
+            try:
+                ray.kill(a)
+            except Exception:
+                pass
+        self._actors, self._counter = [], None
+        if self._started_ray:
+            self._actor_class = None
+            ray.shutdown()
+        self._ray = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    # -- running -------------------------------------------------------------------------------
+    def run(self, tasks: Iterable[Task], skipped: int = 0) -> Iterator[TaskResult]:
+        """Yields one TaskResult per task, in the order they finish. ``skipped``: tasks the
+        caller skipped (counted on the progress bar only)."""
+        tasks = list(tasks)
+        names = [t.name for t in tasks]
+        if len(set(names)) != len(names):
+            dup = sorted({n for n in names if names.count(n) > 1})
+            raise ValueError(f"task names must be unique: {', '.join(dup)}")
+        where = "in process" if not self.use_ray else f"{self.workers or 'cluster'} Ray workers"
+        bar = _Bar(len(tasks), self.progress, f"{self.desc} [{where}]", skipped)
+        try:
+            if not self.use_ray:
+                for t in tasks:
+                    bar.running = 1
+                    bar.refresh(force=True)
+                    res = execute(t, time.time(), bar.add_frames)
+                    res.timings["total_s"] = time.time() - res.timings["submitted_at"]
+                    bar.running = 0
+                    bar.finished(res)
+                    yield res
+            else:
+                yield from self._run_ray(tasks, bar)
+        finally:
+            bar.close()
+
+    def _run_ray(self, tasks: list[Task], bar: _Bar) -> Iterator[TaskResult]:
+        if not tasks:
+            return
+        ray = self._ray or self._connect()
+        gpus = self._start_workers(tasks)
+        pending = collections.deque(tasks)
+        idle = list(self._actors)
+        inflight: dict = {}  # ObjectRef -> (task, actor, submitted_at)
+        seen_frames = 0
+        while pending or inflight:
+            while pending and idle:
+                actor, task = idle.pop(), pending.popleft()
+                now = time.time()
+                inflight[actor.run.remote(task, now)] = (task, actor, now)
+            bar.running = len(inflight)
+            ready, _ = ray.wait(list(inflight), num_returns=1, timeout=0.5)
+            try:
+                frames = ray.get(self._counter.total.remote(), timeout=5)
+                if frames > seen_frames:
+                    bar.add_frames(frames - seen_frames)
+                    seen_frames = frames
+            except Exception:
+                pass
+            for ref in ready:
+                task, actor, submitted = inflight.pop(ref)
+                try:
+                    res = ray.get(ref)
+                    idle.append(actor)
+                except ray.exceptions.RayActorError as e:  # the worker process died (killed, crashed, OOM)
+                    res = TaskResult(task.name, False, error=f"worker died: {_first_line(e)}", traceback=str(e),
+                                     timings={"submitted_at": submitted})
+                    try:
+                        ray.kill(actor)
+                    except Exception:
+                        pass
+                    self._actors = [a for a in self._actors if a is not actor]
+                    replacement = self._new_actor(gpus)
+                    self._actors.append(replacement)
+                    idle.append(replacement)
+                except ray.exceptions.RayError as e:  # e.g. the task could not be sent or unpickled
+                    res = TaskResult(task.name, False, error=f"ray: {_first_line(e)}", traceback=str(e),
+                                     timings={"submitted_at": submitted})
+                    idle.append(actor)
+                res.timings["total_s"] = time.time() - submitted
+                bar.running = len(inflight)
+                bar.finished(res)
+                yield res
+
+
+def _first_line(e: BaseException) -> str:
+    for line in str(e).splitlines():
+        line = line.strip()
+        if line:
+            return line if len(line) <= 240 else line[:237] + "..."
+    return type(e).__name__
+
+
+def run_tasks(tasks: Iterable[Task], workers: int | None = 1, address: str | None = None, **kwargs) -> list[TaskResult]:
+    """All results of ``tasks`` (in the tasks' order) on a Runner made for them and closed after."""
+    tasks = list(tasks)
+    with Runner(workers=workers, address=address, **kwargs) as r:
+        got = {res.name: res for res in r.run(tasks)}
+    return [got[t.name] for t in tasks]
+
+
+# --------------------------------------------------------------------------------------------
+# Sequences: settings, inputs, one task per dataset
+# --------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class SequenceSettings:
+    """How each sequence is tracked: ``apps.track``'s options.
+
+    init: None = the dataset's init_pose.json (automatic when it has none), "auto", "truth" (the
+    ground truth's first pose) or a JSON file {"pose": [27]}. frames: at most that many
+    multiframes (None = all). depth_view_edges: Eq. 4's weight in depth views (None = the
+    objective's default). log: the recording: "full" (images every log_every frames, tiles,
+    hand, metrics: what apps.track logs), "scalars" (E, error, fps, timings, status only) or
+    "none" (no recording.rrd)."""
+
+    particles: int = 32
+    generations: int = 20
+    tile: int = 64
+    seed: int = 0
+    init: str | None = None
+    frames: int | None = None
+    depth_view_edges: float | None = None
+    log: str = "full"
+    log_every: int = 1
+
+    def __post_init__(self):
+        for name in ("particles", "generations", "tile", "log_every"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int):
+            raise ValueError(f"seed must be an integer, got {self.seed!r}")
+        if self.frames is not None and (isinstance(self.frames, bool) or not isinstance(self.frames, int) or self.frames < 1):
+            raise ValueError(f"frames must be an integer >= 1, got {self.frames!r}")
+        if self.log not in LOG_MODES:
+            raise ValueError(f"log must be one of {', '.join(LOG_MODES)}, got {self.log!r}")
+        if self.depth_view_edges is not None and not (isinstance(self.depth_view_edges, (int, float))
+                                                      and math.isfinite(self.depth_view_edges) and self.depth_view_edges >= 0):
+            raise ValueError(f"depth_view_edges must be a number >= 0, got {self.depth_view_edges!r}")
+        if self.init is not None and not isinstance(self.init, str):
+            raise ValueError(f"init must be 'auto', 'truth' or a file name, got {self.init!r}")
+
+    def tracker_settings(self):
+        from .tracker import TrackerSettings
+
+        s = TrackerSettings(particles=self.particles, generations=self.generations, tile=self.tile, seed=self.seed)
+        if self.depth_view_edges is not None:
+            s = dataclasses.replace(s, objective=dataclasses.replace(s.objective, depth_view_edges=float(self.depth_view_edges)))
+        return s
+
+
+SETTING_NAMES = tuple(f.name for f in dataclasses.fields(SequenceSettings))
+_INT_SETTINGS = ("particles", "generations", "tile", "seed", "frames", "log_every")
+
+
+@dataclass(frozen=True)
+class DatasetEntry:
+    """One input sequence: its name (the output folder), its folder, and settings it overrides."""
+
+    name: str
+    path: str
+    overrides: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class SequenceSpec:
+    """One tracking task's spec (picklable): dataset folder, output folder, settings, backend."""
+
+    name: str
+    dataset: str
+    out_dir: str
+    settings: SequenceSettings
+    arch: str = "auto"
+
+    def key(self) -> dict:
+        """What a finished summary.json must record for a rerun to skip this sequence."""
+        return {"dataset": str(Path(self.dataset).resolve()), "arch": self.arch, **dataclasses.asdict(self.settings)}
+
+
+class BatchInputError(ValueError):
+    """The inputs (folders, manifest) do not describe a batch; the message says why."""
+
+
+def is_dataset(folder: Path) -> bool:
+    return (Path(folder) / "calibration.json").is_file()
+
+
+def _check_name(name: str, where: str) -> str:
+    name = str(name).strip()
+    if not name or name in (".", "..") or "/" in name or "\\" in name or name.startswith(".") \
+            or name in ("summary.csv", "summary.md"):
+        raise BatchInputError(f"{where}: {name!r} is not usable as a sequence name (an output folder name)")
+    return name
+
+
+def _convert(key: str, value, where: str):
+    if key not in SETTING_NAMES:
+        raise BatchInputError(f"{where}: unknown setting {key!r} (known: {', '.join(SETTING_NAMES)})")
+    if isinstance(value, str):
+        value = value.strip()
+        if value == "":
+            return None  # an empty CSV cell: not overridden
+        if key in _INT_SETTINGS:
+            try:
+                return int(value)
+            except ValueError:
+                raise BatchInputError(f"{where}: {key} must be an integer, got {value!r}") from None
+        if key == "depth_view_edges":
+            try:
+                return float(value)
+            except ValueError:
+                raise BatchInputError(f"{where}: {key} must be a number, got {value!r}") from None
+    return value
+
+
+def load_manifest(path: str | os.PathLike) -> list[DatasetEntry]:
+    """A manifest file -> entries. Paths in it are relative to the manifest's folder.
+
+    JSON: a list, or {"datasets": [...]}; each item a path string or an object {"path": ...,
+    "name": ... (optional), and any SequenceSettings field: "particles", "generations", "tile",
+    "seed", "init", "frames", "depth_view_edges", "log", "log_every"}.
+    CSV: a header row with a "path" column, optionally "name" and any of those settings; an
+    empty cell keeps the command line's value."""
+    path = Path(path)
+    base = path.parent
+    where = str(path)
+    if not path.is_file():
+        raise BatchInputError(f"manifest not found: {path}")
+    text = path.read_text()
+    rows: list[tuple[str, dict]] = []
+    if path.suffix.lower() == ".csv":
+        reader = csv.DictReader(io.StringIO(text))
+        if not reader.fieldnames or "path" not in [f.strip() for f in reader.fieldnames]:
+            raise BatchInputError(f"{where}: a CSV manifest needs a header row with a 'path' column")
+        for i, row in enumerate(reader, start=2):
+            row = {(k or "").strip(): v for k, v in row.items()}
+            if None in row or "" in row:
+                raise BatchInputError(f"{where} line {i}: more cells than header columns")
+            rows.append((f"{where} line {i}", row))
+    elif path.suffix.lower() == ".json":
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as e:
+            raise BatchInputError(f"{where}: not valid JSON ({e})") from None
+        if isinstance(data, dict):
+            data = data.get("datasets")
+        if not isinstance(data, list):
+            raise BatchInputError(f"{where}: expected a list of datasets or {{\"datasets\": [...]}}")
+        for i, item in enumerate(data):
+            if isinstance(item, str):
+                item = {"path": item}
+            if not isinstance(item, dict):
+                raise BatchInputError(f"{where} item {i}: expected a path or an object with 'path'")
+            rows.append((f"{where} item {i}", dict(item)))
+    else:
+        raise BatchInputError(f"{where}: a manifest must be .json or .csv")
+    out = []
+    for at, row in rows:
+        p = row.pop("path", None)
+        if not isinstance(p, str) or not p.strip():
+            raise BatchInputError(f"{at}: 'path' is missing")
+        folder = Path(p.strip()).expanduser()
+        folder = folder if folder.is_absolute() else base / folder
+        name = row.pop("name", None)
+        name = _check_name(name if name not in (None, "") else folder.name, at)
+        overrides = {}
+        for k, v in row.items():
+            v = _convert(k, v, at)
+            if v is not None:
+                overrides[k] = v
+        init = overrides.get("init")
+        if isinstance(init, str) and init not in ("auto", "truth") and (base / init).is_file():
+            overrides["init"] = str((base / init).resolve())  # else: a file inside the dataset folder
+        out.append(DatasetEntry(name, str(folder), overrides))
+    return out
+
+
+def find_datasets(inputs: Sequence[str | os.PathLike], exclude: Sequence[str | os.PathLike] = ()) -> list[DatasetEntry]:
+    """Inputs -> entries, in the order given. An input is a dataset folder (it holds
+    calibration.json), a parent folder (every subfolder not starting with '.' or '_' is one
+    dataset, a broken one included, so that it is reported rather than left out) or a manifest
+    (.json / .csv, :func:`load_manifest`). ``exclude``: folders never taken as datasets (the
+    output folder). Names must be unique."""
+    skip = {Path(e).resolve() for e in exclude}
+    entries: list[DatasetEntry] = []
+    for inp in inputs:
+        p = Path(inp).expanduser()
+        if p.is_file():
+            entries.extend(load_manifest(p))
+        elif is_dataset(p):
+            entries.append(DatasetEntry(_check_name(p.resolve().name, str(p)), str(p)))
+        elif p.is_dir():
+            subs = sorted(d for d in p.iterdir() if d.is_dir() and not d.name.startswith((".", "_"))
+                          and d.resolve() not in skip)
+            if not subs:
+                raise BatchInputError(f"{p}: neither a dataset (no calibration.json) nor a folder of datasets")
+            entries.extend(DatasetEntry(_check_name(d.name, str(d)), str(d)) for d in subs)
+        else:
+            raise BatchInputError(f"input not found: {p}")
+    names = [e.name for e in entries]
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        raise BatchInputError(f"two inputs have the same name ({', '.join(dup)}): give them names in a manifest")
+    if not entries:
+        raise BatchInputError("no datasets given")
+    return entries
+
+
+def plan(entries: Sequence[DatasetEntry], out: str | os.PathLike, settings: SequenceSettings,
+         arch: str = "auto") -> list[SequenceSpec]:
+    """Entries -> one SequenceSpec each: the command line's settings with each entry's overrides."""
+    specs = []
+    for e in entries:
+        try:
+            s = dataclasses.replace(settings, **e.overrides)
+        except (TypeError, ValueError) as err:
+            raise BatchInputError(f"{e.name}: {err}") from None
+        specs.append(SequenceSpec(e.name, str(Path(e.path).resolve()), str(Path(out).resolve() / e.name), s, arch))
+    return specs
+
+
+def finished_summary(spec: SequenceSpec) -> dict | None:
+    """The sequence's summary.json if it exists, completed and records the same settings."""
+    path = Path(spec.out_dir) / SUMMARY
+    try:
+        d = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    if not isinstance(d, dict) or d.get("settings") != spec.key():
+        return None
+    if not all((Path(spec.out_dir) / f).is_file() for f in d.get("outputs", {}).values()):
+        return None
+    return d
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> None:
+    """Write ``path`` so that it either keeps its old content or has all of the new: a temporary
+    file beside it, fsync'd, then os.replace."""
+    path = Path(path)
+    tmp = path.with_name(path.name + PARTIAL)
+    with open(tmp, "w") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _json_default(o):
+    try:
+        import numpy as np
+
+        if isinstance(o, np.generic):
+            return o.item()
+        if isinstance(o, np.ndarray):
+            return o.tolist()
+    except ImportError:  # pragma: no cover
+        pass
+    return str(o)
+
+
+def _finite_or_none(x):
+    return float(x) if x is not None and math.isfinite(x) else None
+
+
+def _resolve_init(init, dataset):
+    import numpy as np
+
+    from . import pose as P
+
+    if init is None:
+        return dataset.init_pose
+    if init == "auto":
+        return None
+    if init == "truth":
+        gt = dataset.groundtruth
+        if gt is None or "poses" not in gt:
+            raise ValueError("init 'truth' needs ground-truth poses (groundtruth.json with 'poses')")
+        return gt["poses"][0]
+    path = Path(init)
+    if not path.is_absolute() and not path.is_file():
+        path = Path(dataset.root) / init  # a manifest may name a file inside the dataset
+    try:
+        pose = np.asarray(json.loads(path.read_text())["pose"], np.float64).ravel()
+    except FileNotFoundError:
+        raise ValueError(f"init: file not found: {init}") from None
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
+        raise ValueError(f"init {init}: expected {{\"pose\": [27 numbers]}} ({e})") from None
+    if pose.shape != (P.NUM_PARAMS,):
+        raise ValueError(f"init {init}: the pose has {pose.size} numbers, need {P.NUM_PARAMS}")
+    return pose
+
+
+class _ScalarsRecording:
+    """--log scalars: E, error, fps, timings and status per frame (no images, tiles or hand)."""
+
+    def __init__(self, rec):
+        import rerun as rr
+
+        self.rr, self.rec = rr, rec
+
+    def log_frame(self, est, err, fps):
+        rr, rec = self.rr, self.rec
+        rr.set_time("frame", sequence=int(est.frame), recording=rec)
+        if est.score is not None:
+            rr.log("metrics/E", rr.Scalars(est.score), recording=rec)
+        if err is not None:
+            rr.log("metrics/error_mm", rr.Scalars(err), recording=rec)
+        if fps is not None:
+            rr.log("metrics/fps", rr.Scalars(fps), recording=rec)
+        for k, t in est.timings.items():
+            rr.log(f"timings/{k}_ms", rr.Scalars(1000.0 * t), recording=rec)
+        rr.log("status", rr.TextLog(f"frame {est.frame}: {est.status}", level="INFO" if est.status == "tracking" else "WARN"),
+               recording=rec)
+
+
+class _FullRecording:
+    """--log full: what apps.track logs (images every log_every frames, tiles with the rendered
+    estimate, depth tiles, the hand, truth, metrics) through taichand.viz.RerunLogger."""
+
+    def __init__(self, rec, model, rig, tracker, settings, log_every):
+        from .objective import EdgeDetector
+        from .render import TileRenderer
+        from .viz import RerunLogger
+
+        self.logger = RerunLogger(model, rig, rec, depth_clamp_mm=settings.objective.depth_clamp_mm)
+        self.logger.log_rig()
+        self.tracker, self.log_every = tracker, log_every
+        self.preview = TileRenderer(model, 1, len(rig), settings.tile)
+        self.preview_edges = EdgeDetector(self.preview, settings.objective)
+        self.done = 0
+
+    def log_frame(self, est, item, truth_kp, err, fps):
+        import numpy as np
+
+        from .viz import tile_overlay
+
+        heavy = self.done % self.log_every == 0
+        self.done += 1
+        images = (item.images if item.images is not None else item.masks) if heavy else None
+        obs_tiles = rendered = depths = obs_depth = rendered_depth = tile_cams = None
+        if heavy:
+            depths = item.depths
+            tiles = self.tracker.observation_tiles()
+            if tiles is not None:
+                self.preview.set_views(tiles.cameras)
+                self.preview.set_poses(est.pose[None])
+                self.preview.render()
+                buf = self.preview.to_numpy()
+                obs_tiles = tiles.skin
+                rendered = tile_overlay(tiles.skin, buf.silhouette[0], self.preview_edges.edge_map()[0])
+                obs_depth = self.tracker.observed_depth_tiles()
+                if obs_depth is not None:
+                    from .synth import z_along_axis
+
+                    tile_cams = tiles.cameras
+                    rendered_depth = np.stack([np.where(buf.silhouette[0, v], z_along_axis(buf.depth[0, v], cam), 0.0)
+                                               for v, cam in enumerate(tile_cams)])
+        self.logger.log_frame(est, images, obs_tiles, rendered, truth_kp, err, fps, depths=depths,
+                              observed_depth_tiles=obs_depth, rendered_depth_tiles=rendered_depth, tile_cameras=tile_cams)
+
+
+def track_sequence(spec: SequenceSpec) -> dict:
+    """The task body: track one dataset, write its outputs, return its summary (see module doc).
+
+    Must run where Taichi is initialized (the runner's :func:`ensure_backend` does it). Raises
+    on a bad dataset or a failed step; what was written stays under ``*.partial`` names, with the
+    traceback in error.txt beside them, and no summary.json."""
+    import numpy as np
+
+    from . import backend
+    from .hand import HandModel
+    from .io import Dataset, PoseWriter
+    from .metrics import point_errors
+    from .tracker import Tracker
+
+    out = Path(spec.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    for stale in (SUMMARY, ERROR):  # summary first: from here on the folder says "not complete"
+        (out / stale).unlink(missing_ok=True)
+    s = spec.settings
+    ctx = task_context()
+    t_start = time.perf_counter()
+    timings = {"queue_s": ctx.get("queue_s", 0.0), "init_s": ctx.get("init_s", 0.0)}
+    rec = None
+    poses_tmp = out / (POSES + PARTIAL)
+    rrd_tmp = out / (RECORDING + PARTIAL)
+    try:
+        t0 = time.perf_counter()
+        ds = Dataset(spec.dataset)
+        init_pose = _resolve_init(s.init, ds)
+        n_frames = len(ds) if s.frames is None else min(len(ds), s.frames)
+        truth = ds.groundtruth
+        timings["load_s"] = time.perf_counter() - t0
+
+        t0 = time.perf_counter()
+        model = HandModel()
+        settings = s.tracker_settings()
+        tracker = Tracker(model, ds.rig, settings, init_pose=init_pose)
+        recording = None
+        if s.log != "none":
+            import rerun as rr
+
+            from .viz import blueprint
+
+            rec = rr.RecordingStream("taichand_batch", recording_id=spec.name)
+            rec.save(rrd_tmp, default_blueprint=blueprint(ds.rig))
+            rr.log("world", rr.AnyValues(arch=backend.current() or spec.arch, particles=s.particles,
+                                         generations=s.generations, tile=s.tile, dataset=spec.name),
+                   static=True, recording=rec)
+            recording = (_FullRecording(rec, model, ds.rig, tracker, settings, s.log_every) if s.log == "full"
+                         else _ScalarsRecording(rec))
+        timings["build_s"] = time.perf_counter() - t0
+
+        errors, scores, fps_list, statuses, step_s = [], [], [], [], []
+        err_points = None
+        t_loop = time.perf_counter()
+        with PoseWriter(poses_tmp) as writer:
+            for n in range(n_frames):
+                item = ds.frame(n)
+                t0 = time.perf_counter()
+                est = tracker.track(item.images, item.masks, item.edges, item.depths)
+                dt = time.perf_counter() - t0
+                step_s.append(dt)
+                truth_kp = err = None
+                if truth is not None:
+                    if "poses" in truth:
+                        truth_kp = model.keypoints(truth["poses"][n])
+                        err = float(point_errors(est.reference_points, model.reference_points(truth["poses"][n])).mean())
+                        err_points = "fingertips + palm centre"
+                    else:  # keypoints only: fingertips from the keypoints, palm centre unknown
+                        truth_kp = truth["keypoints"][n]
+                        err = float(point_errors(est.keypoints[[4, 8, 12, 16, 20]], truth_kp[[4, 8, 12, 16, 20]]).mean())
+                        err_points = "fingertips"
+                writer.write(est)
+                fps = 1.0 / dt if dt > 0 else None
+                if isinstance(recording, _FullRecording):
+                    recording.log_frame(est, item, truth_kp, err, fps)
+                elif recording is not None:
+                    recording.log_frame(est, err, fps)
+                errors.append(err)
+                scores.append(est.score)
+                fps_list.append(fps)
+                statuses.append(est.status)
+                report_progress(1)
+        loop_s = time.perf_counter() - t_loop
+        timings["first_frame_s"] = step_s[0] if step_s else 0.0
+        timings["track_s"] = float(sum(step_s))
+        timings["loop_s"] = loop_s
+        if rec is not None:
+            rec.flush()
+            rec.disconnect()
+            rec = None
+        t0 = time.perf_counter()
+        os.replace(poses_tmp, out / POSES)
+        outputs = {"poses": POSES}
+        if s.log != "none":
+            os.replace(rrd_tmp, out / RECORDING)
+            outputs["recording"] = RECORDING
+        else:
+            (out / RECORDING).unlink(missing_ok=True)
+        timings["write_s"] = time.perf_counter() - t0
+        timings["task_s"] = time.perf_counter() - t_start
+        errs = [e for e in errors if e is not None]
+        sc = [x for x in scores if x is not None]
+        counts = {k: statuses.count(k) for k in STATUSES}
+        counts.update({k: statuses.count(k) for k in set(statuses) - set(STATUSES)})
+        summary = {
+            "name": spec.name, "dataset": spec.key()["dataset"], "result": "ok", "frames": len(statuses),
+            "fps": len(statuses) / loop_s if loop_s > 0 else None,
+            "tracker_fps": len(statuses) / timings["track_s"] if timings["track_s"] > 0 else None,
+            "mean_error_mm": float(np.mean(errs)) if errs else None, "error_points": err_points if errs else None,
+            "mean_E": float(np.mean(sc)) if sc else None, "statuses": counts,
+            "settings": spec.key(), "arch": backend.current(), "wall_s": timings["task_s"],
+            "worker": {**ctx.get("worker", worker_info()), "first_task_in_process": ctx.get("worker", {}).get("tasks_before", 0) == 0},
+            "timings": timings, "outputs": outputs,
+            "per_frame": {"error_mm": errors, "E": scores, "fps": [_finite_or_none(f) for f in fps_list], "status": statuses},
+            "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        }
+        atomic_write_text(out / SUMMARY, json.dumps(summary, indent=1, default=_json_default))
+        return summary
+    except BaseException:
+        try:
+            atomic_write_text(out / ERROR, traceback.format_exc())
+        except OSError:
+            pass
+        raise
+    finally:
+        if rec is not None:  # a failed run: close the partial recording so it stays readable
+            try:
+                rec.flush()
+                rec.disconnect()
+            except Exception:
+                pass
+
+
+def sequence_task(spec: SequenceSpec) -> Task:
+    return Task(spec.name, "taichand.batch:track_sequence", spec, arch=spec.arch)
+
+
+# --------------------------------------------------------------------------------------------
+# A whole batch
+# --------------------------------------------------------------------------------------------
+
+@dataclass
+class BatchReport:
+    """One row per sequence (summary.csv's columns; "result" is ok, skipped = finished in an
+    earlier run with the same settings, or failed), the summaries by name (this run's and the
+    skipped ones'), this run's wall time and where it ran."""
+
+    rows: list
+    summaries: dict
+    wall_s: float
+    workers: str
+    interrupted: bool = False
+    stats: dict = field(default_factory=dict)  # the Runner's: ray_init_s, workers_started
+    tracked: list = field(default_factory=list)  # names tracked in this run (result ok)
+
+    @property
+    def failed(self) -> list:
+        return [r for r in self.rows if r["result"] == "failed"]
+
+    @property
+    def exit_code(self) -> int:
+        return 130 if self.interrupted else (1 if self.failed else 0)
+
+
+def _row(spec: SequenceSpec, result: str, summary: dict | None = None, error: str | None = None,
+         worker: dict | None = None) -> dict:
+    row = {k: None for k in CSV_COLUMNS}
+    row.update(name=spec.name, result=result, dataset=spec.dataset, error=error)
+    if summary is not None:
+        row.update(frames=summary.get("frames"), fps=summary.get("fps"), mean_error_mm=summary.get("mean_error_mm"),
+                   mean_E=summary.get("mean_E"), wall_s=summary.get("wall_s"))
+        for k in STATUSES:
+            row[k] = summary.get("statuses", {}).get(k, 0)
+        worker = summary.get("worker", worker)
+    if worker:
+        row["worker"] = f"{worker.get('host')}:{worker.get('pid')}"
+    return row
+
+
+def _fmt(v, digits=2):
+    if v is None:
+        return ""
+    if isinstance(v, float):
+        return f"{v:.{digits}f}"
+    return str(v)
+
+
+def write_summaries(out: str | os.PathLike, report: BatchReport) -> tuple[Path, Path]:
+    """``out``/summary.csv and summary.md over all sequences (atomically)."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=list(CSV_COLUMNS), lineterminator="\n")
+    w.writeheader()
+    for r in report.rows:
+        w.writerow({k: ("" if v is None else (f"{v:.4f}" if isinstance(v, float) else v)) for k, v in r.items()})
+    atomic_write_text(out / "summary.csv", buf.getvalue())
+
+    ok = [r for r in report.rows if r["result"] != "failed"]
+    frames = sum(r["frames"] or 0 for r in report.rows if r["result"] == "ok")
+    lines = ["# Batch summary", "",
+             f"{len(report.rows)} sequences: {sum(r['result'] == 'ok' for r in report.rows)} tracked in this run, "
+             f"{sum(r['result'] == 'skipped' for r in report.rows)} skipped (finished earlier with the same settings), "
+             f"{len(report.failed)} failed" + (" (interrupted)" if report.interrupted else "") + ".",
+             f"This run: {frames} multiframes in {report.wall_s:.1f} s"
+             + (f" ({frames / report.wall_s:.2f} fps overall)" if report.wall_s > 0 and frames else "")
+             + f" on {report.workers}.", ""]
+    if ok:
+        lines += ["| sequence | result | frames | fps | mean error (mm) | mean E | tracking / init / reinit / lost | wall (s) | worker |",
+                  "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+        for r in ok:
+            st = " / ".join(str(r[k] or 0) for k in STATUSES)
+            lines.append(f"| {r['name']} | {r['result']} | {_fmt(r['frames'])} | {_fmt(r['fps'])} | {_fmt(r['mean_error_mm'])} "
+                         f"| {_fmt(r['mean_E'])} | {st} | {_fmt(r['wall_s'], 1)} | {_fmt(r['worker'])} |")
+        lines.append("")
+    lines += time_table(report)
+    if report.failed:
+        lines += ["## Failed", ""]
+        for r in report.failed:
+            lines.append(f"- **{r['name']}** ({r['dataset']}): {r['error']}")
+        lines.append("")
+    atomic_write_text(out / "summary.md", "\n".join(lines))
+    return out / "summary.csv", out / "summary.md"
+
+
+TIME_COLUMNS = (("start_s", "task start"), ("init_s", "Taichi init"), ("setup_s", "dataset + tracker"),
+                ("first_frame_s", "first frame"), ("rest_s", "other frames"), ("log_s", "read + log"), ("write_s", "write"))
+
+
+def task_times(summary: dict) -> dict:
+    """A finished task's time split (s): start_s (submitted -> running in its worker: for a Ray
+    worker's first task this includes starting the worker process), init_s (Taichi init: 0 after
+    the worker's first task), setup_s (dataset opened, tracker built), first_frame_s (the first
+    multiframe: in a fresh process it traces, and with a cold offline cache compiles, the
+    kernels), rest_s (tracking the other multiframes), log_s (reading frames and logging them),
+    write_s (moving the outputs into place)."""
+    t = summary.get("timings", {})
+    return {"start_s": t.get("queue_s", 0.0), "init_s": t.get("init_s", 0.0),
+            "setup_s": t.get("load_s", 0.0) + t.get("build_s", 0.0), "first_frame_s": t.get("first_frame_s", 0.0),
+            "rest_s": t.get("track_s", 0.0) - t.get("first_frame_s", 0.0),
+            "log_s": t.get("loop_s", 0.0) - t.get("track_s", 0.0), "write_s": t.get("write_s", 0.0)}
+
+
+def time_table(report: BatchReport) -> list[str]:
+    """summary.md's "Where the time went": mean task_times of the sequences tracked in this run,
+    a worker's first task apart from its later ones."""
+    groups = {"first task in its worker": [], "later tasks": []}
+    for name in report.tracked:
+        s = report.summaries[name]
+        first = s.get("worker", {}).get("first_task_in_process", False)
+        groups["first task in its worker" if first else "later tasks"].append(task_times(s))
+    if not any(groups.values()):
+        return []
+    lines = ["## Where the time went", "",
+             "Mean seconds per task" + (f"; starting Ray took {report.stats['ray_init_s']:.1f} s and "
+                                        f"{report.stats.get('workers_started', 0)} worker(s) were started"
+                                        if report.stats.get("ray_init_s") else "") + ".", "",
+             "| tasks | n | " + " | ".join(label for _, label in TIME_COLUMNS) + " |",
+             "| --- | --- |" + " --- |" * len(TIME_COLUMNS)]
+    for label, ts in groups.items():
+        if ts:
+            lines.append(f"| {label} | {len(ts)} | " + " | ".join(f"{sum(t[k] for t in ts) / len(ts):.2f}"
+                                                                for k, _ in TIME_COLUMNS) + " |")
+    return lines + [""]
+
+
+class _ScalarsSink:
+    """--rerun-scalars: every sequence's per-frame error, E and fps in one recording, entities
+    sequences/<name>/error_mm, .../E, .../fps on the "frame" timeline."""
+
+    def __init__(self, path: str | os.PathLike):
+        import rerun as rr
+
+        self.rr = rr
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.tmp = self.path.with_name(self.path.name + PARTIAL)
+        self.rec = rr.RecordingStream("taichand_batch_scalars")
+        self.rec.save(self.tmp)
+
+    def add(self, name: str, summary: dict) -> None:
+        rr, rec = self.rr, self.rec
+        base = f"sequences/{rr.escape_entity_path_part(name)}"
+        per = summary.get("per_frame", {})
+        for key, ent in (("error_mm", "error_mm"), ("E", "E"), ("fps", "fps")):
+            for i, v in enumerate(per.get(key, [])):
+                if v is None:
+                    continue
+                rr.set_time("frame", sequence=i, recording=rec)
+                rr.log(f"{base}/{ent}", rr.Scalars(float(v)), recording=rec)
+        rr.reset_time(recording=rec)
+
+    def close(self) -> None:
+        self.rec.flush()
+        self.rec.disconnect()
+        os.replace(self.tmp, self.path)
+
+
+def track_batch(specs: Sequence[SequenceSpec], workers: int | None = 1, address: str | None = None, *,
+                redo: bool = False, rerun_scalars: str | os.PathLike | None = None, out: str | os.PathLike | None = None,
+                progress: bool = True, runner: Runner | None = None, **runner_kwargs) -> BatchReport:
+    """Track every spec (skipping those finished with the same settings unless ``redo``), write
+    ``out``/summary.csv and summary.md (``out`` defaults to the specs' common parent), and return
+    the report. A Runner may be passed in (kept open); otherwise one is made from ``workers``,
+    ``address`` and ``runner_kwargs`` and closed after. Ctrl-C stops, writes the summaries of
+    what finished and returns a report whose exit_code is 130."""
+    specs = list(specs)
+    if out is None:
+        parents = {str(Path(s.out_dir).parent) for s in specs}
+        if len(parents) != 1:
+            raise ValueError("the specs do not share one output folder: pass out")
+        out = parents.pop()
+    rows: dict[str, dict] = {}
+    summaries: dict[str, dict] = {}
+    todo = []
+    sink = _ScalarsSink(rerun_scalars) if rerun_scalars is not None else None
+    for s in specs:
+        prev = None if redo else finished_summary(s)
+        if prev is not None:
+            rows[s.name] = _row(s, "skipped", prev)
+            summaries[s.name] = prev
+            if sink is not None:
+                sink.add(s.name, prev)
+        else:
+            todo.append(s)
+    own = runner is None
+    if own:
+        runner = Runner(workers=workers, address=address, progress=progress, desc="sequences", **runner_kwargs)
+    by_name = {s.name: s for s in todo}
+    t0 = time.perf_counter()
+    interrupted = False
+    try:
+        for res in runner.run([sequence_task(s) for s in todo], skipped=len(specs) - len(todo)):
+            s = by_name[res.name]
+            if res.ok:
+                rows[s.name] = _row(s, "ok", res.value)
+                summaries[s.name] = res.value
+                if sink is not None:
+                    sink.add(s.name, res.value)
+            else:
+                rows[s.name] = _row(s, "failed", error=res.error, worker=res.worker)
+                if res.error and res.error.startswith(("worker died", "ray:")):  # the worker could not write it
+                    try:
+                        Path(s.out_dir).mkdir(parents=True, exist_ok=True)
+                        atomic_write_text(Path(s.out_dir) / ERROR, (res.traceback or res.error) + "\n")
+                    except OSError:
+                        pass
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        if own:
+            runner.close()
+        if sink is not None:
+            sink.close()
+    for s in todo:
+        if s.name not in rows:
+            rows[s.name] = _row(s, "failed", error="not run (interrupted)")
+    workers_desc = ("this process" if not runner.use_ray else
+                    f"{runner.stats['workers_started']} Ray worker{'s' if runner.stats['workers_started'] != 1 else ''}")
+    if not todo:
+        workers_desc = "no worker (nothing to track)"
+    report = BatchReport([rows[s.name] for s in specs], summaries, time.perf_counter() - t0, workers_desc, interrupted,
+                         dict(runner.stats), [s.name for s in todo if rows[s.name]["result"] == "ok"])
+    write_summaries(out, report)
+    return report

@@ -1,0 +1,202 @@
+"""taichand.batch / apps.batch: many datasets, one task each, in process and on a real local Ray.
+
+Three tiny synthetic datasets (apps.synth), one corrupt (a mask frame that is not an image, so
+it fails after its first frame): the two good ones finish, with the same poses in process and on
+Ray, the corrupt one is reported with its one-line error and the run exits 1 with its summaries;
+rerunning skips the finished ones. The Ray tests skip, with the reason, where Ray is not
+installed or cannot start.
+"""
+import csv
+import json
+import math
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from apps import batch as batch_app
+from apps import synth as synth_app
+from taichand import batch
+
+RERUN = str(Path(sys.executable).parent / "rerun")
+TRACK = ["--arch", "cpu", "--particles", "8", "--generations", "4", "--tile", "32", "--no-progress"]
+GOOD, BAD = ("a", "b"), "c_bad"
+
+
+@pytest.fixture(scope="module")
+def data(cpu, tmp_path_factory):
+    root = tmp_path_factory.mktemp("batch") / "data"
+    for seed, name in enumerate(GOOD + (BAD,)):
+        assert synth_app.main([str(root / name), "--views", "2", "--frames", "3", "--image-size", "96", "72", "--arch", "cpu",
+                               "--seed", str(seed), "--no-progress"]) == 0
+    (root / BAD / "cam0" / "mask" / "000001.png").write_bytes(b"not a png")
+    return root
+
+
+@pytest.fixture(scope="module")
+def inproc(data, tmp_path_factory):
+    """The in-process run (workers 1) with Ray made unimportable: it must not need it."""
+    out = tmp_path_factory.mktemp("batch") / "inproc"
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setitem(sys.modules, "ray", None)  # `import ray` raises ImportError
+        rc = batch_app.main([str(data), "--out", str(out)] + TRACK)
+    return rc, out
+
+
+def poses(path):
+    return [(l["frame"], l["pose"], l["score"], l["status"]) for l in map(json.loads, path.read_text().splitlines())]
+
+
+def rows(out):
+    with open(out / "summary.csv") as f:
+        return {r["name"]: r for r in csv.DictReader(f)}
+
+
+def check_batch_outputs(out, log="full"):
+    for name in GOOD:
+        d = out / name
+        assert sorted(p.name for p in d.iterdir()) == sorted(["poses.jsonl", "summary.json"]
+                                                             + (["recording.rrd"] if log != "none" else []))
+        s = json.loads((d / "summary.json").read_text())
+        assert s["result"] == "ok" and s["frames"] == 3 and s["arch"] == "cpu"
+        assert sum(s["statuses"].values()) == 3 and s["statuses"]["tracking"] == 3
+        assert s["mean_error_mm"] is not None and 0 <= s["mean_error_mm"] < 30  # init from the true first pose
+        assert s["settings"]["particles"] == 8 and s["settings"]["log"] == log
+        assert [p[0] for p in poses(d / "poses.jsonl")] == [0, 1, 2]
+    # The corrupt one: reported with its one-line error; nothing of it looks complete.
+    bad = out / BAD
+    assert not (bad / "summary.json").exists() and not (bad / "poses.jsonl").exists()
+    assert (bad / "poses.jsonl.partial").is_file() and "Traceback" in (bad / "error.txt").read_text()
+    r = rows(out)
+    assert r[BAD]["result"] == "failed" and r[BAD]["error"].startswith("DatasetError: cannot read image")
+    assert "\n" not in r[BAD]["error"]
+    assert all(r[n]["result"] == "ok" and r[n]["frames"] == "3" for n in GOOD)
+    md = (out / "summary.md").read_text()
+    assert "## Failed" in md and f"**{BAD}**" in md and "cannot read image" in md
+
+
+def test_in_process_batch_without_ray(inproc):
+    rc, out = inproc
+    assert rc == 1  # one sequence failed
+    check_batch_outputs(out)
+    s = json.loads((out / "a" / "summary.json").read_text())
+    assert s["worker"]["pid"] == os.getpid()
+    assert subprocess.run([RERUN, "rrd", "verify", str(out / "a" / "recording.rrd")], capture_output=True).returncode == 0
+
+
+def test_rerun_skips_finished_and_redoes_changed_settings(inproc, data, tmp_path):
+    _, first = inproc
+    out = tmp_path / "again"
+    shutil.copytree(first, out)
+    before = {n: (out / n / "summary.json").read_text() for n in GOOD}
+    assert batch_app.main([str(data), "--out", str(out)] + TRACK) == 1
+    r = rows(out)
+    assert [r[n]["result"] for n in GOOD] == ["skipped", "skipped"] and r[BAD]["result"] == "failed"
+    assert {n: (out / n / "summary.json").read_text() for n in GOOD} == before
+    # Other settings: redone, and the new summary records them.
+    assert batch_app.main([str(data / "a"), "--out", str(out), "--frames", "2", "--log", "none"] + TRACK) == 0
+    s = json.loads((out / "a" / "summary.json").read_text())
+    assert s["frames"] == 2 and s["settings"]["frames"] == 2 and not (out / "a" / "recording.rrd").exists()
+    assert poses(out / "a" / "poses.jsonl") == poses(first / "a" / "poses.jsonl")[:2]
+
+
+def test_workers_without_ray_fall_back_to_in_process(monkeypatch, capsys):
+    monkeypatch.setitem(sys.modules, "ray", None)
+    r = batch.Runner(workers=2, progress=False)
+    assert not r.use_ray and "Ray is not installed" in capsys.readouterr().err
+    got = list(r.run([batch.Task("four", "math:sqrt", 16.0), batch.Task("neg", "math:sqrt", -1.0)]))
+    assert [(g.name, g.ok, g.value) for g in got] == [("four", True, 4.0), ("neg", False, None)]
+    assert got[1].error == "ValueError: math domain error"
+    with pytest.raises(RuntimeError, match="needs Ray"):
+        batch.Runner(address="auto")
+
+
+def test_manifests(tmp_path, data):
+    (tmp_path / "m.json").write_text(json.dumps({"datasets": [
+        {"path": str(data / "a"), "name": "first", "particles": 16, "init": "auto"}, str(data / "b")]}))
+    (tmp_path / "m.csv").write_text(f"path,name,generations,frames\n{data / 'a'},x,7,\n{data / 'b'},,,2\n")
+    e = batch.find_datasets([tmp_path / "m.json"])
+    assert [(x.name, x.overrides) for x in e] == [("first", {"particles": 16, "init": "auto"}), ("b", {})]
+    specs = batch.plan(e, tmp_path / "out", batch.SequenceSettings(particles=8, generations=4), "cpu")
+    assert (specs[0].settings.particles, specs[0].settings.init, specs[1].settings.particles) == (16, "auto", 8)
+    assert specs[0].out_dir == str((tmp_path / "out" / "first").resolve())
+    e = batch.find_datasets([tmp_path / "m.csv"])
+    assert [(x.name, x.overrides) for x in e] == [("x", {"generations": 7}), ("b", {"frames": 2})]
+    # A parent folder gives every subfolder, the broken one included, but not the output folder
+    # nor hidden / underscore ones.
+    assert [x.name for x in batch.find_datasets([data])] == list(GOOD) + [BAD]
+    parent = tmp_path / "parent"
+    for sub in ("out", "_tmp", ".cache", "empty"):
+        (parent / sub).mkdir(parents=True)
+    (parent / "a").symlink_to(data / "a")
+    assert [x.name for x in batch.find_datasets([parent], exclude=[parent / "out"])] == ["a", "empty"]
+    with pytest.raises(batch.BatchInputError, match="same name"):
+        batch.find_datasets([data / "a", tmp_path / "m.json", data / "a"])
+    (tmp_path / "bad.json").write_text(json.dumps([{"path": "a", "particls": 3}]))
+    with pytest.raises(batch.BatchInputError, match="unknown setting 'particls'"):
+        batch.find_datasets([tmp_path / "bad.json"])
+    (tmp_path / "bad.csv").write_text("path,particles\na,many\n")
+    with pytest.raises(batch.BatchInputError, match="particles must be an integer"):
+        batch.find_datasets([tmp_path / "bad.csv"])
+    with pytest.raises(batch.BatchInputError, match="particles must be an integer >= 1"):
+        batch.plan([batch.DatasetEntry("a", str(data / "a"), {"particles": 0})], tmp_path, batch.SequenceSettings())
+    with pytest.raises(SystemExit) as ex:
+        batch_app.main([str(tmp_path / "missing"), "--out", str(tmp_path / "o")])
+    assert ex.value.code == 2
+
+
+# ---------------------------------------------------------------------------- on a real local Ray
+
+@pytest.fixture(scope="module")
+def ray_local():
+    ray = pytest.importorskip("ray", exc_type=ImportError, reason="Ray is not installed (pip install 'taichand[ray]'): the Ray runner is untested")
+    started = not ray.is_initialized()
+    if started:
+        try:
+            ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+        except Exception as e:  # no /dev/shm, ports, a sandbox ...
+            pytest.skip(f"a local Ray instance could not start here: {type(e).__name__}: {e}")
+    yield ray
+    if started:
+        ray.shutdown()
+
+
+def test_ray_batch_equals_in_process_and_rerun_skips(ray_local, inproc, data, tmp_path):
+    _, ref = inproc
+    out = tmp_path / "ray"
+    scalars = tmp_path / "scalars.rrd"
+    args = [str(data), "--out", str(out), "--workers", "2", "--log", "scalars", "--rerun-scalars", str(scalars)] + TRACK
+    assert batch_app.main(args) == 1
+    check_batch_outputs(out, log="scalars")
+    for name in GOOD:  # the same seed and backend: the same poses, bit for bit
+        assert poses(out / name / "poses.jsonl") == poses(ref / name / "poses.jsonl")
+    pids = {json.loads((out / n / "summary.json").read_text())["worker"]["pid"] for n in GOOD}
+    assert os.getpid() not in pids
+    assert subprocess.run([RERUN, "rrd", "verify", str(scalars)], capture_output=True).returncode == 0
+    text = subprocess.run([RERUN, "rrd", "print", str(scalars)], capture_output=True, text=True).stdout
+    for name in GOOD:
+        for ent in ("error_mm", "E", "fps"):
+            assert f"/sequences/{name}/{ent}" in text
+
+    before = {n: (out / n / "summary.json").read_text() for n in GOOD}
+    assert batch_app.main(args) == 1
+    r = rows(out)
+    assert [r[n]["result"] for n in GOOD] == ["skipped", "skipped"] and r[BAD]["result"] == "failed"
+    assert {n: (out / n / "summary.json").read_text() for n in GOOD} == before
+    text = subprocess.run([RERUN, "rrd", "print", str(scalars)], capture_output=True, text=True).stdout
+    assert "/sequences/a/error_mm" in text  # skipped sequences' scalars come from their summary.json
+
+
+def test_ray_worker_killed_is_reported_and_others_finish(ray_local):
+    tasks = [batch.Task("dies", "os:_exit", 3), batch.Task("four", "math:sqrt", 16.0),
+             batch.Task("raises", "math:sqrt", -1.0), batch.Task("three", "math:sqrt", 9.0)]
+    with batch.Runner(workers=2, progress=False) as r:
+        got = {g.name: g for g in r.run(tasks)}
+        assert r.stats["workers_started"] == 3  # the dead worker was replaced
+    assert not got["dies"].ok and got["dies"].error.startswith("worker died")
+    assert got["raises"].error == "ValueError: math domain error"
+    assert (got["four"].value, got["three"].value) == (4.0, 3.0)
+    assert all(math.isfinite(g.timings["total_s"]) for g in got.values())
