@@ -324,10 +324,16 @@ def bench_depth(arch, grid, repeats, frames, image_sizes=((320, 240), (640, 480)
 
                 x = P.clip_to_bounds(f.pose + rng.normal(0, 1, (Pn, 27)) * P.DEFAULT_SIGMA)
                 r.set_poses(x)
+                # Colour and depth alternate over three rounds, the median round each, so a
+                # neighbour's load on a shared machine hits both alike.
+                samples = {"rgb": [], "depth": []}
+                for _ in range(3):
+                    for kind, flags in (("rgb", np.zeros(V, bool)), ("depth", np.ones(V, bool))):
+                        sampler.sample(*maps, boxes, np.ones(V), depth, flags)
+                        samples[kind].append(timed(obj.evaluate, repeats))
                 rates = {}
-                for kind, flags in (("rgb", np.zeros(V, bool)), ("depth", np.ones(V, bool))):
-                    sampler.sample(*maps, boxes, np.ones(V), depth, flags)
-                    t = timed(obj.evaluate, repeats)
+                for kind, ts in samples.items():
+                    t = sorted(ts, key=lambda x: x["median_s"])[1]
                     rec = record(f"objective-{kind}", arch, Pn, V, S, t, Pn * V)
                     rates[kind] = rec["tiles_per_second"]
                     out.append(rec)

@@ -27,7 +27,7 @@ from .buffers import (BIN, F32_1D, F32_2D, F32_3D, F32_4D, I32_1D, I32_2D, I32_4
 from .backend import light_loops_serial
 from .fk import joints_loop
 from .pose import index as pose_index
-from .render import TileRenderer, ray_x, ray_y, render_loops, setup_loops
+from .render import TileRenderer, render_loops, setup_loops
 
 #: Pose indices of the base abduction of index, middle, ring, little (kc pairs are neighbours).
 ABDUCTION_INDEX = tuple(pose_index(f"{f}_base_abduction") for f in ("index", "middle", "ring", "little"))
@@ -245,11 +245,16 @@ def reduce_loops(model: ti.template(), views: ti.template(), obs: ti.template(),
     for p, v, by, bx in ti.ndrange(P, V, r.bin_count.shape[2], r.bin_count.shape[3]):
         if r.bin_count[p, v, by, bx] > 0:
             with_depth = obs.view_stats[v, V_KIND] == KIND_DEPTH
+            # The tile camera's centre and inverse focals in locals: per pixel only the ray's
+            # norm is computed, from the row's and the column's offsets.
+            cx, cy = views.intrinsics[v, 2], views.intrinsics[v, 3]
+            ifx, ify = views.intrinsics[v, 4], views.intrinsics[v, 5]
             acc = ti.Vector.zero(ti.f32, NUM_SUMS)
             part_acc = ti.Matrix.zero(ti.f32, NUM_PARTS, NUM_SUMS)
             y0, x0 = by * BIN, bx * BIN
             tile = pixel(V, H, W, p, v, 0, 0)
             for i in range(y0, ti.min(y0 + BIN, H)):
+                dy = (ti.f32(i) - cy) * ify
                 for j in range(x0, ti.min(x0 + BIN, W)):
                     q = tile + i * W + j
                     k = r.prim_id[q]
@@ -264,8 +269,8 @@ def reduce_loops(model: ti.template(), views: ti.template(), obs: ti.template(),
                         if with_depth:
                             oz = obs.depth[o]
                             if oz > 0.0:
-                                dx, dy = ray_x(views, v, j), ray_y(views, v, i)
-                                rz = r.depth[q] / ti.sqrt(1.0 + dx * dx + dy * dy)
+                                dx = (ti.f32(j) - cx) * ifx
+                                rz = r.depth[q] * ti.rsqrt(1.0 + dx * dx + dy * dy)
                                 x[S_DSUM] = ti.min(ti.abs(oz - rz), d_max)
                                 x[S_DBOTH] = obs.skin[o]
                                 x[S_DVALID] = 1.0
