@@ -24,12 +24,14 @@ Where it runs: --workers 1 (default) tracks in this process, without Ray. --work
 local Ray instance with N worker processes (pip install 'taichand[ray]'); --address auto or
 HOST:PORT joins a running Ray cluster (every node needs taichand installed and DIR mounted at
 the same path). Each worker initializes its Taichi backend once and keeps it, compiled kernels
-included, for all its tasks; with --arch cuda each worker asks Ray for a GPU.
+included, for all its tasks; with --arch cuda each worker asks Ray for a GPU. Ray costs a few
+seconds per batch and per worker (docs/batch.md): it pays off for batches of long sequences.
 
 Examples:
   python -m apps.batch data/session1 --out out/session1                  # every take in a folder
   python -m apps.batch data/take1 data/take2 --out out/b --workers 2 --particles 64 --generations 25
   python -m apps.batch manifest.json --out out/m --log scalars --rerun-scalars out/m/scalars.rrd
+  python -m apps.batch data/session1 --out out/s1 --workers 8 --threads-per-worker 1   # 8 cores, 1 thread each
   python -m apps.batch data/session1 --out out/s1 --address auto --arch cuda   # on a Ray cluster
   python -m apps.batch data/session1 --out out/s1 --dry-run                   # list the tasks only
 """
@@ -124,14 +126,15 @@ def main(argv=None) -> int:
                                    rerun_scalars=args.rerun_scalars, out=args.out, progress=not args.no_progress,
                                    cpus_per_worker=args.cpus_per_worker, gpus_per_worker=args.gpus_per_worker,
                                    threads_per_worker=args.threads_per_worker, use_ray=True if args.ray else None)
-    except (RuntimeError, ValueError) as e:  # Ray missing for --address, no GPU in the cluster, ...
+    except (RuntimeError, ValueError, ConnectionError) as e:  # Ray missing for --address, no cluster there, no GPU
         fail(str(e))
     rows = report.rows
     n_ok = sum(r["result"] == "ok" for r in rows)
     n_skip = sum(r["result"] == "skipped" for r in rows)
     frames = sum(r["frames"] or 0 for r in rows if r["result"] == "ok")
-    msg = (f"{len(rows)} sequences: {n_ok} tracked, {n_skip} skipped (finished earlier), {len(report.failed)} failed; "
-           f"{frames} multiframes in {report.wall_s:.1f} s")
+    n_stop = sum(r["result"] == "interrupted" for r in rows)
+    msg = (f"{len(rows)} sequences: {n_ok} tracked, {n_skip} skipped (finished earlier), {len(report.failed)} failed"
+           + (f", {n_stop} not finished" if n_stop else "") + f"; {frames} multiframes in {report.wall_s:.1f} s")
     if frames and report.wall_s > 0:
         msg += f" ({frames / report.wall_s:.2f} fps overall)"
     print(msg + f" on {report.workers}")  # each failure was printed as it happened; summary.md lists them

@@ -43,6 +43,14 @@ def current() -> str | None:
     return _current
 
 
+def reset() -> None:
+    """Shut Taichi down (``ti.reset``: compiled kernels reach the offline cache) and forget the
+    arch, so the next :func:`init` starts afresh. For worker processes that end."""
+    global _current
+    ti.reset()
+    _current = None
+
+
 def _try_init(name: str, **kwargs) -> bool:
     global _current
     # IEEE arithmetic without fast-math contraction: the same expression compiled into two kernels

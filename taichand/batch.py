@@ -34,7 +34,6 @@ import math
 import os
 import socket
 import sys
-import threading
 import time
 import traceback
 from dataclasses import dataclass, field
@@ -191,6 +190,18 @@ class _Throttle:
         self.last = time.monotonic() if now is None else now
 
 
+def finish_backend() -> bool:
+    """End Taichi in this process if it is up (``ti.reset()``). Taichi writes the kernels it
+    compiled to its offline cache only then (or at a normal exit): a worker process that is
+    killed without it leaves the next run to compile them all again. True if it was up."""
+    from . import backend
+
+    if backend.current() is None:
+        return False
+    backend.reset()
+    return True
+
+
 class _Worker:
     """A Ray actor: one per worker process, so the backend and the compiled kernels persist."""
 
@@ -199,6 +210,9 @@ class _Worker:
 
     def ready(self) -> dict:
         return worker_info()
+
+    def finish(self) -> bool:
+        return finish_backend()
 
     def run(self, task: Task, submitted_at: float) -> TaskResult:
         throttle = None
@@ -370,10 +384,14 @@ class Runner:
                                "GPUs (arch cuda asks for one; --gpus-per-worker 0 to run without)")
         if res.get("CPU", 0) < self.cpus:
             raise RuntimeError(f"a worker needs {self.cpus:g} CPUs but the Ray cluster has {res.get('CPU', 0):g}")
-        if self.workers is None:  # joined a cluster: as many workers as it holds
-            n = int(res.get("CPU", 0) // self.cpus)
-            if gpus > 0:
-                n = min(n, int(res.get("GPU", 0) // gpus))
+        n = int(res.get("CPU", 0) // self.cpus + 1e-9)  # as many workers as the cluster holds at once
+        if gpus > 0:
+            n = min(n, int(res.get("GPU", 0) // gpus + 1e-9))
+        if self.workers is None:  # joined a cluster without a count: all of it
+            self.workers = max(1, n)
+        elif self.workers > n:  # more would wait for resources that never come free
+            print(f"warning: the Ray cluster holds {n} workers of {self.cpus:g} CPU / {gpus:g} GPU, not {self.workers}: "
+                  f"running {n}", file=sys.stderr)
             self.workers = max(1, n)
         if self._counter is None:
             self._counter = ray.remote(_ProgressCounter).options(num_cpus=0).remote()
@@ -386,7 +404,12 @@ class Runner:
         """Ends the Ray workers this runner started (and Ray, if it started it)."""
         if self._ray is None:
             return
+        t0 = time.perf_counter()
         ray = self._ray
+        try:  # let each worker write its compiled kernels to Taichi's offline cache before it goes
+            ray.wait([a.finish.remote() for a in self._actors], num_returns=len(self._actors), timeout=60)
+        except Exception:
+            pass
         for a in self._actors + ([self._counter] if self._counter is not None else []):
             try:
                 ray.kill(a)
@@ -397,6 +420,7 @@ class Runner:
             self._actor_class = None
             ray.shutdown()
         self._ray = None
+        self.stats["close_s"] = self.stats.get("close_s", 0.0) + time.perf_counter() - t0
 
     def __enter__(self):
         return self
@@ -438,7 +462,9 @@ class Runner:
         pending = collections.deque(tasks)
         idle = list(self._actors)
         inflight: dict = {}  # ObjectRef -> (task, actor, submitted_at)
-        seen_frames = 0
+        # Frame counts for the bar, polled without blocking (the counter's process may still be
+        # starting); its first answer is the base, since the counter outlives one run().
+        poll, seen_frames = self._counter.total.remote(), None
         while pending or inflight:
             while pending and idle:
                 actor, task = idle.pop(), pending.popleft()
@@ -446,13 +472,15 @@ class Runner:
                 inflight[actor.run.remote(task, now)] = (task, actor, now)
             bar.running = len(inflight)
             ready, _ = ray.wait(list(inflight), num_returns=1, timeout=0.5)
-            try:
-                frames = ray.get(self._counter.total.remote(), timeout=5)
-                if frames > seen_frames:
-                    bar.add_frames(frames - seen_frames)
-                    seen_frames = frames
-            except Exception:
-                pass
+            if ray.wait([poll], timeout=0)[0]:
+                try:
+                    frames = ray.get(poll)
+                    if seen_frames is not None and frames > seen_frames:
+                        bar.add_frames(frames - seen_frames)
+                    seen_frames = frames if seen_frames is None else max(frames, seen_frames)
+                except ray.exceptions.RayError:
+                    pass
+                poll = self._counter.total.remote()
             for ref in ready:
                 task, actor, submitted = inflight.pop(ref)
                 try:
@@ -787,28 +815,6 @@ def _resolve_init(init, dataset):
     return pose
 
 
-class _ScalarsRecording:
-    """--log scalars: E, error, fps, timings and status per frame (no images, tiles or hand)."""
-
-    def __init__(self, rec):
-        import rerun as rr
-
-        self.rr, self.rec = rr, rec
-
-    def log_frame(self, est, err, fps):
-        rr, rec = self.rr, self.rec
-        rr.set_time("frame", sequence=int(est.frame), recording=rec)
-        if est.score is not None:
-            rr.log("metrics/E", rr.Scalars(est.score), recording=rec)
-        if err is not None:
-            rr.log("metrics/error_mm", rr.Scalars(err), recording=rec)
-        if fps is not None:
-            rr.log("metrics/fps", rr.Scalars(fps), recording=rec)
-        for k, t in est.timings.items():
-            rr.log(f"timings/{k}_ms", rr.Scalars(1000.0 * t), recording=rec)
-        rr.log("status", rr.TextLog(f"frame {est.frame}: {est.status}", level="INFO" if est.status == "tracking" else "WARN"),
-               recording=rec)
-
 
 class _FullRecording:
     """--log full: what apps.track logs (images every log_every frames, tiles with the rendered
@@ -859,7 +865,7 @@ class _FullRecording:
 def track_sequence(spec: SequenceSpec) -> dict:
     """The task body: track one dataset, write its outputs, return its summary (see module doc).
 
-    Must run where Taichi is initialized (the runner's :func:`ensure_backend` does it). Raises
+    Initializes Taichi on ``spec.arch`` unless it is up (the runner has done it before). Raises
     on a bad dataset or a failed step; what was written stays under ``*.partial`` names, with the
     traceback in error.txt beside them, and no summary.json."""
     import numpy as np
@@ -870,6 +876,7 @@ def track_sequence(spec: SequenceSpec) -> dict:
     from .metrics import point_errors
     from .tracker import Tracker
 
+    ensure_backend(spec.arch)
     out = Path(spec.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     for stale in (SUMMARY, ERROR):  # summary first: from here on the folder says "not complete"
@@ -895,17 +902,12 @@ def track_sequence(spec: SequenceSpec) -> dict:
         tracker = Tracker(model, ds.rig, settings, init_pose=init_pose)
         recording = None
         if s.log != "none":
-            import rerun as rr
+            from .viz import ScalarsLogger, open_recording
 
-            from .viz import blueprint
-
-            rec = rr.RecordingStream("taichand_batch", recording_id=spec.name)
-            rec.save(rrd_tmp, default_blueprint=blueprint(ds.rig))
-            rr.log("world", rr.AnyValues(arch=backend.current() or spec.arch, particles=s.particles,
-                                         generations=s.generations, tile=s.tile, dataset=spec.name),
-                   static=True, recording=rec)
+            rec = open_recording(rrd_tmp, ds.rig, "taichand_batch", arch=backend.current() or spec.arch,
+                                 particles=s.particles, generations=s.generations, tile=s.tile, dataset=spec.name)
             recording = (_FullRecording(rec, model, ds.rig, tracker, settings, s.log_every) if s.log == "full"
-                         else _ScalarsRecording(rec))
+                         else ScalarsLogger(rec))
         timings["build_s"] = time.perf_counter() - t0
 
         errors, scores, fps_list, statuses, step_s = [], [], [], [], []
@@ -1001,8 +1003,9 @@ def sequence_task(spec: SequenceSpec) -> Task:
 @dataclass
 class BatchReport:
     """One row per sequence (summary.csv's columns; "result" is ok, skipped = finished in an
-    earlier run with the same settings, or failed), the summaries by name (this run's and the
-    skipped ones'), this run's wall time and where it ran."""
+    earlier run with the same settings, failed, or interrupted = not finished when Ctrl-C
+    came), the summaries by name (this run's and the skipped ones'), this run's wall time and
+    where it ran."""
 
     rows: list
     summaries: dict
@@ -1055,12 +1058,13 @@ def write_summaries(out: str | os.PathLike, report: BatchReport) -> tuple[Path, 
         w.writerow({k: ("" if v is None else (f"{v:.4f}" if isinstance(v, float) else v)) for k, v in r.items()})
     atomic_write_text(out / "summary.csv", buf.getvalue())
 
-    ok = [r for r in report.rows if r["result"] != "failed"]
+    ok = [r for r in report.rows if r["result"] in ("ok", "skipped")]
+    stopped = [r for r in report.rows if r["result"] == "interrupted"]
     frames = sum(r["frames"] or 0 for r in report.rows if r["result"] == "ok")
     lines = ["# Batch summary", "",
              f"{len(report.rows)} sequences: {sum(r['result'] == 'ok' for r in report.rows)} tracked in this run, "
              f"{sum(r['result'] == 'skipped' for r in report.rows)} skipped (finished earlier with the same settings), "
-             f"{len(report.failed)} failed" + (" (interrupted)" if report.interrupted else "") + ".",
+             f"{len(report.failed)} failed" + (f", {len(stopped)} not finished (interrupted)" if stopped else "") + ".",
              f"This run: {frames} multiframes in {report.wall_s:.1f} s"
              + (f" ({frames / report.wall_s:.2f} fps overall)" if report.wall_s > 0 and frames else "")
              + f" on {report.workers}.", ""]
@@ -1078,6 +1082,8 @@ def write_summaries(out: str | os.PathLike, report: BatchReport) -> tuple[Path, 
         for r in report.failed:
             lines.append(f"- **{r['name']}** ({r['dataset']}): {r['error']}")
         lines.append("")
+    if stopped:
+        lines += ["## Not finished (interrupted)", "", ", ".join(r["name"] for r in stopped), ""]
     atomic_write_text(out / "summary.md", "\n".join(lines))
     return out / "summary.csv", out / "summary.md"
 
@@ -1110,49 +1116,22 @@ def time_table(report: BatchReport) -> list[str]:
         groups["first task in its worker" if first else "later tasks"].append(task_times(s))
     if not any(groups.values()):
         return []
-    lines = ["## Where the time went", "",
-             "Mean seconds per task" + (f"; starting Ray took {report.stats['ray_init_s']:.1f} s and "
-                                        f"{report.stats.get('workers_started', 0)} worker(s) were started"
-                                        if report.stats.get("ray_init_s") else "") + ".", "",
+    st = report.stats
+    ray_line = ""
+    if st.get("ray_init_s"):
+        ray_line = (f"; starting Ray took {st['ray_init_s']:.1f} s, {st.get('workers_started', 0)} worker(s) were started, "
+                    f"ending them and Ray {st.get('close_s', 0.0):.1f} s")
+    lines = ["## Where the time went", "", "Mean seconds per task" + ray_line + ".", "",
              "| tasks | n | " + " | ".join(label for _, label in TIME_COLUMNS) + " |",
              "| --- | --- |" + " --- |" * len(TIME_COLUMNS)]
     for label, ts in groups.items():
         if ts:
-            lines.append(f"| {label} | {len(ts)} | " + " | ".join(f"{sum(t[k] for t in ts) / len(ts):.2f}"
+            lines.append(f"| {label} | {len(ts)} | " + " | ".join(f"{sum(t[k] for t in ts) / len(ts):.{3 if k == 'start_s' else 2}f}"
                                                                 for k, _ in TIME_COLUMNS) + " |")
     return lines + [""]
 
 
-class _ScalarsSink:
-    """--rerun-scalars: every sequence's per-frame error, E and fps in one recording, entities
-    sequences/<name>/error_mm, .../E, .../fps on the "frame" timeline."""
 
-    def __init__(self, path: str | os.PathLike):
-        import rerun as rr
-
-        self.rr = rr
-        self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.tmp = self.path.with_name(self.path.name + PARTIAL)
-        self.rec = rr.RecordingStream("taichand_batch_scalars")
-        self.rec.save(self.tmp)
-
-    def add(self, name: str, summary: dict) -> None:
-        rr, rec = self.rr, self.rec
-        base = f"sequences/{rr.escape_entity_path_part(name)}"
-        per = summary.get("per_frame", {})
-        for key, ent in (("error_mm", "error_mm"), ("E", "E"), ("fps", "fps")):
-            for i, v in enumerate(per.get(key, [])):
-                if v is None:
-                    continue
-                rr.set_time("frame", sequence=i, recording=rec)
-                rr.log(f"{base}/{ent}", rr.Scalars(float(v)), recording=rec)
-        rr.reset_time(recording=rec)
-
-    def close(self) -> None:
-        self.rec.flush()
-        self.rec.disconnect()
-        os.replace(self.tmp, self.path)
 
 
 def track_batch(specs: Sequence[SequenceSpec], workers: int | None = 1, address: str | None = None, *,
@@ -1172,7 +1151,11 @@ def track_batch(specs: Sequence[SequenceSpec], workers: int | None = 1, address:
     rows: dict[str, dict] = {}
     summaries: dict[str, dict] = {}
     todo = []
-    sink = _ScalarsSink(rerun_scalars) if rerun_scalars is not None else None
+    sink = None
+    if rerun_scalars is not None:
+        from .viz import ScalarsSink
+
+        sink = ScalarsSink(rerun_scalars, PARTIAL)
     for s in specs:
         prev = None if redo else finished_summary(s)
         if prev is not None:
@@ -1213,7 +1196,7 @@ def track_batch(specs: Sequence[SequenceSpec], workers: int | None = 1, address:
             sink.close()
     for s in todo:
         if s.name not in rows:
-            rows[s.name] = _row(s, "failed", error="not run (interrupted)")
+            rows[s.name] = _row(s, "interrupted", error="not finished: the run was interrupted")
     workers_desc = ("this process" if not runner.use_ray else
                     f"{runner.stats['workers_started']} Ray worker{'s' if runner.stats['workers_started'] != 1 else ''}")
     if not todo:

@@ -27,6 +27,8 @@ logs every image uncompressed (``rr.Image``), as before.
 """
 from __future__ import annotations
 
+import os
+from pathlib import Path
 from typing import Sequence
 
 import cv2
@@ -345,3 +347,64 @@ def tile_overlay(observed_skin: np.ndarray, silhouette: np.ndarray, edges: np.nd
     out[silhouette > 0] = (0.5 * out[silhouette > 0] + 0.5 * np.array(ESTIMATE_COLOUR)).astype(np.uint8)
     out[edges > 0] = (255, 255, 255)
     return out
+
+
+# ---------------------------------------------------------------------- batch runs (taichand.batch)
+def open_recording(path, rig: CameraRig, application_id: str, **meta) -> rr.RecordingStream:
+    """A recording saved to ``path`` with the rig's default blueprint and ``meta`` as static
+    ``world`` values (arch, budget, dataset name, ...)."""
+    rec = rr.RecordingStream(application_id)
+    rec.save(str(path), default_blueprint=blueprint(rig))
+    rr.log("world", rr.AnyValues(**meta), static=True, recording=rec)
+    return rec
+
+
+class ScalarsLogger:
+    """--log scalars: E, error, fps, timings and status per frame (no images, tiles or hand)."""
+
+    def __init__(self, rec):
+        self.rr, self.rec = rr, rec
+
+    def log_frame(self, est, err, fps):
+        rr, rec = self.rr, self.rec
+        rr.set_time("frame", sequence=int(est.frame), recording=rec)
+        if est.score is not None:
+            rr.log("metrics/E", rr.Scalars(est.score), recording=rec)
+        if err is not None:
+            rr.log("metrics/error_mm", rr.Scalars(err), recording=rec)
+        if fps is not None:
+            rr.log("metrics/fps", rr.Scalars(fps), recording=rec)
+        for k, t in est.timings.items():
+            rr.log(f"timings/{k}_ms", rr.Scalars(1000.0 * t), recording=rec)
+        rr.log("status", rr.TextLog(f"frame {est.frame}: {est.status}", level="INFO" if est.status == "tracking" else "WARN"),
+               recording=rec)
+
+
+class ScalarsSink:
+    """--rerun-scalars: every sequence's per-frame error, E and fps in one recording, entities
+    sequences/<name>/error_mm, .../E, .../fps on the "frame" timeline."""
+
+    def __init__(self, path: str | os.PathLike, partial_suffix: str = ".partial"):
+        self.rr = rr
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.tmp = self.path.with_name(self.path.name + partial_suffix)
+        self.rec = rr.RecordingStream("taichand_batch_scalars")
+        self.rec.save(self.tmp)
+
+    def add(self, name: str, summary: dict) -> None:
+        rr, rec = self.rr, self.rec
+        base = f"sequences/{rr.escape_entity_path_part(name)}"
+        per = summary.get("per_frame", {})
+        for key, ent in (("error_mm", "error_mm"), ("E", "E"), ("fps", "fps")):
+            for i, v in enumerate(per.get(key, [])):
+                if v is None:
+                    continue
+                rr.set_time("frame", sequence=i, recording=rec)
+                rr.log(f"{base}/{ent}", rr.Scalars(float(v)), recording=rec)
+        rr.reset_time(recording=rec)
+
+    def close(self) -> None:
+        self.rec.flush()
+        self.rec.disconnect()
+        os.replace(self.tmp, self.path)

@@ -114,7 +114,7 @@ def test_workers_without_ray_fall_back_to_in_process(monkeypatch, capsys):
         batch.Runner(address="auto")
 
 
-def test_manifests(tmp_path, data):
+def test_manifests(tmp_path, data, capsys):
     (tmp_path / "m.json").write_text(json.dumps({"datasets": [
         {"path": str(data / "a"), "name": "first", "particles": 16, "init": "auto"}, str(data / "b")]}))
     (tmp_path / "m.csv").write_text(f"path,name,generations,frames\n{data / 'a'},x,7,\n{data / 'b'},,,2\n")
@@ -146,6 +146,12 @@ def test_manifests(tmp_path, data):
     with pytest.raises(SystemExit) as ex:
         batch_app.main([str(tmp_path / "missing"), "--out", str(tmp_path / "o")])
     assert ex.value.code == 2
+    # A pose file named in a manifest is found beside it; --dry-run lists and runs nothing.
+    (tmp_path / "start.json").write_text(json.dumps({"pose": [0.0] * 27}))
+    (tmp_path / "m2.json").write_text(json.dumps([{"path": str(data / "a"), "init": "start.json"}]))
+    assert batch.find_datasets([tmp_path / "m2.json"])[0].overrides["init"] == str((tmp_path / "start.json").resolve())
+    assert batch_app.main([str(tmp_path / "m.json"), "--out", str(tmp_path / "o"), "--dry-run"]) == 0
+    assert "first\t" in capsys.readouterr().out and not (tmp_path / "o").exists()
 
 
 # ---------------------------------------------------------------------------- on a real local Ray
@@ -193,6 +199,8 @@ def test_ray_batch_equals_in_process_and_rerun_skips(ray_local, inproc, data, tm
 def test_ray_worker_killed_is_reported_and_others_finish(ray_local):
     tasks = [batch.Task("dies", "os:_exit", 3), batch.Task("four", "math:sqrt", 16.0),
              batch.Task("raises", "math:sqrt", -1.0), batch.Task("three", "math:sqrt", 9.0)]
+    # Tasks that need Taichi: each worker process initializes it once, for its first such task.
+    tasks += [batch.Task(f"taichi{i}", "taichand.batch:ensure_backend", "cpu", arch="cpu") for i in range(4)]
     with batch.Runner(workers=2, progress=False) as r:
         got = {g.name: g for g in r.run(tasks)}
         assert r.stats["workers_started"] == 3  # the dead worker was replaced
@@ -200,3 +208,9 @@ def test_ray_worker_killed_is_reported_and_others_finish(ray_local):
     assert got["raises"].error == "ValueError: math domain error"
     assert (got["four"].value, got["three"].value) == (4.0, 3.0)
     assert all(math.isfinite(g.timings["total_s"]) for g in got.values())
+    ti = [got[f"taichi{i}"] for i in range(4)]
+    assert all(g.ok and g.value == 0.0 for g in ti)  # the backend was already up when the task ran
+    pids = {g.worker["pid"] for g in ti}
+    assert os.getpid() not in pids
+    for pid in pids:  # one init per worker process
+        assert sum(g.timings["init_s"] > 0 for g in ti if g.worker["pid"] == pid) == 1
