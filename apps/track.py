@@ -135,26 +135,12 @@ def open_source(args, model):
 
 
 def read_init(arg, default_init, truth):
-    from taichand import pose as P
+    from taichand.io import resolve_init
 
-    if arg is None:
-        return default_init
-    if arg == "auto":
-        return None
-    if arg == "truth":
-        if truth is None or "poses" not in truth:
-            fail("--init truth needs ground-truth poses")
-        return truth["poses"][0]
-    path = Path(arg)
-    if not path.is_file():
-        fail(f"--init: file not found: {arg}")
     try:
-        pose = np.asarray(json.loads(path.read_text())["pose"], np.float64).ravel()
-    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
-        fail(f"--init {arg}: expected {{\"pose\": [27 numbers]}} ({e})")
-    if pose.shape != (P.NUM_PARAMS,):
-        fail(f"--init {arg}: the pose has {pose.size} numbers, need {P.NUM_PARAMS}")
-    return pose
+        return resolve_init(arg, default_init, truth)
+    except ValueError as e:
+        fail(str(e))
 
 
 def main(argv=None) -> int:
@@ -192,12 +178,10 @@ def run(args) -> int:
     import taichand
     from taichand.hand import HandModel
     from taichand.io import PoseWriter
-    from taichand.metrics import point_errors
-    from taichand.objective import EdgeDetector
-    from taichand.render import TileRenderer
+    from taichand.metrics import frame_error
     from taichand.synth import SyntheticFrame
     from taichand.tracker import Tracker, TrackerSettings
-    from taichand.viz import RerunLogger, blueprint, tile_overlay
+    from taichand.viz import FrameRecorder, RerunLogger, blueprint
 
     try:
         arch = taichand.init(args.arch)
@@ -223,12 +207,11 @@ def run(args) -> int:
             fail(f"--depth-view-edges must be >= 0, got {args.depth_view_edges}")
         settings = replace(settings, objective=replace(settings.objective, depth_view_edges=args.depth_view_edges))
     tracker = Tracker(model, rig, settings, init_pose=init_pose)
-    preview = TileRenderer(model, 1, len(rig), args.tile)
-    preview_edges = EdgeDetector(preview, settings.objective)
 
     rec = rr.script_setup(args, "taichand_track", default_blueprint=blueprint(rig))
     logger = RerunLogger(model, rig, rec, raw_images=args.raw_images, depth_clamp_mm=settings.objective.depth_clamp_mm)
     logger.log_rig()
+    recorder = FrameRecorder(logger, model, tracker, args.log_every)
     rr.log("world", rr.AnyValues(arch=arch, particles=args.particles, generations=args.generations, tile=args.tile),
            static=True, recording=rec)
 
@@ -259,39 +242,12 @@ def run(args) -> int:
                 est = tracker.track(item.images, item.masks, item.edges, item.depths)
                 images = item.images if item.images is not None else item.masks
             dt = time.perf_counter() - t0
-            truth_kp = None
-            if truth is not None:
-                truth_kp = model.keypoints(truth["poses"][n]) if "poses" in truth else truth["keypoints"][n]
-            err = None
-            if truth_kp is not None:
-                if "poses" in truth:
-                    err = float(point_errors(est.reference_points, model.reference_points(truth["poses"][n])).mean())
-                else:  # keypoints only: fingertips from the keypoints, palm centre unknown
-                    err = float(point_errors(est.keypoints[[4, 8, 12, 16, 20]], truth_kp[[4, 8, 12, 16, 20]]).mean())
+            truth_kp, err, _ = frame_error(model, est, truth, n)
+            if err is not None:
                 errors.append(err)
             writer.write(est)
-            heavy = done % args.log_every == 0
-            obs_tiles = rendered = depths = obs_depth = rendered_depth = tile_cams = None
-            tiles = tracker.observation_tiles() if heavy else None
-            if heavy:
-                depths = [o.depth for o in item.observations] if isinstance(item, SyntheticFrame) else item.depths
-            if tiles is not None:
-                preview.set_views(tiles.cameras)
-                preview.set_poses(est.pose[None])
-                preview.render()
-                buf = preview.to_numpy()
-                obs_tiles = tiles.skin
-                rendered = tile_overlay(tiles.skin, buf.silhouette[0], preview_edges.edge_map()[0])
-                obs_depth = tracker.observed_depth_tiles()
-                if obs_depth is not None:
-                    from taichand.synth import z_along_axis
-
-                    tile_cams = tiles.cameras
-                    rendered_depth = np.stack([np.where(buf.silhouette[0, v], z_along_axis(buf.depth[0, v], cam), 0.0)
-                                               for v, cam in enumerate(tile_cams)])
-            logger.log_frame(est, images if heavy else None, obs_tiles, rendered, truth_kp, err, 1.0 / dt if dt > 0 else None,
-                             depths=depths, observed_depth_tiles=obs_depth, rendered_depth_tiles=rendered_depth,
-                             tile_cameras=tile_cams)
+            depths = [o.depth for o in item.observations] if isinstance(item, SyntheticFrame) else item.depths
+            recorder.log_frame(est, images, depths, truth_kp, err, 1.0 / dt if dt > 0 else None)
             done += 1
             post = {"fps": f"{1.0 / dt:.1f}", "status": est.status}
             if err is not None:

@@ -788,78 +788,10 @@ def _finite_or_none(x):
 
 
 def _resolve_init(init, dataset):
-    import numpy as np
+    from .io import resolve_init
 
-    from . import pose as P
+    return resolve_init(init, dataset.init_pose, dataset.groundtruth, base=dataset.root)
 
-    if init is None:
-        return dataset.init_pose
-    if init == "auto":
-        return None
-    if init == "truth":
-        gt = dataset.groundtruth
-        if gt is None or "poses" not in gt:
-            raise ValueError("init 'truth' needs ground-truth poses (groundtruth.json with 'poses')")
-        return gt["poses"][0]
-    path = Path(init)
-    if not path.is_absolute() and not path.is_file():
-        path = Path(dataset.root) / init  # a manifest may name a file inside the dataset
-    try:
-        pose = np.asarray(json.loads(path.read_text())["pose"], np.float64).ravel()
-    except FileNotFoundError:
-        raise ValueError(f"init: file not found: {init}") from None
-    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
-        raise ValueError(f"init {init}: expected {{\"pose\": [27 numbers]}} ({e})") from None
-    if pose.shape != (P.NUM_PARAMS,):
-        raise ValueError(f"init {init}: the pose has {pose.size} numbers, need {P.NUM_PARAMS}")
-    return pose
-
-
-
-class _FullRecording:
-    """--log full: what apps.track logs (images every log_every frames, tiles with the rendered
-    estimate, depth tiles, the hand, truth, metrics) through taichand.viz.RerunLogger."""
-
-    def __init__(self, rec, model, rig, tracker, settings, log_every):
-        from .objective import EdgeDetector
-        from .render import TileRenderer
-        from .viz import RerunLogger
-
-        self.logger = RerunLogger(model, rig, rec, depth_clamp_mm=settings.objective.depth_clamp_mm)
-        self.logger.log_rig()
-        self.tracker, self.log_every = tracker, log_every
-        self.preview = TileRenderer(model, 1, len(rig), settings.tile)
-        self.preview_edges = EdgeDetector(self.preview, settings.objective)
-        self.done = 0
-
-    def log_frame(self, est, item, truth_kp, err, fps):
-        import numpy as np
-
-        from .viz import tile_overlay
-
-        heavy = self.done % self.log_every == 0
-        self.done += 1
-        images = (item.images if item.images is not None else item.masks) if heavy else None
-        obs_tiles = rendered = depths = obs_depth = rendered_depth = tile_cams = None
-        if heavy:
-            depths = item.depths
-            tiles = self.tracker.observation_tiles()
-            if tiles is not None:
-                self.preview.set_views(tiles.cameras)
-                self.preview.set_poses(est.pose[None])
-                self.preview.render()
-                buf = self.preview.to_numpy()
-                obs_tiles = tiles.skin
-                rendered = tile_overlay(tiles.skin, buf.silhouette[0], self.preview_edges.edge_map()[0])
-                obs_depth = self.tracker.observed_depth_tiles()
-                if obs_depth is not None:
-                    from .synth import z_along_axis
-
-                    tile_cams = tiles.cameras
-                    rendered_depth = np.stack([np.where(buf.silhouette[0, v], z_along_axis(buf.depth[0, v], cam), 0.0)
-                                               for v, cam in enumerate(tile_cams)])
-        self.logger.log_frame(est, images, obs_tiles, rendered, truth_kp, err, fps, depths=depths,
-                              observed_depth_tiles=obs_depth, rendered_depth_tiles=rendered_depth, tile_cameras=tile_cams)
 
 
 def track_sequence(spec: SequenceSpec) -> dict:
@@ -873,7 +805,7 @@ def track_sequence(spec: SequenceSpec) -> dict:
     from . import backend
     from .hand import HandModel
     from .io import Dataset, PoseWriter
-    from .metrics import point_errors
+    from .metrics import frame_error
     from .tracker import Tracker
 
     ensure_backend(spec.arch)
@@ -902,12 +834,16 @@ def track_sequence(spec: SequenceSpec) -> dict:
         tracker = Tracker(model, ds.rig, settings, init_pose=init_pose)
         recording = None
         if s.log != "none":
-            from .viz import ScalarsLogger, open_recording
+            from .viz import FrameRecorder, RerunLogger, ScalarsLogger, open_recording
 
             rec = open_recording(rrd_tmp, ds.rig, "taichand_batch", arch=backend.current() or spec.arch,
                                  particles=s.particles, generations=s.generations, tile=s.tile, dataset=spec.name)
-            recording = (_FullRecording(rec, model, ds.rig, tracker, settings, s.log_every) if s.log == "full"
-                         else ScalarsLogger(rec))
+            if s.log == "full":
+                logger = RerunLogger(model, ds.rig, rec, depth_clamp_mm=settings.objective.depth_clamp_mm)
+                logger.log_rig()
+                recording = FrameRecorder(logger, model, tracker, s.log_every)
+            else:
+                recording = ScalarsLogger(rec)
         timings["build_s"] = time.perf_counter() - t0
 
         errors, scores, fps_list, statuses, step_s = [], [], [], [], []
@@ -920,22 +856,13 @@ def track_sequence(spec: SequenceSpec) -> dict:
                 est = tracker.track(item.images, item.masks, item.edges, item.depths)
                 dt = time.perf_counter() - t0
                 step_s.append(dt)
-                truth_kp = err = None
-                if truth is not None:
-                    if "poses" in truth:
-                        truth_kp = model.keypoints(truth["poses"][n])
-                        err = float(point_errors(est.reference_points, model.reference_points(truth["poses"][n])).mean())
-                        err_points = "fingertips + palm centre"
-                    else:  # keypoints only: fingertips from the keypoints, palm centre unknown
-                        truth_kp = truth["keypoints"][n]
-                        err = float(point_errors(est.keypoints[[4, 8, 12, 16, 20]], truth_kp[[4, 8, 12, 16, 20]]).mean())
-                        err_points = "fingertips"
+                truth_kp, err, points = frame_error(model, est, truth, n)
+                err_points = points or err_points
                 writer.write(est)
                 fps = 1.0 / dt if dt > 0 else None
-                if isinstance(recording, _FullRecording):
-                    recording.log_frame(est, item, truth_kp, err, fps)
-                elif recording is not None:
-                    recording.log_frame(est, err, fps)
+                if recording is not None:
+                    recording.log_frame(est, item.images if item.images is not None else item.masks, item.depths,
+                                        truth_kp, err, fps)
                 errors.append(err)
                 scores.append(est.score)
                 fps_list.append(fps)

@@ -266,6 +266,16 @@ class CameraRig:
         return cls(cams)
 
 
+def z_along_axis(depth_along_ray: np.ndarray, camera: "Camera") -> np.ndarray:
+    """(H, W) depth along each pixel's ray (mm; inf where empty stays inf) -> z along the camera's
+    optical axis (integer pixel coordinates are pixel centres)."""
+    H, W = depth_along_ray.shape
+    K = camera.K
+    x = (np.arange(W) - K[0, 2]) / K[0, 0]
+    y = (np.arange(H) - K[1, 2]) / K[1, 1]
+    return (depth_along_ray / np.sqrt(1.0 + x[None, :] ** 2 + y[:, None] ** 2)).astype(np.float32)
+
+
 def square_box(points_px: np.ndarray, margin: float = 0.1, min_size: float = 16.0) -> tuple[float, float, float]:
     """The square (x0, y0, size) around 2D points (N, 2), grown by ``margin`` of its size."""
     pts = np.asarray(points_px, dtype=np.float64).reshape(-1, 2)

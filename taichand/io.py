@@ -308,6 +308,33 @@ class PoseWriter:
         self.close()
 
 
+def resolve_init(init: str | None, default=None, truth: dict | None = None, base: str | os.PathLike | None = None):
+    """The first frame's pose from an ``--init`` value: None = ``default`` (a source's
+    init_pose.json), "auto" = None (find the hand), "truth" = the first ground-truth pose, else a
+    file ``{"pose": [27 numbers]}`` (looked up under ``base`` too when relative and not found).
+    ValueError naming the problem otherwise."""
+    if init is None:
+        return default
+    if init == "auto":
+        return None
+    if init == "truth":
+        if truth is None or "poses" not in truth:
+            raise ValueError("--init truth needs ground-truth poses (groundtruth.json with 'poses')")
+        return truth["poses"][0]
+    path = Path(init)
+    if base is not None and not path.is_absolute() and not path.is_file():
+        path = Path(base) / init
+    if not path.is_file():
+        raise ValueError(f"--init: file not found: {init}")
+    try:
+        pose = np.asarray(json.loads(path.read_text())["pose"], np.float64).ravel()
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
+        raise ValueError(f"--init {init}: expected {{\"pose\": [27 numbers]}} ({e})") from None
+    if pose.shape != (P.NUM_PARAMS,):
+        raise ValueError(f"--init {init}: the pose has {pose.size} numbers, need {P.NUM_PARAMS}")
+    return pose
+
+
 def read_poses(path: str | os.PathLike) -> list[dict]:
     with open(path) as f:
         return [json.loads(line) for line in f if line.strip()]

@@ -1,4 +1,6 @@
 """3D errors in mm (paper Sec. 3.1): mean distance of the five fingertips and the palm centre."""
+from __future__ import annotations
+
 from typing import NamedTuple
 
 import numpy as np
@@ -26,3 +28,22 @@ def summarize(estimate, truth) -> ErrorSummary:
     d = d.reshape(-1, d.shape[-1])
     per_frame = d.mean(axis=1)
     return ErrorSummary(float(per_frame.mean()), per_frame, d, float((per_frame < 10).mean()), float((per_frame < 20).mean()))
+
+
+#: MediaPipe indices of the five fingertips.
+FINGERTIPS = [4, 8, 12, 16, 20]
+
+
+def frame_error(model, estimate, truth: dict | None, n: int):
+    """(true keypoints (21, 3) or None, error mm or None, which points) of multiframe ``n``
+    against a source's ground truth (``{"poses": (F, 27)}`` or ``{"keypoints": (F, 21, 3)}``):
+    the paper's fingertips + palm centre from poses; from keypoints only the fingertips (the palm
+    centre is not among them)."""
+    if truth is None:
+        return None, None, None
+    if "poses" in truth:
+        pose = truth["poses"][n]
+        err = float(point_errors(estimate.reference_points, model.reference_points(pose)).mean())
+        return model.keypoints(pose), err, "fingertips + palm centre"
+    kp = truth["keypoints"][n]
+    return kp, float(point_errors(estimate.keypoints[FINGERTIPS], kp[FINGERTIPS]).mean()), "fingertips"

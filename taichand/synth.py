@@ -12,7 +12,7 @@ from typing import NamedTuple, Sequence
 import numpy as np
 
 from . import pose as P
-from .camera import CameraRig
+from .camera import CameraRig, z_along_axis
 from .cues import Observation, distance_transform, noisy_observation
 from .hand import HandModel
 
@@ -75,15 +75,6 @@ class SceneRenderer:
             img = np.where(buf.silhouette[0, v][..., None], SKIN_RGB * shade, bgs[v])
             out.append(np.clip(img, 0, 255).astype(np.uint8))
         return out
-
-
-def z_along_axis(depth_along_ray: np.ndarray, camera) -> np.ndarray:
-    """(H, W) depth along each pixel's ray (mm, inf where empty) -> z along the optical axis."""
-    H, W = depth_along_ray.shape
-    K = camera.K
-    x = (np.arange(W) - K[0, 2]) / K[0, 0]
-    y = (np.arange(H) - K[1, 2]) / K[1, 1]
-    return (depth_along_ray / np.sqrt(1.0 + x[None, :] ** 2 + y[:, None] ** 2)).astype(np.float32)
 
 
 @dataclass(frozen=True)

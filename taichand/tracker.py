@@ -54,7 +54,8 @@ class TrackerSettings:
     too when its E per seeing view exceeds lost_ratio x the median of the last lost_window good
     frames' (once lost_min_history of them exist; 0 disables): a fixed threshold alone misses a
     fit that degrades from a low score, and what E a good fit reaches depends on the rig, the
-    views' kinds and the data. lost_frames: that many bad frames in a row = lost. init_*: the wide search. depth: how depth views cut the hand mask.
+    views' kinds and the data. lost_frames: that many bad frames in a row = lost. init_*: the
+    wide search. depth: how depth views cut the hand mask.
     """
 
     particles: int = 64
@@ -207,8 +208,6 @@ class Tracker:
         self._bad = 0
         self._last_tiles = None  # (engine, zoomed cameras, boxes, in_view) of the last optimization
         self._roi_joints = None  # (poses (2, 27), their joint frames) for the next ROI
-        self._keypoints = None  # (21, 3) of the last tracked estimate (a depth view's forearm cut)
-        self._good_scores: list[float] = []  # E per seeing view of the last good frames
         self.reset(init_pose)
 
     def reset(self, pose=None) -> None:
@@ -220,8 +219,8 @@ class Tracker:
         self.pose = None if pose is None else normalize_pose(pose)
         self._previous = None
         self._roi_joints = None
-        self._keypoints = None
-        self._good_scores = []
+        self._keypoints = None  # (21, 3) of the last tracked estimate (a depth view's forearm cut)
+        self._good_scores: list[float] = []  # E per seeing view of the last good frames
         self._bad = 0
 
     # ------------------------------------------------------------------ observations
@@ -356,7 +355,7 @@ class Tracker:
 
     def _tracking_bands(self, points):
         """Per view the depth band (z_min, z_max) mm of the hand mask from the model's surface
-        points (the pose and its prediction), None for views without depth."""
+        points (the pose and its prediction); views without depth ignore theirs."""
         m = self.settings.depth.band_margin_mm
         p = np.asarray(points).reshape(-1, 3)
         out = []
@@ -432,10 +431,10 @@ class Tracker:
         cams, cents, boxes, bands, located = [], [], [], [], []
         for cam, o in zip(self.ideal, observations):
             blob = largest_blob(o.skin)
-            band = None
+            band = None if o.depth is None else (0.0, np.inf)  # narrowed below when the blob has depth
             if blob is None or blob[0] < s.min_blob_pixels:
                 boxes.append(None)
-                bands.append((0.0, np.inf) if o.depth is not None else None)
+                bands.append(band)
                 continue
             cams.append(cam)
             cents.append(blob[1])
@@ -445,7 +444,7 @@ class Tracker:
                 band = (z - s.depth.init_band_mm, z + s.depth.init_band_mm)
                 ray = np.linalg.solve(cam.K, [blob[1][0], blob[1][1], 1.0])
                 located.append(cam.R.T @ (ray * z - cam.t))
-            bands.append(band if o.depth is None or band is not None else (0.0, np.inf))
+            bands.append(band)
         if not cams:
             return None
         if len(cams) >= 2:

@@ -36,7 +36,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from .camera import CameraRig
+from .camera import CameraRig, z_along_axis
 from .hand import CYLINDER, HandModel
 
 #: MediaPipe Hands skeleton as line strips.
@@ -349,6 +349,48 @@ def tile_overlay(observed_skin: np.ndarray, silhouette: np.ndarray, edges: np.nd
     return out
 
 
+class FrameRecorder:
+    """What a tracking run logs per multiframe (``apps.track``, ``taichand.batch``): every
+    ``log_every``-th frame the images, depth maps, observation tiles with the estimate rendered
+    over them (silhouette and edges, on a one-pose preview renderer of the tracker's tile size)
+    and, in depth views, the observed / rendered depth tiles and the hand's points; scalars and
+    the hand every frame (:meth:`RerunLogger.log_frame`)."""
+
+    def __init__(self, logger: RerunLogger, model: HandModel, tracker, log_every: int = 1):
+        from .objective import EdgeDetector
+        from .render import TileRenderer
+
+        s = tracker.settings
+        self.logger, self.tracker, self.log_every = logger, tracker, int(log_every)
+        self.preview = TileRenderer(model, 1, len(logger.rig), s.tile)
+        self.edges = EdgeDetector(self.preview, s.objective)
+        self.done = 0
+
+    def log_frame(self, estimate, images=None, depths=None, truth_keypoints=None, error_mm=None, fps=None) -> None:
+        """One multiframe: ``images`` / ``depths`` per camera (None entries allowed), the true
+        keypoints and error where ground truth exists."""
+        heavy = self.done % self.log_every == 0
+        self.done += 1
+        obs_tiles = rendered = obs_depth = rendered_depth = tile_cams = None
+        tiles = self.tracker.observation_tiles() if heavy else None
+        if tiles is not None:
+            p = self.preview
+            p.set_views(tiles.cameras)
+            p.set_poses(estimate.pose[None])
+            p.render()
+            buf = p.to_numpy()
+            obs_tiles = tiles.skin
+            rendered = tile_overlay(tiles.skin, buf.silhouette[0], self.edges.edge_map()[0])
+            obs_depth = self.tracker.observed_depth_tiles()
+            if obs_depth is not None:
+                tile_cams = tiles.cameras
+                rendered_depth = np.stack([np.where(buf.silhouette[0, v], z_along_axis(buf.depth[0, v], cam), 0.0)
+                                           for v, cam in enumerate(tile_cams)])
+        self.logger.log_frame(estimate, images if heavy else None, obs_tiles, rendered, truth_keypoints, error_mm, fps,
+                              depths=depths if heavy else None, observed_depth_tiles=obs_depth,
+                              rendered_depth_tiles=rendered_depth, tile_cameras=tile_cams)
+
+
 # ---------------------------------------------------------------------- batch runs (taichand.batch)
 def open_recording(path, rig: CameraRig, application_id: str, **meta) -> rr.RecordingStream:
     """A recording saved to ``path`` with the rig's default blueprint and ``meta`` as static
@@ -365,7 +407,8 @@ class ScalarsLogger:
     def __init__(self, rec):
         self.rr, self.rec = rr, rec
 
-    def log_frame(self, est, err, fps):
+    def log_frame(self, est, images=None, depths=None, truth_keypoints=None, err=None, fps=None):
+        """:meth:`FrameRecorder.log_frame`'s signature; only the scalars are logged."""
         rr, rec = self.rr, self.rec
         rr.set_time("frame", sequence=int(est.frame), recording=rec)
         if est.score is not None:
