@@ -65,6 +65,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--log", choices=("full", "scalars", "none"), default="full",
                    help="each recording.rrd: full (as apps.track), scalars (E, error, fps, timings, status), none")
     t.add_argument("--log-every", type=int, default=1, help="with --log full: images and tiles every N frames")
+    t.add_argument("--hand", type=Path, default=None, metavar="HAND_JSON",
+                   help="track with this hand shape (a hand.json, e.g. from apps.track --calibrate; default: the average hand)")
     r = p.add_argument_group("running")
     r.add_argument("--workers", type=int, default=None,
                    help="worker processes: 1 = in this process (default; also without Ray); N > 1 = a local Ray "
@@ -105,7 +107,12 @@ def main(argv=None) -> int:
     try:
         settings = batch.SequenceSettings(particles=args.particles, generations=args.generations, tile=args.tile,
                                           seed=args.seed, init=args.init, frames=args.frames,
-                                          depth_view_edges=args.depth_view_edges, log=args.log, log_every=args.log_every)
+                                          depth_view_edges=args.depth_view_edges, log=args.log, log_every=args.log_every,
+                                          hand=None if args.hand is None else str(Path(args.hand).resolve()))
+        if settings.hand is not None:
+            from taichand.shape import HandShape
+
+            HandShape.load(settings.hand)  # a bad file stops the batch before any task starts
         if args.init not in (None, "auto", "truth"):
             settings = dataclasses.replace(settings, init=str(Path(args.init).resolve()))
             if not Path(settings.init).is_file():

@@ -4,13 +4,16 @@ Per camera: shaded skin-coloured RGB frames over a textured background, and (unl
 the exact skin masks and rendered edge maps; with --depth, 16-bit depth maps (mm of z, 0 = no
 measurement) from the sensor model of taichand.synth.DepthSensor (noise growing with z^2, 1 mm
 steps, dropouts at depth jumps and at random, a wall behind the hand); plus calibration.json,
-groundtruth.json (poses) and init_pose.json (the true first pose).
+groundtruth.json (poses) and init_pose.json (the true first pose). With --hand, the hand has
+another shape than the tracker's default (a hand.json, or a random one): groundtruth.json then
+also holds the true keypoints and reference points, and hand_true.json the shape.
 
 Examples:
   python -m apps.synth out/synth8 --views 8 --frames 360
   python -m apps.track out/synth8
   python -m apps.synth out/rgbd1 --views 1 --depth          # one RGB-D camera
   python -m apps.synth out/rgbd2 --views 2 --depth --depth-noise 0   # two, noise-free depth
+  python -m apps.synth out/hand3 --hand random --seed 3   # a hand of other proportions
 """
 from __future__ import annotations
 
@@ -38,6 +41,9 @@ def build_parser():
     p.add_argument("--depth-noise", type=float, default=1.0,
                    help="with --depth: scale of the sensor's noise and dropouts (default 1; 0 = exact depth, 1 mm steps)")
     p.add_argument("--wall", type=float, default=250.0, help="with --depth: the background wall's distance behind the hand (mm)")
+    p.add_argument("--hand", default=None, metavar="FILE|random",
+                   help="the hand's shape: a hand.json, or 'random' (drawn with --seed within the ranges of "
+                        "taichand.shape.HandShape.random); written to hand_true.json (default: the average hand)")
     p.add_argument("--overwrite", action="store_true", help="write into a non-empty folder")
     p.add_argument("--arch", default=None, help="Taichi backend (default: $TAICHAND_ARCH or auto)")
     p.add_argument("--no-progress", action="store_true")
@@ -60,6 +66,7 @@ def main(argv=None) -> int:
     import taichand
     from taichand.hand import HandModel
     from taichand.io import DatasetError, DatasetWriter
+    from taichand.shape import HandShape
     from taichand.synth import DepthSensor, SyntheticSequence, backgrounds, default_rig
 
     try:
@@ -68,10 +75,17 @@ def main(argv=None) -> int:
         depth_views = tuple(range(args.views) if args.depth_views is None else args.depth_views) if args.depth else ()
         writer = DatasetWriter(args.out, rig, overwrite=args.overwrite, depth_cameras=[rig[v].name for v in depth_views])
         sensor = DepthSensor(noise_scale=args.depth_noise, wall_mm=args.wall) if args.depth else None
+        if args.hand is None:
+            shape = None
+        elif args.hand == "random":
+            shape = HandShape.random(np.random.default_rng([args.seed, 15]))
+        else:
+            shape = HandShape.load(args.hand)
     except (ValueError, DatasetError, taichand.BackendUnavailable) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    seq = SyntheticSequence(HandModel(), rig, num_frames=args.frames, noise=args.noise, seed=args.seed, depth=sensor,
+    model = HandModel() if shape is None else HandModel(shape=shape)
+    seq = SyntheticSequence(model, rig, num_frames=args.frames, noise=args.noise, seed=args.seed, depth=sensor,
                             depth_views=depth_views or None)
     bgs = backgrounds(rig, seed=args.seed)
     for n in tqdm(range(args.frames), unit="frame", disable=args.no_progress, desc="synthesizing"):
@@ -83,7 +97,12 @@ def main(argv=None) -> int:
         else:
             writer.write(n, images=rgb, masks=[o.skin for o in f.observations], edges=[o.edges for o in f.observations],
                          depths=depths)
-    writer.finish(poses=seq.poses, init_pose=seq.poses[0])
+    if shape is None:
+        writer.finish(poses=seq.poses, init_pose=seq.poses[0])
+    else:  # the truth in points too: the poses alone mean other points on another model
+        kp = model.keypoints(seq.poses)
+        writer.finish(poses=seq.poses, init_pose=seq.poses[0], keypoints=kp,
+                      reference_points=model.reference_points(seq.poses, kp), hand_shape=shape)
     print(f"wrote {args.frames} multiframes x {len(rig)} views to {args.out}")
     return 0
 

@@ -60,6 +60,17 @@ def build_parser() -> argparse.ArgumentParser:
                    help="first-frame pose: a JSON file {'pose': [27]}, 'auto' (find the hand), or 'truth' (synthetic / "
                         "ground truth). Default: the dataset's init_pose.json, the truth for the synthetic sequence, else auto")
     p.add_argument("--frames", type=int, default=None, help="process at most this many multiframes")
+    p.add_argument("--hand", type=Path, default=None, metavar="HAND_JSON",
+                   help="track with this hand shape (a hand.json, e.g. from --calibrate; default: the average adult hand)")
+    p.add_argument("--calibrate", type=int, default=None, metavar="N",
+                   help="first fit the hand's shape to N multiframes of the source (every --calibrate-every-th of its "
+                        "first frames; any poses), write it to --hand-out, then track the whole source with it")
+    p.add_argument("--calibrate-every", type=int, default=3, metavar="K",
+                   help="with --calibrate: use every K-th multiframe of the first N x K (default 3)")
+    p.add_argument("--calibrate-rounds", type=int, default=3, metavar="R",
+                   help="with --calibrate: shape / pose alternations (default 3)")
+    p.add_argument("--hand-out", type=Path, default=None, metavar="HAND_JSON",
+                   help="with --calibrate: where to write the fitted hand (default: beside the pose file, .hand.json)")
     p.add_argument("--views", type=int, default=4, help="synthetic source: number of cameras of the 8-camera ring (default 4)")
     p.add_argument("--noise", type=float, default=0.0, help="synthetic source: fraction of skin pixels flipped (default 0)")
     p.add_argument("--depth", action="store_true", help="synthetic source: every camera is an RGB-D camera (sensor model "
@@ -171,6 +182,44 @@ def _main(args) -> int:
         return 130
 
 
+def calibrate_first(args, rig, frames_in, n_frames, tracker, settings, model, init_pose, logger, recorder, out):
+    """--calibrate: read the first N x K multiframes, fit the hand's shape to every K-th, save it,
+    and switch the tracker, logger and recorder to it. Returns (the frames to track: those read
+    then the rest, the calibrated model)."""
+    import itertools
+
+    from tqdm import tqdm
+
+    from taichand.calibrate import CalibrationSettings, Calibrator
+    from taichand.hand import HandModel
+    from taichand.synth import SyntheticFrame
+
+    want = args.calibrate * args.calibrate_every
+    if n_frames is not None:
+        want = min(want, n_frames)
+    clip_items = list(itertools.islice(frames_in, want))
+    if len(clip_items) < 2:
+        fail(f"--calibrate: the source has only {len(clip_items)} multiframe(s)")
+    observations = [item.observations if isinstance(item, SyntheticFrame)
+                    else tracker.observe(item.images, item.masks, item.edges, depths=item.depths) for item in clip_items]
+    cal_settings = CalibrationSettings(rounds=args.calibrate_rounds, every=args.calibrate_every, seed=args.seed)
+    calibrator = Calibrator(rig, settings, cal_settings, shape=model.shape)
+    try:
+        result = calibrator.fit(observations, init_pose, progress=tqdm.write)
+    except ValueError as e:
+        fail(f"--calibrate: {e}")
+    hand_out = args.hand_out or Path(out).with_suffix(".hand.json")
+    result.shape.save(hand_out)
+    model = HandModel(shape=result.shape)
+    tracker.set_model(model)
+    tracker.reset(init_pose)
+    recorder.set_model(model)
+    logger.log_calibration(result, model, Path(hand_out).read_text())
+    print(f"calibrated the hand on {len(result.frames)} multiframes in {result.seconds:.1f} s "
+          f"(summed E {result.initial_E:.1f} -> {result.history[-1]['E_after_poses']:.1f}): {hand_out}")
+    return itertools.chain(clip_items, frames_in), model
+
+
 def run(args) -> int:
     import rerun as rr
     from tqdm import tqdm
@@ -187,7 +236,14 @@ def run(args) -> int:
         arch = taichand.init(args.arch)
     except (ValueError, taichand.BackendUnavailable) as e:
         fail(str(e))
-    model = HandModel()
+    from taichand.shape import HandShape
+
+    try:
+        model = HandModel() if args.hand is None else HandModel(shape=HandShape.load(args.hand))
+    except ValueError as e:
+        fail(str(e))
+    if args.calibrate is not None and not (args.calibrate >= 2 and args.calibrate_every >= 1 and args.calibrate_rounds >= 1):
+        fail("--calibrate needs N >= 2 frames, --calibrate-every >= 1 and --calibrate-rounds >= 1")
     rig, source, n_frames, truth, default_init, src_fps, name = open_source(args, model)
     init_pose = read_init(args.init, default_init, truth)
     if args.frames is not None:
@@ -215,13 +271,18 @@ def run(args) -> int:
     rr.log("world", rr.AnyValues(arch=arch, particles=args.particles, generations=args.generations, tile=args.tile),
            static=True, recording=rec)
 
+    frames_in = iter(source)
+    if args.calibrate is not None:
+        frames_in, model = calibrate_first(args, rig, frames_in, n_frames, tracker, settings, model, init_pose, logger,
+                                           recorder, out)
+
     fps_src = args.fps or src_fps or 30.0
     dropped, errors, done = 0, [], 0
     t_run = time.perf_counter()
     bar = tqdm(total=n_frames, unit="frame", disable=args.no_progress, dynamic_ncols=True, desc=f"tracking [{arch}]")
     writer = PoseWriter(out)
     try:
-        for item in source:
+        for item in frames_in:
             n = item.index
             if n_frames is not None and n >= n_frames:
                 break

@@ -6,6 +6,7 @@ from . import pose
 from .backend import BackendUnavailable, init
 from .camera import Camera, CameraRig
 from .hand import HandModel
+from .shape import HandShape
 
-__all__ = ["init", "BackendUnavailable", "pose", "Camera", "CameraRig", "HandModel"]
+__all__ = ["init", "BackendUnavailable", "pose", "Camera", "CameraRig", "HandModel", "HandShape"]
 __version__ = "0.1.0"

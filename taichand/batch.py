@@ -536,7 +536,8 @@ class SequenceSettings:
     multiframes (None = all). depth_view_edges: Eq. 4's weight in depth views (None = the
     objective's default). log: the recording: "full" (images every log_every frames, tiles,
     hand, metrics: what apps.track logs), "scalars" (E, error, fps, timings, status only) or
-    "none" (no recording.rrd)."""
+    "none" (no recording.rrd). hand: a hand.json to track with (None = the average hand; see
+    :mod:`taichand.shape`)."""
 
     particles: int = 32
     generations: int = 20
@@ -547,6 +548,7 @@ class SequenceSettings:
     depth_view_edges: float | None = None
     log: str = "full"
     log_every: int = 1
+    hand: str | None = None
 
     def __post_init__(self):
         for name in ("particles", "generations", "tile", "log_every"):
@@ -564,6 +566,8 @@ class SequenceSettings:
             raise ValueError(f"depth_view_edges must be a number >= 0, got {self.depth_view_edges!r}")
         if self.init is not None and not isinstance(self.init, str):
             raise ValueError(f"init must be 'auto', 'truth' or a file name, got {self.init!r}")
+        if self.hand is not None and not isinstance(self.hand, str):
+            raise ValueError(f"hand must be a hand.json file name, got {self.hand!r}")
 
     def tracker_settings(self):
         from .tracker import TrackerSettings
@@ -643,7 +647,7 @@ def load_manifest(path: str | os.PathLike) -> list[DatasetEntry]:
 
     JSON: a list, or {"datasets": [...]}; each item a path string or an object {"path": ...,
     "name": ... (optional), and any SequenceSettings field: "particles", "generations", "tile",
-    "seed", "init", "frames", "depth_view_edges", "log", "log_every"}.
+    "seed", "init", "frames", "depth_view_edges", "log", "log_every", "hand"}.
     CSV: a header row with a "path" column, optionally "name" and any of those settings; an
     empty cell keeps the command line's value."""
     path = Path(path)
@@ -696,6 +700,9 @@ def load_manifest(path: str | os.PathLike) -> list[DatasetEntry]:
         init = overrides.get("init")
         if isinstance(init, str) and init not in ("auto", "truth") and (base / init).is_file():
             overrides["init"] = str((base / init).resolve())  # else: a file inside the dataset folder
+        hand = overrides.get("hand")
+        if isinstance(hand, str):
+            overrides["hand"] = str((base / hand).resolve())  # relative to the manifest, like init
         out.append(DatasetEntry(name, str(folder), overrides))
     return out
 
@@ -829,7 +836,12 @@ def track_sequence(spec: SequenceSpec) -> dict:
         timings["load_s"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
-        model = HandModel()
+        if s.hand is None:
+            model = HandModel()
+        else:
+            from .shape import HandShape
+
+            model = HandModel(shape=HandShape.load(s.hand))
         settings = s.tracker_settings()
         tracker = Tracker(model, ds.rig, settings, init_pose=init_pose)
         recording = None

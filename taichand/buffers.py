@@ -70,10 +70,13 @@ class ModelBuffers(NamedTuple):
     """The hand model's tables (written once per model; a new model is an upload, not a compile).
 
     joint_table: (J, 3) i32 parent joint, abduction parameter, flexion parameter (-1: none).
-    joint_fixed: (J,) mat4 fixed local frame F_j of each joint in its parent.
+    joint_fixed: (S, J) mat4 fixed local frame F_j of each joint in its parent, per hand shape.
     prim_table: (K, 4) i32 joint, kind (0 sphere / ellipsoid, 1 cylinder / cone), caps closed,
         hand part (0 palm, 1 + finger index).
-    prim_shape: (K, 2) mat4 the primitive's C = T_local . Ts (Eq. 1) in its joint frame, and C^-1.
+    prim_shape: (S, K, 2) mat4 the primitive's C = T_local . Ts (Eq. 1) in its joint frame, and C^-1,
+        per hand shape.
+    S shapes: pose p is rendered with shape p mod S. Tracking has S = 1; calibration's shape
+    search has one shape per particle (:func:`taichand.fk.shape_tables_kernel` writes them).
     """
 
     joint_table: ti.Ndarray
@@ -82,21 +85,29 @@ class ModelBuffers(NamedTuple):
     prim_shape: ti.Ndarray
 
     @classmethod
-    def allocate(cls) -> "ModelBuffers":
-        return cls(ti.ndarray(ti.i32, (NUM_JOINTS, 3)), ti.ndarray(mat4, (NUM_JOINTS,)),
-                   ti.ndarray(ti.i32, (NUM_PRIMITIVES, 4)), ti.ndarray(mat4, (NUM_PRIMITIVES, 2)))
+    def allocate(cls, num_shapes: int = 1) -> "ModelBuffers":
+        S = int(num_shapes)
+        return cls(ti.ndarray(ti.i32, (NUM_JOINTS, 3)), ti.ndarray(mat4, (S, NUM_JOINTS)),
+                   ti.ndarray(ti.i32, (NUM_PRIMITIVES, 4)), ti.ndarray(mat4, (S, NUM_PRIMITIVES, 2)))
+
+    @property
+    def num_shapes(self) -> int:
+        return self.joint_fixed.shape[0]
 
     def upload(self, model: HandModel) -> None:
         self.joint_table.from_numpy(np.stack([model.joint_parent, model.joint_abduction_param,
                                               model.joint_flexion_param], axis=1).astype(np.int32))
-        self.joint_fixed.from_numpy(np.asarray(model.joint_fixed, np.float32))
+        S = self.num_shapes
+        self.joint_fixed.from_numpy(np.ascontiguousarray(np.broadcast_to(np.asarray(model.joint_fixed, np.float32),
+                                                                          (S, NUM_JOINTS, 4, 4))))
         self.set_primitives(model.primitive_kind, model.primitive_shape, model.primitive_joint, model.primitive_capped,
                             model.primitive_part)
 
     def set_primitives(self, kinds, shapes, joints, capped, parts) -> None:
         shapes = np.asarray(shapes, np.float64)
         self.prim_table.from_numpy(np.stack([joints, kinds, capped, parts], axis=1).astype(np.int32))
-        self.prim_shape.from_numpy(np.stack([shapes, np.linalg.inv(shapes)], axis=1).astype(np.float32))
+        both = np.stack([shapes, np.linalg.inv(shapes)], axis=1).astype(np.float32)
+        self.prim_shape.from_numpy(np.ascontiguousarray(np.broadcast_to(both, (self.num_shapes,) + both.shape)))
 
 
 class PoseBuffers(NamedTuple):

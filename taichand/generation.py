@@ -19,8 +19,8 @@ from .recombine import FingerRecombination, inject_loop, propose_loop
 
 
 @ti.kernel
-def generation_kernel(joint_table: I32_2D, joint_fixed: MAT4_1D, prim_table: I32_2D,
-                      prim_shape: MAT4_2D,
+def generation_kernel(joint_table: I32_2D, joint_fixed: MAT4_2D, prim_table: I32_2D,
+                      prim_shape: MAT4_3D,
                       poses: F32_2D, joints: MAT4_2D,
                       view_from_world: MAT4_1D, intrinsics: F32_2D,
                       quadric: MAT4_3D, zw_rows: VEC8_3D,

@@ -17,7 +17,8 @@ tables.
 Dimensions: an average adult right hand (hand length wrist-crease to middle tip about 190 mm,
 palm breadth about 84 mm), phalanx lengths rounded from the proportions reported in anthropometric
 studies of the hand (e.g. Buryanov & Kotiuk 2010; ANSUR-style hand length / breadth averages). They
-are model settings, not pose parameters: see ``HandModel(scale=..., finger_lengths=...)``.
+are model settings, not pose parameters: a :class:`taichand.shape.HandShape` (``HandModel(shape=...)``,
+``hand.json``), fitted to a user's hand by :mod:`taichand.calibrate`.
 """
 from __future__ import annotations
 
@@ -27,6 +28,7 @@ from typing import NamedTuple
 import numpy as np
 
 from . import pose as P
+from .shape import DEFAULT_RADII, PALM_CAP_FRACTION, WRIST_BELOW_PALM_FRACTION, HandShape
 
 SPHERE, CYLINDER = 0, 1
 NUM_PRIMITIVES = 36
@@ -88,30 +90,9 @@ _Z_TO_Y = rot_x(-np.pi / 2)
 
 
 # ----------------------------------------------------------------------------- model geometry
-@dataclass(frozen=True)
-class FingerGeometry:
-    base: tuple[float, float, float]  # base joint position in the hand frame (mm)
-    base_rotation: tuple[float, float, float]  # fixed Rz, Ry, Rx angles of the base frame (rad)
-    lengths: tuple[float, float, float]  # bone lengths (mm): base->middle, middle->distal, distal->tip
-    radii: tuple[float, float, float, float]  # radii (mm) at base, middle, distal joints and the tip
-    visible_first_bone: bool = True  # False for the thumb: its metacarpal lies inside the palm
-
-
-#: Average adult right hand, mm. The thumb's base joint is the CMC; its first bone (metacarpal)
-#: carries no primitive (the paper's thumb: 2 cones + 3 spheres), the others' base joint is the MCP.
-DEFAULT_FINGERS: dict[str, FingerGeometry] = {
-    "thumb": FingerGeometry((-24.0, -28.0, -6.0), (0.62, -0.8, 0.0), (44.0, 31.0, 27.0),
-                            (11.5, 10.5, 9.5, 8.5), visible_first_bone=False),
-    "index": FingerGeometry((-27.0, 46.0, 0.0), (0.10, 0.0, 0.0), (41.0, 24.0, 20.0), (9.5, 8.6, 7.8, 7.0)),
-    "middle": FingerGeometry((-8.0, 49.0, 0.0), (0.0, 0.0, 0.0), (45.0, 28.0, 21.0), (10.0, 9.0, 8.2, 7.2)),
-    "ring": FingerGeometry((11.0, 46.0, 0.0), (-0.08, 0.0, 0.0), (42.0, 27.0, 20.0), (9.5, 8.6, 7.8, 7.0)),
-    "little": FingerGeometry((28.0, 39.0, 0.0), (-0.18, 0.0, 0.0), (33.0, 19.0, 18.0), (8.5, 7.6, 7.0, 6.2)),
-}
-#: Palm: elliptic cylinder along y from PALM_Y[0] to PALM_Y[1], semi-axes (x, z), ellipsoid caps.
-PALM_HALF_WIDTH, PALM_HALF_THICKNESS = 42.0, 15.0
-PALM_Y = (-36.0, 36.0)
-PALM_CAP_HALF_LENGTH = 12.0
-WRIST_Y = -52.0
+#: Roles of a primitive in the shape recipe (``HandModel.primitive_recipe`` column 0): how the
+#: device table builder (:func:`taichand.fk.shape_tables_kernel`) makes its C from a shape.
+R_PALM, R_CAP_WRIST, R_CAP_KNUCKLES, R_SPHERE, R_CONE = range(5)
 
 
 class Primitive(NamedTuple):
@@ -123,16 +104,20 @@ class Primitive(NamedTuple):
 
 @dataclass
 class HandModel:
-    """The 36-primitive hand of the paper, with user-set size.
+    """The 36-primitive hand of the paper, with its dimensions as data.
 
     Args:
-        scale: global size factor (1 = the average adult hand above).
+        shape: the hand's dimensions (:class:`taichand.shape.HandShape`; default the average
+            adult right hand); ``HandShape.load("hand.json")`` reads a calibrated one.
+        scale: a further global size factor (1 = the shape as given).
         finger_lengths: per-finger length factors (thumb..little), multiplying bone lengths.
+    The thumb's base joint is the CMC; its first bone (metacarpal) carries no primitive (the
+    paper's thumb: 2 cones + 3 spheres); the other fingers' base joint is the MCP.
     """
 
     scale: float = 1.0
     finger_lengths: tuple[float, float, float, float, float] = (1.0, 1.0, 1.0, 1.0, 1.0)
-    fingers: dict = field(default_factory=lambda: dict(DEFAULT_FINGERS))
+    shape: HandShape = field(default_factory=HandShape)
 
     def __post_init__(self):
         s = float(self.scale)
@@ -141,36 +126,51 @@ class HandModel:
         fl = np.asarray(self.finger_lengths, dtype=np.float64)
         if fl.shape != (5,) or not np.all(np.isfinite(fl)) or np.any(fl <= 0):
             raise ValueError(f"HandModel.finger_lengths must be 5 positive numbers, got {self.finger_lengths!r}")
+        if not isinstance(self.shape, HandShape):
+            raise ValueError(f"HandModel.shape must be a HandShape, got {type(self.shape).__name__}")
+        #: The dimensions the tables are built from: ``shape`` with ``scale`` and ``finger_lengths`` folded in.
+        self.effective_shape = self.shape.scaled(s, fl) if (s != 1.0 or np.any(fl != 1.0)) else self.shape
         self._build_tables()
+
+    @classmethod
+    def from_shape(cls, shape: HandShape) -> "HandModel":
+        return cls(shape=shape)
+
+    @property
+    def size(self) -> float:
+        """The hand's overall size relative to the average hand (its global scale)."""
+        return self.effective_shape.scale
 
     # ------------------------------------------------------------------ tables
     def _build_tables(self):
-        s = float(self.scale)
-        fl = np.asarray(self.finger_lengths, dtype=np.float64)
+        sh = self.effective_shape
+        s = sh.scale
         joint_parent, joint_fixed, joint_abd, joint_flex = [-1], [np.eye(4)], [-1], [-1]
-        prim_names, prim_kind, prim_joint, prim_C = [], [], [], []
-        kp_joint, kp_local = [0], [np.array([0.0, WRIST_Y * s, 0.0])]
+        prim_names, prim_kind, prim_joint, prim_C, recipe = [], [], [], [], []
+        width, length, thickness = sh.palm
+        kp_joint, kp_local = [0], [np.array([0.0, -length * (0.5 + WRIST_BELOW_PALM_FRACTION) * s, 0.0])]
 
-        def add_prim(name, kind, joint, C):
+        def add_prim(name, kind, joint, C, role, finger=-1, index=0):
             prim_names.append(name)
             prim_kind.append(kind)
             prim_joint.append(joint)
             prim_C.append(C)
+            recipe.append((role, finger, index))
 
-        # Palm on the root joint.
-        y0, y1 = PALM_Y[0] * s, PALM_Y[1] * s
-        hw, ht, cap = PALM_HALF_WIDTH * s, PALM_HALF_THICKNESS * s, PALM_CAP_HALF_LENGTH * s
-        add_prim("palm", CYLINDER, 0, translation([0, y0, 0]) @ _Z_TO_Y @ shape_matrix(hw, ht, y1 - y0))
-        add_prim("palm_cap_wrist", SPHERE, 0, translation([0, y0, 0]) @ _Z_TO_Y @ shape_matrix(hw, ht, cap))
-        add_prim("palm_cap_knuckles", SPHERE, 0, translation([0, y1, 0]) @ _Z_TO_Y @ shape_matrix(hw, ht, cap))
+        # Palm on the root joint: an elliptic cylinder along y with ellipsoid caps.
+        y0, y1 = -0.5 * length * s, 0.5 * length * s
+        hw, ht, cap = 0.5 * width * s, 0.5 * thickness * s, PALM_CAP_FRACTION * length * s
+        add_prim("palm", CYLINDER, 0, translation([0, y0, 0]) @ _Z_TO_Y @ shape_matrix(hw, ht, y1 - y0), R_PALM)
+        add_prim("palm_cap_wrist", SPHERE, 0, translation([0, y0, 0]) @ _Z_TO_Y @ shape_matrix(hw, ht, cap), R_CAP_WRIST)
+        add_prim("palm_cap_knuckles", SPHERE, 0, translation([0, y1, 0]) @ _Z_TO_Y @ shape_matrix(hw, ht, cap),
+                 R_CAP_KNUCKLES)
 
         for fi, fname in enumerate(P.FINGERS):
-            g = self.fingers[fname]
-            L = np.asarray(g.lengths) * s * fl[fi]
-            r = np.asarray(g.radii) * s
+            L = np.asarray(sh.lengths[fi]) * s
+            r = np.asarray(DEFAULT_RADII[fi]) * sh.radius_scale[fi] * s
             params = P.finger_slice(fname).start  # base flexion, base abduction, middle, distal
-            rz, ry, rx = g.base_rotation
-            base_fixed = translation(np.asarray(g.base) * s) @ rot_z(rz) @ rot_y(ry) @ rot_x(rx)
+            rz, ry, rx = sh.base_rotations[fi]
+            base_fixed = translation(np.asarray(sh.bases[fi]) * s) @ rot_z(rz) @ rot_y(ry) @ rot_x(rx)
             j0 = len(joint_parent)
             joint_parent += [0, j0, j0 + 1]
             joint_fixed += [base_fixed, translation([0, L[0], 0]), translation([0, L[1], 0])]
@@ -182,16 +182,16 @@ class HandModel:
             # Bones: (joint, length, radius at start, radius at end); the tip sphere sits one tip
             # radius short of the bone end so the finger ends at the tip keypoint.
             tip_len = max(L[2] - r[3], 1e-3)
-            bones = [(j0, L[0], r[0], r[1]), (j0 + 1, L[1], r[1], r[2]), (j0 + 2, tip_len, r[2], r[3])]
-            sphere_at = [(j0, 0.0, r[0]), (j0 + 1, 0.0, r[1]), (j0 + 2, 0.0, r[2]), (j0 + 2, tip_len, r[3])]
-            if not g.visible_first_bone:
+            bones = [(0, j0, L[0], r[0], r[1]), (1, j0 + 1, L[1], r[1], r[2]), (2, j0 + 2, tip_len, r[2], r[3])]
+            sphere_at = [(0, j0, 0.0, r[0]), (1, j0 + 1, 0.0, r[1]), (2, j0 + 2, 0.0, r[2]), (3, j0 + 2, tip_len, r[3])]
+            if fname == "thumb":  # its metacarpal lies inside the palm
                 bones = bones[1:]
                 sphere_at = sphere_at[1:]
-            for k, (sj, off, rad) in enumerate(sphere_at):
-                add_prim(f"{fname}_sphere{k}", SPHERE, sj,
-                         translation([0, off, 0]) @ shape_matrix(rad, rad, rad))
-            for k, (bj, length, ra, rb) in enumerate(bones):
-                add_prim(f"{fname}_cone{k}", CYLINDER, bj, _Z_TO_Y @ shape_matrix(ra, ra, length, rb / ra))
+            for k, (idx, sj, off, rad) in enumerate(sphere_at):
+                add_prim(f"{fname}_sphere{k}", SPHERE, sj, translation([0, off, 0]) @ shape_matrix(rad, rad, rad),
+                         R_SPHERE, fi, idx)
+            for k, (idx, bj, blen, ra, rb) in enumerate(bones):
+                add_prim(f"{fname}_cone{k}", CYLINDER, bj, _Z_TO_Y @ shape_matrix(ra, ra, blen, rb / ra), R_CONE, fi, idx)
 
         assert len(joint_parent) == NUM_JOINTS and len(prim_C) == NUM_PRIMITIVES
         self.joint_parent = np.array(joint_parent, dtype=np.int32)
@@ -201,6 +201,8 @@ class HandModel:
         self.primitive_names = tuple(prim_names)
         self.primitive_kind = np.array(prim_kind, dtype=np.int32)
         self.primitive_joint = np.array(prim_joint, dtype=np.int32)
+        #: (K, 3) i32 role (R_*), finger (-1 palm) and radius / bone index: how C follows from a shape.
+        self.primitive_recipe = np.array(recipe, dtype=np.int32)
         # Part of each primitive: 0 = palm, 1 + i = finger i (thumb..little), 3 joints per finger.
         self.primitive_part = np.where(self.primitive_joint == 0, 0, (self.primitive_joint - 1) // 3 + 1).astype(np.int32)
         self.primitive_shape = np.array(prim_C)  # C = T_local . Ts, (36, 4, 4)

@@ -9,7 +9,9 @@ Dataset layout::
     <dataset>/<camera>/depth/000000.png ...     # optional 16-bit depth: mm of z along the camera's
                                                 # optical axis, 0 = no measurement, registered to rgb/
     <dataset>/init_pose.json                    # optional {"pose": [27 numbers]}
-    <dataset>/groundtruth.json                  # optional {"poses": [[27] ...]} or {"keypoints": [[[x,y,z] x 21] ...]}
+    <dataset>/groundtruth.json                  # optional {"poses": [[27] ...]} and / or {"keypoints": [[[x,y,z] x 21] ...]},
+                                                # {"reference_points": [[[x,y,z] x 6] ...]} (fingertips + palm centre)
+    <dataset>/hand_true.json                    # optional: the true hand shape (synthetic data; HandShape.save format)
 
 A camera needs rgb or mask; every camera must have the same number of frames. A rig may mix
 cameras with and without depth.
@@ -167,17 +169,20 @@ class Dataset:
         if d is None:
             return None
         path = self.root / "groundtruth.json"
-        if "poses" in d:
-            a = np.asarray(d["poses"], np.float64)
-            if a.shape != (self.num_frames, P.NUM_PARAMS):
-                raise DatasetError(f"{path}: 'poses' must be {self.num_frames} x {P.NUM_PARAMS}, got {a.shape}")
-            return {"poses": a}
-        if "keypoints" in d:
-            a = np.asarray(d["keypoints"], np.float64)
-            if a.shape != (self.num_frames, 21, 3):
-                raise DatasetError(f"{path}: 'keypoints' must be {self.num_frames} x 21 x 3, got {a.shape}")
-            return {"keypoints": a}
-        raise DatasetError(f"{path}: needs 'poses' or 'keypoints'")
+        out = {}
+        for key, shape in (("poses", (self.num_frames, P.NUM_PARAMS)), ("keypoints", (self.num_frames, 21, 3)),
+                           ("reference_points", (self.num_frames, 6, 3))):
+            if key in d:
+                try:
+                    a = np.asarray(d[key], np.float64)
+                except (ValueError, TypeError):
+                    raise DatasetError(f"{path}: '{key}' is not an array of numbers") from None
+                if a.shape != shape or not np.isfinite(a).all():
+                    raise DatasetError(f"{path}: '{key}' must be finite, {' x '.join(map(str, shape))}, got {a.shape}")
+                out[key] = a
+        if "poses" not in out and "keypoints" not in out:
+            raise DatasetError(f"{path}: needs 'poses' or 'keypoints'")
+        return out
 
     def frame(self, n: int) -> Multiframe:
         if not 0 <= n < self.num_frames:
@@ -275,9 +280,18 @@ class DatasetWriter:
             if edges is not None:
                 cv2.imwrite(str(d / "edges" / f"{n:06d}.png"), (edges[v] > 0).astype(np.uint8) * 255)
 
-    def finish(self, poses=None, init_pose=None) -> None:
-        if poses is not None:
-            (self.root / "groundtruth.json").write_text(json.dumps({"poses": np.asarray(poses).tolist()}))
+    def finish(self, poses=None, init_pose=None, keypoints=None, reference_points=None, hand_shape=None) -> None:
+        """Ground truth: poses (F, 27), and for a hand whose shape is not the tracker's default its
+        keypoints (F, 21, 3) and reference points (F, 6, 3) and the shape itself (hand_true.json)."""
+        truth = {}
+        for key, value in (("poses", poses), ("keypoints", keypoints), ("reference_points", reference_points)):
+            if value is not None:
+                value = np.asarray(value, np.float64)
+                truth[key] = (value if key == "poses" else np.round(value, 4)).tolist()  # points: 0.1 um is plenty
+        if truth:
+            (self.root / "groundtruth.json").write_text(json.dumps(truth))
+        if hand_shape is not None:
+            hand_shape.save(self.root / "hand_true.json")
         if init_pose is not None:
             (self.root / "init_pose.json").write_text(json.dumps({"pose": np.asarray(init_pose).tolist()}))
 

@@ -36,11 +36,16 @@ FINGERTIPS = [4, 8, 12, 16, 20]
 
 def frame_error(model, estimate, truth: dict | None, n: int):
     """(true keypoints (21, 3) or None, error mm or None, which points) of multiframe ``n``
-    against a source's ground truth (``{"poses": (F, 27)}`` or ``{"keypoints": (F, 21, 3)}``):
-    the paper's fingertips + palm centre from poses; from keypoints only the fingertips (the palm
-    centre is not among them)."""
+    against a source's ground truth (``poses`` (F, 27), ``keypoints`` (F, 21, 3),
+    ``reference_points`` (F, 6, 3)): the paper's fingertips + palm centre from the true reference
+    points where given (a hand of another shape than ``model``'s), else from the true poses
+    through ``model``; from keypoints alone only the fingertips (the palm centre is not among them)."""
     if truth is None:
         return None, None, None
+    if "reference_points" in truth:
+        kp = truth["keypoints"][n] if "keypoints" in truth else None
+        err = float(point_errors(estimate.reference_points, truth["reference_points"][n]).mean())
+        return kp, err, "fingertips + palm centre"
     if "poses" in truth:
         pose = truth["poses"][n]
         err = float(point_errors(estimate.reference_points, model.reference_points(pose)).mean())

@@ -114,8 +114,9 @@ def setup_loops(model: ti.template(), joints: ti.template(), views: ti.template(
     loops of the calling kernel). Reads ``joints`` (P, 16); writes ``r``'s set-up buffers."""
     P, V, H, W = r.dims[0], r.dims[1], r.dims[2], r.dims[3]
     for p, v, k in ti.ndrange(P, V, K_PRIM):
+        s = p % model.prim_shape.shape[0]
         G = views.view_from_world[v] @ joints[p, model.prim_table[k, K_JOINT]]
-        Tinv = model.prim_shape[k, 1] @ rigid_inverse(G)
+        Tinv = model.prim_shape[s, k, 1] @ rigid_inverse(G)
         cylinder = model.prim_table[k, K_KIND] == CYLINDER
         r.quadric[p, v, k] = quadric_form(Tinv, 0.0 if cylinder else 1.0)
         r.zw_rows[p, v, k] = ti.Vector([Tinv[2, 0], Tinv[2, 1], Tinv[2, 2], Tinv[2, 3],
@@ -123,7 +124,7 @@ def setup_loops(model: ti.template(), joints: ti.template(), views: ti.template(
         # Screen box: exact for an ellipsoid, from its dual quadric; a frustum is the convex hull
         # of its two end discs (flat ellipsoids: the unit frame's z column zeroed, moved to z = end),
         # so its box is the union of theirs. One loop, so the box code is compiled once.
-        Tcam = G @ model.prim_shape[k, 0]
+        Tcam = G @ model.prim_shape[s, k, 0]
         box = ti.Vector([INF, -INF, INF, -INF], ti.f32)
         n_ends = 2 if cylinder else 1
         n_front, n_behind = 0, 0
@@ -370,8 +371,8 @@ def render_loops(model: ti.template(), views: ti.template(), r: ti.template(), n
 
 
 @ti.kernel
-def render_kernel(joint_table: I32_2D, joint_fixed: MAT4_1D,
-                  prim_table: I32_2D, prim_shape: MAT4_2D,
+def render_kernel(joint_table: I32_2D, joint_fixed: MAT4_2D,
+                  prim_table: I32_2D, prim_shape: MAT4_3D,
                   poses: F32_2D, joints: MAT4_2D,
                   view_from_world: MAT4_1D, intrinsics: F32_2D,
                   quadric: MAT4_3D, zw_rows: VEC8_3D,

@@ -223,6 +223,15 @@ class Tracker:
         self._good_scores: list[float] = []  # E per seeing view of the last good frames
         self._bad = 0
 
+    def set_model(self, model: HandModel) -> None:
+        """Track on with another hand model (a calibrated shape, say): the tables are uploaded,
+        nothing is compiled again."""
+        self.model = model
+        for engine in (self.engine, self._wide):
+            if engine is not None:
+                engine.renderer.kin.set_model(model)
+        self._roi_joints = None
+
     # ------------------------------------------------------------------ observations
     def observe(self, images=None, masks=None, edges=None, skin: SkinSettings = SkinSettings(),
                 edge: EdgeSettings = EdgeSettings(), depths=None) -> list[Observation]:
@@ -454,7 +463,7 @@ class Tracker:
         else:  # one view: depth from the blob's size against a typical hand extent
             cam, (u, v) = cams[0], cents[0]
             size = [b for b in boxes if b is not None][0][2]
-            z = cam.K[0, 0] * 200.0 * self.model.scale / size
+            z = cam.K[0, 0] * 200.0 * self.model.size / size
             ray = np.linalg.solve(cam.K, [u, v, 1.0])
             position = cam.R.T @ (ray * z - cam.t)
         shape = (self.engine.sampler.Hmax, self.engine.sampler.Wmax)
@@ -497,6 +506,15 @@ class Tracker:
         timings["total"] = time.perf_counter() - t_start
         return Estimate(frame, pose, None if score is None else float(score), kp, ref, np.asarray(history), timings, status,
                         boxes)
+
+    def tile_buffers(self):
+        """(ViewBuffers, ObservationBuffers) on the device of the last step's final optimization
+        (its tile cameras and observation tiles; overwritten by the next step), or None when
+        the last step scored nothing."""
+        if self._last_tiles is None:
+            return None
+        engine = self._last_tiles[0]
+        return engine.renderer.views, engine.objective.obs
 
     def observation_tiles(self) -> Tiles | None:
         """The observation tiles the last step's final optimization compared against, read back

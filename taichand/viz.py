@@ -235,6 +235,31 @@ class RerunLogger:
     def set_frame(self, frame: int) -> None:
         rr.set_time("frame", sequence=int(frame), recording=self.rec)
 
+    def set_model(self, model: HandModel) -> None:
+        """Draw the hand with another model from now on (a calibrated shape)."""
+        self.model = model
+
+    def log_calibration(self, result, model: HandModel, hand_json: str) -> None:
+        """A calibration (:class:`taichand.calibrate.CalibrationResult`), static: the fitted hand
+        at rest in its own frame (``calibration/hand``), its hand.json, and the summed E per
+        round on the ``calibration_round`` timeline."""
+        from . import pose as P
+
+        rest = P.rest_pose()
+        kp = model.keypoints(rest)
+        self._log("calibration/hand/skeleton", rr.LineStrips3D([kp[s] for s in SKELETON], colors=ESTIMATE_COLOUR,
+                                                                radii=1.5), static=True)
+        v, t, c = self.primitives_mesh(rest)
+        self._log("calibration/hand/primitives", rr.Mesh3D(vertex_positions=v, triangle_indices=t, vertex_colors=c),
+                  static=True)
+        self._log("calibration/hand_json", rr.TextDocument(hand_json, media_type=rr.MediaType.TEXT), static=True)
+        rr.set_time("calibration_round", sequence=0, recording=self.rec)
+        self._log("calibration/E", rr.Scalars(result.initial_E))
+        for h in result.history:
+            rr.set_time("calibration_round", sequence=h["round"] + 1, recording=self.rec)
+            self._log("calibration/E", rr.Scalars(h["E_after_poses"]))
+        rr.reset_time(recording=self.rec)
+
     def primitives_mesh(self, pose) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """World-space triangle mesh of the posed model: vertices, triangles, colours."""
         T = self.model.primitive_transforms(pose)
@@ -365,6 +390,11 @@ class FrameRecorder:
         self.preview = TileRenderer(model, 1, len(logger.rig), s.tile)
         self.edges = EdgeDetector(self.preview, s.objective)
         self.done = 0
+
+    def set_model(self, model: HandModel) -> None:
+        """Render and draw the estimate with another model from now on."""
+        self.preview.kin.set_model(model)
+        self.logger.set_model(model)
 
     def log_frame(self, estimate, images=None, depths=None, truth_keypoints=None, error_mm=None, fps=None) -> None:
         """One multiframe: ``images`` / ``depths`` per camera (None entries allowed), the true

@@ -1,0 +1,145 @@
+"""Hand-shape study (docs/design.md, "Hand shape"): calibration on hands that are not the default.
+
+For each random hand (HandShape.random with seed h, the ranges of apps.synth --hand random) and
+each rig (the 8-camera ring, or its complementary subsets of fewer views), on the synthetic motion
+rendered with that hand:
+  1. calibrate (taichand.calibrate) on the first --calib-frames multiframes from the true first pose;
+  2. track --frames multiframes three times from the true first pose, with the default model, the
+     calibrated model and the true model, at --particles x --generations.
+Reported per run: the recovered shape's bone-length and base-position errors (mm), the tracking
+error (fingertips + palm centre, mm) of each model, the thumb tip's error against the mean of the
+other four tips, and the wall times. Writes results.json, results.csv and table.md into --out.
+
+Example:
+  python -m apps.shape_study --hands 0 1 2 3 4 --views 8 2 --out recordings/experiments/shape
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def shape_errors(fit, true) -> dict:
+    dl = np.abs(fit.bone_lengths_mm() - true.bone_lengths_mm())
+    db = np.linalg.norm(fit.base_positions_mm() - true.base_positions_mm(), axis=1)
+    return {"bone_mean_mm": float(dl.mean()), "bone_max_mm": float(dl.max()), "base_mean_mm": float(db.mean()),
+            "base_max_mm": float(db.max()), "thumb_base_mm": float(db[0]),
+            "bone_err_per_finger_mm": dl.max(axis=1).round(2).tolist(), "base_err_per_finger_mm": db.round(2).tolist()}
+
+
+def track(model, rig, clip, init, truth_ref, settings, label):
+    from tqdm import tqdm
+
+    from taichand.tracker import Tracker
+
+    tr = Tracker(model, rig, settings, init_pose=init)
+    est = []
+    t0 = time.perf_counter()
+    for obs in tqdm(clip, desc=label, unit="frame", leave=False):
+        est.append(tr.step(obs).reference_points)
+    wall = time.perf_counter() - t0
+    d = np.linalg.norm(np.array(est) - truth_ref, axis=-1)  # (F, 6): five tips, palm centre
+    return {"error_mm": float(d.mean()), "thumb_tip_mm": float(d[:, 0].mean()),
+            "other_tips_mm": float(d[:, 1:5].mean()), "per_point_mm": d.mean(axis=0).round(2).tolist(), "fps": len(clip) / wall}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m apps.shape_study", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--hands", type=int, nargs="+", default=[0, 1, 2, 3, 4], help="random hand seeds (default 0..4)")
+    p.add_argument("--views", type=int, nargs="+", default=[8, 2], help="rigs: cameras of the 8-ring (default 8 2)")
+    p.add_argument("--frames", type=int, default=90, help="multiframes tracked per model (default 90)")
+    p.add_argument("--calib-frames", type=int, default=30, help="the first multiframes calibration reads (default 30)")
+    p.add_argument("--calib-every", type=int, default=3, help="calibration uses every k-th of them (default 3)")
+    p.add_argument("--rounds", type=int, default=3, help="calibration rounds (default 3)")
+    p.add_argument("--particles", type=int, default=64)
+    p.add_argument("--generations", type=int, default=25)
+    p.add_argument("--out", type=Path, default=Path("recordings/experiments/shape"))
+    p.add_argument("--arch", default=None, help="Taichi backend (default: $TAICHAND_ARCH or auto)")
+    args = p.parse_args(argv)
+    if (args.frames < 2 or args.calib_frames < 2 or not all(1 <= v <= 8 for v in args.views) or args.calib_every < 1
+            or args.rounds < 1):
+        print("error: need --frames, --calib-frames >= 2, views in 1..8, --calib-every, --rounds >= 1", file=sys.stderr)
+        return 2
+
+    import taichand
+    from taichand.calibrate import CalibrationSettings, Calibrator
+    from taichand.hand import HandModel
+    from taichand.shape import HandShape
+    from taichand.synth import SyntheticSequence, default_rig
+    from taichand.tracker import TrackerSettings
+
+    arch = taichand.init(args.arch)
+    args.out.mkdir(parents=True, exist_ok=True)
+    settings = TrackerSettings(particles=args.particles, generations=args.generations)
+    rows = []
+    n_render = max(args.frames, args.calib_frames)
+    for h in args.hands:
+        true = HandShape.random(np.random.default_rng([h, 15]))  # = apps.synth --hand random --seed h
+        true_model = HandModel(shape=true)
+        for V in args.views:
+            rig = default_rig(V)
+            seq = SyntheticSequence(true_model, rig, num_frames=n_render)
+            clip = [seq.frame(n).observations for n in range(n_render)]
+            truth_ref = true_model.reference_points(seq.poses[:args.frames])
+            t0 = time.perf_counter()
+            res = Calibrator(rig, settings, CalibrationSettings(rounds=args.rounds, every=args.calib_every)).fit(
+                clip[:args.calib_frames], seq.poses[0])
+            calib_s = time.perf_counter() - t0
+            row = {"hand": h, "views": V, "arch": arch, "frames": args.frames, "calib_frames": len(res.frames),
+                   "calib_s": calib_s, "hand_length_mm": true.hand_length_mm(),
+                   "default": shape_errors(HandShape(), true), "calibrated": shape_errors(res.shape, true),
+                   "calibration_E": [res.initial_E] + [r["E_after_poses"] for r in res.history]}
+            res.shape.save(args.out / f"hand{h}_V{V}.json")
+            for name, model in (("track_default", HandModel()), ("track_calibrated", HandModel(shape=res.shape)),
+                                ("track_true", true_model)):
+                row[name] = track(model, rig, clip[:args.frames], seq.poses[0], truth_ref, settings, f"hand {h} V{V} {name}")
+            rows.append(row)
+            c, t = row["calibrated"], row
+            print(f"hand {h} V={V}: bones {row['default']['bone_mean_mm']:.2f} -> {c['bone_mean_mm']:.2f} mm (max "
+                  f"{c['bone_max_mm']:.2f}), bases {row['default']['base_mean_mm']:.2f} -> {c['base_mean_mm']:.2f} mm; "
+                  f"tracking default {t['track_default']['error_mm']:.2f}, calibrated {t['track_calibrated']['error_mm']:.2f}, "
+                  f"true {t['track_true']['error_mm']:.2f} mm; calibration {calib_s:.0f} s", flush=True)
+            write(args.out, rows)
+    return 0
+
+
+def write(out: Path, rows) -> None:
+    (out / "results.json").write_text(json.dumps(rows, indent=1))
+    flat = []
+    for r in rows:
+        f = {k: r[k] for k in ("hand", "views", "arch", "frames", "calib_frames", "calib_s", "hand_length_mm")}
+        for part in ("default", "calibrated"):
+            for k in ("bone_mean_mm", "bone_max_mm", "base_mean_mm", "base_max_mm", "thumb_base_mm"):
+                f[f"{part}_{k}"] = r[part][k]
+        for t in ("track_default", "track_calibrated", "track_true"):
+            for k in ("error_mm", "thumb_tip_mm", "other_tips_mm", "fps"):
+                f[f"{t}_{k}"] = r[t][k]
+        flat.append(f)
+    with open(out / "results.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(flat[0]))
+        w.writeheader()
+        w.writerows(flat)
+    md = ["| hand | views | bones default -> calibrated (mean / max, mm) | bases default -> calibrated (mean / max, mm) "
+          "| tracking default / calibrated / true (mm) | calibrated / true | thumb tip / other tips, calibrated (mm) "
+          "| calibration (s) |",
+          "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for r in rows:
+        d, c = r["default"], r["calibrated"]
+        td, tc, tt = (r[k]["error_mm"] for k in ("track_default", "track_calibrated", "track_true"))
+        md.append(f"| {r['hand']} | {r['views']} | {d['bone_mean_mm']:.2f} / {d['bone_max_mm']:.2f} -> {c['bone_mean_mm']:.2f} / "
+                  f"{c['bone_max_mm']:.2f} | {d['base_mean_mm']:.2f} / {d['base_max_mm']:.2f} -> {c['base_mean_mm']:.2f} / "
+                  f"{c['base_max_mm']:.2f} | {td:.2f} / {tc:.2f} / {tt:.2f} | {tc / tt:.2f} | "
+                  f"{r['track_calibrated']['thumb_tip_mm']:.2f} / {r['track_calibrated']['other_tips_mm']:.2f} | "
+                  f"{r['calib_s']:.0f} |")
+    (out / "table.md").write_text("\n".join(md) + "\n")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,329 @@
+"""Hand shape from the data: fit a :class:`~taichand.shape.HandShape` to the hand in front of the cameras.
+
+Alternating search over the shape and the poses of N calibration multiframes (docs/design.md,
+"Hand shape"):
+
+1. track the clip with the starting shape (the tracker as it is, any poses);
+2. shape step: a PSO over the shape vector with the N poses fixed, minimizing
+   sum_n E(pose_n, shape) against the N frames' observation tiles; one particle is one shape,
+   rendered through the same batched kernels with per-particle model tables built on the
+   device (:func:`taichand.fk.shape_tables_kernel`), so nothing returns to the host between
+   generations (the host loops over frames, never over particles or pixels);
+3. pose step: each frame's pose re-fitted with the new shape (the tracker's per-frame PSO,
+   started from that frame's pose);
+4. repeat 2-3 ``rounds`` times.
+
+``search="groups"`` runs the shape step as one small swarm per part (palm, then each finger,
+the others fixed); ``"all"`` as one swarm over every free parameter with the same number of
+evaluations. Both are alternating searches; a single swarm over shape and all N poses at once
+(54 + 27 N dimensions) is not offered: PSO at 64 particles does not converge in hundreds of
+dimensions.
+"""
+
+import time
+from dataclasses import dataclass, replace
+from typing import Callable, NamedTuple, Sequence
+
+import numpy as np
+import taichi as ti
+
+from .buffers import F32_1D, F32_2D, F32_3D, ObservationBuffers, ViewBuffers
+from .camera import CameraRig
+from .cues import Observation
+from .fk import BatchedKinematics
+from .hand import HandModel
+from .objective import Objective, evaluate_kernel, evaluation_args
+from . import pose as P
+from .pose import NUM_PARAMS
+from .pso import PSOSettings, Swarm
+from .render import TileRenderer
+from .shape import FINGERS, NUM_SHAPE, HandShape, group_indices, search_bounds
+from .tracker import LOST, Tracker, TrackerSettings
+
+SEARCHES = ("groups", "all")
+
+
+@dataclass(frozen=True)
+class CalibrationSettings:
+    """rounds: shape step + pose step repetitions. particles x generations: each shape swarm's
+    budget (per group with search="groups"; "all" gets generations x 6). candidates: poses per
+    frame and shape in the profile objective (:class:`ShapeSearch`; 1 = poses held fixed),
+    perturbed by candidate_sigma x the paper's sampling sigma. every: use every k-th
+    tracked multiframe of the clip (consecutive frames see nearly the same pose). sigma_fraction:
+    the initial spread, as a fraction of each parameter's search range. lengths ... radius: the
+    search box around the starting shape (:func:`taichand.shape.search_bounds`)."""
+
+    rounds: int = 3
+    particles: int = 24
+    generations: int = 15
+    candidates: int = 8
+    candidate_sigma: float = 0.5
+    search: str = "groups"
+    every: int = 3
+    sigma_fraction: float = 0.1
+    seed: int = 0
+    lengths: float = 0.25
+    finger_base_mm: float = 12.0
+    thumb_base_mm: float = 15.0
+    thumb_rotation: float = 0.35
+    palm: float = 0.15
+    radius: float = 0.25
+    pso: PSOSettings = PSOSettings()
+
+    def __post_init__(self):
+        for name in ("rounds", "particles", "generations", "every", "candidates"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, np.integer)) or v < 1:
+                raise ValueError(f"CalibrationSettings.{name} must be a positive integer, got {v!r}")
+        if self.search not in SEARCHES:
+            raise ValueError(f"CalibrationSettings.search must be one of {SEARCHES}, got {self.search!r}")
+        if not (np.isfinite(self.candidate_sigma) and self.candidate_sigma >= 0):
+            raise ValueError(f"CalibrationSettings.candidate_sigma must be >= 0, got {self.candidate_sigma!r}")
+        if not 0 < self.sigma_fraction <= 1:
+            raise ValueError(f"CalibrationSettings.sigma_fraction must be in (0, 1], got {self.sigma_fraction!r}")
+
+    def bounds(self, shape: HandShape) -> tuple[np.ndarray, np.ndarray]:
+        return search_bounds(shape, self.lengths, self.finger_base_mm, self.thumb_base_mm, self.thumb_rotation,
+                             self.palm, self.radius)
+
+
+class CalibrationResult(NamedTuple):
+    """shape: the fitted hand. poses: (N, 27) the calibration frames' poses with it. frames: (N,)
+    their indices in the clip. history: per round, the summed E of the N frames after the shape
+    step (on the previous poses' tiles) and after the pose step. initial_E: the sum with the
+    starting shape. seconds: wall time."""
+
+    shape: HandShape
+    poses: np.ndarray
+    frames: np.ndarray
+    history: list
+    initial_E: float
+    seconds: float
+
+
+@ti.kernel
+def _candidate_poses(candidates: F32_3D, n: ti.i32, out: F32_2D):
+    """Pose k S + s = frame n's candidate k (the batch is K candidates x S shapes)."""
+    S = out.shape[0] // candidates.shape[1]
+    for p, d in ti.ndrange(out.shape[0], NUM_PARAMS):
+        out[p, d] = candidates[n, p // S, d]
+
+
+@ti.kernel
+def _accumulate_min(total: F32_1D, E: F32_1D):
+    """total[s] += min over the K candidates of E[k S + s]."""
+    S = total.shape[0]
+    for s in range(S):
+        m = E[s]
+        for k in range(1, E.shape[0] // S):
+            m = ti.min(m, E[k * S + s])
+        total[s] += m
+
+
+class _FrameTiles(NamedTuple):
+    views: ViewBuffers
+    obs: ObservationBuffers
+
+
+class ShapeSearch:
+    """The shape step: a swarm whose particles are hand shapes, each scored by its profile
+    objective over the calibration frames, sum_n min_k E(candidate_nk, shape), against fixed
+    observation tiles (one set per frame, on the device).
+
+    The K candidate poses of frame n are its pose (k = 0) and K - 1 fixed perturbations of the
+    parameters the searched group moves with (a finger's four angles; the global pose for the
+    palm). With the poses held exactly (K = 1) a shape change that the pose would absorb scores
+    worse than no change, and the alternation stalls (measured: the thumb's base never moved);
+    the minimum over candidates lets each frame's pose follow the shape, frame by frame, in the
+    same batch. The candidates are fixed during a swarm run, so scores compare across generations.
+
+    Args:
+        model: the starting model (its tables' structure; the shapes come from the swarm).
+        num_views, tile: the rig's views and the tracker's tile size (the tiles are its).
+        particles: S shapes per generation. candidates: K poses per frame and shape.
+        settings: the tracker's (E's settings).
+    """
+
+    def __init__(self, model: HandModel, num_views: int, tile: int, particles: int, settings: TrackerSettings,
+                 max_generations: int, candidates: int = 1):
+        self.P, self.K = int(particles), int(candidates)
+        kin = BatchedKinematics(model, self.P * self.K, num_shapes=self.P)
+        self.renderer = TileRenderer(model, self.P * self.K, num_views, tile, kinematics=kin)
+        self.objective = Objective(self.renderer, replace(settings.objective, part_sums=False))
+        self.total = ti.ndarray(ti.f32, (self.P,))
+        self.max_generations = int(max_generations)
+        self.frames: list[_FrameTiles] = []
+        self._poses = None
+
+    def set_frame(self, i: int, tiles: tuple[ViewBuffers, ObservationBuffers]) -> None:
+        """Copy frame i's tile cameras and observation tiles (device to device; i = the number of
+        frames so far appends one)."""
+        if i == len(self.frames):
+            V, S = self.renderer.V, self.renderer.H
+            self.frames.append(_FrameTiles(ViewBuffers.allocate(V), ObservationBuffers.allocate(V, S, S)))
+        views, obs = tiles
+        for a, b in zip(tuple(self.frames[i].views) + tuple(self.frames[i].obs), tuple(views) + tuple(obs)):
+            a.copy_from(b)
+
+    def set_poses(self, poses, candidates=None) -> None:
+        """The frames' poses (N, 27) and optionally their candidates (N, K, 27) (default: the
+        pose itself K times), uploaded."""
+        poses = np.asarray(poses, np.float32)
+        if poses.shape != (len(self.frames), NUM_PARAMS):
+            raise ValueError(f"poses must be ({len(self.frames)}, {NUM_PARAMS}), got {poses.shape}")
+        cand = np.repeat(poses[:, None], self.K, axis=1) if candidates is None else np.asarray(candidates, np.float32)
+        if cand.shape != (len(self.frames), self.K, NUM_PARAMS):
+            raise ValueError(f"candidates must be ({len(self.frames)}, {self.K}, {NUM_PARAMS}), got {cand.shape}")
+        self._poses = ti.ndarray(ti.f32, cand.shape)
+        self._poses.from_numpy(np.ascontiguousarray(cand))
+
+    def candidates(self, poses, group: str, sigma_scale: float, seed: int) -> np.ndarray:
+        """(N, K, 27) candidates of :meth:`set_poses` for a group: k = 0 the pose, the others
+        the pose plus N(0, (sigma_scale x the paper's sigma)^2) on the group's pose parameters
+        (a finger's four angles; position and orientation for the palm), clipped to the bounds."""
+        poses = np.asarray(poses, np.float64)
+        if group == "all":
+            idx = np.arange(NUM_PARAMS)
+        elif group == "palm":
+            idx = np.arange(7)
+        else:
+            idx = np.arange(P.finger_slice(group).start, P.finger_slice(group).stop)
+        rng = np.random.default_rng(seed)
+        out = np.repeat(poses[:, None], self.K, axis=1)
+        noise = rng.normal(size=(len(poses), self.K - 1, len(idx))) * (sigma_scale * P.DEFAULT_SIGMA[idx])
+        out[:, 1:, idx] += noise
+        out = P.clip_to_bounds(out)
+        q = out[..., 3:7]
+        out[..., 3:7] = q / np.linalg.norm(q, axis=-1, keepdims=True)
+        return out
+
+    def evaluate(self, shapes) -> None:
+        """Summed E over the frames of every particle's shape (``shapes``: a (P, NUM_SHAPE)
+        device array); the sums in ``self.total``."""
+        r, obj = self.renderer, self.objective
+        r.kin.set_shapes(shapes)
+        self.total.fill(0.0)
+        cull, bins = r.resolve(None, None)
+        for n, f in enumerate(self.frames):
+            _candidate_poses(self._poses, n, r.kin.poses)
+            evaluate_kernel(*evaluation_args(r.kin.tables, r.kin.batch, f.views, r.raster, f.obs, obj.result, obj.params),
+                            cull, bins, False)
+            _accumulate_min(self.total, obj.result.E)
+
+    def score(self, shape: HandShape) -> float:
+        """Summed profile E of one shape (every particle set to it)."""
+        x = np.repeat(shape.to_vector()[None].astype(np.float32), self.P, axis=0)
+        self.evaluate(x)
+        return float(self.total.to_numpy()[0])
+
+    def run(self, start: HandShape, lower, upper, generations: int, seed: int, sigma_fraction: float,
+            pso: PSOSettings) -> tuple[HandShape, float]:
+        """One swarm in the box [lower, upper] (fixed where lower == upper) started around
+        ``start`` (particle 0 = ``start``, so the result never scores worse). Returns the best
+        shape and its summed E."""
+        lo, hi = np.asarray(lower, np.float64), np.asarray(upper, np.float64)
+        c = np.clip(start.to_vector(), lo, hi)
+        sw = Swarm(self.P, NUM_SHAPE, lo, hi, pso, max_generations=max(generations, 1))
+        sw.reset_around(c, sigma_fraction * (hi - lo), seed)
+        for g in range(generations):
+            self.evaluate(sw.x)
+            sw.tell(self.total)
+            if g < generations - 1:
+                sw.step()
+        res = sw.result()
+        return HandShape.from_vector(res.x), res.score
+
+
+def _tile_buffers(tracker: Tracker):
+    t = tracker.tile_buffers()
+    if t is None:
+        raise RuntimeError("the tracker scored nothing on a calibration frame")
+    return t
+
+
+class Calibrator:
+    """Fits a hand shape from a clip of multiframes of one rig.
+
+    Args:
+        rig: the cameras.
+        tracker_settings: the per-frame tracking budget used for the pose steps (and afterwards).
+        settings: :class:`CalibrationSettings`.
+        shape: the starting shape (default: the average hand).
+    Needs Taichi initialized (:func:`taichand.init`).
+    """
+
+    def __init__(self, rig: CameraRig, tracker_settings: TrackerSettings = TrackerSettings(),
+                 settings: CalibrationSettings = CalibrationSettings(), shape: HandShape = HandShape()):
+        self.rig, self.settings, self.start = rig, settings, shape
+        self.tracker = Tracker(HandModel(shape=shape), rig, tracker_settings)
+        gens = settings.generations * (1 if settings.search == "groups" else 1 + len(FINGERS))
+        self.search = ShapeSearch(self.tracker.model, len(rig), tracker_settings.tile, settings.particles,
+                                  tracker_settings, gens, settings.candidates)
+
+    def fit(self, clip: Sequence[Sequence[Observation]], init_pose=None,
+            progress: Callable[[str], None] | None = None) -> CalibrationResult:
+        """Track ``clip`` (multiframes of observations, :meth:`Tracker.observe`) with the starting
+        shape from ``init_pose`` (None: find the hand), keep every ``settings.every``-th frame the
+        tracker did not lose, and alternate shape and pose steps over them."""
+        t0 = time.perf_counter()
+        s, tr = self.settings, self.tracker
+        say = progress or (lambda msg: None)
+        tr.set_model(HandModel(shape=self.start))
+        tr.reset(init_pose)
+        self.search.frames.clear()
+        frames, poses = [], []
+        for n, obs in enumerate(clip):
+            est = tr.step(obs)
+            if n % s.every == 0 and est.status != LOST and est.score is not None:
+                # The tracker reuses its buffers next frame: copy them now.
+                self.search.set_frame(len(frames), _tile_buffers(tr))
+                frames.append(n)
+                poses.append(est.pose)
+        if len(frames) < 2:
+            raise ValueError(f"calibration needs at least 2 tracked frames, got {len(frames)} of {len(clip)} "
+                             f"(every {s.every}-th frame of the clip is used)")
+        obs_of = [clip[n] for n in frames]
+        poses = np.array(poses)
+        self.search.set_poses(poses)
+        shape = self.start
+        initial = self.search.score(shape)
+        say(f"calibration: {len(frames)} frames, summed E {initial:.2f} with the starting shape")
+        lo_all, hi_all = s.bounds(self.start)
+        history = []
+        for r in range(s.rounds):
+            seed = int(np.random.SeedSequence([s.seed, r]).generate_state(1)[0])
+            if s.search == "all":
+                free = group_indices("all")
+                lo, hi = shape.to_vector(), shape.to_vector()
+                lo[free], hi[free] = lo_all[free], hi_all[free]
+                self.search.set_poses(poses, self.search.candidates(poses, "all", s.candidate_sigma, seed))
+                shape, e_shape = self.search.run(shape, lo, hi, s.generations * (1 + len(FINGERS)), seed,
+                                                 s.sigma_fraction, s.pso)
+            else:
+                for k, group in enumerate(("palm",) + FINGERS):
+                    idx = group_indices(group)
+                    lo, hi = shape.to_vector(), shape.to_vector()
+                    lo[idx], hi[idx] = lo_all[idx], hi_all[idx]
+                    self.search.set_poses(poses, self.search.candidates(poses, group, s.candidate_sigma, seed + k))
+                    shape, e_shape = self.search.run(shape, lo, hi, s.generations, seed + k, s.sigma_fraction, s.pso)
+            # Pose step: every frame re-fitted with the new shape from its own pose.
+            tr.set_model(HandModel(shape=shape))
+            e_pose = 0.0
+            for i, obs in enumerate(obs_of):
+                tr.reset(poses[i])
+                est = tr.step(obs)
+                poses[i] = est.pose
+                e_pose += float(est.score)
+                self.search.set_frame(i, _tile_buffers(tr))
+            self.search.set_poses(poses)
+            history.append({"round": r, "E_after_shape": float(e_shape), "E_after_poses": e_pose})
+            say(f"calibration round {r + 1}/{s.rounds}: summed E {e_shape:.2f} after the shape step, "
+                f"{e_pose:.2f} after the pose step")
+        return CalibrationResult(shape, poses, np.array(frames), history, initial, time.perf_counter() - t0)
+
+
+def calibrate(rig: CameraRig, clip: Sequence[Sequence[Observation]], init_pose=None,
+              tracker_settings: TrackerSettings = TrackerSettings(), settings: CalibrationSettings = CalibrationSettings(),
+              shape: HandShape = HandShape(), progress=None) -> CalibrationResult:
+    """One-call form of :class:`Calibrator` (see there)."""
+    return Calibrator(rig, tracker_settings, settings, shape).fit(clip, init_pose, progress)

@@ -1,0 +1,105 @@
+"""Calibration (taichand.calibrate) on a short synthetic clip of a hand with a known perturbation,
+and the apps' --hand / --calibrate / apps.synth --hand."""
+import json
+import re
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from apps import synth as synth_app
+from apps import track as track_app
+from taichand.calibrate import CalibrationSettings, Calibrator
+from taichand.hand import HandModel
+from taichand.shape import HandShape
+from taichand.synth import SyntheticSequence, default_rig
+from taichand.tracker import TrackerSettings
+
+TRACK = ["--arch", "cpu", "--particles", "8", "--generations", "4", "--tile", "32", "--no-progress"]
+
+
+def test_calibration_recovers_longer_fingers(cpu):
+    """Index to little 12 % longer than the default (3.38 mm per bone on average). Measured on
+    this machine (cpu, 3 views, 12 frames of which 4 are used, tile 48, 2 rounds of 16 x 8 with 4
+    candidates): mean bone error 2.51 mm after calibration and the summed E falls from 44.1 to
+    38.9. Bound: 2.9 mm (0.85 x the default's error), a 0.4 mm margin."""
+    d = HandShape()
+    L = np.asarray(d.lengths)
+    L[1:] *= 1.12
+    true = replace(d, lengths=L)
+    rig = default_rig(3)
+    seq = SyntheticSequence(HandModel(shape=true), rig, num_frames=12)
+    clip = [seq.frame(n).observations for n in range(12)]
+    cal = Calibrator(rig, TrackerSettings(particles=32, generations=15, tile=48),
+                     CalibrationSettings(rounds=2, particles=16, generations=8, candidates=4, every=3))
+    res = cal.fit(clip, seq.poses[0])
+    err = lambda s: float(np.abs(np.asarray(s.lengths)[1:] - L[1:]).mean())
+    assert err(d) == pytest.approx(3.38, abs=0.01)
+    assert err(res.shape) < 0.85 * err(d), (err(res.shape), np.asarray(res.shape.lengths) - L)
+    assert res.history[-1]["E_after_poses"] < res.initial_E
+    assert list(res.frames) == [0, 3, 6, 9] and res.poses.shape == (4, 27)
+    # the thumb and the palm were not perturbed: they stay near the default
+    assert np.abs(np.asarray(res.shape.lengths[0]) - L[0]).max() < 5.0
+
+
+def test_calibration_settings_are_checked():
+    with pytest.raises(ValueError, match="search"):
+        CalibrationSettings(search="everything")
+    with pytest.raises(ValueError, match="rounds"):
+        CalibrationSettings(rounds=0)
+
+
+@pytest.fixture(scope="module")
+def odd_hand(cpu, tmp_path_factory):
+    out = tmp_path_factory.mktemp("hand") / "synth"
+    assert synth_app.main([str(out), "--views", "2", "--frames", "4", "--image-size", "96", "72", "--arch", "cpu",
+                           "--hand", "random", "--seed", "3", "--no-progress"]) == 0
+    return out
+
+
+def test_synth_hand_random_writes_the_true_hand(odd_hand):
+    true = HandShape.load(odd_hand / "hand_true.json")
+    assert true == HandShape.random(np.random.default_rng([3, 15]))
+    gt = json.loads((odd_hand / "groundtruth.json").read_text())
+    poses, ref = np.array(gt["poses"]), np.array(gt["reference_points"])
+    np.testing.assert_allclose(ref, HandModel(shape=true).reference_points(poses), atol=1e-3)
+    assert not np.allclose(ref, HandModel().reference_points(poses), atol=1.0)  # another hand's points
+
+
+def test_track_with_the_true_hand_and_calibrate(odd_hand, tmp_path, capsys):
+    """--hand uses a shape; --calibrate fits one, writes it and logs it to the recording."""
+    rrd, poses = tmp_path / "run.rrd", tmp_path / "poses.jsonl"
+    assert track_app.main([str(odd_hand), "--hand", str(odd_hand / "hand_true.json"), "--save", str(rrd),
+                           "--out", str(poses)] + TRACK) == 0
+    assert len(poses.read_text().splitlines()) == 4
+    rrd2, poses2 = tmp_path / "cal.rrd", tmp_path / "cal.jsonl"
+    assert track_app.main([str(odd_hand), "--calibrate", "2", "--calibrate-every", "2", "--calibrate-rounds", "1",
+                           "--save", str(rrd2), "--out", str(poses2)] + TRACK) == 0
+    assert "calibrated the hand on 2 multiframes" in capsys.readouterr().out
+    fitted = HandShape.load(tmp_path / "cal.hand.json")
+    assert fitted != HandShape()
+    assert [json.loads(l)["frame"] for l in poses2.read_text().splitlines()] == [0, 1, 2, 3]
+    from .test_apps import entity_paths
+    paths = entity_paths(rrd2)
+    assert {"/calibration/hand/primitives", "/calibration/hand_json", "/calibration/E"} <= paths, paths
+
+
+@pytest.mark.parametrize("content, match", [
+    ({"fingers": {"index": {"lengths": [41, 0, 20]}}}, r"fingers\.index\.lengths\[1\]"),
+    ({"palm": {"width": "wide"}}, r"palm\.width"),
+])
+def test_bad_hand_file_is_one_line_and_exit_2(odd_hand, tmp_path, capsys, content, match):
+    f = tmp_path / "hand.json"
+    f.write_text(json.dumps(content))
+    with pytest.raises(SystemExit) as e:
+        track_app.main([str(odd_hand), "--hand", str(f), "--save", str(tmp_path / "r.rrd")] + TRACK)
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: ") and re.search(match, err[0]), err
+
+
+def test_synth_bad_hand_file(tmp_path, capsys):
+    f = tmp_path / "hand.json"
+    f.write_text("{")
+    assert synth_app.main([str(tmp_path / "out"), "--hand", str(f), "--frames", "1", "--arch", "cpu", "--no-progress"]) == 2
+    assert "not valid JSON" in capsys.readouterr().err
