@@ -20,6 +20,7 @@ import csv
 import json
 import sys
 import time
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
@@ -58,6 +59,10 @@ def main(argv=None) -> int:
     p.add_argument("--calib-frames", type=int, default=30, help="the first multiframes calibration reads (default 30)")
     p.add_argument("--calib-every", type=int, default=3, help="calibration uses every k-th of them (default 3)")
     p.add_argument("--rounds", type=int, default=3, help="calibration rounds (default 3)")
+    p.add_argument("--search", choices=("groups", "all"), default="groups", help="calibration's shape step (default groups)")
+    p.add_argument("--candidates", type=int, default=None, help="calibration: pose candidates per frame (default: the library's)")
+    p.add_argument("--wide-candidates", type=int, default=None,
+                   help="calibration: of them, drawn anywhere in a finger's bounds (default: the library's)")
     p.add_argument("--particles", type=int, default=64)
     p.add_argument("--generations", type=int, default=25)
     p.add_argument("--out", type=Path, default=Path("recordings/experiments/shape"))
@@ -89,10 +94,14 @@ def main(argv=None) -> int:
             clip = [seq.frame(n).observations for n in range(n_render)]
             truth_ref = true_model.reference_points(seq.poses[:args.frames])
             t0 = time.perf_counter()
-            res = Calibrator(rig, settings, CalibrationSettings(rounds=args.rounds, every=args.calib_every)).fit(
-                clip[:args.calib_frames], seq.poses[0])
+            cs = CalibrationSettings(rounds=args.rounds, every=args.calib_every, search=args.search)
+            if args.candidates is not None:
+                cs = replace(cs, candidates=args.candidates)
+            if args.wide_candidates is not None:
+                cs = replace(cs, wide_candidates=args.wide_candidates)
+            res = Calibrator(rig, settings, cs).fit(clip[:args.calib_frames], seq.poses[0])
             calib_s = time.perf_counter() - t0
-            row = {"hand": h, "views": V, "arch": arch, "frames": args.frames, "calib_frames": len(res.frames),
+            row = {"hand": h, "views": V, "arch": arch, "calibration": asdict(cs), "frames": args.frames, "calib_frames": len(res.frames),
                    "calib_s": calib_s, "hand_length_mm": true.hand_length_mm(),
                    "default": shape_errors(HandShape(), true), "calibrated": shape_errors(res.shape, true),
                    "calibration_E": [res.initial_E] + [r["E_after_poses"] for r in res.history]}

@@ -48,7 +48,8 @@ class CalibrationSettings:
     """rounds: shape step + pose step repetitions. particles x generations: each shape swarm's
     budget (per group with search="groups"; "all" gets generations x 6). candidates: poses per
     frame and shape in the profile objective (:class:`ShapeSearch`; 1 = poses held fixed),
-    perturbed by candidate_sigma x the paper's sampling sigma. every: use every k-th
+    perturbed by candidate_sigma x the paper's sampling sigma, the last wide_candidates of them
+    drawing a finger group's angles anywhere in their bounds. every: use every k-th
     tracked multiframe of the clip (consecutive frames see nearly the same pose). sigma_fraction:
     the initial spread, as a fraction of each parameter's search range. lengths ... radius: the
     search box around the starting shape (:func:`taichand.shape.search_bounds`)."""
@@ -58,6 +59,7 @@ class CalibrationSettings:
     generations: int = 15
     candidates: int = 8
     candidate_sigma: float = 0.5
+    wide_candidates: int = 0
     search: str = "groups"
     every: int = 3
     sigma_fraction: float = 0.1
@@ -71,6 +73,8 @@ class CalibrationSettings:
     pso: PSOSettings = PSOSettings()
 
     def __post_init__(self):
+        if not isinstance(self.wide_candidates, (int, np.integer)) or self.wide_candidates < 0:
+            raise ValueError(f"CalibrationSettings.wide_candidates must be an integer >= 0, got {self.wide_candidates!r}")
         for name in ("rounds", "particles", "generations", "every", "candidates"):
             v = getattr(self, name)
             if not isinstance(v, (int, np.integer)) or v < 1:
@@ -177,10 +181,13 @@ class ShapeSearch:
         self._poses = ti.ndarray(ti.f32, cand.shape)
         self._poses.from_numpy(np.ascontiguousarray(cand))
 
-    def candidates(self, poses, group: str, sigma_scale: float, seed: int) -> np.ndarray:
+    def candidates(self, poses, group: str, sigma_scale: float, seed: int, wide: int = 0) -> np.ndarray:
         """(N, K, 27) candidates of :meth:`set_poses` for a group: k = 0 the pose, the others
         the pose plus N(0, (sigma_scale x the paper's sigma)^2) on the group's pose parameters
-        (a finger's four angles; position and orientation for the palm), clipped to the bounds."""
+        (a finger's four angles; position and orientation for the palm), clipped to the bounds;
+        for a finger the last ``wide`` of them draw its four angles uniformly within their bounds
+        instead (a finger fitted in the wrong configuration, a flipped thumb say, then has a
+        candidate to move to)."""
         poses = np.asarray(poses, np.float64)
         if group == "all":
             idx = np.arange(NUM_PARAMS)
@@ -192,6 +199,9 @@ class ShapeSearch:
         out = np.repeat(poses[:, None], self.K, axis=1)
         noise = rng.normal(size=(len(poses), self.K - 1, len(idx))) * (sigma_scale * P.DEFAULT_SIGMA[idx])
         out[:, 1:, idx] += noise
+        w = min(int(wide), self.K - 1) if group in FINGERS else 0
+        if w > 0:
+            out[:, self.K - w:, idx] = rng.uniform(P.LOWER[idx], P.UPPER[idx], (len(poses), w, len(idx)))
         out = P.clip_to_bounds(out)
         q = out[..., 3:7]
         out[..., 3:7] = q / np.linalg.norm(q, axis=-1, keepdims=True)
@@ -215,6 +225,19 @@ class ShapeSearch:
         x = np.repeat(shape.to_vector()[None].astype(np.float32), self.P, axis=0)
         self.evaluate(x)
         return float(self.total.to_numpy()[0])
+
+    def best_candidates(self, shape: HandShape) -> np.ndarray:
+        """(N,) per frame the candidate that fits ``shape`` best (one read-back per frame, after a run)."""
+        r, obj = self.renderer, self.objective
+        r.kin.set_shapes(np.repeat(shape.to_vector()[None].astype(np.float32), self.P, axis=0))
+        cull, bins = r.resolve(None, None)
+        out = []
+        for n, f in enumerate(self.frames):
+            _candidate_poses(self._poses, n, r.kin.poses)
+            evaluate_kernel(*evaluation_args(r.kin.tables, r.kin.batch, f.views, r.raster, f.obs, obj.result, obj.params),
+                            cull, bins, False)
+            out.append(int(np.argmin(obj.result.E.to_numpy()[::self.P])))  # pose k S + 0: shape 0's candidates
+        return np.array(out)
 
     def run(self, start: HandShape, lower, upper, generations: int, seed: int, sigma_fraction: float,
             pso: PSOSettings) -> tuple[HandShape, float]:
@@ -296,16 +319,23 @@ class Calibrator:
                 free = group_indices("all")
                 lo, hi = shape.to_vector(), shape.to_vector()
                 lo[free], hi[free] = lo_all[free], hi_all[free]
-                self.search.set_poses(poses, self.search.candidates(poses, "all", s.candidate_sigma, seed))
+                cand = self.search.candidates(poses, "all", s.candidate_sigma, seed)
+                self.search.set_poses(poses, cand)
                 shape, e_shape = self.search.run(shape, lo, hi, s.generations * (1 + len(FINGERS)), seed,
                                                  s.sigma_fraction, s.pso)
+                poses = cand[np.arange(len(poses)), self.search.best_candidates(shape)]
             else:
                 for k, group in enumerate(("palm",) + FINGERS):
                     idx = group_indices(group)
                     lo, hi = shape.to_vector(), shape.to_vector()
                     lo[idx], hi[idx] = lo_all[idx], hi_all[idx]
-                    self.search.set_poses(poses, self.search.candidates(poses, group, s.candidate_sigma, seed + k))
+                    cand = self.search.candidates(poses, group, s.candidate_sigma, seed + k, s.wide_candidates)
+                    self.search.set_poses(poses, cand)
                     shape, e_shape = self.search.run(shape, lo, hi, s.generations, seed + k, s.sigma_fraction, s.pso)
+                    # Each frame moves to the candidate that fits the new shape best (the pose
+                    # step refines from there).
+                    poses = cand[np.arange(len(poses)), self.search.best_candidates(shape)]
+                    say(f"calibration round {r + 1}/{s.rounds}: {group} fitted, summed E {e_shape:.2f}")
             # Pose step: every frame re-fitted with the new shape from its own pose.
             tr.set_model(HandModel(shape=shape))
             e_pose = 0.0

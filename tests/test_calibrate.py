@@ -21,8 +21,8 @@ TRACK = ["--arch", "cpu", "--particles", "8", "--generations", "4", "--tile", "3
 def test_calibration_recovers_longer_fingers(cpu):
     """Index to little 12 % longer than the default (3.38 mm per bone on average). Measured on
     this machine (cpu, 3 views, 12 frames of which 4 are used, tile 48, 2 rounds of 16 x 8 with 4
-    candidates): mean bone error 2.51 mm after calibration and the summed E falls from 44.1 to
-    38.9. Bound: 2.9 mm (0.85 x the default's error), a 0.4 mm margin."""
+    candidates): mean bone error 2.10 mm after calibration and the summed E falls from 44.1 to
+    39.5. Bound: 2.54 mm (0.75 x the default's error), a 0.44 mm margin."""
     d = HandShape()
     L = np.asarray(d.lengths)
     L[1:] *= 1.12
@@ -35,7 +35,7 @@ def test_calibration_recovers_longer_fingers(cpu):
     res = cal.fit(clip, seq.poses[0])
     err = lambda s: float(np.abs(np.asarray(s.lengths)[1:] - L[1:]).mean())
     assert err(d) == pytest.approx(3.38, abs=0.01)
-    assert err(res.shape) < 0.85 * err(d), (err(res.shape), np.asarray(res.shape.lengths) - L)
+    assert err(res.shape) < 0.75 * err(d), (err(res.shape), np.asarray(res.shape.lengths) - L)
     assert res.history[-1]["E_after_poses"] < res.initial_E
     assert list(res.frames) == [0, 3, 6, 9] and res.poses.shape == (4, 27)
     # the thumb and the palm were not perturbed: they stay near the default
