@@ -16,6 +16,24 @@ Studies (--only picks some; default all):
 Every run but the depth study's "auto" ones starts from the true first pose. Writes results.csv, table.md, one PNG per study
 (needs matplotlib: pip install 'taichand[plots]') and experiments.rrd (per-frame error and E of
 every run) into --out. --quick runs a reduced grid on fewer frames in a few minutes.
+
+Every run of every study but table1 is one cell: one task of taichand.batch's Runner
+(docs/batch.md), all studies' cells in one batch; results are added in the grid's order whatever
+order they finish in. --workers 1 (default) runs them in this process, without Ray; --workers N
+on N local Ray worker processes (pip install 'taichand[ray]'); --address auto|HOST:PORT on a
+running Ray cluster (every node needs taichand installed; the results come back to this
+process, which writes every file). Each worker renders the synthetic sequence once and keeps it
+for all its cells.
+Resume: each finished cell is saved as --out/runs/<cell>.json; running the same command again
+loads the cells whose file records the same settings instead of running them (--redo: run all).
+A cell that fails is reported with its one-line error at the end (its traceback in
+runs/<cell>.error.txt), the others still finish, and the exit status is 1 (0: all ran; 2: bad
+options; 130: interrupted, what finished is saved). table1 always runs in this process.
+
+Examples:
+  python -m apps.experiments --quick                                    # every study, reduced, in this process
+  python -m apps.experiments --only budget views noise --workers 8 --threads-per-worker 2
+  python -m apps.experiments --only depth --address auto --arch cuda    # on a Ray cluster, one GPU per worker
 """
 from __future__ import annotations
 
@@ -29,6 +47,7 @@ from pathlib import Path
 import numpy as np
 
 STUDIES = ("targets", "budget", "views", "noise", "table1", "depth", "stereo")
+EXIT_FAILED, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 1, 2, 130
 #: Cameras of the 8-ring that carry a depth sensor in the depth study (view_subset(1) and (2)).
 DEPTH_CAMERAS = (0, 5)
 
@@ -101,6 +120,7 @@ def run_sequence(cache, model, views: int, particles: int, generations: int, noi
                  seed: int = 0, label: str = "", depth=None, objective=None, init: str = "true") -> dict:
     from tqdm import tqdm
 
+    from taichand.batch import report_progress
     from taichand.metrics import summarize
     from taichand.synth import view_subset
     from taichand.tracker import Tracker, TrackerSettings
@@ -117,6 +137,7 @@ def run_sequence(cache, model, views: int, particles: int, generations: int, noi
         est.append(e.reference_points)
         scores.append(e.score if e.score is not None else np.nan)
         statuses.append(e.status)
+        report_progress(1)  # the Runner's bar counts frames (a no-op outside a task)
     wall = time.perf_counter() - t0
     s = summarize(np.array(est), model.reference_points(cache.seq.poses[:cache.frames]))
     return {"seed": seed, "views": len(idx), "particles": particles, "generations": generations, "noise": noise, "tile": tile,
@@ -126,6 +147,63 @@ def run_sequence(cache, model, views: int, particles: int, generations: int, noi
             "depth": "none" if depth is None else ("noise-free" if depth.noise_scale == 0 else "sensor"),
             "depth_view_edges": float(tr.settings.objective.depth_view_edges), "init": init,
             "lost_frames": int(sum(st in ("lost",) for st in statuses))}
+
+
+#: Per process (each Ray worker, or this process with --workers 1): (HandModel, cache) by what
+#: defines the cache, ("ring" | "pair", frames). The ring's clean observations are rendered once
+#: per process and shared by all its cells.
+_CACHES: dict = {}
+
+
+def cell_cache(kind: str, frames: int):
+    """This process's (model, cache) for ``kind`` "ring" (ObservationCache, the 8-view ring) or
+    "pair" (PairCache, the stereo study's pair), made on first use."""
+    key = (kind, int(frames))
+    if key not in _CACHES:
+        from taichand.hand import HandModel
+
+        model = HandModel()
+        if kind == "ring":
+            _CACHES[key] = (model, ObservationCache(model, int(frames)))
+        elif kind == "pair":
+            _CACHES[key] = (model, PairCache(model, int(frames)))
+        else:
+            raise ValueError(f"unknown cache kind {kind!r} (ring or pair)")
+    return _CACHES[key]
+
+
+def cell_spec(frames: int, views, particles: int, generations: int, noise: float = 0.0, tile: int = 64, seed: int = 0,
+              depth=None, depth_view_edges: float | None = None, init: str = "true", cache: str = "ring",
+              label: str = "") -> dict:
+    """One cell's task spec: plain data only (it travels to a Ray worker and into runs/*.json).
+    depth: None or a DepthSensor (stored as its fields); depth_view_edges: None = the default
+    objective, else ObjectiveSettings(depth_view_edges=...)."""
+    import dataclasses
+
+    return {"cache": cache, "frames": int(frames), "views": list(views) if not isinstance(views, int) else int(views),
+            "particles": int(particles), "generations": int(generations), "noise": float(noise), "tile": int(tile),
+            "seed": int(seed), "depth": None if depth is None else dataclasses.asdict(depth),
+            "depth_view_edges": None if depth_view_edges is None else float(depth_view_edges), "init": str(init),
+            "label": str(label)}
+
+
+def run_cell(spec: dict) -> dict:
+    """The Runner's task (``"apps.experiments:run_cell"``): one run of run_sequence from a
+    :func:`cell_spec`, on this process's cached observations."""
+    model, cache = cell_cache(spec.get("cache", "ring"), spec["frames"])
+    depth = objective = None
+    if spec.get("depth") is not None:
+        from taichand.synth import DepthSensor
+
+        depth = DepthSensor(**spec["depth"])
+    if spec.get("depth_view_edges") is not None:
+        from taichand.objective import ObjectiveSettings
+
+        objective = ObjectiveSettings(depth_view_edges=spec["depth_view_edges"])
+    views = spec["views"] if isinstance(spec["views"], int) else list(spec["views"])
+    return run_sequence(cache, model, views, spec["particles"], spec["generations"], spec.get("noise", 0.0),
+                        tile=spec.get("tile", 64), seed=spec.get("seed", 0), label=spec.get("label", ""), depth=depth,
+                        objective=objective, init=spec.get("init", "true"))
 
 
 def plot(rows, study, x, series, path):
@@ -160,6 +238,104 @@ def plot(rows, study, x, series, path):
     plt.close(fig)
 
 
+def cell_name(study: str, spec: dict, depth_name: str | None = None) -> str:
+    """A cell's task name (also its runs/<name>.json): the study and what sets the cell apart."""
+    v = spec["views"] if isinstance(spec["views"], int) else len(spec["views"])
+    parts = [study, f"V{v}", f"{spec['particles']}x{spec['generations']}"]
+    if spec["noise"]:
+        parts.append(f"N{100 * spec['noise']:g}")
+    if spec["tile"] != 64:
+        parts.append(f"T{spec['tile']}")
+    if study in ("depth", "stereo"):
+        parts.append(depth_name or ("rgb" if spec["depth"] is None else "rgbd"))
+    if spec["depth_view_edges"] is not None:
+        parts.append(f"edges{spec['depth_view_edges']:g}")
+    if spec["init"] != "true":
+        parts.append(spec["init"])
+    return "-".join(parts + [f"s{spec['seed']}"])
+
+
+def grid_cells(args, frames: int) -> list[tuple[str, str, dict]]:
+    """Every cell of the grid studies in args.only, in the order their rows are added:
+    (study, task name, cell_spec)."""
+    from taichand.objective import ObjectiveSettings
+    from taichand.synth import DepthSensor
+
+    q = args.quick
+    seeds = list(dict.fromkeys(args.seeds or [args.seed]))  # a seed given twice is one cell
+    cells = []
+
+    def cell(study, depth_name=None, **kw):
+        spec = cell_spec(frames, **kw)
+        cells.append((study, cell_name(study, spec, depth_name), spec))
+
+    if "targets" in args.only:
+        settings = {"8": (8, 64, 25, 0.0), "2": (2, 16, 20, 0.0), "8noise": (8, 64, 25, 0.10)}
+        for V, Pn, G, noise in (settings[t] for t in dict.fromkeys(args.targets)):
+            for sd in seeds:
+                cell("targets", views=V, particles=Pn, generations=G, noise=noise, seed=sd,
+                     label=f"targets V{V} {Pn}x{G} seed {sd}")
+    if "budget" in args.only:
+        for V in (2, 8):
+            for Pn in ((16, 64) if q else (16, 32, 64, 128)):
+                for G in ((10, 25) if q else (10, 20, 30, 40)):
+                    cell("budget", views=V, particles=Pn, generations=G, seed=args.seed, label=f"budget V{V} {Pn}x{G}")
+    if "views" in args.only:
+        Pn, G = (32, 15) if q else (128, 35)
+        for V in ((1, 2, 4, 8) if q else range(1, 9)):
+            cell("views", views=V, particles=Pn, generations=G, seed=args.seed, label=f"views V{V}")
+    if "noise" in args.only:
+        Pn, G = (32, 15) if q else (128, 35)
+        for noise in ((0.0, 0.1, 0.3) if q else (0.0, 0.05, 0.1, 0.2, 0.3, 0.4)):
+            cell("noise", views=8, particles=Pn, generations=G, noise=noise, seed=args.seed, label=f"noise {noise:.2f}")
+    if "depth" in args.only:
+        sensors = {"noise-free": DepthSensor(noise_scale=0.0), "sensor": DepthSensor()}
+        if args.depth_set == "all":  # the edge term kept (1) or dropped (0), colour-only beside
+            runs = [(V, None, 1.0, "true") for V in (1, 2)]
+            runs += [(V, d, e, "true") for V in (1, 2) for d in ("noise-free", "sensor") for e in (0.0, 1.0)]
+            runs += [(1, "sensor", e, "auto") for e in (0.0, 1.0)]
+        else:  # the issue's targets at the default edge weight
+            e = ObjectiveSettings().depth_view_edges
+            runs = [(1, "sensor", e, "true"), (1, "sensor", e, "auto"), (2, "noise-free", e, "true"), (2, "sensor", e, "true")]
+        if q:
+            runs = [r for r in runs if r[0] == 1]
+        for V, d, e, init in runs:
+            for sd in seeds:
+                cell("depth", depth_name=d or "rgb", views=V, particles=64, generations=25, seed=sd,
+                     depth=None if d is None else sensors[d], depth_view_edges=e, init=init,
+                     label=f"depth V{V} {d} edges {e:g} {init} seed {sd}")
+    if "stereo" in args.only:
+        for d in (None, DepthSensor()):
+            for sd in seeds:
+                cell("stereo", views=[0, 1], particles=64, generations=25, seed=sd, depth=d, cache="pair",
+                     label=f"stereo {'rgb-d' if d else 'rgb'} seed {sd}")
+    return cells
+
+
+def _json_default(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(f"not JSON serializable: {type(o).__name__}")
+
+
+def _run_key(spec: dict, arch: str) -> dict:
+    """What a saved cell must record for a rerun to load it (the label only names a bar)."""
+    return json.loads(json.dumps({"arch": arch, **{k: v for k, v in spec.items() if k != "label"}}))
+
+
+def load_run(path: Path, spec: dict, arch: str) -> dict | None:
+    """The result saved in ``path`` if it was run with these settings (else None: run it)."""
+    try:
+        saved = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(saved, dict) or saved.get("key") != _run_key(spec, arch) or not isinstance(saved.get("result"), dict):
+        return None
+    return saved["result"]
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m apps.experiments", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -172,25 +348,36 @@ def main(argv=None) -> int:
     p.add_argument("--targets", nargs="+", choices=("8", "2", "8noise"), default=["8", "2", "8noise"],
                    help="targets study: which of its settings (8 views 64x25, 2 views 16x20, 8 views with noise)")
     p.add_argument("--seeds", type=int, nargs="+", default=None,
-                   help="targets and depth studies: run each setting once per seed (default: --seed); table.md gives the mean")
+                   help="targets, depth and stereo studies: run each setting once per seed (default: --seed); "
+                        "table.md gives the mean")
     p.add_argument("--depth-set", choices=("all", "targets"), default="all",
                    help="depth study: every variant (edge term on / off, colour-only beside), or only the targets' "
                         "settings at the default edge weight")
+    r = p.add_argument_group("running (the grid studies' cells; table1 always runs in this process)")
+    r.add_argument("--workers", type=int, default=None,
+                   help="worker processes: 1 = in this process (default; also without Ray); N > 1 = a local Ray "
+                        "instance; with --address, default: as many as the cluster's CPUs (GPUs for cuda) allow")
+    r.add_argument("--address", default=None, metavar="auto|HOST:PORT", help="run the cells on this Ray cluster")
+    r.add_argument("--threads-per-worker", type=int, default=None,
+                   help="Taichi CPU threads per Ray worker (TI_CPU_MAX_NUM_THREADS; default Taichi's: all cores)")
+    r.add_argument("--redo", action="store_true", help="run every cell, also those saved in --out/runs by an earlier run")
     args = p.parse_args(argv)
     frames = args.frames or (40 if args.quick else 360)
     if frames < 2:
         print("error: --frames must be >= 2", file=sys.stderr)
-        return 2
+        return EXIT_BAD_INPUT
+    if args.workers is not None and args.workers < 1:
+        print("error: --workers must be >= 1", file=sys.stderr)
+        return EXIT_BAD_INPUT
 
     import rerun as rr
+    from tqdm import tqdm
 
     import taichand
-    from taichand.hand import HandModel
+    from taichand.batch import Runner, Task, atomic_write_text
 
     arch = taichand.init(args.arch)
     args.out.mkdir(parents=True, exist_ok=True)
-    model = HandModel()
-    cache = ObservationCache(model, frames)
     rec = rr.RecordingStream("taichand_experiments")
     rec.save(str(args.out / "experiments.rrd"))
     rows = []
@@ -205,9 +392,10 @@ def main(argv=None) -> int:
             rec.set_time("frame", sequence=n)
             rec.log(f"experiments/{name}/error_mm", rr.Scalars(e))
             rec.log(f"experiments/{name}/E", rr.Scalars(float(s)))
-        print(f"  {study:8s} seed={r['seed']} V={r['views']} P={r['particles']:3d} G={r['generations']:2d} noise={100 * r['noise']:4.1f}% "
-              f"depth={r['depth']} edges={r['depth_view_edges']:g} init={r['init']}: "
-              f"error {r['mean_error_mm']:6.2f} mm, E {r['mean_E']:7.2f}, {r['fps']:.2f} fps", flush=True)
+        tqdm.write(f"  {study:8s} seed={r['seed']} V={r['views']} P={r['particles']:3d} G={r['generations']:2d} "
+                   f"noise={100 * r['noise']:4.1f}% depth={r['depth']} edges={r['depth_view_edges']:g} init={r['init']}: "
+                   f"error {r['mean_error_mm']:6.2f} mm, E {r['mean_E']:7.2f}, {r['fps']:.2f} fps")
+        sys.stdout.flush()
         write()
 
     def write():
@@ -218,58 +406,75 @@ def main(argv=None) -> int:
             w.writeheader()
             w.writerows(rows)
 
+    # The grid studies: one task per cell, all on one Runner; rows are added in the grid's order.
     q = args.quick
-    if "targets" in args.only:
-        settings = {"8": (8, 64, 25, 0.0), "2": (2, 16, 20, 0.0), "8noise": (8, 64, 25, 0.10)}
-        for V, Pn, G, noise in (settings[t] for t in args.targets):
-            for sd in args.seeds or [args.seed]:
-                add("targets", run_sequence(cache, model, V, Pn, G, noise, seed=sd, label=f"targets V{V} {Pn}x{G} seed {sd}"))
-    if "budget" in args.only:
-        for V in (2, 8):
-            for Pn in ((16, 64) if q else (16, 32, 64, 128)):
-                for G in ((10, 25) if q else (10, 20, 30, 40)):
-                    add("budget", run_sequence(cache, model, V, Pn, G, seed=args.seed, label=f"budget V{V} {Pn}x{G}"))
-    if "views" in args.only:
-        Pn, G = (32, 15) if q else (128, 35)
-        for V in ((1, 2, 4, 8) if q else range(1, 9)):
-            add("views", run_sequence(cache, model, V, Pn, G, seed=args.seed, label=f"views V{V}"))
-    if "noise" in args.only:
-        Pn, G = (32, 15) if q else (128, 35)
-        for noise in ((0.0, 0.1, 0.3) if q else (0.0, 0.05, 0.1, 0.2, 0.3, 0.4)):
-            add("noise", run_sequence(cache, model, 8, Pn, G, noise, seed=args.seed, label=f"noise {noise:.2f}"))
-    if "depth" in args.only:
-        from taichand.objective import ObjectiveSettings
-        from taichand.synth import DepthSensor
+    cells = grid_cells(args, frames)
+    runs = args.out / "runs"
+    if cells:
+        runs.mkdir(exist_ok=True)
+    finished: dict[str, dict | None] = {}  # task name -> result (None: failed)
+    for study, name, spec in cells:
+        prev = None if args.redo else load_run(runs / f"{name}.json", spec, arch)
+        if prev is not None:
+            finished[name] = prev
+    loaded = len(finished)
+    if loaded:
+        print(f"{loaded} of {len(cells)} cells loaded from {runs} (finished by an earlier run; --redo runs them again)")
+    by_name = {name: (study, spec) for study, name, spec in cells}
+    failed: list[tuple[str, str]] = []
+    emitted = 0
 
-        sensors = {"noise-free": DepthSensor(noise_scale=0.0), "sensor": DepthSensor()}
-        if args.depth_set == "all":  # the edge term kept (1) or dropped (0), colour-only beside
-            runs = [(V, None, 1.0, "true") for V in (1, 2)]
-            runs += [(V, d, e, "true") for V in (1, 2) for d in ("noise-free", "sensor") for e in (0.0, 1.0)]
-            runs += [(1, "sensor", e, "auto") for e in (0.0, 1.0)]
-        else:  # the issue's targets at the default edge weight
-            e = ObjectiveSettings().depth_view_edges
-            runs = [(1, "sensor", e, "true"), (1, "sensor", e, "auto"), (2, "noise-free", e, "true"), (2, "sensor", e, "true")]
-        if q:
-            runs = [r for r in runs if r[0] == 1]
-        for V, d, e, init in runs:
-            for sd in args.seeds or [args.seed]:
-                add("depth", run_sequence(cache, model, V, 64, 25, seed=sd, depth=None if d is None else sensors[d],
-                                          objective=ObjectiveSettings(depth_view_edges=e), init=init,
-                                          label=f"depth V{V} {d} edges {e:g} {init} seed {sd}"))
-    if "stereo" in args.only:
-        from taichand.synth import DepthSensor
+    def emit(upto_gaps: bool = False):
+        nonlocal emitted
+        while emitted < len(cells):
+            study, name, _ = cells[emitted]
+            if name not in finished and not upto_gaps:
+                return
+            emitted += 1
+            if finished.get(name) is not None:
+                add(study, finished[name])
 
-        pair = PairCache(model, frames)
-        for d in (None, DepthSensor()):
-            for sd in args.seeds or [args.seed]:
-                add("stereo", run_sequence(pair, model, [0, 1], 64, 25, seed=sd, depth=d,
-                                           label=f"stereo {'rgb-d' if d else 'rgb'} seed {sd}"))
+    todo = [Task(name, "apps.experiments:run_cell", spec, arch=arch) for _, name, spec in cells if name not in finished]
+    workers = args.workers if args.workers is not None else (None if args.address else 1)
+    interrupted = False
+    emit()
+    if todo:
+        try:
+            runner = Runner(workers=workers, address=args.address, threads_per_worker=args.threads_per_worker,
+                            desc="experiments")
+        except (RuntimeError, ValueError) as e:  # Ray missing for --address
+            print(f"error: {e}", file=sys.stderr)
+            return EXIT_BAD_INPUT
+        try:
+            with runner:
+                for res in runner.run(todo, skipped=loaded):
+                    err_file = runs / f"{res.name}.error.txt"
+                    if res.ok:
+                        study, spec = by_name[res.name]
+                        atomic_write_text(runs / f"{res.name}.json", json.dumps(
+                            {"name": res.name, "study": study, "key": _run_key(spec, arch), "result": res.value,
+                             "worker": res.worker, "timings": res.timings}, default=_json_default) + "\n")
+                        err_file.unlink(missing_ok=True)
+                        finished[res.name] = res.value
+                    else:
+                        failed.append((res.name, res.error))
+                        atomic_write_text(err_file, (res.traceback or res.error or "") + "\n")
+                        finished[res.name] = None
+                    emit()
+        except KeyboardInterrupt:
+            interrupted = True
+        except (RuntimeError, ConnectionError) as e:  # no Ray cluster there, too few GPUs
+            print(f"error: {e}", file=sys.stderr)
+            return EXIT_BAD_INPUT
+    emit(upto_gaps=True)  # after an interrupt: whatever finished
+    _CACHES.clear()  # this process's observations (with --workers 1) are not needed any more
+
     table = []
-    if "table1" in args.only:
+    if "table1" in args.only and not interrupted:
         from kernels.bench import bench_track, table1
 
-        cells = [(Pn, G, V) for Pn in (16, 128) for G in ((15, 40) if q else (15, 20, 25, 35, 40)) for V in (2, 4, 8)]
-        table = bench_track(arch, cells, 3 if q else 8, 64)
+        bench_cells = [(Pn, G, V) for Pn in (16, 128) for G in ((15, 40) if q else (15, 20, 25, 35, 40)) for V in (2, 4, 8)]
+        table = bench_track(arch, bench_cells, 3 if q else 8, 64)
         (args.out / "table1.json").write_text(json.dumps(table, indent=1))
 
     plot(rows, "budget", "generations", [(lambda r, V=V, Pn=Pn: r["views"] == V and r["particles"] == Pn, f"{V} views, {Pn} particles")
@@ -298,10 +503,21 @@ def main(argv=None) -> int:
                f"{100 * k[4]:.0f} % | {len(v)} | {np.mean(v):.2f} | {min(v):.2f} | {max(v):.2f} |" for k, v in multi.items()]
     if table:
         md.append(table1(table))
+    if failed:
+        md += ["\n## Failed cells\n"] + [f"- **{name}**: {err}" for name, err in failed]
     (args.out / "table.md").write_text("\n".join(md) + "\n")
     rec.flush()
     rec.disconnect()
     print(f"results: {args.out}/results.csv, table.md, *.png, experiments.rrd")
+    if interrupted:
+        print(f"interrupted: the finished cells are saved in {runs}; run the same command again to do the rest",
+              file=sys.stderr)
+        return EXIT_INTERRUPTED
+    if failed:
+        print(f"{len(failed)} of {len(cells)} cells failed (tracebacks in {runs}/<cell>.error.txt):", file=sys.stderr)
+        for name, err in failed:
+            print(f"  {name}: {err}", file=sys.stderr)
+        return EXIT_FAILED
     return 0
 
 

@@ -1,0 +1,147 @@
+"""apps.experiments on taichand.batch's Runner: cells in process (no Ray), resume from
+runs/<cell>.json, a failing cell reported while the others finish, and (where Ray can start) the
+same cells on two Ray workers giving the same results.
+
+The grid is the targets study's 2-view 16x20 setting on 3 frames of the synthetic sequence.
+"""
+import csv
+import json
+import sys
+
+import pytest
+
+from apps import experiments
+
+GRID = ["--only", "targets", "--targets", "2", "--frames", "3", "--arch", "cpu"]
+CELLS = [f"targets-V2-16x20-s{s}" for s in (0, 1)]
+
+
+def results(out):
+    with open(out / "results.csv") as f:
+        return list(csv.DictReader(f))
+
+
+def saved(out):
+    return {p.stem: p for p in (out / "runs").glob("*.json")}
+
+
+@pytest.fixture(scope="module")
+def first(cpu, tmp_path_factory):
+    """Two cells (seeds 0 and 1), in this process, with Ray made unimportable: it must not need it."""
+    out = tmp_path_factory.mktemp("experiments") / "first"
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setitem(sys.modules, "ray", None)  # `import ray` raises ImportError
+        rc = experiments.main(GRID + ["--seeds", "0", "1", "--out", str(out)])
+    return rc, out
+
+
+def test_cells_run_in_process_and_are_saved(first):
+    rc, out = first
+    assert rc == 0
+    rows = results(out)
+    assert [(r["study"], r["seed"], r["views"], r["particles"], r["generations"], r["frames"]) for r in rows] == \
+        [("targets", "0", "2", "16", "20", "3"), ("targets", "1", "2", "16", "20", "3")]
+    assert all(0 <= float(r["mean_error_mm"]) < 30 for r in rows)  # from the true first pose
+    files = saved(out)
+    assert sorted(files) == CELLS
+    for name, row in zip(CELLS, rows):
+        got = json.loads(files[name].read_text())
+        assert got["name"] == name and got["study"] == "targets" and got["key"]["frames"] == 3
+        assert got["result"]["mean_error_mm"] == pytest.approx(float(row["mean_error_mm"]))
+        assert len(got["result"]["per_frame_error_mm"]) == 3
+    assert (out / "experiments.rrd").stat().st_size > 0 and "| targets | 0 | 2 | 16 | 20 |" in (out / "table.md").read_text()
+
+
+def test_rerun_loads_saved_cells(first, tmp_path, monkeypatch, capsys):
+    import shutil
+
+    _, ref = first
+    out = tmp_path / "again"
+    shutil.copytree(ref, out)
+    mtimes = {n: p.stat().st_mtime_ns for n, p in saved(out).items()}
+
+    def must_not_run(*a, **kw):
+        raise AssertionError("a saved cell was run again")
+
+    monkeypatch.setattr(experiments, "run_sequence", must_not_run)
+    assert experiments.main(GRID + ["--seeds", "0", "1", "--out", str(out)]) == 0
+    assert "2 of 2 cells loaded" in capsys.readouterr().out
+    assert results(out) == results(ref)  # the same rows, the saved fps included
+    assert {n: p.stat().st_mtime_ns for n, p in saved(out).items()} == mtimes
+
+    # Other settings (frames) do not match the saved cells: they run. --redo runs saved ones too.
+    calls = []
+
+    def fake(cache, model, views, particles, generations, noise=0.0, tile=64, seed=0, label="", depth=None,
+             objective=None, init="true"):
+        calls.append((cache.frames, seed))
+        r = json.loads((ref / "runs" / f"{CELLS[seed]}.json").read_text())["result"]
+        return {**r, "frames": cache.frames}
+
+    monkeypatch.setattr(experiments, "run_sequence", fake)
+    assert experiments.main(GRID[:-4] + ["--frames", "2", "--arch", "cpu", "--seeds", "0", "--out", str(out)]) == 0
+    assert calls == [(2, 0)]
+    assert experiments.main(GRID + ["--seeds", "0", "1", "--out", str(out), "--redo"]) == 0
+    assert calls[1:] == [(3, 0), (3, 1)]
+
+
+def test_failed_cell_is_reported_and_the_others_finish(cpu, tmp_path, monkeypatch, capsys):
+    real = experiments.run_sequence
+
+    def fails_for_seed_1(*a, **kw):
+        if kw.get("seed") == 1:
+            raise RuntimeError("boom\nsecond line")
+        return real(*a, **kw)
+
+    monkeypatch.setattr(experiments, "run_sequence", fails_for_seed_1)
+    out = tmp_path / "fail"
+    assert experiments.main(GRID + ["--seeds", "0", "1", "2", "--out", str(out)]) == experiments.EXIT_FAILED
+    err = capsys.readouterr().err
+    assert "1 of 3 cells failed" in err and "targets-V2-16x20-s1: RuntimeError: boom" in err and "second line" not in err
+    assert [r["seed"] for r in results(out)] == ["0", "2"]
+    assert sorted(saved(out)) == ["targets-V2-16x20-s0", "targets-V2-16x20-s2"]
+    assert "Traceback" in (out / "runs" / "targets-V2-16x20-s1.error.txt").read_text()
+    assert "## Failed cells" in (out / "table.md").read_text()
+
+    # Running again runs only the failed cell; the rows keep the grid's order.
+    calls = []
+
+    def ok(*a, **kw):
+        calls.append(kw["seed"])
+        return real(*a, **kw)
+
+    monkeypatch.setattr(experiments, "run_sequence", ok)
+    assert experiments.main(GRID + ["--seeds", "0", "1", "2", "--out", str(out)]) == 0
+    assert calls == [1]
+    assert [r["seed"] for r in results(out)] == ["0", "1", "2"]
+    assert not (out / "runs" / "targets-V2-16x20-s1.error.txt").exists()
+
+
+# ---------------------------------------------------------------------------- on a real local Ray
+
+@pytest.fixture(scope="module")
+def ray_local():
+    ray = pytest.importorskip("ray", exc_type=ImportError, reason="Ray is not installed (pip install 'taichand[ray]'): "
+                              "experiments on Ray workers are untested")
+    started = not ray.is_initialized()
+    if started:
+        try:
+            ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+        except Exception as e:  # no /dev/shm, ports, a sandbox ...
+            pytest.skip(f"a local Ray instance could not start here: {type(e).__name__}: {e}")
+    yield ray
+    if started:
+        ray.shutdown()
+
+
+def test_ray_workers_give_the_in_process_results(ray_local, first, tmp_path):
+    _, ref = first
+    out = tmp_path / "ray"
+    assert experiments.main(GRID + ["--seeds", "0", "1", "--out", str(out), "--workers", "2"]) == 0
+    drop = ("fps",)
+    assert [{k: v for k, v in r.items() if k not in drop} for r in results(out)] == \
+        [{k: v for k, v in r.items() if k not in drop} for r in results(ref)]
+    import os
+
+    pids = {json.loads(p.read_text())["worker"]["pid"] for p in saved(out).values()}
+    assert os.getpid() not in pids
