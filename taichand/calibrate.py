@@ -59,7 +59,7 @@ class CalibrationSettings:
     generations: int = 15
     candidates: int = 8
     candidate_sigma: float = 0.5
-    wide_candidates: int = 0
+    wide_candidates: int = 3
     search: str = "groups"
     every: int = 3
     sigma_fraction: float = 0.1

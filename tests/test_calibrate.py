@@ -21,8 +21,10 @@ TRACK = ["--arch", "cpu", "--particles", "8", "--generations", "4", "--tile", "3
 def test_calibration_recovers_longer_fingers(cpu):
     """Index to little 12 % longer than the default (3.38 mm per bone on average). Measured on
     this machine (cpu, 3 views, 12 frames of which 4 are used, tile 48, 2 rounds of 16 x 8 with 4
-    candidates): mean bone error 2.10 mm after calibration and the summed E falls from 44.1 to
-    39.5. Bound: 2.54 mm (0.75 x the default's error), a 0.44 mm margin."""
+    local candidates, no wide ones: nothing here starts in a wrong configuration): mean bone
+    error 2.10 mm after calibration and the summed E falls from 44.1 to 39.5 (with the default 3
+    wide candidates of 4 it is 2.80 mm, with 1 of 4 2.61: they take the local ones' places).
+    Bound: 2.54 mm (0.75 x the default's error), a 0.44 mm margin."""
     d = HandShape()
     L = np.asarray(d.lengths)
     L[1:] *= 1.12
@@ -31,7 +33,8 @@ def test_calibration_recovers_longer_fingers(cpu):
     seq = SyntheticSequence(HandModel(shape=true), rig, num_frames=12)
     clip = [seq.frame(n).observations for n in range(12)]
     cal = Calibrator(rig, TrackerSettings(particles=32, generations=15, tile=48),
-                     CalibrationSettings(rounds=2, particles=16, generations=8, candidates=4, every=3))
+                     CalibrationSettings(rounds=2, particles=16, generations=8, candidates=4, wide_candidates=0,
+                                         every=3))
     res = cal.fit(clip, seq.poses[0])
     err = lambda s: float(np.abs(np.asarray(s.lengths)[1:] - L[1:]).mean())
     assert err(d) == pytest.approx(3.38, abs=0.01)
