@@ -277,7 +277,7 @@ def run(args) -> int:
                                            recorder, out)
 
     fps_src = args.fps or src_fps or 30.0
-    dropped, errors, done = 0, [], 0
+    dropped, errors, done, first = 0, [], 0, None
     t_run = time.perf_counter()
     bar = tqdm(total=n_frames, unit="frame", disable=args.no_progress, dynamic_ncols=True, desc=f"tracking [{arch}]")
     writer = PoseWriter(out)
@@ -286,8 +286,10 @@ def run(args) -> int:
             n = item.index
             if n_frames is not None and n >= n_frames:
                 break
+            if first is None:
+                first = n
             if args.realtime:
-                due = t_run + n / fps_src
+                due = t_run + (n - first) / fps_src  # from the first tracked frame (calibration read some before)
                 now = time.perf_counter()
                 if now > due + 1.0 / fps_src:  # this frame's slot has passed while we were busy
                     dropped += 1
