@@ -4,8 +4,10 @@ Alternating search over the shape and the poses of N calibration multiframes (do
 "Hand shape"):
 
 1. track the clip with the starting shape (the tracker as it is, any poses);
-2. shape step: a PSO over the shape vector with the N poses fixed, minimizing
-   sum_n E(pose_n, shape) against the N frames' observation tiles; one particle is one shape,
+2. shape step: a PSO over the shape vector (one group of it at a time), minimizing the profile
+   objective sum_n min_k E(candidate_nk, shape) against the N frames' observation tiles, the
+   candidates being each frame's pose, local perturbations of it and wide draws of the group's
+   finger angles (:class:`ShapeSearch`); each frame then takes its best candidate. One particle is one shape,
    rendered through the same batched kernels with per-particle model tables built on the
    device (:func:`taichand.fk.shape_tables_kernel`), so nothing returns to the host between
    generations (the host loops over frames, never over particles or pixels);

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -57,7 +57,7 @@ SH_RADIUS = 49
 NUM_SHAPE = 54
 
 
-def _t(a, n=None):
+def _t(a):
     a = np.asarray(a, dtype=np.float64)
     return tuple(tuple(float(v) for v in row) for row in a) if a.ndim == 2 else tuple(float(v) for v in a)
 
