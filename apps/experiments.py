@@ -312,14 +312,6 @@ def grid_cells(args, frames: int) -> list[tuple[str, str, dict]]:
     return cells
 
 
-def _json_default(o):
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    raise TypeError(f"not JSON serializable: {type(o).__name__}")
-
-
 def _run_key(spec: dict, arch: str) -> dict:
     """What a saved cell must record for a rerun to load it (the label only names a bar)."""
     return json.loads(json.dumps({"arch": arch, **{k: v for k, v in spec.items() if k != "label"}}))
@@ -374,7 +366,7 @@ def main(argv=None) -> int:
     from tqdm import tqdm
 
     import taichand
-    from taichand.batch import Runner, Task, atomic_write_text
+    from taichand.batch import Runner, Task, atomic_write_text, json_default
 
     arch = taichand.init(args.arch)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -453,7 +445,7 @@ def main(argv=None) -> int:
                         study, spec = by_name[res.name]
                         atomic_write_text(runs / f"{res.name}.json", json.dumps(
                             {"name": res.name, "study": study, "key": _run_key(spec, arch), "result": res.value,
-                             "worker": res.worker, "timings": res.timings}, default=_json_default) + "\n")
+                             "worker": res.worker, "timings": res.timings}, default=json_default) + "\n")
                         err_file.unlink(missing_ok=True)
                         finished[res.name] = res.value
                     else:

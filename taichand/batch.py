@@ -777,7 +777,8 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> None:
     os.replace(tmp, path)
 
 
-def _json_default(o):
+def json_default(o):
+    """``json.dumps(default=)`` for numpy scalars and arrays (anything else as its str)."""
     try:
         import numpy as np
 
@@ -914,7 +915,7 @@ def track_sequence(spec: SequenceSpec) -> dict:
             "per_frame": {"error_mm": errors, "E": scores, "fps": [_finite_or_none(f) for f in fps_list], "status": statuses},
             "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         }
-        atomic_write_text(out / SUMMARY, json.dumps(summary, indent=1, default=_json_default))
+        atomic_write_text(out / SUMMARY, json.dumps(summary, indent=1, default=json_default))
         return summary
     except BaseException:
         try:

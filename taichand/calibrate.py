@@ -147,17 +147,19 @@ class ShapeSearch:
         model: the starting model (its tables' structure; the shapes come from the swarm).
         num_views, tile: the rig's views and the tracker's tile size (the tiles are its).
         particles: S shapes per generation. candidates: K poses per frame and shape.
-        settings: the tracker's (E's settings).
+        settings: the tracker's (E's settings). max_generations, pso: the swarm's (one swarm,
+        allocated once, serves every run).
     """
 
     def __init__(self, model: HandModel, num_views: int, tile: int, particles: int, settings: TrackerSettings,
-                 max_generations: int, candidates: int = 1):
+                 max_generations: int, candidates: int = 1, pso: PSOSettings = PSOSettings()):
         self.P, self.K = int(particles), int(candidates)
         kin = BatchedKinematics(model, self.P * self.K, num_shapes=self.P)
         self.renderer = TileRenderer(model, self.P * self.K, num_views, tile, kinematics=kin)
         self.objective = Objective(self.renderer, replace(settings.objective, part_sums=False))
         self.total = ti.ndarray(ti.f32, (self.P,))
-        self.max_generations = int(max_generations)
+        self.swarm = Swarm(self.P, NUM_SHAPE, np.zeros(NUM_SHAPE), np.zeros(NUM_SHAPE), pso,
+                           max_generations=max(int(max_generations), 1))
         self.frames: list[_FrameTiles] = []
         self._poses = None
 
@@ -180,7 +182,8 @@ class ShapeSearch:
         cand = np.repeat(poses[:, None], self.K, axis=1) if candidates is None else np.asarray(candidates, np.float32)
         if cand.shape != (len(self.frames), self.K, NUM_PARAMS):
             raise ValueError(f"candidates must be ({len(self.frames)}, {self.K}, {NUM_PARAMS}), got {cand.shape}")
-        self._poses = ti.ndarray(ti.f32, cand.shape)
+        if self._poses is None or tuple(self._poses.shape) != cand.shape:
+            self._poses = ti.ndarray(ti.f32, cand.shape)
         self._poses.from_numpy(np.ascontiguousarray(cand))
 
     def candidates(self, poses, group: str, sigma_scale: float, seed: int, wide: int = 0) -> np.ndarray:
@@ -209,46 +212,49 @@ class ShapeSearch:
         out[..., 3:7] = q / np.linalg.norm(q, axis=-1, keepdims=True)
         return out
 
+    def _evaluate_frame(self, n: int) -> None:
+        """E of every (candidate, shape) pair of frame n, in ``objective.result.E`` (pose k S + s)."""
+        r, obj, f = self.renderer, self.objective, self.frames[n]
+        _candidate_poses(self._poses, n, r.kin.poses)
+        evaluate_kernel(*evaluation_args(r.kin.tables, r.kin.batch, f.views, r.raster, f.obs, obj.result, obj.params),
+                        *r.resolve(None, None), False)
+
     def evaluate(self, shapes) -> None:
         """Summed E over the frames of every particle's shape (``shapes``: a (P, NUM_SHAPE)
         device array); the sums in ``self.total``."""
-        r, obj = self.renderer, self.objective
-        r.kin.set_shapes(shapes)
+        self.renderer.kin.set_shapes(shapes)
         self.total.fill(0.0)
-        cull, bins = r.resolve(None, None)
-        for n, f in enumerate(self.frames):
-            _candidate_poses(self._poses, n, r.kin.poses)
-            evaluate_kernel(*evaluation_args(r.kin.tables, r.kin.batch, f.views, r.raster, f.obs, obj.result, obj.params),
-                            cull, bins, False)
-            _accumulate_min(self.total, obj.result.E)
+        for n in range(len(self.frames)):
+            self._evaluate_frame(n)
+            _accumulate_min(self.total, self.objective.result.E)
+
+    def _rows(self, shape: HandShape) -> np.ndarray:
+        """(P, NUM_SHAPE) every particle set to ``shape``."""
+        return np.repeat(shape.to_vector()[None].astype(np.float32), self.P, axis=0)
 
     def score(self, shape: HandShape) -> float:
         """Summed profile E of one shape (every particle set to it)."""
-        x = np.repeat(shape.to_vector()[None].astype(np.float32), self.P, axis=0)
-        self.evaluate(x)
+        self.evaluate(self._rows(shape))
         return float(self.total.to_numpy()[0])
 
     def best_candidates(self, shape: HandShape) -> np.ndarray:
         """(N,) per frame the candidate that fits ``shape`` best (one read-back per frame, after a run)."""
-        r, obj = self.renderer, self.objective
-        r.kin.set_shapes(np.repeat(shape.to_vector()[None].astype(np.float32), self.P, axis=0))
-        cull, bins = r.resolve(None, None)
+        self.renderer.kin.set_shapes(self._rows(shape))
         out = []
-        for n, f in enumerate(self.frames):
-            _candidate_poses(self._poses, n, r.kin.poses)
-            evaluate_kernel(*evaluation_args(r.kin.tables, r.kin.batch, f.views, r.raster, f.obs, obj.result, obj.params),
-                            cull, bins, False)
-            out.append(int(np.argmin(obj.result.E.to_numpy()[::self.P])))  # pose k S + 0: shape 0's candidates
+        for n in range(len(self.frames)):
+            self._evaluate_frame(n)
+            out.append(int(np.argmin(self.objective.result.E.to_numpy()[::self.P])))  # pose k S + 0: shape 0's candidates
         return np.array(out)
 
-    def run(self, start: HandShape, lower, upper, generations: int, seed: int, sigma_fraction: float,
-            pso: PSOSettings) -> tuple[HandShape, float]:
+    def run(self, start: HandShape, lower, upper, generations: int, seed: int,
+            sigma_fraction: float) -> tuple[HandShape, float]:
         """One swarm in the box [lower, upper] (fixed where lower == upper) started around
         ``start`` (particle 0 = ``start``, so the result never scores worse). Returns the best
         shape and its summed E."""
         lo, hi = np.asarray(lower, np.float64), np.asarray(upper, np.float64)
         c = np.clip(start.to_vector(), lo, hi)
-        sw = Swarm(self.P, NUM_SHAPE, lo, hi, pso, max_generations=max(generations, 1))
+        sw = self.swarm
+        sw.set_bounds(lo, hi)
         sw.reset_around(c, sigma_fraction * (hi - lo), seed)
         for g in range(generations):
             self.evaluate(sw.x)
@@ -283,7 +289,7 @@ class Calibrator:
         self.tracker = Tracker(HandModel(shape=shape), rig, tracker_settings)
         gens = settings.generations * (1 if settings.search == "groups" else 1 + len(FINGERS))
         self.search = ShapeSearch(self.tracker.model, len(rig), tracker_settings.tile, settings.particles,
-                                  tracker_settings, gens, settings.candidates)
+                                  tracker_settings, gens, settings.candidates, settings.pso)
 
     def fit(self, clip: Sequence[Sequence[Observation]], init_pose=None,
             progress: Callable[[str], None] | None = None) -> CalibrationResult:
@@ -324,7 +330,7 @@ class Calibrator:
                 cand = self.search.candidates(poses, "all", s.candidate_sigma, seed)
                 self.search.set_poses(poses, cand)
                 shape, e_shape = self.search.run(shape, lo, hi, s.generations * (1 + len(FINGERS)), seed,
-                                                 s.sigma_fraction, s.pso)
+                                                 s.sigma_fraction)
                 poses = cand[np.arange(len(poses)), self.search.best_candidates(shape)]
             else:
                 for k, group in enumerate(("palm",) + FINGERS):
@@ -333,7 +339,7 @@ class Calibrator:
                     lo[idx], hi[idx] = lo_all[idx], hi_all[idx]
                     cand = self.search.candidates(poses, group, s.candidate_sigma, seed + k, s.wide_candidates)
                     self.search.set_poses(poses, cand)
-                    shape, e_shape = self.search.run(shape, lo, hi, s.generations, seed + k, s.sigma_fraction, s.pso)
+                    shape, e_shape = self.search.run(shape, lo, hi, s.generations, seed + k, s.sigma_fraction)
                     # Each frame moves to the candidate that fits the new shape best (the pose
                     # step refines from there).
                     poses = cand[np.arange(len(poses)), self.search.best_candidates(shape)]

@@ -132,10 +132,6 @@ class HandModel:
         self.effective_shape = self.shape.scaled(s, fl) if (s != 1.0 or np.any(fl != 1.0)) else self.shape
         self._build_tables()
 
-    @classmethod
-    def from_shape(cls, shape: HandShape) -> "HandModel":
-        return cls(shape=shape)
-
     @property
     def size(self) -> float:
         """The hand's overall size relative to the average hand (its global scale)."""

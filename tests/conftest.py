@@ -40,6 +40,32 @@ def pytest_runtest_setup(item):
         _init_or_skip("cpu")
 
 
+@pytest.fixture(scope="module")
+def ray_local():
+    """A real local Ray instance (2 CPUs) for the module, or a skip with the reason."""
+    ray = pytest.importorskip("ray", exc_type=ImportError,
+                              reason="Ray is not installed (pip install 'taichand[ray]'): the Ray runner is untested")
+    started = not ray.is_initialized()
+    if started:
+        try:
+            ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+        except Exception as e:  # no /dev/shm, ports, a sandbox ...
+            pytest.skip(f"a local Ray instance could not start here: {type(e).__name__}: {e}")
+    yield ray
+    if started:
+        ray.shutdown()
+
+
+def synth_dataset(tmp_path_factory, kind: str, *options: str, frames: int = 4):
+    """A tiny dataset written by apps.synth: 2 views, 96 x 72, on cpu, with extra ``options``."""
+    from apps import synth as synth_app
+
+    out = tmp_path_factory.mktemp(kind) / "synth"
+    assert synth_app.main([str(out), "--views", "2", "--frames", str(frames), "--image-size", "96", "72", "--arch", "cpu",
+                           *options, "--no-progress"]) == 0
+    return out
+
+
 @pytest.fixture
 def rng():
     return np.random.default_rng(1234)

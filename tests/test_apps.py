@@ -13,16 +13,15 @@ import pytest
 from apps import synth as synth_app
 from apps import track as track_app
 
+from .conftest import synth_dataset
+
 RERUN = str(Path(sys.executable).parent / "rerun")
 TRACK = ["--arch", "cpu", "--particles", "8", "--generations", "4", "--tile", "32", "--no-progress"]
 
 
 @pytest.fixture(scope="module")
 def dataset(cpu, tmp_path_factory):
-    out = tmp_path_factory.mktemp("data") / "synth"
-    assert synth_app.main([str(out), "--views", "2", "--frames", "4", "--image-size", "96", "72", "--arch", "cpu",
-                           "--no-progress"]) == 0
-    return out
+    return synth_dataset(tmp_path_factory, "data")
 
 
 def entity_paths(rrd: Path) -> set:
@@ -220,10 +219,7 @@ def test_stdout_carries_only_the_recording(tmp_path):
 @pytest.fixture(scope="module")
 def depth_dataset(cpu, tmp_path_factory):
     """A mixed rig: cam0 colour only, cam5 RGB-D (the sensor model's depth)."""
-    out = tmp_path_factory.mktemp("data") / "rgbd"
-    assert synth_app.main([str(out), "--views", "2", "--frames", "3", "--image-size", "96", "72", "--arch", "cpu",
-                           "--depth", "--depth-views", "1", "--rgb-only", "--no-progress"]) == 0
-    return out
+    return synth_dataset(tmp_path_factory, "rgbd", "--depth", "--depth-views", "1", "--rgb-only", frames=3)
 
 
 def test_synth_depth_and_tracking_a_mixed_rig(depth_dataset, tmp_path):

@@ -156,20 +156,6 @@ def test_manifests(tmp_path, data, capsys):
 
 # ---------------------------------------------------------------------------- on a real local Ray
 
-@pytest.fixture(scope="module")
-def ray_local():
-    ray = pytest.importorskip("ray", exc_type=ImportError, reason="Ray is not installed (pip install 'taichand[ray]'): the Ray runner is untested")
-    started = not ray.is_initialized()
-    if started:
-        try:
-            ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
-        except Exception as e:  # no /dev/shm, ports, a sandbox ...
-            pytest.skip(f"a local Ray instance could not start here: {type(e).__name__}: {e}")
-    yield ray
-    if started:
-        ray.shutdown()
-
-
 def test_ray_batch_equals_in_process_and_rerun_skips(ray_local, inproc, data, tmp_path):
     _, ref = inproc
     out = tmp_path / "ray"

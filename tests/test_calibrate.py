@@ -15,7 +15,8 @@ from taichand.shape import HandShape
 from taichand.synth import SyntheticSequence, default_rig
 from taichand.tracker import TrackerSettings
 
-TRACK = ["--arch", "cpu", "--particles", "8", "--generations", "4", "--tile", "32", "--no-progress"]
+from .conftest import synth_dataset
+from .test_apps import TRACK, entity_paths
 
 
 def test_calibration_recovers_longer_fingers(cpu):
@@ -54,10 +55,7 @@ def test_calibration_settings_are_checked():
 
 @pytest.fixture(scope="module")
 def odd_hand(cpu, tmp_path_factory):
-    out = tmp_path_factory.mktemp("hand") / "synth"
-    assert synth_app.main([str(out), "--views", "2", "--frames", "4", "--image-size", "96", "72", "--arch", "cpu",
-                           "--hand", "random", "--seed", "3", "--no-progress"]) == 0
-    return out
+    return synth_dataset(tmp_path_factory, "hand", "--hand", "random", "--seed", "3")
 
 
 def test_synth_hand_random_writes_the_true_hand(odd_hand):
@@ -82,7 +80,6 @@ def test_track_with_the_true_hand_and_calibrate(odd_hand, tmp_path, capsys):
     fitted = HandShape.load(tmp_path / "cal.hand.json")
     assert fitted != HandShape()
     assert [json.loads(l)["frame"] for l in poses2.read_text().splitlines()] == [0, 1, 2, 3]
-    from .test_apps import entity_paths
     paths = entity_paths(rrd2)
     assert {"/calibration/hand/primitives", "/calibration/hand_json", "/calibration/E"} <= paths, paths
 

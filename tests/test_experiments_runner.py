@@ -119,21 +119,6 @@ def test_failed_cell_is_reported_and_the_others_finish(cpu, tmp_path, monkeypatc
 
 # ---------------------------------------------------------------------------- on a real local Ray
 
-@pytest.fixture(scope="module")
-def ray_local():
-    ray = pytest.importorskip("ray", exc_type=ImportError, reason="Ray is not installed (pip install 'taichand[ray]'): "
-                              "experiments on Ray workers are untested")
-    started = not ray.is_initialized()
-    if started:
-        try:
-            ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
-        except Exception as e:  # no /dev/shm, ports, a sandbox ...
-            pytest.skip(f"a local Ray instance could not start here: {type(e).__name__}: {e}")
-    yield ray
-    if started:
-        ray.shutdown()
-
-
 def test_ray_workers_give_the_in_process_results(ray_local, first, tmp_path):
     _, ref = first
     out = tmp_path / "ray"
