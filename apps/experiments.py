@@ -117,7 +117,8 @@ class ObservationCache:
 
 
 def run_sequence(cache, model, views: int, particles: int, generations: int, noise: float = 0.0, tile: int = 64,
-                 seed: int = 0, label: str = "", depth=None, objective=None, init: str = "true") -> dict:
+                 seed: int = 0, label: str = "", depth=None, objective=None, init: str = "true",
+                 tracker: dict | None = None) -> dict:
     from tqdm import tqdm
 
     from taichand.batch import report_progress
@@ -128,6 +129,7 @@ def run_sequence(cache, model, views: int, particles: int, generations: int, noi
     idx = view_subset(views) if isinstance(views, int) else list(views)
     rig = cache.rig8.subset(idx)
     extra = {} if objective is None else {"objective": objective}
+    extra.update(tracker or {})
     tr = Tracker(model, rig, TrackerSettings(particles=particles, generations=generations, tile=tile, seed=seed, **extra),
                  init_pose=cache.seq.poses[0] if init == "true" else None)
     est, scores, statuses = [], [], []
@@ -146,6 +148,7 @@ def run_sequence(cache, model, views: int, particles: int, generations: int, noi
             "fps": cache.frames / wall, "per_frame_error_mm": s.per_frame_mm.tolist(), "per_frame_E": scores,
             "depth": "none" if depth is None else ("noise-free" if depth.noise_scale == 0 else "sensor"),
             "depth_view_edges": float(tr.settings.objective.depth_view_edges), "init": init,
+            "hold_tolerance": float(tr.settings.hold_tolerance),
             "lost_frames": int(sum(st in ("lost",) for st in statuses))}
 
 
@@ -174,17 +177,18 @@ def cell_cache(kind: str, frames: int):
 
 def cell_spec(frames: int, views, particles: int, generations: int, noise: float = 0.0, tile: int = 64, seed: int = 0,
               depth=None, depth_view_edges: float | None = None, init: str = "true", cache: str = "ring",
-              label: str = "") -> dict:
+              label: str = "", tracker: dict | None = None) -> dict:
     """One cell's task spec: plain data only (it travels to a Ray worker and into runs/*.json).
     depth: None or a DepthSensor (stored as its fields); depth_view_edges: None = the default
-    objective, else ObjectiveSettings(depth_view_edges=...)."""
+    objective, else ObjectiveSettings(depth_view_edges=...); tracker: TrackerSettings fields to
+    override (plain numbers; stored only when given, so older runs/*.json still match)."""
     import dataclasses
 
     return {"cache": cache, "frames": int(frames), "views": list(views) if not isinstance(views, int) else int(views),
             "particles": int(particles), "generations": int(generations), "noise": float(noise), "tile": int(tile),
             "seed": int(seed), "depth": None if depth is None else dataclasses.asdict(depth),
             "depth_view_edges": None if depth_view_edges is None else float(depth_view_edges), "init": str(init),
-            "label": str(label)}
+            "label": str(label), **({"tracker": dict(tracker)} if tracker else {})}
 
 
 def run_cell(spec: dict) -> dict:
@@ -203,7 +207,7 @@ def run_cell(spec: dict) -> dict:
     views = spec["views"] if isinstance(spec["views"], int) else list(spec["views"])
     return run_sequence(cache, model, views, spec["particles"], spec["generations"], spec.get("noise", 0.0),
                         tile=spec.get("tile", 64), seed=spec.get("seed", 0), label=spec.get("label", ""), depth=depth,
-                        objective=objective, init=spec.get("init", "true"))
+                        objective=objective, init=spec.get("init", "true"), tracker=spec.get("tracker"))
 
 
 def plot(rows, study, x, series, path):
@@ -252,6 +256,8 @@ def cell_name(study: str, spec: dict, depth_name: str | None = None) -> str:
         parts.append(f"edges{spec['depth_view_edges']:g}")
     if spec["init"] != "true":
         parts.append(spec["init"])
+    for k, v in sorted(spec.get("tracker", {}).items()):
+        parts.append(f"{k}{v:g}")
     return "-".join(parts + [f"s{spec['seed']}"])
 
 
@@ -265,8 +271,10 @@ def grid_cells(args, frames: int) -> list[tuple[str, str, dict]]:
     seeds = list(dict.fromkeys(args.seeds or [args.seed]))  # a seed given twice is one cell
     cells = []
 
+    tracker = {} if args.hold_tolerance is None else {"hold_tolerance": float(args.hold_tolerance)}
+
     def cell(study, depth_name=None, **kw):
-        spec = cell_spec(frames, **kw)
+        spec = cell_spec(frames, tracker=tracker, **kw)
         cells.append((study, cell_name(study, spec, depth_name), spec))
 
     if "targets" in args.only:
@@ -342,6 +350,8 @@ def main(argv=None) -> int:
     p.add_argument("--seeds", type=int, nargs="+", default=None,
                    help="targets, depth and stereo studies: run each setting once per seed (default: --seed); "
                         "table.md gives the mean")
+    p.add_argument("--hold-tolerance", type=float, default=None, metavar="T",
+                   help="every run: TrackerSettings.hold_tolerance (default: the tracker's; -1 = fingers never held)")
     p.add_argument("--depth-set", choices=("all", "targets"), default="all",
                    help="depth study: every variant (edge term on / off, colour-only beside), or only the targets' "
                         "settings at the default edge weight")
@@ -392,7 +402,7 @@ def main(argv=None) -> int:
 
     def write():
         keys = ["study", "arch", "seed", "views", "particles", "generations", "noise", "tile", "frames", "depth",
-                "depth_view_edges", "init", "mean_error_mm", "mean_E", "share_under_10mm", "share_under_20mm", "lost_frames", "fps"]
+                "depth_view_edges", "init", "hold_tolerance", "mean_error_mm", "mean_E", "share_under_10mm", "share_under_20mm", "lost_frames", "fps"]
         with open(args.out / "results.csv", "w", newline="") as f:
             w = csv.DictWriter(f, fieldnames=keys, extrasaction="ignore")
             w.writeheader()

@@ -85,7 +85,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fps", type=float, default=None, help="source frame rate for --realtime (default: the source's, or 30)")
     p.add_argument("--log-every", type=int, default=1, help="log images and tiles every N frames (scalars always)")
     p.add_argument("--raw-images", action="store_true", help="log camera images and tiles uncompressed (default: JPEG "
-                   "colour frames, PNG masks and tiles; depth is always lossless uint16)")
+                   "colour frames, PNG masks and tiles; depth is always lossless uint16) and full-frame depth maps whole")
+    p.add_argument("--depth-preview-width", type=int, default=160, metavar="PX",
+                   help="full-frame depth maps are logged decimated to at most this width (default 160: they show the "
+                   "scene; the hand's depth is in the depth tiles and the point cloud at full detail)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     rr.script_add_args(p)
     return p
@@ -166,7 +169,7 @@ def main(argv=None) -> int:
 
 
 def _main(args) -> int:
-    for name in ("particles", "generations", "tile", "log_every"):
+    for name in ("particles", "generations", "tile", "log_every", "depth_preview_width"):
         if getattr(args, name) < 1:
             fail(f"--{name.replace('_', '-')} must be >= 1")
     if args.frames is not None and args.frames < 1:
@@ -230,7 +233,7 @@ def run(args) -> int:
     from taichand.metrics import frame_error
     from taichand.synth import SyntheticFrame
     from taichand.tracker import Tracker, TrackerSettings
-    from taichand.viz import FrameRecorder, RerunLogger, blueprint
+    from taichand.viz import FrameRecorder, RerunLogger, blueprint, prefer_file_batching
 
     try:
         arch = taichand.init(args.arch)
@@ -264,8 +267,11 @@ def run(args) -> int:
         settings = replace(settings, objective=replace(settings.objective, depth_view_edges=args.depth_view_edges))
     tracker = Tracker(model, rig, settings, init_pose=init_pose)
 
+    if args.save and not (args.connect or args.serve or getattr(args, "stdout", False)):
+        prefer_file_batching()
     rec = rr.script_setup(args, "taichand_track", default_blueprint=blueprint(rig))
-    logger = RerunLogger(model, rig, rec, raw_images=args.raw_images, depth_clamp_mm=settings.objective.depth_clamp_mm)
+    logger = RerunLogger(model, rig, rec, raw_images=args.raw_images, depth_clamp_mm=settings.objective.depth_clamp_mm,
+                         depth_preview_width=args.depth_preview_width)
     logger.log_rig()
     recorder = FrameRecorder(logger, model, tracker, args.log_every)
     rr.log("world", rr.AnyValues(arch=arch, particles=args.particles, generations=args.generations, tile=args.tile),

@@ -278,6 +278,10 @@ class Calibrator:
     Args:
         rig: the cameras.
         tracker_settings: the per-frame tracking budget used for the pose steps (and afterwards).
+            Its ``hold_tolerance`` is not used here: calibration's own tracker never holds fingers
+            at their previous angles, since in a pose step those are a fit to the previous shape
+            (measured on tests/test_calibrate.py's clip, seeds 0 / 1: mean bone error 2.10 / 2.73 mm
+            without holding, 2.84 / 3.49 with it).
         settings: :class:`CalibrationSettings`.
         shape: the starting shape (default: the average hand).
     Needs Taichi initialized (:func:`taichand.init`).
@@ -286,6 +290,7 @@ class Calibrator:
     def __init__(self, rig: CameraRig, tracker_settings: TrackerSettings = TrackerSettings(),
                  settings: CalibrationSettings = CalibrationSettings(), shape: HandShape = HandShape()):
         self.rig, self.settings, self.start = rig, settings, shape
+        tracker_settings = replace(tracker_settings, hold_tolerance=-1.0)
         self.tracker = Tracker(HandModel(shape=shape), rig, tracker_settings)
         gens = settings.generations * (1 if settings.search == "groups" else 1 + len(FINGERS))
         self.search = ShapeSearch(self.tracker.model, len(rig), tracker_settings.tile, settings.particles,

@@ -50,6 +50,12 @@ class TrackerSettings:
     uniform in [0, 1], the rest of the pose at the centre. A finger lost far from its true
     angles (hidden behind the others, say) then has candidates to come back from, which
     recombination can take; one number per finger covers the curl range in a few frames.
+    hold_tolerance: after each tracking run, fingers go back to their previous angles when that
+    scores no worse than the swarm's best plus hold_tolerance x its E (0, the default: ties and
+    improvements only; -1: never). A finger that no view sees leaves E unchanged wherever it is,
+    so the swarm lets it drift with whatever particle improved the rest (measured: a thumb
+    hidden from the one depth camera wandered 50-90 mm in 20 frames, then took 5-10 frames to be
+    found again); held, it waits where it was last seen (docs/design.md, section 4).
     lost_score: E per seeing view above which a frame counts as bad; lost_ratio: a frame is bad
     too when its E per seeing view exceeds lost_ratio x the median of the last lost_window good
     frames' (once lost_min_history of them exist; 0 disables): a fixed threshold alone misses a
@@ -82,6 +88,7 @@ class TrackerSettings:
     refine_finger_scale: float = 0.5
     recombine: bool = True
     jump_particles: int = 2
+    hold_tolerance: float = 0.0
     depth: DepthSettings = field(default_factory=DepthSettings)
 
     def __post_init__(self):
@@ -98,6 +105,9 @@ class TrackerSettings:
             v = getattr(self, name)
             if not np.isfinite(v) or v < 0:
                 raise ValueError(f"TrackerSettings.{name} must be a finite number >= 0, got {v!r}")
+        if not (np.isfinite(self.hold_tolerance) and (self.hold_tolerance >= 0 or self.hold_tolerance == -1)):
+            raise ValueError(f"TrackerSettings.hold_tolerance must be a finite number >= 0, or -1 (off), got "
+                             f"{self.hold_tolerance!r}")
         if len(self.sigma) != P.NUM_PARAMS or not np.all(np.isfinite(self.sigma)) or np.any(np.asarray(self.sigma) < 0):
             raise ValueError("TrackerSettings.sigma must be 27 finite non-negative numbers")
 
@@ -150,6 +160,34 @@ class _Engine:
         for g in range(generations):
             self.search.run_generation(step=g < generations - 1)
         return sw.result()
+
+    def hold_fingers(self, best, score: float, previous, tolerance: float):
+        """``best`` (27,) with the largest set of fingers put back to their angles in ``previous``
+        whose E stays within ``tolerance`` x ``score`` of the run's best, and its E; ``best`` and
+        ``score`` when no set does. One more evaluation of the swarm's batch on the same tiles:
+        every non-empty set of the five fingers when the swarm has 31 particles or more, else each
+        finger alone and all five."""
+        sets = _HOLD_SETS if self.swarm.P >= len(_HOLD_SETS) else _HOLD_SETS_SMALL[:self.swarm.P]
+        rows = np.repeat(np.asarray(best, np.float64)[None], len(sets), axis=0)
+        for r, fingers in enumerate(sets):
+            for f in fingers:
+                fs = P.finger_slice(P.FINGERS[f])
+                rows[r, fs] = previous[fs]
+        self.swarm.set_particles(np.arange(len(sets)), rows)
+        self.search.run_generation(step=False)  # evaluate + tell: a candidate that is better becomes the best
+        E = self.objective.scores()[:len(sets)]
+        limit = score + tolerance * abs(score)
+        ok = [r for r in range(len(sets)) if E[r] <= limit]
+        if not ok:
+            return best, score
+        r = max(ok, key=lambda r: (len(sets[r]), -E[r]))
+        return rows[r], float(E[r])
+
+
+#: Finger sets (indices into pose.FINGERS) that Engine.hold_fingers tries: all 31 non-empty ones,
+#: largest first; for swarms under 31 particles each finger alone and all five.
+_HOLD_SETS = sorted((tuple(f for f in range(5) if m >> f & 1) for m in range(1, 32)), key=lambda t: (-len(t), t))
+_HOLD_SETS_SMALL = [tuple(range(5))] + [(f,) for f in range(5)]
 
 
 def _frame_seed(seed: int, frame: int, salt: int = 0) -> int:
@@ -405,11 +443,14 @@ class Tracker:
             split, sigma_alt, jumps = self._search_additions(engine.swarm.P, base, sigma, frame, salt)
         res = engine.run(centre, sigma, _frame_seed(self.settings.seed, frame, salt), generations, spread_centre,
                          sigma_alt, split, jumps)
+        x, score = res.x, res.score
+        if engine is self.engine and self.settings.hold_tolerance >= 0:
+            x, score = engine.hold_fingers(x, score, centre, self.settings.hold_tolerance)
         t2 = time.perf_counter()
         timings["roi"] = timings.get("roi", 0.0) + (t1 - t0)
         timings["optimize"] = timings.get("optimize", 0.0) + (t2 - t1)
         self._last_tiles = (engine, cameras, boxes, in_view)
-        return normalize_pose(res.x), res.score, res.history, boxes, weights
+        return normalize_pose(x), score, res.history, boxes, weights
 
     def _search_additions(self, num_particles, base, sigma, frame, salt):
         """The local half (split index, its sigma) and the curl jumps (rows, poses) of one run."""

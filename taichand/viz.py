@@ -20,10 +20,14 @@ Entity paths follow the physical hierarchy::
 Time lines: ``frame`` (multiframe index) and ``generation`` (global PSO generation count).
 
 Image encoding (``RerunLogger(raw_images=False)``, the default): colour frames as JPEG
-(``jpeg_quality`` 85), masks and tiles as lossless PNG, depth as raw uint16, full frames decimated
-to at most 320 pixels wide (the file sink's LZ4 halves the rest; PNG-16 gains 1.7x more for ~35 ms per 640 x 480 frame, and rerun's EncodedDepthImage is
-marked unstable, so recordings kept for later stay on the stable DepthImage). ``raw_images=True``
-logs every image uncompressed (``rr.Image``), as before.
+(``jpeg_quality`` 85), masks and tiles as lossless PNG, depth as raw uint16 mm (lossless values),
+the full frames decimated to at most ``depth_preview_width`` (160) pixels wide: they show the
+scene around the hand, whose depth is logged at full detail in the depth tiles and the point
+cloud. Sizes measured on 60 multiframes of four 640 x 480 depth cameras (README, "Recording
+size"): the full-frame depth maps take 69.9 MB raw at 640 wide, 19.1 MB at 320 wide (the file
+sink's LZ4), 5.4 MB at 160 wide; PNG-16 through rerun's EncodedDepthImage gains 1.8x at the
+same width but that type is marked unstable, so recordings kept for later stay on the stable
+DepthImage. ``raw_images=True`` logs every image uncompressed and every depth map whole.
 """
 from __future__ import annotations
 
@@ -179,11 +183,16 @@ class RerunLogger:
     jpeg_quality: of the compressed colour frames. depth_clamp_mm: the residual tiles' clamp (the
     objective's ``depth_clamp_mm``). update_blueprint: when depth cameras first appear, send
     :func:`blueprint` again with their depth views (as the active and default blueprint).
+    depth_preview_width: the full-frame depth maps are decimated (every k-th pixel, k an integer)
+    to at most this many pixels wide (ignored with ``raw_images``).
     """
 
     def __init__(self, model: HandModel, rig: CameraRig, recording: rr.RecordingStream | None = None,
                  raw_images: bool = False, jpeg_quality: int = JPEG_QUALITY, depth_clamp_mm: float = 40.0,
-                 update_blueprint: bool = True):
+                 update_blueprint: bool = True, depth_preview_width: int = 160):
+        if not (isinstance(depth_preview_width, (int, np.integer)) and depth_preview_width >= 1):
+            raise ValueError(f"depth_preview_width must be a positive integer, got {depth_preview_width!r}")
+        self.depth_preview_width = int(depth_preview_width)
         self.model, self.rig, self.rec = model, rig, recording
         self.raw_images, self.jpeg_quality, self.depth_clamp_mm = raw_images, jpeg_quality, depth_clamp_mm
         self.update_blueprint = update_blueprint
@@ -206,10 +215,10 @@ class RerunLogger:
 
     def _depth_step(self, width: int) -> int:
         """The full-frame depth maps' decimation: every k-th pixel (nearest, no mixing of holes and
-        values) so a logged map is at most 320 wide (a 640 x 480 map is 600 KiB raw per frame, the
-        tracker's depth tiles and the hand's point cloud are logged at full detail); 1 with
-        ``raw_images``."""
-        return 1 if self.raw_images else max(1, int(width) // 320)
+        values) so a logged map is at most ``depth_preview_width`` wide (a 640 x 480 map is 600 KiB
+        raw per frame; the tracker's depth tiles and the hand's point cloud are logged at full
+        detail); 1 with ``raw_images``."""
+        return 1 if self.raw_images else max(1, -(-int(width) // self.depth_preview_width))
 
     def _note_depth_cameras(self, views: Sequence[int], shapes: dict) -> None:
         """Static pinholes for cameras seen with depth for the first time; a new blueprint if any."""
@@ -421,11 +430,33 @@ class FrameRecorder:
                               rendered_depth_tiles=rendered_depth, tile_cameras=tile_cams)
 
 
-# ---------------------------------------------------------------------- batch runs (taichand.batch)
+# ---------------------------------------------------------------------- recordings to files
+#: Chunk batching of recordings written to files: a chunk closes after 2 s or 16 MB (rerun's
+#: defaults: 200 ms, 2 MiB). The file sink compresses chunk by chunk, so larger chunks make
+#: smaller files: 60 multiframes of four 640 x 480 RGB-D views, 16.2 MB against 25.2 MB with the
+#: defaults (README, "Recording size"). A killed process loses at most the last 2 s; a live
+#: viewer (--connect, --serve) keeps rerun's defaults, since the tick is its latency.
+FILE_FLUSH_TICK_S, FILE_FLUSH_BYTES = 2.0, 16_000_000
+
+
+def file_batcher_config() -> rr.ChunkBatcherConfig:
+    from datetime import timedelta
+
+    return rr.ChunkBatcherConfig(flush_tick=timedelta(seconds=FILE_FLUSH_TICK_S), flush_num_bytes=FILE_FLUSH_BYTES)
+
+
+def prefer_file_batching() -> None:
+    """The same thresholds for a recording that rerun's script helpers (``rr.script_setup``,
+    which takes no batcher config) will create, through rerun's environment variables; a value
+    the user set is kept. Call before the recording is created."""
+    os.environ.setdefault("RERUN_FLUSH_TICK_SECS", str(FILE_FLUSH_TICK_S))
+    os.environ.setdefault("RERUN_FLUSH_NUM_BYTES", str(FILE_FLUSH_BYTES))
+
+
 def open_recording(path, rig: CameraRig, application_id: str, **meta) -> rr.RecordingStream:
-    """A recording saved to ``path`` with the rig's default blueprint and ``meta`` as static
-    ``world`` values (arch, budget, dataset name, ...)."""
-    rec = rr.RecordingStream(application_id)
+    """A recording saved to ``path`` (file batching, :data:`FILE_FLUSH_TICK_S`) with the rig's
+    default blueprint and ``meta`` as static ``world`` values (arch, budget, dataset name, ...)."""
+    rec = rr.RecordingStream(application_id, batcher_config=file_batcher_config())
     rec.save(str(path), default_blueprint=blueprint(rig))
     rr.log("world", rr.AnyValues(**meta), static=True, recording=rec)
     return rec

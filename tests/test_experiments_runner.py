@@ -73,7 +73,7 @@ def test_rerun_loads_saved_cells(first, tmp_path, monkeypatch, capsys):
     calls = []
 
     def fake(cache, model, views, particles, generations, noise=0.0, tile=64, seed=0, label="", depth=None,
-             objective=None, init="true"):
+             objective=None, init="true", tracker=None):
         calls.append((cache.frames, seed))
         r = json.loads((ref / "runs" / f"{CELLS[seed]}.json").read_text())["result"]
         return {**r, "frames": cache.frames}

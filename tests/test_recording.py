@@ -154,8 +154,11 @@ def test_plane_back_projects_to_z_600(model, tmp_path):
     assert column(data["/tiles/cam0/depth/rendered"], "DepthImage:meter")[0] == [1000.0]
     rendered_tile = np.frombuffer(bytes(column(data["/tiles/cam0/depth/rendered"], "DepthImage:buffer")[0][0]), np.uint16)
     assert rendered_tile.reshape(S, S)[4, 6] == 612 and rendered_tile.reshape(S, S)[0, 0] == 0
+    # The full frame is a preview at most depth_preview_width (160) wide: every 2nd pixel here, the
+    # depth pinhole scaled to match.
     full = np.frombuffer(bytes(column(data["/world/cameras/cam0/depth"], "DepthImage:buffer")[0][0]), np.uint16)
-    assert full.shape == (W * H,) and (full == 600).all()
+    assert full.shape == ((W // 2) * (H // 2),) and (full == 600).all()
+    assert list(column(data["/world/cameras/cam0/depth"], "Pinhole:resolution")[0][0]) == [W // 2, H // 2]
     res = png_rgb(column(data["/tiles/cam0/depth/residual"], "EncodedImage:blob")[0][0])
     assert res.shape == (S, S, 3)
     assert (res[0, 0] == 0).all() and (res[10, 10] == 0).all()  # no render / no observation: black
@@ -219,3 +222,19 @@ def test_track_app_depth_run(cpu, tmp_path):
         # neighbour).
         err = np.abs(pc[:, 2] - depth[v, u])
         assert np.mean(err < 0.01) > 0.98, np.percentile(err, [50, 90, 99])
+
+
+def test_file_batching_and_preview_width_settings(model, monkeypatch):
+    """Files get rerun's batcher with larger chunks unless the user set its variables; a bad
+    preview width is refused by name."""
+    from taichand.viz import FILE_FLUSH_BYTES, FILE_FLUSH_TICK_S, prefer_file_batching
+
+    monkeypatch.delenv("RERUN_FLUSH_TICK_SECS", raising=False)
+    monkeypatch.setenv("RERUN_FLUSH_NUM_BYTES", "12345")
+    prefer_file_batching()
+    import os
+
+    assert os.environ["RERUN_FLUSH_TICK_SECS"] == str(FILE_FLUSH_TICK_S)
+    assert os.environ["RERUN_FLUSH_NUM_BYTES"] == "12345" != str(FILE_FLUSH_BYTES)
+    with pytest.raises(ValueError, match="depth_preview_width"):
+        RerunLogger(model, default_rig(1, W, H), None, depth_preview_width=0)

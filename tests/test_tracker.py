@@ -41,7 +41,8 @@ def test_tracks_excerpt_from_true_start(seq, model):
     e = est[-1]
     assert e.pose.shape == (27,) and e.keypoints.shape == (21, 3) and e.reference_points.shape == (6, 3)
     assert len(e.generation_scores) == 12 and np.all(np.diff(e.generation_scores) <= 0)
-    assert e.score == pytest.approx(e.generation_scores[-1])
+    # The swarm's best, or a pose with fingers held at their previous angles within the tolerance.
+    assert e.score <= e.generation_scores[-1] * (1 + tr.settings.hold_tolerance) + 1e-6
     # The reported score is E of the reported pose: scored again, alone, against the same tiles
     # (catches a global best whose position and score come from different particles).
     r = TileRenderer(model, 1, V, S)
@@ -53,6 +54,35 @@ def test_tracks_excerpt_from_true_start(seq, model):
     assert obj.scores()[0] == pytest.approx(e.score, rel=2e-3, abs=1e-3)
     assert {"roi", "optimize", "total"} <= set(e.timings)
     assert np.isclose(np.linalg.norm(e.pose[3:7]), 1.0)
+
+
+@pytest.mark.parametrize("particles", [24, 32])  # each finger and all five; every set of fingers
+def test_hold_fingers(seq, model, particles):
+    """A finger goes back to its previous angles when that scores no worse (within the tolerance)
+    than the swarm's best, never when it scores worse; the largest such set wins."""
+    tr = Tracker(model, seq.rig, TrackerSettings(**{**SMALL, "particles": particles}), init_pose=seq.poses[0])
+    tr.step(seq.frame(0).observations)  # the tiles of frame 0 stay on the device
+    engine = tr.engine
+
+    def E_of(poses):
+        engine.swarm.set_particles(np.arange(len(poses)), np.asarray(poses))
+        engine.search.run_generation(step=False)
+        return engine.objective.scores()[:len(poses)]
+
+    truth = seq.poses[0].copy()
+    worse = truth.copy()
+    worse[P.finger_slice("index")] += [0.5, 0.1, 0.5, 0.4]
+    e_true, e_worse = E_of([truth, worse])
+    assert e_worse > e_true * 1.01  # the index finger is seen: the bent one fits worse
+    x, s = engine.hold_fingers(truth, e_true, worse, 1e-3)
+    np.testing.assert_array_equal(x, truth)
+    assert s == e_true
+    x, s = engine.hold_fingers(worse, e_worse, truth, 1e-3)  # the previous index finger fits better: taken
+    np.testing.assert_allclose(x, truth, atol=1e-6)
+    assert s < e_worse and s == pytest.approx(E_of([x])[0], rel=1e-5)
+    x, s = engine.hold_fingers(truth, e_true, worse, 1e9)  # everything within tolerance: all five held
+    np.testing.assert_allclose(x, worse, atol=1e-6)
+    assert s == pytest.approx(e_worse, rel=1e-5)
 
 
 def test_reproducible_for_a_seed(seq, model):
