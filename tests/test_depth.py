@@ -190,15 +190,16 @@ def rgbd_clip(cpu, model):
 
 
 def test_tracking_one_rgbd_view(cpu, model, rgbd_clip):
-    """One RGB-D camera, true first pose, a short excerpt at a small budget: measured 2.95 /
-    5.47 / 3.82 mm over seeds 0-2 (the same clip without its depth: 8.85 / 6.29 / 11.82 mm);
-    bound 8 mm (2.7x seed 0's, the seed run here)."""
+    """One RGB-D camera, true first pose, a short excerpt at a small budget: measured 1.50 /
+    3.29 / 2.20 mm over seeds 0-2 (commit 926f0c6; with hold_tolerance=-1, no fingers held,
+    2.67 / 5.47 / 3.82; the same clip without its depth, before the hold: 8.85 / 6.29 / 11.82 mm);
+    bound 4.5 mm (3x seed 0's, the seed run here)."""
     seq, frames = rgbd_clip
     tr = Tracker(model, seq.rig, TrackerSettings(particles=24, generations=12, seed=0), init_pose=seq.poses[0])
     est = [tr.step(o) for o in frames]
     s = summarize(np.array([e.reference_points for e in est]), model.reference_points(seq.poses[:12]))
     assert all(e.status == "tracking" for e in est)
-    assert s.mean_mm < 8.0, s.per_frame_mm
+    assert s.mean_mm < 4.5, s.per_frame_mm
 
 
 def test_automatic_initialization_from_one_rgbd_view(cpu, model, rgbd_clip):

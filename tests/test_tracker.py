@@ -34,8 +34,8 @@ def test_tracks_excerpt_from_true_start(seq, model):
     assert (tiles.skin != host.skin).mean() < 0.01 and np.abs(tiles.dist - host.dist).max() < 0.1
     assert tiles.skin.sum() > 0.1 * V * S * S  # the hand fills its boxes
     err = summarize(np.array([e.reference_points for e in est]), model.reference_points(seq.poses[:25]))
-    # Measured 1.87, 2.05, 2.37, 1.96 mm for seeds 0-3 at this budget (commit 206334d, after the
-    # buffer rewrite); 4 mm is 1.7x the worst of them.
+    # Measured 2.04, 1.93, 2.04, 1.67 mm for seeds 0-3 at this budget (commit 926f0c6, fingers held;
+    # 2.05, 2.37, 1.87, 1.96 with hold_tolerance=-1); 4 mm is 2x the worst of them.
     assert err.mean_mm < 4.0, err.mean_mm
     assert all(e.status == TRACKING for e in est)
     e = est[-1]
