@@ -63,6 +63,8 @@ def main(argv=None) -> int:
     p.add_argument("--candidates", type=int, default=None, help="calibration: pose candidates per frame (default: the library's)")
     p.add_argument("--wide-candidates", type=int, default=None,
                    help="calibration: of them, drawn anywhere in a finger's bounds (default: the library's)")
+    p.add_argument("--depth", action="store_true", help="every camera RGB-D (the synthetic sensor model, "
+                   "taichand.synth.DepthSensor): calibration and tracking use the depth views' objective")
     p.add_argument("--particles", type=int, default=64)
     p.add_argument("--generations", type=int, default=25)
     p.add_argument("--out", type=Path, default=Path("recordings/experiments/shape"))
@@ -77,7 +79,7 @@ def main(argv=None) -> int:
     from taichand.calibrate import CalibrationSettings, Calibrator
     from taichand.hand import HandModel
     from taichand.shape import HandShape
-    from taichand.synth import SyntheticSequence, default_rig
+    from taichand.synth import DepthSensor, SyntheticSequence, default_rig
     from taichand.tracker import TrackerSettings
 
     arch = taichand.init(args.arch)
@@ -90,7 +92,7 @@ def main(argv=None) -> int:
         true_model = HandModel(shape=true)
         for V in args.views:
             rig = default_rig(V)
-            seq = SyntheticSequence(true_model, rig, num_frames=n_render)
+            seq = SyntheticSequence(true_model, rig, num_frames=n_render, depth=DepthSensor() if args.depth else None)
             clip = [seq.frame(n).observations for n in range(n_render)]
             truth_ref = true_model.reference_points(seq.poses[:args.frames])
             t0 = time.perf_counter()
@@ -101,17 +103,17 @@ def main(argv=None) -> int:
                 cs = replace(cs, wide_candidates=args.wide_candidates)
             res = Calibrator(rig, settings, cs).fit(clip[:args.calib_frames], seq.poses[0])
             calib_s = time.perf_counter() - t0
-            row = {"hand": h, "views": V, "arch": arch, "calibration": asdict(cs), "frames": args.frames, "calib_frames": len(res.frames),
+            row = {"hand": h, "views": V, "depth": bool(args.depth), "arch": arch, "calibration": asdict(cs), "frames": args.frames, "calib_frames": len(res.frames),
                    "calib_s": calib_s, "hand_length_mm": true.hand_length_mm(),
                    "default": shape_errors(HandShape(), true), "calibrated": shape_errors(res.shape, true),
                    "calibration_E": [res.initial_E] + [r["E_after_poses"] for r in res.history]}
-            res.shape.save(args.out / f"hand{h}_V{V}.json")
+            res.shape.save(args.out / f"hand{h}_V{V}{'_depth' if args.depth else ''}.json")
             for name, model in (("track_default", HandModel()), ("track_calibrated", HandModel(shape=res.shape)),
                                 ("track_true", true_model)):
                 row[name] = track(model, rig, clip[:args.frames], seq.poses[0], truth_ref, settings, f"hand {h} V{V} {name}")
             rows.append(row)
             c, t = row["calibrated"], row
-            print(f"hand {h} V={V}: bones {row['default']['bone_mean_mm']:.2f} -> {c['bone_mean_mm']:.2f} mm (max "
+            print(f"hand {h} V={V}{' RGB-D' if args.depth else ''}: bones {row['default']['bone_mean_mm']:.2f} -> {c['bone_mean_mm']:.2f} mm (max "
                   f"{c['bone_max_mm']:.2f}), bases {row['default']['base_mean_mm']:.2f} -> {c['base_mean_mm']:.2f} mm; "
                   f"tracking default {t['track_default']['error_mm']:.2f}, calibrated {t['track_calibrated']['error_mm']:.2f}, "
                   f"true {t['track_true']['error_mm']:.2f} mm; calibration {calib_s:.0f} s", flush=True)
@@ -124,6 +126,7 @@ def write(out: Path, rows) -> None:
     flat = []
     for r in rows:
         f = {k: r[k] for k in ("hand", "views", "arch", "frames", "calib_frames", "calib_s", "hand_length_mm")}
+        f["depth"] = r.get("depth", False)
         for part in ("default", "calibrated"):
             for k in ("bone_mean_mm", "bone_max_mm", "base_mean_mm", "base_max_mm", "thumb_base_mm"):
                 f[f"{part}_{k}"] = r[part][k]
