@@ -161,6 +161,14 @@ class _Engine:
             self.search.run_generation(step=g < generations - 1)
         return sw.result()
 
+    def score_poses(self, poses) -> np.ndarray:
+        """E (k,) of ``poses`` (k <= P, 27) on the current tiles, written over the first k particles
+        after a run: one evaluation + tell (a pose that beats the swarm's best becomes it)."""
+        poses = np.asarray(poses)
+        self.swarm.set_particles(np.arange(len(poses)), poses)
+        self.search.run_generation(step=False)
+        return self.objective.scores()[:len(poses)]
+
     def hold_fingers(self, best, score: float, previous, tolerance: float):
         """``best`` (27,) with the largest set of fingers put back to their angles in ``previous``
         whose E stays within ``tolerance`` x ``score`` of the run's best, and its E; ``best`` and
@@ -173,9 +181,7 @@ class _Engine:
             for f in fingers:
                 fs = P.finger_slice(P.FINGERS[f])
                 rows[r, fs] = previous[fs]
-        self.swarm.set_particles(np.arange(len(sets)), rows)
-        self.search.run_generation(step=False)  # evaluate + tell: a candidate that is better becomes the best
-        E = self.objective.scores()[:len(sets)]
+        E = self.score_poses(rows)
         limit = score + tolerance * abs(score)
         ok = [r for r in range(len(sets)) if E[r] <= limit]
         if not ok:

@@ -63,12 +63,7 @@ def test_hold_fingers(seq, model, particles):
     tr = Tracker(model, seq.rig, TrackerSettings(**{**SMALL, "particles": particles}), init_pose=seq.poses[0])
     tr.step(seq.frame(0).observations)  # the tiles of frame 0 stay on the device
     engine = tr.engine
-
-    def E_of(poses):
-        engine.swarm.set_particles(np.arange(len(poses)), np.asarray(poses))
-        engine.search.run_generation(step=False)
-        return engine.objective.scores()[:len(poses)]
-
+    E_of = engine.score_poses
     truth = seq.poses[0].copy()
     worse = truth.copy()
     worse[P.finger_slice("index")] += [0.5, 0.1, 0.5, 0.4]
