@@ -51,8 +51,48 @@ def reset() -> None:
     _current = None
 
 
+def _memoize_source_positions() -> bool:
+    """Make Taichi's tracer format each source position once per process.
+
+    While it traces a kernel, Taichi 1.7 formats the source excerpt of every AST node it visits
+    (file, line, the code and a caret line through ``textwrap``) for its error messages, eagerly.
+    Our kernels inline the same ``ti.func`` bodies many times (and ``ti.static`` loops unroll
+    them), so a warm-cache start visited 50,478 nodes at 6,610 distinct positions and spent about
+    60 % of its tracing time in ``textwrap`` (measured with cProfile, docs/design.md section 1).
+    The memo returns the very string Taichi would have built (the key is everything the string
+    depends on), so error messages and the offline cache's keys are unchanged. Returns whether it
+    is installed (False on a Taichi without this method: nothing is patched)."""
+    try:
+        from taichi.lang.ast import ast_transformer_utils as tu
+    except ImportError:  # pragma: no cover - other Taichi layouts
+        return False
+    ctx = getattr(tu, "ASTTransformerContext", None)
+    original = getattr(ctx, "get_pos_info", None)
+    if original is None:  # pragma: no cover
+        return False
+    if getattr(original, "_taichand_memo", False):
+        return True
+    memo: dict = {}
+
+    def get_pos_info(self, node):
+        body = getattr(node, "body", None)
+        key = (self.file, self.lineno_offset, self.indent, self.func.func.__name__, type(node).__name__,
+               node.lineno, node.end_lineno, node.col_offset, node.end_col_offset,
+               body[0].lineno if isinstance(body, list) and body else None)
+        info = memo.get(key)
+        if info is None:
+            info = memo[key] = original(self, node)
+        return info
+
+    get_pos_info._taichand_memo = True
+    get_pos_info._taichand_original = original
+    ctx.get_pos_info = get_pos_info
+    return True
+
+
 def _try_init(name: str, **kwargs) -> bool:
     global _current
+    _memoize_source_positions()
     # IEEE arithmetic without fast-math contraction: the same expression compiled into two kernels
     # gives the same bits, which is what makes culled and unculled renders bit-identical and runs
     # reproducible; measured cost on the CPU backend about 4 % of render time.

@@ -287,6 +287,53 @@ def test_backend_missing_raises(cpu):
             taichand.init("cuda")
 
 
+def test_source_position_memo_is_taichis_own_text(cpu):
+    """init memoizes Taichi's per-node source excerpts (a warm start's main cost): every string it
+    hands back while tracing is the one Taichi's own formatter builds, and a compile error still
+    points at the line with Taichi's caret."""
+    import taichi as ti
+    from taichi.lang.ast import ast_transformer_utils as tu
+
+    memo = tu.ASTTransformerContext.get_pos_info
+    assert getattr(memo, "_taichand_memo", False), "taichand.init did not install the memo"
+    checks = []
+
+    def checking(self, node):
+        got = memo(self, node)
+        checks.append(got == memo._taichand_original(self, node))
+        return got
+
+    @ti.func
+    def twice(x):
+        return 2.0 * x
+
+    @ti.kernel
+    def traced(a: ti.types.ndarray(ti.f32, ndim=1)):
+        for i in a:
+            for t in ti.static(range(3)):
+                a[i] += twice(a[i]) + t
+
+    @ti.kernel
+    def broken(a: ti.types.ndarray(ti.f32, ndim=1)):
+        for i in a:
+            a[i] = undefined_name  # noqa: F821
+
+    a = ti.ndarray(ti.f32, 4)
+    a.fill(1.0)
+    tu.ASTTransformerContext.get_pos_info = checking
+    try:
+        traced(a)
+        n_traced = len(checks)
+        with pytest.raises(ti.TaichiCompilationError) as err:
+            broken(a)
+    finally:
+        tu.ASTTransformerContext.get_pos_info = memo
+    assert n_traced > 20 and all(checks), f"{checks.count(False)} of {len(checks)} excerpts differ"
+    assert np.allclose(a.to_numpy(), 32.0)  # a += 2a + t for t = 0, 1, 2: 1 -> 3 -> 10 -> 32
+    message = str(err.value)
+    assert "undefined_name" in message and "^" in message
+
+
 def test_backend_env_override_and_no_init_at_import():
     code = ("import taichi.lang.impl as impl, taichand; "
             "assert impl.get_runtime().prog is None, 'imported taichand initialized Taichi'; "
