@@ -14,6 +14,20 @@ VALID_ARCHS = ("auto", "cpu", "vulkan", "cuda", "metal")
 _AUTO_ORDER = ("cuda", "vulkan", "cpu")
 
 _current: str | None = None
+#: Called whenever Taichi is (re)initialized or reset: caches of objects that live in one Taichi
+#: program (compiled graphs) register their ``clear`` here.
+_RESET_HOOKS: list = []
+
+
+def on_reset(callback) -> None:
+    """Call ``callback()`` before every later ``ti.init`` / ``ti.reset`` made through this module."""
+    if callback not in _RESET_HOOKS:
+        _RESET_HOOKS.append(callback)
+
+
+def _run_reset_hooks() -> None:
+    for callback in _RESET_HOOKS:
+        callback()
 
 
 def _ti_arch(name: str):
@@ -47,6 +61,7 @@ def reset() -> None:
     """Shut Taichi down (``ti.reset``: compiled kernels reach the offline cache) and forget the
     arch, so the next :func:`init` starts afresh. For worker processes that end."""
     global _current
+    _run_reset_hooks()
     ti.reset()
     _current = None
 
@@ -98,6 +113,7 @@ def _try_init(name: str, **kwargs) -> bool:
     # reproducible; measured cost on the CPU backend about 4 % of render time.
     kwargs.setdefault("fast_math", False)
     kwargs.setdefault("log_level", ti.ERROR)
+    _run_reset_hooks()
     ti.init(arch=_ti_arch(name), **kwargs)
     got = _arch_name(ti.lang.impl.current_cfg().arch)
     if got != name:

@@ -3,11 +3,15 @@
 The stages meet here and only here: the objective's evaluation (FK, set-up, cast, reduce, E:
 :func:`taichand.objective.evaluation_loops`), the swarm's tell, finger recombination's proposal,
 the Eq. 6-7 step and the proposal's injection, as top-level loops of one kernel over the buffers
-of :mod:`taichand.buffers`. On CPUs a launch costs tens of microseconds of Python, which is a
-large part of a small swarm's generation; nothing returns to the host between generations.
+of :mod:`taichand.buffers`. A tracking run's generations go to the device as one ``ti.graph`` of
+those launches (:meth:`HandSearch.run_generations`): a launch from Python with this kernel's 39
+arguments costs more than a small swarm's whole generation. Nothing returns to the host between
+generations.
 """
 import taichi as ti
+from taichi.lang import impl
 
+from .backend import on_reset
 from .buffers import (F32_1D, F32_2D, F32_3D, F32_4D, I32_1D, I32_2D, I32_4D, I32_5D, IVEC4_3D, MAT4_1D,
                       MAT4_2D, MAT4_3D, ModelBuffers, ObservationBuffers, PoseBuffers, RasterBuffers,
                       RecombinationBuffers, ScoreBuffers, SwarmBuffers, VEC3_1D, VEC8_3D, ViewBuffers)
@@ -17,38 +21,96 @@ from .pso import Swarm, step_loop, tell_loops
 from .recombine import FingerRecombination, inject_loop, propose_loop
 
 
+def _generation_body(cull, bins, parts):
+    """The generation kernel for one (cull, bins, parts) choice, those three compile-time
+    switches closed over instead of passed as template arguments: a kernel with runtime
+    arguments only can be dispatched from a ``ti.graph`` (:class:`GenerationGraph`)."""
 
-@ti.kernel
-def generation_kernel(joint_table: I32_2D, joint_fixed: MAT4_2D, prim_table: I32_2D,
-                      prim_shape: MAT4_3D,
-                      poses: F32_2D, joints: MAT4_2D,
-                      view_from_world: MAT4_1D, intrinsics: F32_2D,
-                      quadric: MAT4_3D, zw_rows: VEC8_3D,
-                      rect: IVEC4_3D, bin_count: I32_4D,
-                      bin_list: I32_5D, dims: I32_1D,
-                      depth: F32_1D, normal: VEC3_1D, prim_id: I32_1D,
-                      skin: F32_1D, dist: F32_1D, obs_depth: F32_1D,
-                      view_stats: F32_2D, sums: F32_3D,
-                      part_sums: F32_4D, E: F32_1D, params: F32_1D,
-                      v: F32_2D, pbest: F32_2D, pbest_score: F32_1D, box: F32_2D, best: F32_1D,
-                      proposal: F32_1D, choice: I32_1D, predicted: F32_1D, total: F32_2D,
-                      g: ti.i32, seed: ti.u32, K: ti.f32, c1: ti.f32, c2: ti.f32, step: ti.i32,
-                      cull: ti.template(), bins: ti.template(), parts: ti.template()):
-    """Evaluate, tell and (``step`` = 1) propose, Eq. 6-7 and inject. Arguments: the objective's
-    :func:`taichand.objective.evaluation_args`, the swarm's buffers but ``x`` (= ``poses``),
-    the recombination buffers, then the step's scalars (:meth:`Swarm.step_args`)."""
-    sw = ti.static(SwarmBuffers(poses, v, pbest, pbest_score, box, best))
-    obs = ti.static(ObservationBuffers(skin, dist, obs_depth, view_stats))
-    scores = ti.static(ScoreBuffers(sums, part_sums, E))
-    rec = ti.static(RecombinationBuffers(proposal, choice, predicted, total))
-    evaluation_loops(ti.static(ModelBuffers(joint_table, joint_fixed, prim_table, prim_shape)),
-                     ti.static(PoseBuffers(poses, joints)), ti.static(ViewBuffers(view_from_world, intrinsics)),
-                     ti.static(RasterBuffers(quadric, zw_rows, rect, bin_count, bin_list, dims, depth, normal, prim_id)),
-                     obs, scores, params, cull, bins, parts)
-    tell_loops(sw, E, g)
-    propose_loop(sw, scores, obs, rec, params, step)
-    step_loop(sw, seed, g, K, c1, c2, step)
-    inject_loop(sw, rec, step)
+    @ti.kernel
+    def generation_kernel(joint_table: I32_2D, joint_fixed: MAT4_2D, prim_table: I32_2D,
+                          prim_shape: MAT4_3D,
+                          poses: F32_2D, joints: MAT4_2D,
+                          view_from_world: MAT4_1D, intrinsics: F32_2D,
+                          quadric: MAT4_3D, zw_rows: VEC8_3D,
+                          rect: IVEC4_3D, bin_count: I32_4D,
+                          bin_list: I32_5D, dims: I32_1D,
+                          depth: F32_1D, normal: VEC3_1D, prim_id: I32_1D,
+                          skin: F32_1D, dist: F32_1D, obs_depth: F32_1D,
+                          view_stats: F32_2D, sums: F32_3D,
+                          part_sums: F32_4D, E: F32_1D, params: F32_1D,
+                          v: F32_2D, pbest: F32_2D, pbest_score: F32_1D, box: F32_2D, best: F32_1D,
+                          proposal: F32_1D, choice: I32_1D, predicted: F32_1D, total: F32_2D,
+                          g: ti.i32, seed: ti.u32, K: ti.f32, c1: ti.f32, c2: ti.f32, step: ti.i32):
+        """Evaluate, tell and (``step`` = 1) propose, Eq. 6-7 and inject. Arguments: the objective's
+        :func:`taichand.objective.evaluation_args`, the swarm's buffers but ``x`` (= ``poses``),
+        the recombination buffers, then the step's scalars (:meth:`Swarm.step_args`)."""
+        sw = ti.static(SwarmBuffers(poses, v, pbest, pbest_score, box, best))
+        obs = ti.static(ObservationBuffers(skin, dist, obs_depth, view_stats))
+        scores = ti.static(ScoreBuffers(sums, part_sums, E))
+        rec = ti.static(RecombinationBuffers(proposal, choice, predicted, total))
+        evaluation_loops(ti.static(ModelBuffers(joint_table, joint_fixed, prim_table, prim_shape)),
+                         ti.static(PoseBuffers(poses, joints)), ti.static(ViewBuffers(view_from_world, intrinsics)),
+                         ti.static(RasterBuffers(quadric, zw_rows, rect, bin_count, bin_list, dims, depth, normal,
+                                                 prim_id)),
+                         obs, scores, params, ti.static(cull), ti.static(bins), ti.static(parts))
+        tell_loops(sw, E, g)
+        propose_loop(sw, scores, obs, rec, params, step)
+        step_loop(sw, seed, g, K, c1, c2, step)
+        inject_loop(sw, rec, step)
+
+    return generation_kernel
+
+
+_KERNELS: dict = {}
+
+
+def generation_kernel(cull: bool, bins: bool, parts: bool):
+    """The generation kernel of a (cull, bins, parts) choice (made once per process; its compiled
+    code is the offline cache's like every other kernel's)."""
+    key = (bool(cull), bool(bins), bool(parts))
+    if key not in _KERNELS:
+        _KERNELS[key] = _generation_body(*key)
+    return _KERNELS[key]
+
+
+def _graph_arg(name, annotation):
+    """The ``ti.graph.Arg`` standing for one kernel argument."""
+    if isinstance(annotation, ti.types.ndarray_type.NdarrayType):
+        return ti.graph.Arg(ti.graph.ArgKind.NDARRAY, name, annotation.dtype, ndim=annotation.ndim)
+    return ti.graph.Arg(ti.graph.ArgKind.SCALAR, name, annotation)
+
+
+class GenerationGraph:
+    """``n`` generations of one generation kernel as one ``ti.graph``: one Python call for the
+    whole run instead of one launch per generation (measured: launching the generation kernel's
+    33 arrays and 6 scalars costs about a millisecond of Python each time, docs/design.md).
+    The arrays are named once; each generation has its own generation index and step flag."""
+
+    def __init__(self, kernel, n: int):
+        args = kernel._primal.arguments
+        self.n = int(n)
+        self.array_names = [a.name for a in args[:-6]]
+        fixed = [_graph_arg(a.name, a.annotation) for a in args[:-6]]
+        seed, K, c1, c2 = (_graph_arg(a.name, a.annotation) for a in args[-5:-1])
+        builder = ti.graph.GraphBuilder()
+        for i in range(self.n):
+            builder.dispatch(kernel, *fixed, _graph_arg(f"g{i}", ti.i32), seed, K, c1, c2,
+                             _graph_arg(f"step{i}", ti.i32))
+        self.graph = builder.compile()
+
+    def run(self, arrays, g0: int, seed: int, K: float, c1: float, c2: float, last_steps: bool) -> None:
+        """Generations g0 .. g0 + n - 1; the last one steps only if ``last_steps``."""
+        values = dict(zip(self.array_names, arrays))
+        values.update(seed=int(seed), K=float(K), c1=float(c1), c2=float(c2))
+        for i in range(self.n):
+            values[f"g{i}"] = int(g0 + i)
+            values[f"step{i}"] = int(last_steps or i < self.n - 1)
+        self.graph.run(values)
+
+
+#: Compiled graphs by (program, kernel, n): a graph lives in the Taichi program it was built in.
+_GRAPHS: dict = {}
+on_reset(_GRAPHS.clear)
 
 
 class HandSearch:
@@ -67,13 +129,33 @@ class HandSearch:
             self._rec.choice.fill(0)
         else:
             self._rec = self.recombination.buffers
-        self._cull, self._bins = objective.renderer.resolve(None, None)
+        cull, bins = objective.renderer.resolve(None, None)
+        self._kernel = generation_kernel(cull, bins, bool(objective.settings.part_sums))
+
+    def _arrays(self) -> tuple:
+        return (*self.objective.args(), *self.swarm.buffers[1:], *self._rec)
 
     def run_generation(self, step: bool = True) -> None:
         """One generation: evaluate, tell and (``step``) recombine and move the swarm."""
         sw = self.swarm
         sw.check_generation()
-        generation_kernel(*self.objective.args(), *sw.buffers[1:], *self._rec, *sw.step_args(), int(bool(step)),
-                          self._cull, self._bins, bool(self.objective.settings.part_sums))
+        self._kernel(*self._arrays(), *sw.step_args(), int(bool(step)))
         if step:
             sw.generation += 1
+
+    def run_generations(self, n: int, last_step: bool = False) -> None:
+        """``n`` generations in one call (a ``ti.graph`` of n launches, built once per n and
+        kernel); the last steps only with ``last_step``. The same launches, in the same order,
+        as ``n`` calls of :meth:`run_generation`."""
+        sw = self.swarm
+        n = int(n)
+        if n < 1:
+            return
+        if sw.generation + n - 1 >= sw.max_generations:
+            raise RuntimeError(f"more generations than max_generations={sw.max_generations}")
+        key = (id(impl.get_runtime().prog), self._kernel, n)
+        if key not in _GRAPHS:
+            _GRAPHS[key] = GenerationGraph(self._kernel, n)
+        g0, seed, K, c1, c2 = sw.step_args()
+        _GRAPHS[key].run(self._arrays(), g0, seed, K, c1, c2, last_step)
+        sw.generation += n - 1 + int(bool(last_step))

@@ -157,8 +157,7 @@ class _Engine:
         sw.reset_around(centre, sigma, seed, spread_centre, sigma_alt, split)
         if jumps is not None:
             sw.set_particles(*jumps)
-        for g in range(generations):
-            self.search.run_generation(step=g < generations - 1)
+        self.search.run_generations(generations)
         return sw.result()
 
     def score_poses(self, poses) -> np.ndarray:

@@ -91,20 +91,24 @@ def test_recombination_needs_part_sums(cpu, model):
 
 
 def test_one_launch_generation_matches_separate_calls(arch, model):
-    """HandSearch.run_generation (evaluate, tell, propose, step, inject in one kernel) against the same
-    steps launched one by one, from the same start: the same swarms after three generations."""
+    """HandSearch.run_generation (evaluate, tell, propose, step, inject in one kernel) and
+    run_generations (three of those launches as one ti.graph) against the same steps launched one
+    by one, from the same start: the same swarms after three generations."""
     rng = np.random.default_rng(9)
     true = sample_poses(rng, 1)[0]
     poses = sample_poses(rng, 6, centre=true, sigma_scale=1.5)
     sigma = P.DEFAULT_SIGMA * 0.5
     runs = []
-    for fused in (True, False):
+    for mode in ("graph", "launches", "stages"):
         obj, _, swarm, rec = recombination_setup(model, true, poses)
         search = HandSearch(obj, swarm)
         rec = search.recombination
         swarm.reset_around(true, sigma, seed=5)
-        for g in range(3):
-            if fused:
+        if mode == "graph":
+            search.run_generations(3)
+            assert swarm.generation == 2
+        for g in range(3 if mode != "graph" else 0):
+            if mode == "launches":
                 search.run_generation(step=g < 2)
             else:
                 obj.evaluate_steps()
@@ -121,7 +125,8 @@ def test_one_launch_generation_matches_separate_calls(arch, model):
         obj.renderer.set_poses(x)
         obj.evaluate()
         assert obj.scores()[0] == pytest.approx(res.score, rel=1e-5)
-    for a, b in zip(*runs):  # equal up to the order of the reduction's atomic float additions
-        assert np.allclose(a, b, rtol=1e-5, atol=1e-5)
+    for other in runs[1:]:  # equal up to the order of the reduction's atomic float additions
+        for a, b in zip(runs[0], other):
+            assert np.allclose(a, b, rtol=1e-5, atol=1e-5)
     assert runs[0][2][-1] < runs[0][2][0]  # three generations improved on the start
     assert runs[0][3] == 1  # and recombination took a finger from another particle (the path ran)
