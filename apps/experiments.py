@@ -274,6 +274,8 @@ def grid_cells(args, frames: int) -> list[tuple[str, str, dict]]:
     tracker = {} if args.hold_tolerance is None else {"hold_tolerance": float(args.hold_tolerance)}
 
     def cell(study, depth_name=None, **kw):
+        if args.tile is not None:
+            kw["tile"] = args.tile
         spec = cell_spec(frames, tracker=tracker, **kw)
         cells.append((study, cell_name(study, spec, depth_name), spec))
 
@@ -352,6 +354,8 @@ def main(argv=None) -> int:
                         "table.md gives the mean")
     p.add_argument("--hold-tolerance", type=float, default=None, metavar="T",
                    help="every run: TrackerSettings.hold_tolerance (default: the tracker's; -1 = fingers never held)")
+    p.add_argument("--tile", type=int, default=None, metavar="S",
+                   help="every run: the tile edge in pixels (default 64, the tracker's; cell names gain T<S>)")
     p.add_argument("--depth-set", choices=("all", "targets"), default="all",
                    help="depth study: every variant (edge term on / off, colour-only beside), or only the targets' "
                         "settings at the default edge weight")

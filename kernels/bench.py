@@ -289,7 +289,7 @@ def bench_track(arch, cells, frames, tile):
     return out
 
 
-def bench_depth(arch, grid, repeats, frames, image_sizes=((320, 240), (640, 480))):
+def bench_depth(arch, grid, repeats, frames, image_sizes=((320, 240), (640, 480)), track_tiles=(64,)):
     """Depth views (docs/design.md, "Depth views"). The objective on the same atlas and tiles
     scored as colour views (Eq. 4) and as depth views (BMVC 2011's D), tiles/s each; and the
     whole tracker on one RGB-D camera at 64 x 25 (colour + 16-bit depth in, as from a dataset or
@@ -340,14 +340,14 @@ def bench_depth(arch, grid, repeats, frames, image_sizes=((320, 240), (640, 480)
                 out[-1]["depth_to_rgb"] = rates["depth"] / rates["rgb"]
                 print(f"  objective {arch:6s} P={Pn:3d} V={V} S={S:3d}: colour {rates['rgb']:9.0f} tiles/s, depth "
                       f"{rates['depth']:9.0f} tiles/s ({100 * rates['depth'] / rates['rgb']:.0f} %)", flush=True)
-    for W, H in image_sizes:
+    for S, (W, H) in ((S, size) for S in track_tiles for size in image_sizes):
         rig = default_rig(1, W, H)
         seq = SyntheticSequence(model, rig, num_frames=360, depth=DepthSensor())
         data = []
         for n in range(frames + 1):
             fr = seq.frame(n)
             data.append((seq.scene.rgb(seq.poses[n]), [fr.observations[0].depth.astype(np.uint16)]))
-        tr = Tracker(model, rig, TrackerSettings(particles=64, generations=25), init_pose=seq.poses[0])
+        tr = Tracker(model, rig, TrackerSettings(particles=64, generations=25, tile=S), init_pose=seq.poses[0])
         tr.track(images=data[0][0], depths=data[0][1])  # warm-up
         per_frame, ests = [], []
         for n in range(1, frames + 1):
@@ -357,11 +357,11 @@ def bench_depth(arch, grid, repeats, frames, image_sizes=((320, 240), (640, 480)
             ests.append(e.reference_points)
         fps = 1.0 / statistics.median(per_frame)
         err = summarize(np.array(ests), model.reference_points(seq.poses[1:frames + 1])).mean_mm
-        out.append({"kernel": "track-rgbd", "arch": arch, "particles": 64, "generations": 25, "views": 1, "tile": 64,
+        out.append({"kernel": "track-rgbd", "arch": arch, "particles": 64, "generations": 25, "views": 1, "tile": S,
                     "image": [W, H], "frames_per_second": fps, "frames_per_second_min": 1.0 / max(per_frame),
                     "frames_per_second_max": 1.0 / min(per_frame), "frames": frames, "mean_error_mm": err,
                     "bmvc2011_fps": 15.0})
-        print(f"  track     {arch:6s} 1 RGB-D view {W}x{H}, 64 x 25: {fps:.2f} fps median "
+        print(f"  track     {arch:6s} 1 RGB-D view {W}x{H}, 64 x 25, tile {S}: {fps:.2f} fps median "
               f"({1.0 / max(per_frame):.2f}-{1.0 / min(per_frame):.2f}; BMVC 2011: 15 on a GPU), err {err:.1f} mm "
               f"(over {frames} frames)", flush=True)
     return out
@@ -504,6 +504,8 @@ def main(argv=None) -> int:
     p.add_argument("--track-frames", type=int, default=8, help="timed multiframes per Table 1 cell (after one warm-up)")
     p.add_argument("--track-particles", type=int, nargs="+", default=[16, 128])
     p.add_argument("--track-generations", type=int, nargs="+", default=list(TABLE1_GENERATIONS))
+    p.add_argument("--track-tiles", type=int, nargs="+", default=[64],
+                   help="tile edge(s) of the whole-tracker benchmarks (Table 1 and the RGB-D tracker)")
     p.add_argument("--frames", type=int, default=10000, help="memory run length")
     p.add_argument("--quick", action="store_true", help="a reduced grid (P 16 64, V 2 8, S 64; Table 1 at 15 and 40 generations)")
     p.add_argument("--json", type=Path, default=None, help="output file (default kernels/results/<what>-<arch>.json; the README cites these)")
@@ -548,9 +550,10 @@ def main(argv=None) -> int:
             records += bench_tiles(arch, grid, args.repeats, scenes)
         if "track" in what:
             cells = [(Pn, G, V) for Pn in args.track_particles for G in args.track_generations for V in args.views]
-            records += bench_track(arch, cells, args.track_frames, 64)
+            for S in args.track_tiles:
+                records += bench_track(arch, cells, args.track_frames, S)
         if "depth" in what:
-            records += bench_depth(arch, grid, args.repeats, args.track_frames)
+            records += bench_depth(arch, grid, args.repeats, args.track_frames, track_tiles=args.track_tiles)
         if "memory" in what:
             records += bench_memory(arch, args.frames)
         if "startup" in what:

@@ -232,7 +232,8 @@ def reduce_loops(model: ti.template(), views: ti.template(), obs: ti.template(),
     sum over r_s of (1 - 2 o_s), and only bins that some primitive's box meets can hold
     silhouette, so a thread takes one 8 x 8 bin, skips it when empty, and adds its partial
     sums atomically. The depth sums are the same kind of sum over the silhouette, taken in depth
-    views only (the rendered depth along the ray turned into z along the optical axis)."""
+    views only (the rendered depth along the ray turned into z along the optical axis); the edge
+    sums are taken in depth views only when their D keeps the edge term (``depth_view_edges``)."""
     P, V, H, W = r.dims[0], r.dims[1], r.dims[2], r.dims[3]
     cos_t, depth_t, d_max = params[O_COS_EDGE], params[O_DEPTH_EDGE], params[O_DEPTH_CLAMP]
     ti.loop_config(serialize=ti.static(light_loops_serial()))
@@ -245,6 +246,9 @@ def reduce_loops(model: ti.template(), views: ti.template(), obs: ti.template(),
     for p, v, by, bx in ti.ndrange(P, V, r.bin_count.shape[2], r.bin_count.shape[3]):
         if r.bin_count[p, v, by, bx] > 0:
             with_depth = obs.view_stats[v, V_KIND] == KIND_DEPTH
+            # A depth view's D leaves Eq. 4's edge term out by default: its edge sums would go
+            # unread, and the edge test is most of a pixel's work here.
+            with_edges = not with_depth or params[O_DEPTH_VIEW_EDGES] > 0.0
             # The tile camera's centre and inverse focals in locals: per pixel only the ray's
             # norm is computed, from the row's and the column's offsets.
             cx, cy = views.intrinsics[v, 2], views.intrinsics[v, 3]
@@ -263,7 +267,7 @@ def reduce_loops(model: ti.template(), views: ti.template(), obs: ti.template(),
                         x = ti.Vector.zero(ti.f32, NUM_SUMS)
                         x[S_RS] = 1.0
                         x[S_XOR] = 1.0 - 2.0 * obs.skin[o]
-                        if is_edge(r, H, W, q, i, j, cos_t, depth_t):
+                        if with_edges and is_edge(r, H, W, q, i, j, cos_t, depth_t):
                             x[S_RE] = 1.0
                             x[S_CH] = obs.dist[o]
                         if with_depth:

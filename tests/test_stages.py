@@ -75,7 +75,9 @@ def test_reduction_alone_on_the_reference_renderers_atlas(arch, model, depth_vie
 
     E_ref, sums_ref = objective_ref(prim, normal, depth, skin, dist, poses, settings, obs_depth=obs_depth, cameras=cams)
     parts_ref = part_sums_ref(prim, normal, depth, skin, dist, model.primitive_part, settings, obs_depth, cams)
-    assert sums_ref[..., 2].min() > 0 and (prim >= 0).sum() > 300  # edges and silhouettes were there
+    assert sums_ref[:, 0, 2].min() > 0 and (prim >= 0).sum() > 300  # edges and silhouettes were there
+    # a depth view takes edge sums only when its D keeps the edge term
+    assert (sums_ref[:, 1, 2].min() > 0) == (depth_view_edges > 0)
     assert sums_ref[:, 1, 6].min() > 50 and np.all(sums_ref[:, 0, 4:] == 0)  # depth counted in view 1 only
     np.testing.assert_allclose(scores.sums.to_numpy(), sums_ref, rtol=1e-4, atol=2e-2)
     np.testing.assert_allclose(scores.part_sums.to_numpy(), parts_ref, rtol=1e-4, atol=2e-2)

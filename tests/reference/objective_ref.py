@@ -77,6 +77,8 @@ def _pixel_sums(prim, normal, depth, os_, od, oz, camera, settings):
     """Per-pixel contributions (H, W, 7) of one tile to the kernels' sums."""
     rs = prim >= 0
     re = rendered_edges(prim, normal, depth, settings).astype(np.float64) * rs
+    if oz is not None and settings.depth_view_edges == 0:
+        re[:] = 0.0  # a depth view without the edge term takes no edge sums
     out = np.zeros(prim.shape + (7,))
     out[..., 0] = rs
     out[..., 1] = np.where(rs, 1.0 - 2.0 * os_, 0.0)
