@@ -149,6 +149,7 @@ def run_sequence(cache, model, views: int, particles: int, generations: int, noi
             "depth": "none" if depth is None else ("noise-free" if depth.noise_scale == 0 else "sensor"),
             "depth_view_edges": float(tr.settings.objective.depth_view_edges), "init": init,
             "hold_tolerance": float(tr.settings.hold_tolerance),
+            "overrides": ";".join(f"{k}={v:g}" for k, v in sorted((tracker or {}).items())),
             "lost_frames": int(sum(st in ("lost",) for st in statuses))}
 
 
@@ -261,6 +262,32 @@ def cell_name(study: str, spec: dict, depth_name: str | None = None) -> str:
     return "-".join(parts + [f"s{spec['seed']}"])
 
 
+def parse_overrides(items) -> dict:
+    """``["NAME=VALUE", ...]`` -> {NAME: number} for numeric TrackerSettings fields; ValueError
+    naming the item otherwise."""
+    import dataclasses
+
+    from taichand.tracker import TrackerSettings
+
+    defaults = TrackerSettings()
+    cell_fields = {"particles", "generations", "tile", "seed"}  # each study's cells set these
+    numeric = {f.name for f in dataclasses.fields(TrackerSettings) if f.name not in cell_fields
+               and isinstance(getattr(defaults, f.name), (int, float)) and not isinstance(getattr(defaults, f.name), bool)}
+    out = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        if not sep or name not in numeric:
+            raise ValueError(f"{item!r}: expected NAME=VALUE with NAME one of {', '.join(sorted(numeric))}")
+        try:
+            out[name] = type(getattr(defaults, name))(float(value)) if isinstance(getattr(defaults, name), int) \
+                else float(value)
+        except ValueError:
+            raise ValueError(f"{item!r}: {value!r} is not a number") from None
+        if isinstance(getattr(defaults, name), int) and float(value) != int(float(value)):
+            raise ValueError(f"{item!r}: {name} takes a whole number")
+    return out
+
+
 def grid_cells(args, frames: int) -> list[tuple[str, str, dict]]:
     """Every cell of the grid studies in args.only, in the order their rows are added:
     (study, task name, cell_spec)."""
@@ -271,7 +298,9 @@ def grid_cells(args, frames: int) -> list[tuple[str, str, dict]]:
     seeds = list(dict.fromkeys(args.seeds or [args.seed]))  # a seed given twice is one cell
     cells = []
 
-    tracker = {} if args.hold_tolerance is None else {"hold_tolerance": float(args.hold_tolerance)}
+    tracker = dict(args.tracker_overrides)
+    if args.hold_tolerance is not None:
+        tracker["hold_tolerance"] = float(args.hold_tolerance)
 
     def cell(study, depth_name=None, **kw):
         if args.tile is not None:
@@ -354,6 +383,9 @@ def main(argv=None) -> int:
                         "table.md gives the mean")
     p.add_argument("--hold-tolerance", type=float, default=None, metavar="T",
                    help="every run: TrackerSettings.hold_tolerance (default: the tracker's; -1 = fingers never held)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="NAME=VALUE",
+                   help="every run: a numeric TrackerSettings field (repeatable), e.g. --set jump_particles=6; "
+                        "stored in each cell's spec, name and results.csv")
     p.add_argument("--tile", type=int, default=None, metavar="S",
                    help="every run: the tile edge in pixels (default 64, the tracker's; cell names gain T<S>)")
     p.add_argument("--depth-set", choices=("all", "targets"), default="all",
@@ -374,6 +406,11 @@ def main(argv=None) -> int:
         return EXIT_BAD_INPUT
     if args.workers is not None and args.workers < 1:
         print("error: --workers must be >= 1", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    try:
+        args.tracker_overrides = parse_overrides(args.overrides)
+    except ValueError as e:
+        print(f"error: --set: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
 
     import rerun as rr
@@ -406,7 +443,7 @@ def main(argv=None) -> int:
 
     def write():
         keys = ["study", "arch", "seed", "views", "particles", "generations", "noise", "tile", "frames", "depth",
-                "depth_view_edges", "init", "hold_tolerance", "mean_error_mm", "mean_E", "share_under_10mm", "share_under_20mm", "lost_frames", "fps"]
+                "depth_view_edges", "init", "hold_tolerance", "overrides", "mean_error_mm", "mean_E", "share_under_10mm", "share_under_20mm", "lost_frames", "fps"]
         with open(args.out / "results.csv", "w", newline="") as f:
             w = csv.DictWriter(f, fieldnames=keys, extrasaction="ignore")
             w.writeheader()

@@ -367,6 +367,56 @@ def bench_depth(arch, grid, repeats, frames, image_sizes=((320, 240), (640, 480)
     return out
 
 
+def bench_graph(arch, grid, repeats, generations=25):
+    """A run's generations as one ti.graph (HandSearch.run_generations, what the tracker uses)
+    against one launch per generation (run_generation), alternating on the same swarm and tiles
+    so both see the same machine: ms per run of ``generations``, per P x V x S of the grid."""
+    from taichand import pose as P
+    from taichand.hand import HandModel
+    from taichand.synth import SyntheticSequence, default_rig
+    from taichand.tracker import Tracker, TrackerSettings
+
+    model = HandModel()
+    out = []
+    for V in grid["views"]:
+        rig = default_rig(V)
+        seq = SyntheticSequence(model, rig, num_frames=360)
+        rgb = seq.scene.rgb(seq.poses[5])
+        for S in grid["tiles"]:
+            for Pn in grid["particles"]:
+                tr = Tracker(model, rig, TrackerSettings(particles=Pn, generations=generations, tile=S),
+                             init_pose=seq.poses[0])
+                tr.track(images=rgb)  # tiles of frame 5 on the device, kernels and graph built
+                eng, sw = tr.engine, tr.engine.swarm
+                times = {"graph": [], "launches": []}
+                for _ in range(repeats):
+                    for mode in times:
+                        sw.reset_around(seq.poses[5], np.asarray(P.DEFAULT_SIGMA), 3)
+                        ti_sync()
+                        t = time.perf_counter()
+                        if mode == "graph":
+                            eng.search.run_generations(generations)
+                        else:
+                            for g in range(generations):
+                                eng.search.run_generation(step=g < generations - 1)
+                        ti_sync()
+                        times[mode].append(time.perf_counter() - t)
+                med = {m: statistics.median(t) for m, t in times.items()}
+                out.append({"kernel": "graph", "arch": arch, "particles": Pn, "views": V, "tile": S,
+                            "generations": generations, "tiles_per_second": Pn * V * generations / med["graph"],
+                            "graph_ms": 1e3 * med["graph"], "launches_ms": 1e3 * med["launches"]})
+                print(f"  graph     {arch:6s} P={Pn:3d} V={V} S={S:3d}: {generations} generations "
+                      f"{1e3 * med['graph']:7.1f} ms as a graph, {1e3 * med['launches']:7.1f} ms as launches "
+                      f"({med['launches'] / med['graph']:.2f}x)", flush=True)
+    return out
+
+
+def ti_sync():
+    import taichi as ti
+
+    ti.sync()
+
+
 def rss_mb() -> float:
     with open("/proc/self/status") as f:
         for line in f:
@@ -495,7 +545,7 @@ def table1(records) -> str:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m kernels.bench", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("what", nargs="?", default="all", choices=["render", "objective", "pso", "tiles", "track", "depth", "memory", "startup", "profile", "all"])
+    p.add_argument("what", nargs="?", default="all", choices=["render", "objective", "pso", "tiles", "track", "depth", "graph", "memory", "startup", "profile", "all"])
     p.add_argument("--arch", default="cpu", help="cpu, vulkan, cuda or all (missing backends are reported as skipped)")
     p.add_argument("--particles", type=int, nargs="+", default=[16, 64, 128])
     p.add_argument("--views", type=int, nargs="+", default=[2, 4, 8])
@@ -554,6 +604,8 @@ def main(argv=None) -> int:
                 records += bench_track(arch, cells, args.track_frames, S)
         if "depth" in what:
             records += bench_depth(arch, grid, args.repeats, args.track_frames, track_tiles=args.track_tiles)
+        if "graph" in what:
+            records += bench_graph(arch, grid, args.repeats)
         if "memory" in what:
             records += bench_memory(arch, args.frames)
         if "startup" in what:

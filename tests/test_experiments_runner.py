@@ -130,3 +130,21 @@ def test_ray_workers_give_the_in_process_results(ray_local, first, tmp_path):
 
     pids = {json.loads(p.read_text())["worker"]["pid"] for p in saved(out).values()}
     assert os.getpid() not in pids
+
+
+def test_tracker_overrides_reach_the_cells_and_bad_ones_are_refused(tmp_path, capsys):
+    """--set NAME=VALUE and --tile go into every cell's spec and name (the Tracker is built with
+    them); a name that is no numeric TrackerSettings field, or a value of the wrong kind, exits
+    with the bad-input status before anything runs."""
+    ns = type("Args", (), {})()
+    ns.only, ns.targets, ns.quick, ns.seed, ns.seeds, ns.tile = ["targets"], ["2"], False, 0, None, 48
+    ns.hold_tolerance, ns.depth_set = None, "all"
+    ns.tracker_overrides = experiments.parse_overrides(["jump_particles=6", "predict=0.5"])
+    (study, name, spec), = experiments.grid_cells(ns, 3)
+    assert spec["tile"] == 48 and spec["tracker"] == {"jump_particles": 6, "predict": 0.5}
+    assert name == "targets-V2-16x20-T48-jump_particles6-predict0.5-s0"
+    for bad, says in ((["--set", "jump_particles=1.5"], "whole number"), (["--set", "sigma=3"], "NAME=VALUE"),
+                      (["--set", "predict=fast"], "not a number"), (["--set", "particles=8"], "NAME=VALUE")):
+        rc = experiments.main(GRID + bad + ["--out", str(tmp_path / "bad")])
+        assert rc == experiments.EXIT_BAD_INPUT and says in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()
