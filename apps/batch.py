@@ -55,7 +55,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--arch", default=None, help="Taichi backend: auto, cpu, vulkan, cuda (default: $TAICHAND_ARCH or auto)")
     t.add_argument("--particles", type=int, default=32, help="PSO particles per generation (default 32)")
     t.add_argument("--generations", type=int, default=20, help="PSO generations per multiframe (default 20)")
-    t.add_argument("--tile", type=int, default=64, help="tile edge in pixels (default 64)")
+    t.add_argument("--tile", type=int, default=None,
+                   help="tile edge in pixels (default: 32 for a dataset of one depth camera, else 64)")
     t.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     t.add_argument("--init", default=None, help="first-frame pose: 'auto', 'truth' or a JSON file {'pose': [27]} "
                    "(default: each dataset's init_pose.json, else auto)")
@@ -125,7 +126,7 @@ def main(argv=None) -> int:
         for s in specs:
             done = None if args.redo else batch.finished_summary(s)
             print(f"{s.name}\t{s.dataset}\t{'skip (finished)' if done else 'track'}\t"
-                  f"{s.settings.particles}x{s.settings.generations} tile {s.settings.tile} seed {s.settings.seed}")
+                  f"{s.settings.particles}x{s.settings.generations} tile {s.settings.tile or 'auto'} seed {s.settings.seed}")
         return 0
     workers = args.workers if args.workers is not None else (None if args.address else 1)
     try:

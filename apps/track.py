@@ -54,7 +54,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--arch", default=None, help="Taichi backend: auto, cpu, vulkan, cuda (default: $TAICHAND_ARCH or auto)")
     p.add_argument("--particles", type=int, default=32, help="PSO particles per generation (default 32)")
     p.add_argument("--generations", type=int, default=20, help="PSO generations per multiframe (default 20)")
-    p.add_argument("--tile", type=int, default=64, help="tile edge in pixels (default 64)")
+    p.add_argument("--tile", type=int, default=None,
+                   help="tile edge in pixels (default: 32 when the rig is one depth camera, else 64; README, "
+                        "\"Depth views\")")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--init", default=None,
                    help="first-frame pose: a JSON file {'pose': [27]}, 'auto' (find the hand), or 'truth' (synthetic / "
@@ -148,6 +150,17 @@ def open_source(args, model):
     return rig, seq, len(seq), {"poses": seq.poses}, seq.poses[0], 30.0, "synthetic"
 
 
+def depth_views(args, source) -> int:
+    """How many of the source's cameras deliver depth (a RealSense and ``--depth`` all of them)."""
+    if args.realsense is not None or args.realsense_bag is not None:
+        return 1
+    if hasattr(source, "depth_cameras"):  # a dataset folder
+        return len(source.depth_cameras)
+    if getattr(source, "depth", None) is not None:  # the synthetic sequence with --depth
+        return len(source.rig) if source.depth_views is None else len(source.depth_views)
+    return 0
+
+
 def read_init(arg, default_init, truth):
     from taichand.io import resolve_init
 
@@ -170,7 +183,7 @@ def main(argv=None) -> int:
 
 def _main(args) -> int:
     for name in ("particles", "generations", "tile", "log_every", "depth_preview_width"):
-        if getattr(args, name) < 1:
+        if getattr(args, name) is not None and getattr(args, name) < 1:
             fail(f"--{name.replace('_', '-')} must be >= 1")
     if args.frames is not None and args.frames < 1:
         fail("--frames must be >= 1")
@@ -232,7 +245,7 @@ def run(args) -> int:
     from taichand.io import PoseWriter
     from taichand.metrics import frame_error
     from taichand.synth import SyntheticFrame
-    from taichand.tracker import Tracker, TrackerSettings
+    from taichand.tracker import Tracker, TrackerSettings, default_tile
     from taichand.viz import FrameRecorder, RerunLogger, blueprint, prefer_file_batching
 
     try:
@@ -260,6 +273,8 @@ def run(args) -> int:
 
     from dataclasses import replace
 
+    if args.tile is None:
+        args.tile = default_tile(len(rig), depth_views(args, source))
     settings = TrackerSettings(particles=args.particles, generations=args.generations, tile=args.tile, seed=args.seed)
     if args.depth_view_edges is not None:
         if not args.depth_view_edges >= 0:

@@ -541,7 +541,7 @@ class SequenceSettings:
 
     particles: int = 32
     generations: int = 20
-    tile: int = 64
+    tile: int | None = None
     seed: int = 0
     init: str | None = None
     frames: int | None = None
@@ -553,6 +553,8 @@ class SequenceSettings:
     def __post_init__(self):
         for name in ("particles", "generations", "tile", "log_every"):
             v = getattr(self, name)
+            if v is None and name == "tile":  # the tracker's default for the dataset's cameras
+                continue
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int):
@@ -569,10 +571,13 @@ class SequenceSettings:
         if self.hand is not None and not isinstance(self.hand, str):
             raise ValueError(f"hand must be a hand.json file name, got {self.hand!r}")
 
-    def tracker_settings(self):
-        from .tracker import TrackerSettings
+    def tracker_settings(self, num_views: int = 2, num_depth_views: int = 0):
+        """The TrackerSettings of a dataset with that many cameras, that many of them with depth
+        (they pick the tile when ``tile`` is None: :func:`taichand.tracker.default_tile`)."""
+        from .tracker import TrackerSettings, default_tile
 
-        s = TrackerSettings(particles=self.particles, generations=self.generations, tile=self.tile, seed=self.seed)
+        tile = self.tile if self.tile is not None else default_tile(num_views, num_depth_views)
+        s = TrackerSettings(particles=self.particles, generations=self.generations, tile=tile, seed=self.seed)
         if self.depth_view_edges is not None:
             s = dataclasses.replace(s, objective=dataclasses.replace(s.objective, depth_view_edges=float(self.depth_view_edges)))
         return s
@@ -843,14 +848,14 @@ def track_sequence(spec: SequenceSpec) -> dict:
             from .shape import HandShape
 
             model = HandModel(shape=HandShape.load(s.hand))
-        settings = s.tracker_settings()
+        settings = s.tracker_settings(len(ds.rig), len(ds.depth_cameras))
         tracker = Tracker(model, ds.rig, settings, init_pose=init_pose)
         recording = None
         if s.log != "none":
             from .viz import FrameRecorder, RerunLogger, ScalarsLogger, open_recording
 
             rec = open_recording(rrd_tmp, ds.rig, "taichand_batch", arch=backend.current() or spec.arch,
-                                 particles=s.particles, generations=s.generations, tile=s.tile, dataset=spec.name)
+                                 particles=s.particles, generations=s.generations, tile=settings.tile, dataset=spec.name)
             if s.log == "full":
                 logger = RerunLogger(model, ds.rig, rec, depth_clamp_mm=settings.objective.depth_clamp_mm)
                 logger.log_rig()
@@ -909,7 +914,7 @@ def track_sequence(spec: SequenceSpec) -> dict:
             "tracker_fps": len(statuses) / timings["track_s"] if timings["track_s"] > 0 else None,
             "mean_error_mm": float(np.mean(errs)) if errs else None, "error_points": err_points if errs else None,
             "mean_E": float(np.mean(sc)) if sc else None, "statuses": counts,
-            "settings": spec.key(), "arch": backend.current(), "wall_s": timings["task_s"],
+            "settings": spec.key(), "tile": settings.tile, "arch": backend.current(), "wall_s": timings["task_s"],
             "worker": {**ctx.get("worker", worker_info()), "first_task_in_process": ctx.get("worker", {}).get("tasks_before", 0) == 0},
             "timings": timings, "outputs": outputs,
             "per_frame": {"error_mm": errors, "E": scores, "fps": [_finite_or_none(f) for f in fps_list], "status": statuses},
