@@ -315,7 +315,7 @@ def grid_cells(args, frames: int) -> list[tuple[str, str, dict]]:
                 cell("targets", views=V, particles=Pn, generations=G, noise=noise, seed=sd,
                      label=f"targets V{V} {Pn}x{G} seed {sd}")
     if "budget" in args.only:
-        for V in (2, 8):
+        for V in args.budget_views:
             for Pn in ((16, 64) if q else (16, 32, 64, 128)):
                 for G in ((10, 25) if q else (10, 20, 30, 40)):
                     cell("budget", views=V, particles=Pn, generations=G, seed=args.seed, label=f"budget V{V} {Pn}x{G}")
@@ -386,6 +386,8 @@ def main(argv=None) -> int:
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="NAME=VALUE",
                    help="every run: a numeric TrackerSettings field (repeatable), e.g. --set jump_particles=6; "
                         "stored in each cell's spec, name and results.csv")
+    p.add_argument("--budget-views", type=int, nargs="+", default=[2, 8], choices=range(1, 9), metavar="V",
+                   help="budget study: the view counts of its particles x generations grids (default 2 8, the paper's)")
     p.add_argument("--tile", type=int, default=None, metavar="S",
                    help="every run: the tile edge in pixels (default 64, the tracker's; cell names gain T<S>)")
     p.add_argument("--depth-set", choices=("all", "targets"), default="all",

@@ -138,7 +138,7 @@ def test_tracker_overrides_reach_the_cells_and_bad_ones_are_refused(tmp_path, ca
     with the bad-input status before anything runs."""
     ns = type("Args", (), {})()
     ns.only, ns.targets, ns.quick, ns.seed, ns.seeds, ns.tile = ["targets"], ["2"], False, 0, None, 48
-    ns.hold_tolerance, ns.depth_set = None, "all"
+    ns.hold_tolerance, ns.depth_set, ns.budget_views = None, "all", [2, 8]
     ns.tracker_overrides = experiments.parse_overrides(["jump_particles=6", "predict=0.5"])
     (study, name, spec), = experiments.grid_cells(ns, 3)
     assert spec["tile"] == 48 and spec["tracker"] == {"jump_particles": 6, "predict": 0.5}
