@@ -8,6 +8,8 @@ those launches (:meth:`HandSearch.run_generations`): a launch from Python with t
 arguments costs more than a small swarm's whole generation. Nothing returns to the host between
 generations.
 """
+import warnings
+
 import taichi as ti
 from taichi.lang import impl
 
@@ -155,7 +157,16 @@ class HandSearch:
             raise RuntimeError(f"more generations than max_generations={sw.max_generations}")
         key = (id(impl.get_runtime().prog), self._kernel, n)
         if key not in _GRAPHS:
-            _GRAPHS[key] = GenerationGraph(self._kernel, n)
+            try:
+                _GRAPHS[key] = GenerationGraph(self._kernel, n)
+            except Exception as e:  # a backend without ti.graph: the same launches one by one
+                warnings.warn(f"ti.graph unavailable on this backend ({type(e).__name__}: {e}); "
+                              "launching each generation from Python instead", RuntimeWarning, stacklevel=2)
+                _GRAPHS[key] = None
+        if _GRAPHS[key] is None:
+            for g in range(n):
+                self.run_generation(step=g < n - 1 or bool(last_step))
+            return
         g0, seed, K, c1, c2 = sw.step_args()
         _GRAPHS[key].run(self._arrays(), g0, seed, K, c1, c2, last_step)
         sw.generation += n - 1 + int(bool(last_step))

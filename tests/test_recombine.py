@@ -130,3 +130,31 @@ def test_one_launch_generation_matches_separate_calls(arch, model):
             assert np.allclose(a, b, rtol=1e-5, atol=1e-5)
     assert runs[0][2][-1] < runs[0][2][0]  # three generations improved on the start
     assert runs[0][3] == 1  # and recombination took a finger from another particle (the path ran)
+
+
+def test_run_generations_falls_back_to_launches(cpu, model, monkeypatch):
+    """Where a backend cannot build the ti.graph, run_generations warns and launches the same
+    generations one by one: the same swarm as the graph's."""
+    from taichand import generation
+
+    rng = np.random.default_rng(4)
+    true = sample_poses(rng, 1)[0]
+    poses = sample_poses(rng, 6, centre=true, sigma_scale=1.5)
+    runs = []
+    for broken in (False, True):
+        obj, _, swarm, _ = recombination_setup(model, true, poses)
+        search = HandSearch(obj, swarm)
+        swarm.reset_around(true, P.DEFAULT_SIGMA * 0.5, seed=2)
+        if broken:
+            def no_graph(*args, **kwargs):
+                raise RuntimeError("no graphs here")
+            monkeypatch.setattr(generation, "GenerationGraph", no_graph)
+            monkeypatch.setattr(generation, "_GRAPHS", {})
+            with pytest.warns(RuntimeWarning, match="no graphs here"):
+                search.run_generations(3)
+        else:
+            search.run_generations(3)
+        assert swarm.generation == 2
+        runs.append((swarm.x.to_numpy(), swarm.result().history))
+    for a, b in zip(*runs):
+        assert np.allclose(a, b, rtol=1e-5, atol=1e-5)
