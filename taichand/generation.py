@@ -8,6 +8,7 @@ those launches (:meth:`HandSearch.run_generations`): a launch from Python with t
 arguments costs more than a small swarm's whole generation. Nothing returns to the host between
 generations.
 """
+import os
 import warnings
 
 import taichi as ti
@@ -110,6 +111,16 @@ class GenerationGraph:
         self.graph.run(values)
 
 
+def graphs_enabled() -> bool:
+    """Whether :meth:`HandSearch.run_generations` sends a run as one ``ti.graph``: only with
+    ``TAICHAND_GRAPHS=1``. Off by default: with graphs on, two of five full test-suite runs on
+    this machine crashed (a segmentation fault, and an "argument not found" from a later,
+    unrelated kernel launch after a backend switch) and the cause was not found; the same suite
+    had run clean for many sessions before. Measured gain where it works: up to 1.24x on a small
+    swarm's run, nothing on large ones (README, "Kernel throughput")."""
+    return os.environ.get("TAICHAND_GRAPHS", "0") == "1"
+
+
 #: Compiled graphs by (program, kernel, n): a graph lives in the Taichi program it was built in.
 _GRAPHS: dict = {}
 on_reset(_GRAPHS.clear)
@@ -155,6 +166,10 @@ class HandSearch:
             return
         if sw.generation + n - 1 >= sw.max_generations:
             raise RuntimeError(f"more generations than max_generations={sw.max_generations}")
+        if not graphs_enabled():
+            for g in range(n):
+                self.run_generation(step=g < n - 1 or bool(last_step))
+            return
         key = (id(impl.get_runtime().prog), self._kernel, n)
         if key not in _GRAPHS:
             try:

@@ -90,7 +90,23 @@ def test_recombination_needs_part_sums(cpu, model):
         FingerRecombination(obj, swarm)
 
 
-def test_one_launch_generation_matches_separate_calls(arch, model):
+GRAPHS_ON = __import__("os").environ.get("TAICHAND_GRAPHS", "0") == "1"
+GRAPHS_OFF_REASON = ("ti.graph runs are opt-in (TAICHAND_GRAPHS=1; generation.graphs_enabled): with them on, "
+                     "two of five full suite runs crashed, cause not found")
+
+
+@pytest.fixture
+def graphs():
+    """Graphs built by one test are dropped right after, while their Taichi program is up."""
+    from taichand import generation
+
+    built = generation._GRAPHS  # a test may swap the module's dict; clear the one graphs went to
+    yield
+    built.clear()
+    generation._GRAPHS.clear()
+
+
+def test_one_launch_generation_matches_separate_calls(arch, model, graphs):
     """HandSearch.run_generation (evaluate, tell, propose, step, inject in one kernel) and
     run_generations (three of those launches as one ti.graph) against the same steps launched one
     by one, from the same start: the same swarms after three generations."""
@@ -99,7 +115,7 @@ def test_one_launch_generation_matches_separate_calls(arch, model):
     poses = sample_poses(rng, 6, centre=true, sigma_scale=1.5)
     sigma = P.DEFAULT_SIGMA * 0.5
     runs = []
-    for mode in ("graph", "launches", "stages"):
+    for mode in (("graph",) if GRAPHS_ON else ()) + ("launches", "stages"):
         obj, _, swarm, rec = recombination_setup(model, true, poses)
         search = HandSearch(obj, swarm)
         rec = search.recombination
@@ -132,7 +148,8 @@ def test_one_launch_generation_matches_separate_calls(arch, model):
     assert runs[0][3] == 1  # and recombination took a finger from another particle (the path ran)
 
 
-def test_run_generations_falls_back_to_launches(cpu, model, monkeypatch):
+@pytest.mark.skipif(not GRAPHS_ON, reason=GRAPHS_OFF_REASON)
+def test_run_generations_falls_back_to_launches(cpu, model, monkeypatch, graphs):
     """Where a backend cannot build the ti.graph, run_generations warns and launches the same
     generations one by one: the same swarm as the graph's."""
     from taichand import generation
