@@ -368,9 +368,11 @@ def bench_depth(arch, grid, repeats, frames, image_sizes=((320, 240), (640, 480)
 
 
 def bench_graph(arch, grid, repeats, generations=25):
-    """A run's generations as one ti.graph (HandSearch.run_generations, what the tracker uses)
-    against one launch per generation (run_generation), alternating on the same swarm and tiles
-    so both see the same machine: ms per run of ``generations``, per P x V x S of the grid."""
+    """A run's generations as one ti.graph (HandSearch.run_generations with TAICHAND_GRAPHS=1,
+    set here for the benchmark's process) against one launch per generation (run_generation),
+    alternating on the same swarm and tiles so both see the same machine: ms per run of
+    ``generations``, per P x V x S of the grid."""
+    os.environ["TAICHAND_GRAPHS"] = "1"  # otherwise both columns would time the launches
     from taichand import pose as P
     from taichand.hand import HandModel
     from taichand.synth import SyntheticSequence, default_rig

@@ -3,10 +3,10 @@
 The stages meet here and only here: the objective's evaluation (FK, set-up, cast, reduce, E:
 :func:`taichand.objective.evaluation_loops`), the swarm's tell, finger recombination's proposal,
 the Eq. 6-7 step and the proposal's injection, as top-level loops of one kernel over the buffers
-of :mod:`taichand.buffers`. A tracking run's generations go to the device as one ``ti.graph`` of
-those launches (:meth:`HandSearch.run_generations`): a launch from Python with this kernel's 39
-arguments costs more than a small swarm's whole generation. Nothing returns to the host between
-generations.
+of :mod:`taichand.buffers`. With ``TAICHAND_GRAPHS=1`` a tracking run's generations go to the
+device as one ``ti.graph`` of those launches (:meth:`HandSearch.run_generations`; opt-in, see
+:func:`graphs_enabled`): a launch from Python with this kernel's 39 arguments costs about as much
+as a small swarm's generation. Nothing returns to the host between generations.
 """
 import os
 import warnings
@@ -157,31 +157,33 @@ class HandSearch:
             sw.generation += 1
 
     def run_generations(self, n: int, last_step: bool = False) -> None:
-        """``n`` generations in one call (a ``ti.graph`` of n launches, built once per n and
-        kernel); the last steps only with ``last_step``. The same launches, in the same order,
-        as ``n`` calls of :meth:`run_generation`."""
+        """``n`` generations in one call; the last steps only with ``last_step``. The same
+        launches, in the same order, as ``n`` calls of :meth:`run_generation`: as one ``ti.graph``
+        (built once per n and kernel) where :func:`graphs_enabled`, else one by one."""
         sw = self.swarm
         n = int(n)
         if n < 1:
             return
         if sw.generation + n - 1 >= sw.max_generations:
             raise RuntimeError(f"more generations than max_generations={sw.max_generations}")
-        if not graphs_enabled():
+        graph = self._graph(n) if graphs_enabled() else None
+        if graph is None:
             for g in range(n):
                 self.run_generation(step=g < n - 1 or bool(last_step))
             return
+        g0, seed, K, c1, c2 = sw.step_args()
+        graph.run(self._arrays(), g0, seed, K, c1, c2, last_step)
+        sw.generation += n - 1 + int(bool(last_step))
+
+    def _graph(self, n: int):
+        """The cached graph of ``n`` generations, or None where the backend cannot build one
+        (warned once per program, kernel and n)."""
         key = (id(impl.get_runtime().prog), self._kernel, n)
         if key not in _GRAPHS:
             try:
                 _GRAPHS[key] = GenerationGraph(self._kernel, n)
             except Exception as e:  # a backend without ti.graph: the same launches one by one
                 warnings.warn(f"ti.graph unavailable on this backend ({type(e).__name__}: {e}); "
-                              "launching each generation from Python instead", RuntimeWarning, stacklevel=2)
+                              "launching each generation from Python instead", RuntimeWarning, stacklevel=3)
                 _GRAPHS[key] = None
-        if _GRAPHS[key] is None:
-            for g in range(n):
-                self.run_generation(step=g < n - 1 or bool(last_step))
-            return
-        g0, seed, K, c1, c2 = sw.step_args()
-        _GRAPHS[key].run(self._arrays(), g0, seed, K, c1, c2, last_step)
-        sw.generation += n - 1 + int(bool(last_step))
+        return _GRAPHS[key]

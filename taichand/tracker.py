@@ -83,7 +83,7 @@ class TrackerSettings:
 
     particles: int = 64
     generations: int = 25
-    tile: int = 64
+    tile: int = TILE
     roi_margin: float = 0.15
     sigma: tuple = tuple(P.DEFAULT_SIGMA)
     seed: int = 0
