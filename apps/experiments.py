@@ -25,7 +25,8 @@ running Ray cluster (every node needs taichand installed; the results come back 
 process, which writes every file). Each worker renders the synthetic sequence once and keeps it
 for all its cells.
 Resume: each finished cell is saved as --out/runs/<cell>.json; running the same command again
-loads the cells whose file records the same settings instead of running them (--redo: run all).
+loads the cells whose file records the same settings instead of running them (--redo: run all;
+a file records settings, not the code: after an update that changes a default, use --redo).
 A cell that fails is reported with its one-line error at the end (its traceback in
 runs/<cell>.error.txt), the others still finish, and the exit status is 1 (0: all ran; 2: bad
 options; 130: interrupted, what finished is saved). table1 always runs in this process.
@@ -50,6 +51,11 @@ STUDIES = ("targets", "budget", "views", "noise", "table1", "depth", "stereo")
 EXIT_FAILED, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 1, 2, 130
 #: Cameras of the 8-ring that carry a depth sensor in the depth study (view_subset(1) and (2)).
 DEPTH_CAMERAS = (0, 5)
+
+#: The six reference points of the error (HandModel.reference_points): results.csv gives each
+#: one's mean error as <name>_mm (empty for runs saved before these columns), so a run shows
+#: which finger its error comes from.
+POINT_NAMES = ("thumb", "index", "middle", "ring", "little", "palm")
 
 
 class PairCache:
@@ -146,6 +152,7 @@ def run_sequence(cache, model, views: int, particles: int, generations: int, noi
             "frames": cache.frames, "mean_error_mm": s.mean_mm, "mean_E": float(np.nanmean(scores)),
             "share_under_10mm": s.share_under_10mm, "share_under_20mm": s.share_under_20mm,
             "fps": cache.frames / wall, "per_frame_error_mm": s.per_frame_mm.tolist(), "per_frame_E": scores,
+            **{f"{name}_mm": float(e) for name, e in zip(POINT_NAMES, s.per_point_mm.mean(axis=0))},
             "depth": "none" if depth is None else ("noise-free" if depth.noise_scale == 0 else "sensor"),
             "depth_view_edges": float(tr.settings.objective.depth_view_edges), "init": init,
             "hold_tolerance": float(tr.settings.hold_tolerance),
@@ -269,22 +276,23 @@ def parse_overrides(items) -> dict:
 
     from taichand.tracker import TrackerSettings
 
-    defaults = TrackerSettings()
     cell_fields = {"particles", "generations", "tile", "seed"}  # each study's cells set these
-    numeric = {f.name for f in dataclasses.fields(TrackerSettings) if f.name not in cell_fields
-               and isinstance(getattr(defaults, f.name), (int, float)) and not isinstance(getattr(defaults, f.name), bool)}
+    # Field annotations are strings (postponed evaluation); "int | None" fields take whole numbers.
+    kinds = {"int": int, "int | None": int, "float": float}
+    numeric = {f.name: kinds[f.type] for f in dataclasses.fields(TrackerSettings)
+               if f.name not in cell_fields and f.type in kinds}
     out = {}
     for item in items:
         name, sep, value = item.partition("=")
         if not sep or name not in numeric:
             raise ValueError(f"{item!r}: expected NAME=VALUE with NAME one of {', '.join(sorted(numeric))}")
         try:
-            out[name] = type(getattr(defaults, name))(float(value)) if isinstance(getattr(defaults, name), int) \
-                else float(value)
+            number = float(value)
         except ValueError:
             raise ValueError(f"{item!r}: {value!r} is not a number") from None
-        if isinstance(getattr(defaults, name), int) and float(value) != int(float(value)):
+        if numeric[name] is int and number != int(number):
             raise ValueError(f"{item!r}: {name} takes a whole number")
+        out[name] = numeric[name](number)
     return out
 
 
@@ -439,13 +447,16 @@ def main(argv=None) -> int:
             rec.log(f"experiments/{name}/E", rr.Scalars(float(s)))
         tqdm.write(f"  {study:8s} seed={r['seed']} V={r['views']} P={r['particles']:3d} G={r['generations']:2d} "
                    f"noise={100 * r['noise']:4.1f}% depth={r['depth']} edges={r['depth_view_edges']:g} init={r['init']}: "
-                   f"error {r['mean_error_mm']:6.2f} mm, E {r['mean_E']:7.2f}, {r['fps']:.2f} fps")
+                   f"error {r['mean_error_mm']:6.2f} mm, E {r['mean_E']:7.2f}, {r['fps']:.2f} fps"
+                   + ("" if "thumb_mm" not in r else
+                      " (" + ", ".join(f"{name} {r[name + '_mm']:.1f}" for name in POINT_NAMES) + " mm)"))
         sys.stdout.flush()
         write()
 
     def write():
         keys = ["study", "arch", "seed", "views", "particles", "generations", "noise", "tile", "frames", "depth",
-                "depth_view_edges", "init", "hold_tolerance", "overrides", "mean_error_mm", "mean_E", "share_under_10mm", "share_under_20mm", "lost_frames", "fps"]
+                "depth_view_edges", "init", "hold_tolerance", "overrides", "mean_error_mm", "mean_E", "share_under_10mm",
+                "share_under_20mm", "lost_frames", "fps", *(f"{name}_mm" for name in POINT_NAMES)]
         with open(args.out / "results.csv", "w", newline="") as f:
             w = csv.DictWriter(f, fieldnames=keys, extrasaction="ignore")
             w.writeheader()

@@ -368,11 +368,12 @@ def bench_depth(arch, grid, repeats, frames, image_sizes=((320, 240), (640, 480)
 
 
 def bench_graph(arch, grid, repeats, generations=25):
-    """A run's generations as one ti.graph (HandSearch.run_generations with TAICHAND_GRAPHS=1,
-    set here for the benchmark's process) against one launch per generation (run_generation),
-    alternating on the same swarm and tiles so both see the same machine: ms per run of
+    """A run's generations three ways, alternating on the same swarm and tiles so all see the same
+    machine: as one ti.graph (HandSearch.run_generations with TAICHAND_GRAPHS=1, set here for the
+    benchmark's process), as prepared launches (taichand.launch.PreparedKernel, the default) and
+    as launches through Taichi's own per-call path (TAICHAND_FAST_LAUNCH=0): ms per run of
     ``generations``, per P x V x S of the grid."""
-    os.environ["TAICHAND_GRAPHS"] = "1"  # otherwise both columns would time the launches
+    os.environ["TAICHAND_GRAPHS"] = "1"  # otherwise the graph column would time the launches
     from taichand import pose as P
     from taichand.hand import HandModel
     from taichand.synth import SyntheticSequence, default_rig
@@ -390,10 +391,11 @@ def bench_graph(arch, grid, repeats, generations=25):
                              init_pose=seq.poses[0])
                 tr.track(images=rgb)  # tiles of frame 5 on the device, kernels and graph built
                 eng, sw = tr.engine, tr.engine.swarm
-                times = {"graph": [], "launches": []}
+                times = {"graph": [], "prepared": [], "taichi": []}
                 for _ in range(repeats):
                     for mode in times:
                         sw.reset_around(seq.poses[5], np.asarray(P.DEFAULT_SIGMA), 3)
+                        os.environ["TAICHAND_FAST_LAUNCH"] = "0" if mode == "taichi" else "1"
                         ti_sync()
                         t = time.perf_counter()
                         if mode == "graph":
@@ -403,13 +405,16 @@ def bench_graph(arch, grid, repeats, generations=25):
                                 eng.search.run_generation(step=g < generations - 1)
                         ti_sync()
                         times[mode].append(time.perf_counter() - t)
+                os.environ["TAICHAND_FAST_LAUNCH"] = "1"
                 med = {m: statistics.median(t) for m, t in times.items()}
                 out.append({"kernel": "graph", "arch": arch, "particles": Pn, "views": V, "tile": S,
                             "generations": generations, "tiles_per_second": Pn * V * generations / med["graph"],
-                            "graph_ms": 1e3 * med["graph"], "launches_ms": 1e3 * med["launches"]})
+                            "graph_ms": 1e3 * med["graph"], "prepared_ms": 1e3 * med["prepared"],
+                            "launches_ms": 1e3 * med["taichi"]})
                 print(f"  graph     {arch:6s} P={Pn:3d} V={V} S={S:3d}: {generations} generations "
-                      f"{1e3 * med['graph']:7.1f} ms as a graph, {1e3 * med['launches']:7.1f} ms as launches "
-                      f"({med['launches'] / med['graph']:.2f}x)", flush=True)
+                      f"{1e3 * med['graph']:7.1f} ms as a graph, {1e3 * med['prepared']:7.1f} ms as prepared launches, "
+                      f"{1e3 * med['taichi']:7.1f} ms through Taichi's path ({med['taichi'] / med['prepared']:.2f}x "
+                      f"prepared, {med['taichi'] / med['graph']:.2f}x graph)", flush=True)
     return out
 
 

@@ -4,6 +4,7 @@ Library code never initializes Taichi at import; apps and tests call :func:`init
 """
 from __future__ import annotations
 
+import gc
 import glob
 import os
 import sys
@@ -28,6 +29,40 @@ def on_reset(callback) -> None:
 def _run_reset_hooks() -> None:
     for callback in _RESET_HOOKS:
         callback()
+    _retire_ndarrays()
+
+
+def _retire_ndarrays() -> int:
+    """Before Taichi's program is replaced: free what is already garbage, and mark every
+    ndarray still alive as belonging to the finalized program. Returns how many were marked.
+
+    Taichi 1.7's ``ScalarNdarray.__del__`` asks *the current* program to delete its C++ array,
+    which that program does if an array of its own sits at the same address. An ndarray of the
+    old program collected after ``ti.init`` / ``ti.reset`` (a test module's fixture, a cache, a
+    reference cycle) can therefore free a live array of the new one whose allocation reused the
+    address: a use after free that surfaced as rare segmentation faults and "argument not found"
+    from a later, unrelated launch after a backend switch (two of five full test runs with graphs
+    on, and once without). The old program frees its own arrays when it is finalized; a marked
+    array's ``__del__`` then does nothing."""
+    gc.collect()  # cycles that are already garbage die now, while their program can free them
+    try:
+        from taichi.lang._ndarray import ScalarNdarray
+    except ImportError:  # pragma: no cover - other Taichi layouts
+        return 0
+    original = ScalarNdarray.__dict__.get("__del__")
+    if original is not None and not getattr(original, "_taichand_retire", False):
+        def __del__(self):
+            if not self.__dict__.get("_taichand_retired", False):
+                original(self)
+
+        __del__._taichand_retire = True
+        ScalarNdarray.__del__ = __del__
+    marked = 0
+    for obj in gc.get_objects():
+        if isinstance(obj, ScalarNdarray):
+            obj.__dict__["_taichand_retired"] = True
+            marked += 1
+    return marked
 
 
 def _ti_arch(name: str):

@@ -5,8 +5,9 @@ The stages meet here and only here: the objective's evaluation (FK, set-up, cast
 the Eq. 6-7 step and the proposal's injection, as top-level loops of one kernel over the buffers
 of :mod:`taichand.buffers`. With ``TAICHAND_GRAPHS=1`` a tracking run's generations go to the
 device as one ``ti.graph`` of those launches (:meth:`HandSearch.run_generations`; opt-in, see
-:func:`graphs_enabled`): a launch from Python with this kernel's 39 arguments costs about as much
-as a small swarm's generation. Nothing returns to the host between generations.
+:func:`graphs_enabled`): a launch through Taichi's Python path, which checks this kernel's 39
+arguments every time, costs about as much as a small swarm's generation, so the launches go
+through :class:`taichand.launch.PreparedKernel`. Nothing returns to the host between generations.
 """
 import os
 import warnings
@@ -15,6 +16,7 @@ import taichi as ti
 from taichi.lang import impl
 
 from .backend import on_reset
+from .launch import PreparedKernel
 from .buffers import (F32_1D, F32_2D, F32_3D, F32_4D, I32_1D, I32_2D, I32_4D, I32_5D, IVEC4_3D, MAT4_1D,
                       MAT4_2D, MAT4_3D, ModelBuffers, ObservationBuffers, PoseBuffers, RasterBuffers,
                       RecombinationBuffers, ScoreBuffers, SwarmBuffers, VEC3_1D, VEC8_3D, ViewBuffers)
@@ -144,6 +146,7 @@ class HandSearch:
             self._rec = self.recombination.buffers
         cull, bins = objective.renderer.resolve(None, None)
         self._kernel = generation_kernel(cull, bins, bool(objective.settings.part_sums))
+        self._launch = PreparedKernel(self._kernel)
 
     def _arrays(self) -> tuple:
         return (*self.objective.args(), *self.swarm.buffers[1:], *self._rec)
@@ -152,7 +155,7 @@ class HandSearch:
         """One generation: evaluate, tell and (``step``) recombine and move the swarm."""
         sw = self.swarm
         sw.check_generation()
-        self._kernel(*self._arrays(), *sw.step_args(), int(bool(step)))
+        self._launch(*self._arrays(), *sw.step_args(), int(bool(step)))
         if step:
             sw.generation += 1
 

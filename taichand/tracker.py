@@ -46,6 +46,18 @@ def default_tile(num_views: int, num_depth_views: int) -> int:
     return ONE_DEPTH_VIEW_TILE if int(num_views) == 1 and int(num_depth_views) == 1 else TILE
 
 
+def default_jumps(particles: int) -> int:
+    """Curl jumps per frame (``TrackerSettings.jump_particles = None``): 10 for a swarm of 64
+    particles or more, else 2.
+
+    Measured at 64 x 25 on the 360-frame sequence (README, "Curl jumps"): ten jumps against two,
+    one RGB-D view 5.76 against 6.82 mm from the true first pose and 6.77 against 7.48 from the
+    automatic start (6 seeds each, tile 32), two RGB-D views and eight colour views better too.
+    Small swarms lose by it: the 24-particle excerpt of tests/test_depth.py went from 1.50 to
+    5.65 mm with 4 jumps, and two colour views at 16 x 20 were worse with 4 than with 2."""
+    return 10 if int(particles) >= 64 else 2
+
+
 @dataclass(frozen=True)
 class TrackerSettings:
     """The per-frame budget (``particles`` x ``generations``) is the knob that matters.
@@ -67,6 +79,7 @@ class TrackerSettings:
     uniform in [0, 1], the rest of the pose at the centre. A finger lost far from its true
     angles (hidden behind the others, say) then has candidates to come back from, which
     recombination can take; one number per finger covers the curl range in a few frames.
+    None (the default): :func:`default_jumps` of the swarm size, 10 from 64 particles up, else 2.
     hold_tolerance: after each tracking run, fingers go back to their previous angles when that
     scores no worse than the swarm's best plus hold_tolerance x its E (0, the default: ties and
     improvements only; -1: never). A finger that no view sees leaves E unchanged wherever it is,
@@ -104,7 +117,7 @@ class TrackerSettings:
     refine_global_scale: float = 0.25
     refine_finger_scale: float = 0.5
     recombine: bool = True
-    jump_particles: int = 2
+    jump_particles: int | None = None
     hold_tolerance: float = 0.0
     depth: DepthSettings = field(default_factory=DepthSettings)
 
@@ -114,8 +127,10 @@ class TrackerSettings:
             v = getattr(self, name)
             if not isinstance(v, (int, np.integer)) or v < 1:
                 raise ValueError(f"TrackerSettings.{name} must be a positive integer, got {v!r}")
-        if not isinstance(self.jump_particles, (int, np.integer)) or self.jump_particles < 0:
-            raise ValueError(f"TrackerSettings.jump_particles must be an integer >= 0, got {self.jump_particles!r}")
+        if self.jump_particles is not None and (not isinstance(self.jump_particles, (int, np.integer))
+                                                or self.jump_particles < 0):
+            raise ValueError(f"TrackerSettings.jump_particles must be an integer >= 0 or None (by swarm size), "
+                             f"got {self.jump_particles!r}")
         if not 0.0 <= self.refine_share <= 1.0:
             raise ValueError(f"TrackerSettings.refine_share must be in [0, 1], got {self.refine_share!r}")
         for name in ("predict", "refine_global_scale", "refine_finger_scale", "lost_score", "lost_ratio"):
@@ -483,7 +498,8 @@ class Tracker:
             sigma = np.asarray(sigma)
             sigma_alt = np.r_[s.refine_global_scale * sigma[:7], s.refine_finger_scale * sigma[7:]]
         jumps = None
-        k = min(s.jump_particles, split - 2)  # the last particles of the wide part
+        jumps_wanted = default_jumps(num_particles) if s.jump_particles is None else s.jump_particles
+        k = min(jumps_wanted, split - 2)  # the last particles of the wide part
         if k > 0:
             rng = np.random.default_rng(_frame_seed(s.seed, frame, salt + 7))
             values = np.repeat(np.asarray(base, np.float64)[None], k, axis=0)
@@ -578,6 +594,19 @@ class Tracker:
             return None
         engine = self._last_tiles[0]
         return engine.renderer.views, engine.objective.obs
+
+    def score_poses(self, poses) -> np.ndarray:
+        """E (k,) of ``poses`` (k, 27), k <= particles, on the tiles the last step's final
+        optimization compared against (to ask whether the objective prefers the truth to the
+        estimate, say). It writes them over the swarm's first particles, which the next step
+        draws again; the last estimate is unchanged."""
+        if self._last_tiles is None:
+            raise RuntimeError("score_poses needs a step that scored something first")
+        poses = np.atleast_2d(P.check_poses(poses, "poses"))
+        engine = self._last_tiles[0]
+        if poses.shape[1] != P.NUM_PARAMS or len(poses) > engine.swarm.P:
+            raise ValueError(f"poses must be (k, {P.NUM_PARAMS}) with k <= {engine.swarm.P}, got {poses.shape}")
+        return engine.score_poses(poses)
 
     def observation_tiles(self) -> Tiles | None:
         """The observation tiles the last step's final optimization compared against, read back

@@ -342,3 +342,33 @@ def test_backend_env_override_and_no_init_at_import():
                          env={**os.environ, "TAICHAND_ARCH": "cpu"}, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip().splitlines()[-1] == "cpu"
+
+
+def test_ndarrays_of_a_replaced_program_never_free_the_next_programs(cpu):
+    """backend.reset / taichand.init retire the live ndarrays of the program they replace (backend._retire_ndarrays):
+    their __del__ must not ask the new program to delete an array that happens to sit at the
+    same address. New arrays are not retired and stay usable after the old ones are collected."""
+    import gc
+
+    import taichi as ti
+
+    import taichand
+
+    from taichand import backend
+
+    old = [ti.ndarray(ti.f32, (4,)) for _ in range(8)]
+    taichand.init("cpu")  # the same arch again: nothing is replaced, nothing retired
+    assert not any(a.__dict__.get("_taichand_retired") for a in old)
+    backend.reset()
+    taichand.init("cpu")
+    assert all(a.__dict__.get("_taichand_retired") for a in old)
+    new = [ti.ndarray(ti.f32, (4,)) for _ in range(8)]
+    for b in new:
+        b.fill(2.0)
+    assert not any(b.__dict__.get("_taichand_retired") for b in new)
+    del old
+    gc.collect()
+    assert all(np.all(b.to_numpy() == 2.0) for b in new)
+    from taichi.lang._ndarray import ScalarNdarray
+
+    assert getattr(ScalarNdarray.__del__, "_taichand_retire", False)

@@ -23,7 +23,12 @@ def test_tracks_excerpt_from_true_start(seq, model):
 
     tr = Tracker(model, seq.rig, TrackerSettings(**SMALL), init_pose=seq.poses[0])
     assert tr.observation_tiles() is None
+    with pytest.raises(RuntimeError, match="step"):
+        tr.score_poses(seq.poses[0])
     est = [tr.step(seq.frame(n).observations) for n in range(25)]
+    # Scoring the estimate again on the last step's tiles gives its own E back (same tiles, same pose).
+    E = tr.score_poses(np.stack([est[-1].pose, seq.poses[24]]))
+    assert abs(E[0] - est[-1].score) <= 1e-5 * max(1.0, abs(est[-1].score)) and np.isfinite(E[1]), (E, est[-1].score)
     # The tiles the last step compared against, read back from the device: the boxes the
     # estimate reports, and the host path's tiles from the same maps up to OpenCV's 1/32 px weights.
     tiles = tr.observation_tiles()
@@ -165,3 +170,33 @@ def test_loss_from_the_score_history(cpu, model):
     assert statuses[3.0][:14] == ["tracking"] * 14
     assert "lost" in statuses[3.0][14:18] and "reinitialized" in statuses[3.0][15:]
     assert statuses[0.0] == ["tracking"] * 19
+
+
+def test_curl_jumps_by_swarm_size():
+    """jump_particles=None: 10 jumps from 64 particles up, 2 below (default_jumps); an explicit
+    count wins. Each jump is the base pose with one finger's three flexions redrawn, inside its
+    bounds, in the wide half's last rows, one finger after another."""
+    from types import SimpleNamespace
+
+    from taichand.tracker import default_jumps
+
+    base = P.clip_to_bounds(np.r_[0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, np.full(20, 0.2)])
+    sigma = np.asarray(TrackerSettings().sigma)
+    for particles, jump_particles, want in ((64, None, 10), (128, None, 10), (63, None, 2), (24, None, 2), (64, 3, 3),
+                                            (64, 0, 0)):
+        host = SimpleNamespace(settings=TrackerSettings(particles=particles, jump_particles=jump_particles))
+        split, _, jumps = Tracker._search_additions(host, particles, base, sigma, frame=3, salt=0)
+        if want == 0:
+            assert jumps is None
+            continue
+        rows, values = jumps
+        assert list(rows) == list(range(split - want, split)) and len(values) == want
+        for j, x in enumerate(values):
+            finger = P.FINGERS[(3 * want + j) % 5]
+            fs = P.finger_slice(finger)
+            changed = np.flatnonzero(x != base)
+            assert set(changed) <= set(np.arange(fs.start, fs.stop)[[0, 2, 3]]), (finger, changed)
+            assert np.all(x >= P.LOWER) and np.all(x <= P.UPPER)
+    assert default_jumps(64) == 10 and default_jumps(16) == 2
+    with pytest.raises(ValueError, match="jump_particles"):
+        TrackerSettings(jump_particles=-1)

@@ -1,0 +1,98 @@
+"""Repeated launches of one kernel on the same arrays, without Taichi's per-call argument checks.
+
+Taichi 1.7 checks, specializes and converts every argument in Python on every launch
+(``Kernel.__call__``: the template mapper's lookup, then one ``isinstance`` chain per argument,
+then a compile-cache lookup). For the generation kernel's 39 arguments that is a few hundred
+microseconds, which at a tile of 32 on one view is about a sixth of a generation.
+:class:`PreparedKernel` makes the first call through Taichi's own path (checks, compilation,
+the offline cache), remembers the key of the compiled kernel that call used in the Kernel's own
+cache, and launches the next calls that pass *the same array objects* straight through the same
+``launch_kernel`` with the scalars set from the argument annotations. Anything else (other
+arrays, a new Taichi runtime after ``ti.init`` / ``ti.reset``, which also empties that cache)
+goes through Taichi's path again and prepares anew, so the checks still see every new
+combination. It holds no Taichi object beyond weak references: an object of a finalized program
+destroyed later, under the next one, would be a use after free. ``TAICHAND_FAST_LAUNCH=0`` turns
+it off (every call through Taichi's path).
+"""
+from __future__ import annotations
+
+import os
+import weakref
+
+import taichi as ti
+from taichi.lang import impl
+from taichi.lang.util import cook_dtype
+from taichi.types.utils import is_signed
+from taichi.types import primitive_types
+
+
+def fast_launch_enabled() -> bool:
+    """Whether :class:`PreparedKernel` skips Taichi's per-call path (default on;
+    ``TAICHAND_FAST_LAUNCH=0`` off)."""
+    return os.environ.get("TAICHAND_FAST_LAUNCH", "1") != "0"
+
+
+class PreparedKernel:
+    """``kernel(*args)`` for a ``@ti.kernel`` whose arguments are ndarrays and scalars (no
+    templates, no return value), fast when the arrays are the ones of the last prepared call."""
+
+    def __init__(self, kernel):
+        self.kernel = kernel
+        primal = kernel._primal
+        self._setters = []
+        for a in primal.arguments:
+            ann = a.annotation
+            if isinstance(ann, ti.types.ndarray_type.NdarrayType):
+                self._setters.append("ndarray")
+            elif id(ann) in primitive_types.real_type_ids:
+                self._setters.append("float")
+            elif id(ann) in primitive_types.integer_type_ids:
+                self._setters.append("int" if is_signed(cook_dtype(ann)) else "uint")
+            else:
+                raise TypeError(f"{primal.func.__name__}: argument {a.name!r} of type {ann} is not an ndarray or a "
+                                "scalar; PreparedKernel launches only those")
+        if primal.return_type is not None:
+            raise TypeError(f"{primal.func.__name__} returns a value; PreparedKernel launches only kernels without one")
+        # What the prepared call used, by weak reference or by key only: nothing here keeps a
+        # Taichi program, or a kernel compiled in one, alive past ``ti.reset`` (an object of a
+        # finalized program destroyed later, under another program, is a use after free).
+        self._arrays = None  # (position, weak reference) of the prepared call's arrays: they stay the caller's
+        self._runtime = None  # weak reference to the Taichi runtime the call ran in (a new one after each reset)
+        self._key = None  # the compiled kernel's key in the Kernel's own cache (Taichi empties it on reset)
+
+    def __call__(self, *args) -> None:
+        if len(args) != len(self._setters):
+            raise TypeError(f"expected {len(self._setters)} arguments, got {len(args)}")
+        runtime = impl.get_runtime()
+        t_kernel = None
+        arrays = self._arrays
+        if (arrays is not None and self._runtime() is runtime and fast_launch_enabled()
+                and all(args[i] is ref() for i, ref in arrays)):
+            t_kernel = self.kernel._primal.compiled_kernels.get(self._key)
+        if t_kernel is None:
+            self.kernel(*args)  # Taichi's own path: checks, compiles (or loads), launches
+            if fast_launch_enabled():
+                self._prepare(runtime, args)
+            return
+        ctx = t_kernel.make_launch_context()
+        for i, (kind, v) in enumerate(zip(self._setters, args)):
+            if kind == "ndarray":
+                ctx.set_arg_ndarray((i,), v.arr)
+            elif kind == "float":
+                ctx.set_arg_float((i,), float(v))
+            elif kind == "int":
+                ctx.set_arg_int((i,), int(v))
+            else:
+                ctx.set_arg_uint((i,), int(v))
+        prog = runtime.prog
+        prog.launch_kernel(prog.compile_kernel(prog.config(), prog.get_device_caps(), t_kernel), ctx)
+
+    def _prepare(self, runtime, args) -> None:
+        arrays = [(i, a) for i, (kind, a) in enumerate(zip(self._setters, args)) if kind == "ndarray"]
+        # Arrays with gradients take another setter; external (numpy) arrays are copied per call: Taichi's path.
+        if not all(isinstance(a, ti.lang._ndarray.Ndarray) and a.grad is None for _, a in arrays):
+            self._arrays = None
+            return
+        self._key = self.kernel._primal.ensure_compiled(*args)  # the key the call above used: found, not compiled
+        self._runtime = weakref.ref(runtime)
+        self._arrays = [(i, weakref.ref(a)) for i, a in arrays]

@@ -1,0 +1,65 @@
+"""PreparedKernel: Taichi's launches without the per-call checks, on the arrays it has checked."""
+import numpy as np
+import pytest
+import taichi as ti
+
+from taichand.launch import PreparedKernel
+
+
+@ti.kernel
+def _axpy(x: ti.types.ndarray(ti.f32, ndim=1), y: ti.types.ndarray(ti.f32, ndim=1), a: ti.f32, n: ti.i32,
+          s: ti.u32):
+    for i in range(n):
+        y[i] += a * x[i] + ti.cast(s, ti.f32)
+
+
+def _arr(values, dtype=ti.f32):
+    out = ti.ndarray(dtype, len(values))
+    out.from_numpy(np.asarray(values, np.float32 if dtype == ti.f32 else np.int32))
+    return out
+
+
+@pytest.mark.parametrize("fast", ["1", "0"])
+def test_prepared_kernel_launches_like_taichi_and_rechecks_new_arrays(arch, monkeypatch, fast):
+    monkeypatch.setenv("TAICHAND_FAST_LAUNCH", fast)
+    k = PreparedKernel(_axpy)
+    x, y = _arr(np.arange(8)), _arr(np.zeros(8))
+    k(x, y, 2.0, 8, 1)  # through Taichi's path, then prepared
+    assert (k._arrays is not None) == (fast == "1")
+    k(x, y, 0.5, 6, 3)  # the prepared launch: scalars of each kind set from the annotations
+    want = 2.0 * np.arange(8) + 1 + np.where(np.arange(8) < 6, 0.5 * np.arange(8) + 3, 0)
+    np.testing.assert_allclose(y.to_numpy(), want)
+    y2 = _arr(np.ones(8))
+    k(x, y2, 1.0, 8, 0)  # another array: Taichi's path again
+    np.testing.assert_allclose(y2.to_numpy(), 1 + np.arange(8))
+    np.testing.assert_allclose(y.to_numpy(), want)  # the first array untouched
+    with pytest.raises(Exception, match="(?i)dtype|type"):
+        k(x, _arr(np.zeros(8), ti.i32), 1.0, 8, 0)  # a wrong array is refused by Taichi's checks
+    with pytest.raises(TypeError, match="expected 5 arguments"):
+        k(x, y, 1.0)
+
+
+def test_prepared_kernel_refuses_templates(cpu):
+    @ti.kernel
+    def templated(x: ti.template()):
+        pass
+
+    with pytest.raises(TypeError, match="not an ndarray or a scalar"):
+        PreparedKernel(templated)
+
+
+def test_prepared_kernel_prepares_again_after_a_reset(cpu):
+    """A new Taichi runtime (taichand.init resets Taichi) empties Taichi's compiled-kernel cache;
+    the prepared kernel notices and goes through Taichi's path with the new arrays."""
+    import taichand
+
+    k = PreparedKernel(_axpy)
+    x, y = _arr(np.arange(4)), _arr(np.zeros(4))
+    k(x, y, 1.0, 4, 0)
+    k(x, y, 1.0, 4, 0)
+    del x, y
+    taichand.init("cpu")
+    x, y = _arr(np.arange(4)), _arr(np.zeros(4))
+    k(x, y, 3.0, 4, 1)
+    k(x, y, 1.0, 4, 0)
+    np.testing.assert_allclose(y.to_numpy(), 4 * np.arange(4) + 1)
