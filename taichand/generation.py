@@ -117,9 +117,10 @@ def graphs_enabled() -> bool:
     """Whether :meth:`HandSearch.run_generations` sends a run as one ``ti.graph``: only with
     ``TAICHAND_GRAPHS=1``. Off by default: with graphs on, two of five full test-suite runs on
     this machine crashed (a segmentation fault, and an "argument not found" from a later,
-    unrelated kernel launch after a backend switch) and the cause was not found; the same suite
-    had run clean for many sessions before. Measured gain where it works: up to 1.24x on a small
-    swarm's run, nothing on large ones (README, "Kernel throughput")."""
+    unrelated kernel launch after a backend switch). The same error later came once with graphs
+    off; its likely cause, ndarrays of a replaced program freeing the next one's arrays, is fixed
+    in :func:`taichand.backend._retire_ndarrays`, but graphs were not re-validated since. Prepared
+    launches (:mod:`taichand.launch`) measured as fast as the graph (README, "Kernel throughput")."""
     return os.environ.get("TAICHAND_GRAPHS", "0") == "1"
 
 

@@ -63,3 +63,12 @@ def test_prepared_kernel_prepares_again_after_a_reset(cpu):
     k(x, y, 3.0, 4, 1)
     k(x, y, 1.0, 4, 0)
     np.testing.assert_allclose(y.to_numpy(), 4 * np.arange(4) + 1)
+
+
+def test_whole_tracker_gives_the_same_poses_with_and_without_prepared_launches(cpu, capsys):
+    """kernels.ab_launch on a tiny budget: two trackers on the same RGB-D frames, one launching
+    through Taichi's path, one prepared; it exits 0 only when every pose is identical."""
+    from kernels import ab_launch
+
+    assert ab_launch.main(["--frames", "2", "--particles", "8", "--generations", "3", "--tile", "16"]) == 0
+    assert "identical poses: True" in capsys.readouterr().out
