@@ -10,7 +10,6 @@ ratio, and whether the two gave identical poses (they must: the same kernel, the
 from __future__ import annotations
 
 import argparse
-import os
 import statistics
 import sys
 import time
@@ -37,6 +36,7 @@ def main(argv=None) -> int:
     from tqdm import tqdm
 
     from taichand.hand import HandModel
+    from taichand.launch import fast_launch
     from taichand.synth import DepthSensor, SyntheticSequence, default_rig
     from taichand.tracker import Tracker, TrackerSettings
 
@@ -48,21 +48,18 @@ def main(argv=None) -> int:
         fr = seq.frame(n)
         data.append((seq.scene.rgb(seq.poses[n]), [fr.observations[0].depth.astype(np.uint16)]))
     settings = TrackerSettings(particles=args.particles, generations=args.generations, tile=args.tile)
-    modes = {"prepared": "1", "taichi": "0"}
+    modes = {"prepared": True, "taichi": False}
     trackers = {m: Tracker(model, rig, settings, init_pose=seq.poses[0]) for m in modes}
     times = {m: [] for m in modes}
     poses = {m: [] for m in modes}
-    try:
-        for n in tqdm(range(args.frames + 1), desc="A/B", unit="frame"):
-            for m, tr in trackers.items():
-                os.environ["TAICHAND_FAST_LAUNCH"] = modes[m]
+    for n in tqdm(range(args.frames + 1), desc="A/B", unit="frame"):
+        for m, tr in trackers.items():
+            with fast_launch(modes[m]):
                 t = time.perf_counter()
                 e = tr.track(images=data[n][0], depths=data[n][1])
                 if n:  # frame 0 warms up (compiles or loads the kernels)
                     times[m].append(time.perf_counter() - t)
                     poses[m].append(e.pose)
-    finally:
-        os.environ.pop("TAICHAND_FAST_LAUNCH", None)
     med = {m: statistics.median(t) for m, t in times.items()}
     same = np.array_equal(np.array(poses["prepared"]), np.array(poses["taichi"]))
     print(f"1 RGB-D view, {args.particles} x {args.generations}, tile {args.tile}, {args.frames} frames ({args.arch}): "

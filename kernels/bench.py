@@ -376,6 +376,7 @@ def bench_graph(arch, grid, repeats, generations=25):
     os.environ["TAICHAND_GRAPHS"] = "1"  # otherwise the graph column would time the launches
     from taichand import pose as P
     from taichand.hand import HandModel
+    from taichand.launch import fast_launch
     from taichand.synth import SyntheticSequence, default_rig
     from taichand.tracker import Tracker, TrackerSettings
 
@@ -395,17 +396,16 @@ def bench_graph(arch, grid, repeats, generations=25):
                 for _ in range(repeats):
                     for mode in times:
                         sw.reset_around(seq.poses[5], np.asarray(P.DEFAULT_SIGMA), 3)
-                        os.environ["TAICHAND_FAST_LAUNCH"] = "0" if mode == "taichi" else "1"
-                        ti_sync()
-                        t = time.perf_counter()
-                        if mode == "graph":
-                            eng.search.run_generations(generations)
-                        else:
-                            for g in range(generations):
-                                eng.search.run_generation(step=g < generations - 1)
-                        ti_sync()
-                        times[mode].append(time.perf_counter() - t)
-                os.environ["TAICHAND_FAST_LAUNCH"] = "1"
+                        with fast_launch(mode != "taichi"):
+                            ti_sync()
+                            t = time.perf_counter()
+                            if mode == "graph":
+                                eng.search.run_generations(generations)
+                            else:
+                                for g in range(generations):
+                                    eng.search.run_generation(step=g < generations - 1)
+                            ti_sync()
+                            times[mode].append(time.perf_counter() - t)
                 med = {m: statistics.median(t) for m, t in times.items()}
                 out.append({"kernel": "graph", "arch": arch, "particles": Pn, "views": V, "tile": S,
                             "generations": generations, "tiles_per_second": Pn * V * generations / med["graph"],

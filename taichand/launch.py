@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import os
 import weakref
+from contextlib import contextmanager
 
 import taichi as ti
 from taichi.lang import impl
@@ -30,6 +31,21 @@ def fast_launch_enabled() -> bool:
     """Whether :class:`PreparedKernel` skips Taichi's per-call path (default on;
     ``TAICHAND_FAST_LAUNCH=0`` off)."""
     return os.environ.get("TAICHAND_FAST_LAUNCH", "1") != "0"
+
+
+@contextmanager
+def fast_launch(enabled: bool):
+    """Prepared launches on or off inside the block (for A/B benchmarks); the previous
+    ``TAICHAND_FAST_LAUNCH`` comes back after it."""
+    before = os.environ.get("TAICHAND_FAST_LAUNCH")
+    os.environ["TAICHAND_FAST_LAUNCH"] = "1" if enabled else "0"
+    try:
+        yield
+    finally:
+        if before is None:
+            os.environ.pop("TAICHAND_FAST_LAUNCH", None)
+        else:
+            os.environ["TAICHAND_FAST_LAUNCH"] = before
 
 
 class PreparedKernel:

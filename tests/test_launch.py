@@ -72,3 +72,16 @@ def test_whole_tracker_gives_the_same_poses_with_and_without_prepared_launches(c
 
     assert ab_launch.main(["--frames", "2", "--particles", "8", "--generations", "3", "--tile", "16"]) == 0
     assert "identical poses: True" in capsys.readouterr().out
+
+
+def test_fast_launch_block_restores_the_setting(monkeypatch):
+    from taichand.launch import fast_launch, fast_launch_enabled
+
+    monkeypatch.setenv("TAICHAND_FAST_LAUNCH", "0")
+    with fast_launch(True):
+        assert fast_launch_enabled()
+    assert not fast_launch_enabled()
+    monkeypatch.delenv("TAICHAND_FAST_LAUNCH")
+    with fast_launch(False):
+        assert not fast_launch_enabled()
+    assert fast_launch_enabled() and "TAICHAND_FAST_LAUNCH" not in __import__("os").environ
