@@ -63,6 +63,8 @@ def main(argv=None) -> int:
     p.add_argument("--candidates", type=int, default=None, help="calibration: pose candidates per frame (default: the library's)")
     p.add_argument("--wide-candidates", type=int, default=None,
                    help="calibration: of them, drawn anywhere in a finger's bounds (default: the library's)")
+    p.add_argument("--calib-tile", type=int, default=None,
+                   help="calibration's tile edge (default: the library's, i.e. the tracking tile)")
     p.add_argument("--depth", action="store_true", help="every camera RGB-D (the synthetic sensor model, "
                    "taichand.synth.DepthSensor): calibration and tracking use the depth views' objective")
     p.add_argument("--particles", type=int, default=64)
@@ -101,6 +103,8 @@ def main(argv=None) -> int:
                 cs = replace(cs, candidates=args.candidates)
             if args.wide_candidates is not None:
                 cs = replace(cs, wide_candidates=args.wide_candidates)
+            if args.calib_tile is not None:
+                cs = replace(cs, tile=args.calib_tile)
             res = Calibrator(rig, settings, cs).fit(clip[:args.calib_frames], seq.poses[0])
             calib_s = time.perf_counter() - t0
             row = {"hand": h, "views": V, "depth": bool(args.depth), "arch": arch, "calibration": asdict(cs), "frames": args.frames, "calib_frames": len(res.frames),

@@ -54,7 +54,10 @@ class CalibrationSettings:
     drawing a finger group's angles anywhere in their bounds. every: use every k-th
     tracked multiframe of the clip (consecutive frames see nearly the same pose). sigma_fraction:
     the initial spread, as a fraction of each parameter's search range. lengths ... radius: the
-    search box around the starting shape (:func:`taichand.shape.search_bounds`)."""
+    search box around the starting shape (:func:`taichand.shape.search_bounds`). tile: the tile
+    edge of calibration's own tracking and shape search (None: the tracker settings' tile); a
+    larger tile than tracking's costs time (offline) and resolves the few-millimetre shape
+    differences that tracking's tile cannot (docs/design.md, "Hand shape")."""
 
     rounds: int = 3
     particles: int = 24
@@ -72,6 +75,7 @@ class CalibrationSettings:
     thumb_rotation: float = 0.35
     palm: float = 0.15
     radius: float = 0.25
+    tile: int | None = None
     pso: PSOSettings = PSOSettings()
 
     def __post_init__(self):
@@ -81,6 +85,8 @@ class CalibrationSettings:
             v = getattr(self, name)
             if not isinstance(v, (int, np.integer)) or v < 1:
                 raise ValueError(f"CalibrationSettings.{name} must be a positive integer, got {v!r}")
+        if self.tile is not None and (not isinstance(self.tile, (int, np.integer)) or self.tile < 1):
+            raise ValueError(f"CalibrationSettings.tile must be None or a positive integer, got {self.tile!r}")
         if self.search not in SEARCHES:
             raise ValueError(f"CalibrationSettings.search must be one of {SEARCHES}, got {self.search!r}")
         if not (np.isfinite(self.candidate_sigma) and self.candidate_sigma >= 0):
@@ -290,7 +296,8 @@ class Calibrator:
     def __init__(self, rig: CameraRig, tracker_settings: TrackerSettings = TrackerSettings(),
                  settings: CalibrationSettings = CalibrationSettings(), shape: HandShape = HandShape()):
         self.rig, self.settings, self.start = rig, settings, shape
-        tracker_settings = replace(tracker_settings, hold_tolerance=-1.0)
+        tracker_settings = replace(tracker_settings, hold_tolerance=-1.0,
+                                   tile=tracker_settings.tile if settings.tile is None else int(settings.tile))
         self.tracker = Tracker(HandModel(shape=shape), rig, tracker_settings)
         gens = settings.generations * (1 if settings.search == "groups" else 1 + len(FINGERS))
         self.search = ShapeSearch(self.tracker.model, len(rig), tracker_settings.tile, settings.particles,

@@ -51,6 +51,19 @@ def test_calibration_settings_are_checked():
         CalibrationSettings(search="everything")
     with pytest.raises(ValueError, match="rounds"):
         CalibrationSettings(rounds=0)
+    with pytest.raises(ValueError, match="tile"):
+        CalibrationSettings(tile=0)
+
+
+def test_calibration_tile_is_its_own(cpu):
+    """CalibrationSettings.tile sets the tile of calibration's tracker and shape search; None
+    keeps the tracking settings' tile."""
+    rig, ts = default_rig(2), TrackerSettings(particles=8, generations=2, tile=32)
+    small = dict(particles=4, generations=2, candidates=2, wide_candidates=0)
+    cal = Calibrator(rig, ts, CalibrationSettings(tile=48, **small))
+    assert cal.tracker.settings.tile == 48 and cal.search.renderer.H == 48
+    cal = Calibrator(rig, ts, CalibrationSettings(**small))
+    assert cal.tracker.settings.tile == 32 and cal.search.renderer.H == 32
 
 
 @pytest.fixture(scope="module")
