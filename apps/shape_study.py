@@ -34,20 +34,32 @@ def shape_errors(fit, true) -> dict:
             "bone_err_per_finger_mm": dl.max(axis=1).round(2).tolist(), "base_err_per_finger_mm": db.round(2).tolist()}
 
 
-def track(model, rig, clip, init, truth_ref, settings, label):
+def track(model, rig, clip, init, truth_ref, settings, label, refine=None, true_shape=None):
+    """Track ``clip`` from ``init``; with ``refine`` (RefineSettings) the shape is refined online
+    (taichand.calibrate.OnlineRefiner) and the result has its shape errors against ``true_shape``."""
     from tqdm import tqdm
 
+    from taichand.calibrate import OnlineRefiner
     from taichand.tracker import Tracker
 
     tr = Tracker(model, rig, settings, init_pose=init)
+    refiner = OnlineRefiner(tr, refine) if refine is not None else None
     est = []
     t0 = time.perf_counter()
     for obs in tqdm(clip, desc=label, unit="frame", leave=False):
-        est.append(tr.step(obs).reference_points)
+        e = tr.step(obs)
+        if refiner is not None:
+            refiner.update(obs, e)
+        est.append(e.reference_points)
     wall = time.perf_counter() - t0
     d = np.linalg.norm(np.array(est) - truth_ref, axis=-1)  # (F, 6): five tips, palm centre
-    return {"error_mm": float(d.mean()), "thumb_tip_mm": float(d[:, 0].mean()),
-            "other_tips_mm": float(d[:, 1:5].mean()), "per_point_mm": d.mean(axis=0).round(2).tolist(), "fps": len(clip) / wall}
+    out = {"error_mm": float(d.mean()), "thumb_tip_mm": float(d[:, 0].mean()),
+           "other_tips_mm": float(d[:, 1:5].mean()), "per_point_mm": d.mean(axis=0).round(2).tolist(), "fps": len(clip) / wall,
+           "per_frame_mm": d.mean(axis=1).round(2).tolist()}
+    if refiner is not None:
+        out.update(refine_steps=refiner.steps, refine_changes=refiner.changes, refine_s=refiner.seconds,
+                   shape=shape_errors(refiner.shape, true_shape))
+    return out
 
 
 def main(argv=None) -> int:
@@ -67,6 +79,9 @@ def main(argv=None) -> int:
                    help="calibration's tile edge (default: the library's, i.e. the tracking tile)")
     p.add_argument("--depth", action="store_true", help="every camera RGB-D (the synthetic sensor model, "
                    "taichand.synth.DepthSensor): calibration and tracking use the depth views' objective")
+    p.add_argument("--refine", action="store_true",
+                   help="also track with the default model refined online (taichand.calibrate.OnlineRefiner, "
+                        "its default settings)")
     p.add_argument("--particles", type=int, default=64)
     p.add_argument("--generations", type=int, default=25)
     p.add_argument("--out", type=Path, default=Path("recordings/experiments/shape"))
@@ -78,7 +93,7 @@ def main(argv=None) -> int:
         return 2
 
     import taichand
-    from taichand.calibrate import CalibrationSettings, Calibrator
+    from taichand.calibrate import CalibrationSettings, Calibrator, RefineSettings
     from taichand.hand import HandModel
     from taichand.shape import HandShape
     from taichand.synth import DepthSensor, SyntheticSequence, default_rig
@@ -115,12 +130,17 @@ def main(argv=None) -> int:
             for name, model in (("track_default", HandModel()), ("track_calibrated", HandModel(shape=res.shape)),
                                 ("track_true", true_model)):
                 row[name] = track(model, rig, clip[:args.frames], seq.poses[0], truth_ref, settings, f"hand {h} V{V} {name}")
+            if args.refine:
+                row["track_refined"] = track(HandModel(), rig, clip[:args.frames], seq.poses[0], truth_ref, settings,
+                                             f"hand {h} V{V} track_refined", RefineSettings(), true)
             rows.append(row)
             c, t = row["calibrated"], row
             print(f"hand {h} V={V}{' RGB-D' if args.depth else ''}: bones {row['default']['bone_mean_mm']:.2f} -> {c['bone_mean_mm']:.2f} mm (max "
                   f"{c['bone_max_mm']:.2f}), bases {row['default']['base_mean_mm']:.2f} -> {c['base_mean_mm']:.2f} mm; "
                   f"tracking default {t['track_default']['error_mm']:.2f}, calibrated {t['track_calibrated']['error_mm']:.2f}, "
-                  f"true {t['track_true']['error_mm']:.2f} mm; calibration {calib_s:.0f} s", flush=True)
+                  f"true {t['track_true']['error_mm']:.2f} mm"
+                  + (f", refined online {t['track_refined']['error_mm']:.2f} mm" if args.refine else "")
+                  + f"; calibration {calib_s:.0f} s", flush=True)
             write(args.out, rows)
     return 0
 
@@ -134,9 +154,10 @@ def write(out: Path, rows) -> None:
         for part in ("default", "calibrated"):
             for k in ("bone_mean_mm", "bone_max_mm", "base_mean_mm", "base_max_mm", "thumb_base_mm"):
                 f[f"{part}_{k}"] = r[part][k]
-        for t in ("track_default", "track_calibrated", "track_true"):
+        for t in ("track_default", "track_calibrated", "track_true", "track_refined"):
             for k in ("error_mm", "thumb_tip_mm", "other_tips_mm", "fps"):
-                f[f"{t}_{k}"] = r[t][k]
+                if t in r:
+                    f[f"{t}_{k}"] = r[t][k]
         flat.append(f)
     with open(out / "results.csv", "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=list(flat[0]))

@@ -71,8 +71,16 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --calibrate: use every K-th multiframe of the first N x K (default 3)")
     p.add_argument("--calibrate-rounds", type=int, default=3, metavar="R",
                    help="with --calibrate: shape / pose alternations (default 3)")
+    p.add_argument("--refine", action="store_true",
+                   help="keep refining the hand's shape while tracking (taichand.calibrate.OnlineRefiner: a calibration "
+                        "round on the last --refine-frames kept frames, every --calibrate-every-th tracked one, every "
+                        "--refine-interval tracked frames; slow, off by default); the result goes to --hand-out")
+    p.add_argument("--refine-frames", type=int, default=10, metavar="N",
+                   help="with --refine: frames the shape is fitted on (default 10)")
+    p.add_argument("--refine-interval", type=int, default=30, metavar="K",
+                   help="with --refine: tracked frames between refinements (default 30)")
     p.add_argument("--hand-out", type=Path, default=None, metavar="HAND_JSON",
-                   help="with --calibrate: where to write the fitted hand (default: beside the pose file, .hand.json)")
+                   help="with --calibrate / --refine: where to write the fitted hand (default: beside the pose file, .hand.json)")
     p.add_argument("--views", type=int, default=4, help="synthetic source: number of cameras of the 8-camera ring (default 4)")
     p.add_argument("--noise", type=float, default=0.0, help="synthetic source: fraction of skin pixels flipped (default 0)")
     p.add_argument("--depth", action="store_true", help="synthetic source: every camera is an RGB-D camera (sensor model "
@@ -297,6 +305,16 @@ def run(args) -> int:
         frames_in, model = calibrate_first(args, rig, frames_in, n_frames, tracker, settings, model, init_pose, logger,
                                            recorder, out)
 
+    refiner = None
+    if args.refine:
+        from taichand.calibrate import CalibrationSettings, OnlineRefiner, RefineSettings
+
+        try:
+            refine = RefineSettings(every=args.calibrate_every, frames=args.refine_frames, interval=args.refine_interval,
+                                    calibration=CalibrationSettings(rounds=1, every=args.calibrate_every, seed=args.seed))
+        except ValueError as e:
+            fail(f"--refine: {e}")
+        refiner = OnlineRefiner(tracker, refine)
     fps_src = args.fps or src_fps or 30.0
     dropped, errors, done, first = 0, [], 0, None
     t_run = time.perf_counter()
@@ -325,6 +343,10 @@ def run(args) -> int:
             else:
                 est = tracker.track(item.images, item.masks, item.edges, item.depths)
                 images = item.images if item.images is not None else item.masks
+            if refiner is not None and refiner.update(tracker.last_observations, est) is not None:
+                model = tracker.model
+                recorder.set_model(model)
+                model.shape.save(args.hand_out or Path(out).with_suffix(".hand.json"))  # the latest, should the run fail
             dt = time.perf_counter() - t0
             truth_kp, err, _ = frame_error(model, est, truth, n)
             if err is not None:
@@ -351,6 +373,11 @@ def run(args) -> int:
         msg += f"; mean error {np.mean(errors):.2f} mm (fingertips + palm centre)"
     if args.realtime:
         msg += f"; dropped {dropped} frames"
+    if refiner is not None:
+        hand_out = args.hand_out or Path(out).with_suffix(".hand.json")
+        refiner.shape.save(hand_out)
+        msg += (f"; shape refined {refiner.changes} of {refiner.steps} times ({refiner.seconds:.1f} s of it): "
+                f"{hand_out}")
     print(msg)
     print(f"poses: {out}" + (f"; recording: {args.save}" if args.save else ""))
     return 0

@@ -40,7 +40,7 @@ from .pose import NUM_PARAMS
 from .pso import PSOSettings, Swarm
 from .render import TileRenderer
 from .shape import FINGERS, NUM_SHAPE, HandShape, group_indices, search_bounds
-from .tracker import LOST, Tracker, TrackerSettings
+from .tracker import LOST, TRACKING, Tracker, TrackerSettings
 
 SEARCHES = ("groups", "all")
 
@@ -302,6 +302,39 @@ class Calibrator:
         gens = settings.generations * (1 if settings.search == "groups" else 1 + len(FINGERS))
         self.search = ShapeSearch(self.tracker.model, len(rig), tracker_settings.tile, settings.particles,
                                   tracker_settings, gens, settings.candidates, settings.pso)
+        self._bounds = settings.bounds(shape)
+
+    def group_step(self, shape: HandShape, poses: np.ndarray, group: str, seed: int):
+        """The shape step for one group ("palm", a finger, or "all": every free parameter with
+        6 x the generations) on the frames set in ``self.search``, their poses ``poses`` (N, 27).
+        Returns (shape, poses: each frame's candidate that fits the new shape best, summed E)."""
+        s = self.settings
+        lo_all, hi_all = self._bounds
+        idx = group_indices(group)
+        lo, hi = shape.to_vector(), shape.to_vector()
+        lo[idx], hi[idx] = lo_all[idx], hi_all[idx]
+        cand = self.search.candidates(poses, group, s.candidate_sigma, seed, s.wide_candidates)
+        self.search.set_poses(poses, cand)
+        gens = s.generations * (1 + len(FINGERS)) if group == "all" else s.generations
+        shape, e = self.search.run(shape, lo, hi, gens, seed, s.sigma_fraction)
+        # Each frame moves to the candidate that fits the new shape best (the pose step refines from there).
+        return shape, cand[np.arange(len(poses)), self.search.best_candidates(shape)], e
+
+    def pose_step(self, shape: HandShape, poses: np.ndarray, observations) -> tuple[np.ndarray, float]:
+        """Every frame's pose re-fitted with ``shape`` by the tracker's per-frame PSO from its
+        pose in ``poses``, and its tiles copied to ``self.search`` (frame i = ``observations[i]``).
+        Returns (the poses, their summed E)."""
+        tr = self.tracker
+        tr.set_model(HandModel(shape=shape))
+        poses, e = np.array(poses, np.float64), 0.0
+        for i, obs in enumerate(observations):
+            tr.reset(poses[i])
+            est = tr.step(obs)
+            poses[i] = est.pose
+            e += float(est.score)
+            self.search.set_frame(i, _tile_buffers(tr))
+        self.search.set_poses(poses)
+        return poses, e
 
     def fit(self, clip: Sequence[Sequence[Observation]], init_pose=None,
             progress: Callable[[str], None] | None = None) -> CalibrationResult:
@@ -331,41 +364,16 @@ class Calibrator:
         shape = self.start
         initial = self.search.score(shape)
         say(f"calibration: {len(frames)} frames, summed E {initial:.2f} with the starting shape")
-        lo_all, hi_all = s.bounds(self.start)
         history = []
         for r in range(s.rounds):
             seed = int(np.random.SeedSequence([s.seed, r]).generate_state(1)[0])
             if s.search == "all":
-                free = group_indices("all")
-                lo, hi = shape.to_vector(), shape.to_vector()
-                lo[free], hi[free] = lo_all[free], hi_all[free]
-                cand = self.search.candidates(poses, "all", s.candidate_sigma, seed)
-                self.search.set_poses(poses, cand)
-                shape, e_shape = self.search.run(shape, lo, hi, s.generations * (1 + len(FINGERS)), seed,
-                                                 s.sigma_fraction)
-                poses = cand[np.arange(len(poses)), self.search.best_candidates(shape)]
+                shape, poses, e_shape = self.group_step(shape, poses, "all", seed)
             else:
                 for k, group in enumerate(("palm",) + FINGERS):
-                    idx = group_indices(group)
-                    lo, hi = shape.to_vector(), shape.to_vector()
-                    lo[idx], hi[idx] = lo_all[idx], hi_all[idx]
-                    cand = self.search.candidates(poses, group, s.candidate_sigma, seed + k, s.wide_candidates)
-                    self.search.set_poses(poses, cand)
-                    shape, e_shape = self.search.run(shape, lo, hi, s.generations, seed + k, s.sigma_fraction)
-                    # Each frame moves to the candidate that fits the new shape best (the pose
-                    # step refines from there).
-                    poses = cand[np.arange(len(poses)), self.search.best_candidates(shape)]
+                    shape, poses, e_shape = self.group_step(shape, poses, group, seed + k)
                     say(f"calibration round {r + 1}/{s.rounds}: {group} fitted, summed E {e_shape:.2f}")
-            # Pose step: every frame re-fitted with the new shape from its own pose.
-            tr.set_model(HandModel(shape=shape))
-            e_pose = 0.0
-            for i, obs in enumerate(obs_of):
-                tr.reset(poses[i])
-                est = tr.step(obs)
-                poses[i] = est.pose
-                e_pose += float(est.score)
-                self.search.set_frame(i, _tile_buffers(tr))
-            self.search.set_poses(poses)
+            poses, e_pose = self.pose_step(shape, poses, obs_of)
             history.append({"round": r, "E_after_shape": float(e_shape), "E_after_poses": e_pose})
             say(f"calibration round {r + 1}/{s.rounds}: summed E {e_shape:.2f} after the shape step, "
                 f"{e_pose:.2f} after the pose step")
@@ -377,3 +385,101 @@ def calibrate(rig: CameraRig, clip: Sequence[Sequence[Observation]], init_pose=N
               shape: HandShape = HandShape(), progress=None) -> CalibrationResult:
     """One-call form of :class:`Calibrator` (see there)."""
     return Calibrator(rig, tracker_settings, settings, shape).fit(clip, init_pose, progress)
+
+
+@dataclass(frozen=True)
+class RefineSettings:
+    """Online refinement of the shape during tracking (:class:`OnlineRefiner`).
+
+    every: keep every k-th frame the tracker reports as tracking (consecutive frames see nearly
+    the same pose). frames: the ring of kept frames the shape is fitted on (the newest replace
+    the oldest). interval: every that many tracked frames, once the ring is full, one
+    refinement runs. groups: shape steps per refinement, over palm, thumb, ..., little in turn
+    (6 = a whole calibration round; measured on tests/test_calibrate.py's clip, index to little
+    12 % longer, ring of 4: one group per refinement left the bone error at 3.61 mm after 7
+    refinements (default hand 3.38), a whole round per refinement 2.77 after 4).
+    calibration: the shape swarms' budget, candidates and search box (around the shape
+    tracking started with, so refinement cannot wander off)."""
+
+    every: int = 3
+    frames: int = 10
+    interval: int = 30
+    groups: int = 1 + len(FINGERS)
+    calibration: CalibrationSettings = CalibrationSettings()
+
+    def __post_init__(self):
+        for name in ("every", "frames", "interval", "groups"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, np.integer)) or v < 1:
+                raise ValueError(f"RefineSettings.{name} must be a positive integer, got {v!r}")
+        if self.frames < 2:
+            raise ValueError(f"RefineSettings.frames must be >= 2, got {self.frames!r}")
+        if self.calibration.search != "groups":
+            raise ValueError("RefineSettings.calibration.search must be 'groups' (refinement steps over groups)")
+
+
+class OnlineRefiner:
+    """Refines a tracker's hand shape slowly while it tracks (issue 15's "keeps refining").
+
+    Call :meth:`update` after every :meth:`Tracker.step` with that step's observations and
+    estimate. Every ``every``-th frame the tracker reports as tracking joins a ring of the last
+    ``frames`` (observations on the host, its pose); every ``interval`` tracked frames, once the
+    ring is full, one refinement runs: the :class:`Calibrator`'s pose step (the ring's poses
+    re-fitted with the current shape, by the calibrator's own tracker, so the live tracker's
+    state is untouched) and then its shape steps for ``groups`` groups (palm, thumb, ...,
+    little in turn). A shape that scores lower on the ring goes to the live tracker with
+    :meth:`Tracker.set_model` (an upload, no compile). Lost and re-initialized frames never
+    join the ring. One refinement costs ``frames`` tracking steps plus ``groups`` swarms: with
+    the defaults about one calibration round every 30 frames, which slows tracking several
+    times over (off by default; README "Hand shape" has the measurement).
+
+    Args:
+        tracker: the tracker to refine (its rig, budget and objective settings are used).
+        settings: :class:`RefineSettings`.
+    """
+
+    def __init__(self, tracker: Tracker, settings: RefineSettings = RefineSettings()):
+        self.tracker, self.settings = tracker, settings
+        self.start = self.shape = tracker.model.shape
+        self.calibrator = Calibrator(tracker.rig, tracker.settings, settings.calibration, shape=self.start)
+        self.ring: list = []  # observations of the kept frames, oldest first
+        self.poses: list = []
+        self.tracked = 0  # frames seen with status "tracking"
+        self.steps = 0  # refinements run
+        self.changes = 0  # of them, how many changed the shape
+        self.seconds = 0.0
+
+    def update(self, observations, estimate) -> HandShape | None:
+        """Account for the tracker's last step; returns the new shape when a refinement changed it."""
+        s = self.settings
+        if estimate.status != TRACKING or estimate.score is None:
+            return None
+        if self.tracked % s.every == 0:
+            self.ring.append(list(observations))
+            self.poses.append(np.asarray(estimate.pose, np.float64))
+            del self.ring[:-s.frames], self.poses[:-s.frames]
+        self.tracked += 1
+        if len(self.ring) < s.frames or self.tracked % s.interval != 0:
+            return None
+        return self._refine()
+
+    def _refine(self) -> HandShape | None:
+        t0 = time.perf_counter()
+        c, cal = self.settings.calibration, self.calibrator
+        groups = ("palm",) + FINGERS
+        seed = int(np.random.SeedSequence([c.seed, self.steps]).generate_state(1)[0])
+        poses, _ = cal.pose_step(self.shape, np.array(self.poses), self.ring)
+        before = cal.search.score(self.shape)
+        shape = self.shape
+        for k in range(self.settings.groups):
+            group = groups[(self.steps * self.settings.groups + k) % len(groups)]
+            shape, poses, e = cal.group_step(shape, poses, group, seed + k)
+        self.steps += 1
+        changed = e < before  # the swarm's particle 0 is the current shape: never worse
+        if changed:
+            self.shape = shape
+            self.poses = list(poses)
+            self.tracker.set_model(HandModel(shape=shape))
+            self.changes += 1
+        self.seconds += time.perf_counter() - t0
+        return shape if changed else None

@@ -282,6 +282,7 @@ class Tracker:
         self.frame = 0
         self._bad = 0
         self._last_tiles = None  # (engine, zoomed cameras, boxes, in_view) of the last optimization
+        self.last_observations: list[Observation] | None = None
         self._roi_joints = None  # (poses (2, 27), their joint frames) for the next ROI
         self.reset(init_pose)
 
@@ -336,7 +337,8 @@ class Tracker:
 
     # ------------------------------------------------------------------ the loop
     def step(self, observations: Sequence[Observation]) -> Estimate:
-        """Process one multiframe of observations (one per camera) and return the estimate."""
+        """Process one multiframe of observations (one per camera) and return the estimate
+        (the observations stay in ``last_observations`` until the next step)."""
         if len(observations) != len(self.rig):
             raise ValueError(f"expected {len(self.rig)} observations (one per camera), got {len(observations)}")
         for c, o in zip(self.rig, observations):
@@ -347,6 +349,7 @@ class Tracker:
                 if np.shape(m) != (c.height, c.width):
                     raise ValueError(f"camera {c.name!r}: observation {name} map has shape {np.shape(m)}, "
                                      f"calibration says {c.width}x{c.height} (expected ({c.height}, {c.width}))")
+        self.last_observations = list(observations)
         t_start = time.perf_counter()
         timings = {}
         frame = self.frame

@@ -97,6 +97,20 @@ def test_track_with_the_true_hand_and_calibrate(odd_hand, tmp_path, capsys):
     assert {"/calibration/hand/primitives", "/calibration/hand_json", "/calibration/E"} <= paths, paths
 
 
+def test_track_refine_writes_the_refined_hand(odd_hand, tmp_path, capsys):
+    """--refine: a ring of 2 frames and a refinement every 2 tracked frames: 2 refinements in 4
+    frames, the refined hand written beside the poses; bad refine settings are one line, exit 2."""
+    poses = tmp_path / "ref.jsonl"
+    assert track_app.main([str(odd_hand), "--refine", "--refine-frames", "2", "--refine-interval", "2",
+                           "--calibrate-every", "1", "--headless", "--out", str(poses)] + TRACK) == 0
+    out = capsys.readouterr().out
+    assert re.search(r"shape refined [12] of 2 times", out), out
+    assert HandShape.load(tmp_path / "ref.hand.json") != HandShape()
+    with pytest.raises(SystemExit) as e:
+        track_app.main([str(odd_hand), "--refine", "--refine-frames", "1", "--headless", "--out", str(poses)] + TRACK)
+    assert e.value.code == 2 and "--refine" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize("content, match", [
     ({"fingers": {"index": {"lengths": [41, 0, 20]}}}, r"fingers\.index\.lengths\[1\]"),
     ({"palm": {"width": "wide"}}, r"palm\.width"),
@@ -116,3 +130,43 @@ def test_synth_bad_hand_file(tmp_path, capsys):
     f.write_text("{")
     assert synth_app.main([str(tmp_path / "out"), "--hand", str(f), "--frames", "1", "--arch", "cpu", "--no-progress"]) == 2
     assert "not valid JSON" in capsys.readouterr().err
+
+
+def test_online_refiner_moves_the_tracked_fingers_toward_the_truth(cpu):
+    """OnlineRefiner on the clip of test_calibration_recovers_longer_fingers (index to little 12 %
+    longer), refining while tracking from the default hand: a ring of 4 frames (every 2nd
+    tracked), a whole round (palm and every finger) every 4 tracked frames once the ring is full:
+    4 refinements in 20 frames. Measured: the mean bone error of the index to little fingers
+    2.85, 3.01, 2.97, 2.77 mm after each (default hand 3.38; offline calibration on 4 frames of
+    this clip, 1 round: 2.48). Bound 0.9 x the default's (3.04 mm), a 0.27 mm margin; the
+    tracker must track with the refiner's shape."""
+    from taichand.calibrate import OnlineRefiner, RefineSettings
+    from taichand.tracker import Tracker
+
+    d = HandShape()
+    L = np.asarray(d.lengths)
+    L[1:] *= 1.12
+    true = replace(d, lengths=L)
+    rig = default_rig(3)
+    seq = SyntheticSequence(HandModel(shape=true), rig, num_frames=20)
+    tr = Tracker(HandModel(), rig, TrackerSettings(particles=32, generations=15, tile=48), init_pose=seq.poses[0])
+    cal = CalibrationSettings(particles=16, generations=8, candidates=4, wide_candidates=0)
+    ref = OnlineRefiner(tr, RefineSettings(every=2, frames=4, interval=4, groups=6, calibration=cal))
+    for n in range(20):
+        obs = seq.frame(n).observations
+        ref.update(obs, tr.step(obs))
+    assert ref.tracked == 20 and ref.steps == 4 and len(ref.ring) == 4
+    err = lambda s: float(np.abs(np.asarray(s.lengths)[1:] - L[1:]).mean())
+    assert err(ref.shape) < 0.9 * err(d), (err(ref.shape), err(d), np.asarray(ref.shape.lengths) - L)
+    assert ref.changes >= 1 and tr.model.shape == ref.shape
+
+
+def test_refine_settings_are_checked():
+    from taichand.calibrate import RefineSettings
+
+    with pytest.raises(ValueError, match="frames"):
+        RefineSettings(frames=1)
+    with pytest.raises(ValueError, match="interval"):
+        RefineSettings(interval=0)
+    with pytest.raises(ValueError, match="search"):
+        RefineSettings(calibration=CalibrationSettings(search="all"))
