@@ -26,6 +26,9 @@ from pathlib import Path
 import numpy as np
 
 
+TRACKS = ("default", "calibrated", "true", "refined")
+
+
 def shape_errors(fit, true) -> dict:
     dl = np.abs(fit.bone_lengths_mm() - true.bone_lengths_mm())
     db = np.linalg.norm(fit.base_positions_mm() - true.base_positions_mm(), axis=1)
@@ -79,9 +82,10 @@ def main(argv=None) -> int:
                    help="calibration's tile edge (default: the library's, i.e. the tracking tile)")
     p.add_argument("--depth", action="store_true", help="every camera RGB-D (the synthetic sensor model, "
                    "taichand.synth.DepthSensor): calibration and tracking use the depth views' objective")
-    p.add_argument("--refine", action="store_true",
-                   help="also track with the default model refined online (taichand.calibrate.OnlineRefiner, "
-                        "its default settings)")
+    p.add_argument("--tracks", nargs="+", choices=TRACKS, default=list(TRACKS[:3]),
+                   help="which trackings to run: with the default, the calibrated (runs the calibration), the true "
+                        "hand, and the default refined online (taichand.calibrate.OnlineRefiner, its defaults). "
+                        "Default: default calibrated true")
     p.add_argument("--particles", type=int, default=64)
     p.add_argument("--generations", type=int, default=25)
     p.add_argument("--out", type=Path, default=Path("recordings/experiments/shape"))
@@ -112,7 +116,6 @@ def main(argv=None) -> int:
             seq = SyntheticSequence(true_model, rig, num_frames=n_render, depth=DepthSensor() if args.depth else None)
             clip = [seq.frame(n).observations for n in range(n_render)]
             truth_ref = true_model.reference_points(seq.poses[:args.frames])
-            t0 = time.perf_counter()
             cs = CalibrationSettings(rounds=args.rounds, every=args.calib_every, search=args.search)
             if args.candidates is not None:
                 cs = replace(cs, candidates=args.candidates)
@@ -120,27 +123,30 @@ def main(argv=None) -> int:
                 cs = replace(cs, wide_candidates=args.wide_candidates)
             if args.calib_tile is not None:
                 cs = replace(cs, tile=args.calib_tile)
-            res = Calibrator(rig, settings, cs).fit(clip[:args.calib_frames], seq.poses[0])
-            calib_s = time.perf_counter() - t0
-            row = {"hand": h, "views": V, "depth": bool(args.depth), "arch": arch, "calibration": asdict(cs), "frames": args.frames, "calib_frames": len(res.frames),
-                   "calib_s": calib_s, "hand_length_mm": true.hand_length_mm(),
-                   "default": shape_errors(HandShape(), true), "calibrated": shape_errors(res.shape, true),
-                   "calibration_E": [res.initial_E] + [r["E_after_poses"] for r in res.history]}
-            res.shape.save(args.out / f"hand{h}_V{V}{'_depth' if args.depth else ''}.json")
-            for name, model in (("track_default", HandModel()), ("track_calibrated", HandModel(shape=res.shape)),
-                                ("track_true", true_model)):
-                row[name] = track(model, rig, clip[:args.frames], seq.poses[0], truth_ref, settings, f"hand {h} V{V} {name}")
-            if args.refine:
-                row["track_refined"] = track(HandModel(), rig, clip[:args.frames], seq.poses[0], truth_ref, settings,
-                                             f"hand {h} V{V} track_refined", RefineSettings(), true)
+            row = {"hand": h, "views": V, "depth": bool(args.depth), "arch": arch, "frames": args.frames,
+                   "hand_length_mm": true.hand_length_mm(), "default": shape_errors(HandShape(), true)}
+            models = {"default": HandModel(), "true": true_model}
+            if "calibrated" in args.tracks:
+                t0 = time.perf_counter()
+                res = Calibrator(rig, settings, cs).fit(clip[:args.calib_frames], seq.poses[0])
+                row.update(calibration=asdict(cs), calib_frames=len(res.frames), calib_s=time.perf_counter() - t0,
+                           calibrated=shape_errors(res.shape, true),
+                           calibration_E=[res.initial_E] + [r["E_after_poses"] for r in res.history])
+                res.shape.save(args.out / f"hand{h}_V{V}{'_depth' if args.depth else ''}.json")
+                models["calibrated"] = HandModel(shape=res.shape)
+            for name in TRACKS:
+                if name in args.tracks:
+                    refine = RefineSettings(calibration=replace(cs, rounds=1)) if name == "refined" else None
+                    row[f"track_{name}"] = track(models.get(name, HandModel()), rig, clip[:args.frames], seq.poses[0],
+                                                 truth_ref, settings, f"hand {h} V{V} {name}", refine, true)
             rows.append(row)
-            c, t = row["calibrated"], row
-            print(f"hand {h} V={V}{' RGB-D' if args.depth else ''}: bones {row['default']['bone_mean_mm']:.2f} -> {c['bone_mean_mm']:.2f} mm (max "
-                  f"{c['bone_max_mm']:.2f}), bases {row['default']['base_mean_mm']:.2f} -> {c['base_mean_mm']:.2f} mm; "
-                  f"tracking default {t['track_default']['error_mm']:.2f}, calibrated {t['track_calibrated']['error_mm']:.2f}, "
-                  f"true {t['track_true']['error_mm']:.2f} mm"
-                  + (f", refined online {t['track_refined']['error_mm']:.2f} mm" if args.refine else "")
-                  + f"; calibration {calib_s:.0f} s", flush=True)
+            print(f"hand {h} V={V}{' RGB-D' if args.depth else ''}: "
+                  + (f"bones {row['default']['bone_mean_mm']:.2f} -> {row['calibrated']['bone_mean_mm']:.2f} mm (max "
+                     f"{row['calibrated']['bone_max_mm']:.2f}), bases {row['default']['base_mean_mm']:.2f} -> "
+                     f"{row['calibrated']['base_mean_mm']:.2f} mm, calibration {row['calib_s']:.0f} s; "
+                     if "calibrated" in row else "")
+                  + "tracking " + ", ".join(f"{n} {row[f'track_{n}']['error_mm']:.2f}" for n in TRACKS if f"track_{n}" in row)
+                  + " mm", flush=True)
             write(args.out, rows)
     return 0
 
@@ -149,32 +155,37 @@ def write(out: Path, rows) -> None:
     (out / "results.json").write_text(json.dumps(rows, indent=1))
     flat = []
     for r in rows:
-        f = {k: r[k] for k in ("hand", "views", "arch", "frames", "calib_frames", "calib_s", "hand_length_mm")}
+        f = {k: r.get(k) for k in ("hand", "views", "arch", "frames", "calib_frames", "calib_s", "hand_length_mm")}
         f["depth"] = r.get("depth", False)
         for part in ("default", "calibrated"):
             for k in ("bone_mean_mm", "bone_max_mm", "base_mean_mm", "base_max_mm", "thumb_base_mm"):
-                f[f"{part}_{k}"] = r[part][k]
-        for t in ("track_default", "track_calibrated", "track_true", "track_refined"):
+                f[f"{part}_{k}"] = r[part][k] if part in r else None
+        for t in TRACKS:
             for k in ("error_mm", "thumb_tip_mm", "other_tips_mm", "fps"):
-                if t in r:
-                    f[f"{t}_{k}"] = r[t][k]
+                f[f"track_{t}_{k}"] = r[f"track_{t}"][k] if f"track_{t}" in r else None
+        if "track_refined" in r:
+            f["refined_bone_mean_mm"] = r["track_refined"]["shape"]["bone_mean_mm"]
+            f["refined_base_mean_mm"] = r["track_refined"]["shape"]["base_mean_mm"]
         flat.append(f)
+    names = list(dict.fromkeys(k for f in flat for k in f))
     with open(out / "results.csv", "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(flat[0]))
+        w = csv.DictWriter(fh, fieldnames=names)
         w.writeheader()
         w.writerows(flat)
+    fmt = lambda v, spec=".2f": "-" if v is None else format(v, spec)  # noqa: E731
     md = ["| hand | views | bones default -> calibrated (mean / max, mm) | bases default -> calibrated (mean / max, mm) "
-          "| tracking default / calibrated / true (mm) | calibrated / true | thumb tip / other tips, calibrated (mm) "
+          "| tracking " + " / ".join(TRACKS) + " (mm) | calibrated / true | thumb tip / other tips, calibrated (mm) "
           "| calibration (s) |",
           "| --- | --- | --- | --- | --- | --- | --- | --- |"]
-    for r in rows:
-        d, c = r["default"], r["calibrated"]
-        td, tc, tt = (r[k]["error_mm"] for k in ("track_default", "track_calibrated", "track_true"))
-        md.append(f"| {r['hand']} | {r['views']} | {d['bone_mean_mm']:.2f} / {d['bone_max_mm']:.2f} -> {c['bone_mean_mm']:.2f} / "
-                  f"{c['bone_max_mm']:.2f} | {d['base_mean_mm']:.2f} / {d['base_max_mm']:.2f} -> {c['base_mean_mm']:.2f} / "
-                  f"{c['base_max_mm']:.2f} | {td:.2f} / {tc:.2f} / {tt:.2f} | {tc / tt:.2f} | "
-                  f"{r['track_calibrated']['thumb_tip_mm']:.2f} / {r['track_calibrated']['other_tips_mm']:.2f} | "
-                  f"{r['calib_s']:.0f} |")
+    for r, f in zip(rows, flat):
+        err = {t: f[f"track_{t}_error_mm"] for t in TRACKS}
+        ratio = err["calibrated"] / err["true"] if err["calibrated"] is not None and err["true"] else None
+        md.append(f"| {r['hand']} | {r['views']} | {fmt(f['default_bone_mean_mm'])} / {fmt(f['default_bone_max_mm'])} -> "
+                  f"{fmt(f['calibrated_bone_mean_mm'])} / {fmt(f['calibrated_bone_max_mm'])} | {fmt(f['default_base_mean_mm'])} / "
+                  f"{fmt(f['default_base_max_mm'])} -> {fmt(f['calibrated_base_mean_mm'])} / {fmt(f['calibrated_base_max_mm'])} | "
+                  + " / ".join(fmt(err[t]) for t in TRACKS) + f" | {fmt(ratio)} | "
+                  f"{fmt(f['track_calibrated_thumb_tip_mm'])} / {fmt(f['track_calibrated_other_tips_mm'])} | "
+                  f"{fmt(f['calib_s'], '.0f')} |")
     (out / "table.md").write_text("\n".join(md) + "\n")
 
 

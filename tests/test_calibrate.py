@@ -170,3 +170,17 @@ def test_refine_settings_are_checked():
         RefineSettings(interval=0)
     with pytest.raises(ValueError, match="search"):
         RefineSettings(calibration=CalibrationSettings(search="all"))
+
+
+def test_shape_study_runs_the_chosen_trackings(cpu, tmp_path):
+    """apps.shape_study --tracks default refined: no calibration; in 3 frames the refiner's ring
+    (10 frames) never fills, so the refined tracking is the default one, pose for pose."""
+    from apps import shape_study
+
+    assert shape_study.main(["--hands", "0", "--views", "2", "--frames", "3", "--particles", "8", "--generations", "3",
+                             "--tracks", "default", "refined", "--arch", "cpu", "--out", str(tmp_path)]) == 0
+    row = json.loads((tmp_path / "results.json").read_text())[0]
+    assert "calibrated" not in row and "track_true" not in row
+    assert row["track_refined"]["per_frame_mm"] == row["track_default"]["per_frame_mm"]
+    assert row["track_refined"]["refine_steps"] == 0
+    assert "| 0 | 2 |" in (tmp_path / "table.md").read_text()
