@@ -427,7 +427,8 @@ class OnlineRefiner:
     ring is full, one refinement runs: the :class:`Calibrator`'s pose step (the ring's poses
     re-fitted with the current shape, by the calibrator's own tracker, so the live tracker's
     state is untouched) and then its shape steps for ``groups`` groups (palm, thumb, ...,
-    little in turn). A shape that scores lower on the ring goes to the live tracker with
+    little in turn). A shape that scores lower on the ring (each swarm starts from the shape so
+    far, so it never scores higher) goes to the live tracker with
     :meth:`Tracker.set_model` (an upload, no compile). Lost and re-initialized frames never
     join the ring. One refinement costs ``frames`` tracking steps plus ``groups`` swarms: with
     the defaults about one calibration round every 30 frames, which slows tracking several
@@ -469,16 +470,16 @@ class OnlineRefiner:
         groups = ("palm",) + FINGERS
         seed = int(np.random.SeedSequence([c.seed, self.steps]).generate_state(1)[0])
         poses, _ = cal.pose_step(self.shape, np.array(self.poses), self.ring)
-        before = cal.search.score(self.shape)
         shape = self.shape
         for k in range(self.settings.groups):
             group = groups[(self.steps * self.settings.groups + k) % len(groups)]
-            shape, poses, e = cal.group_step(shape, poses, group, seed + k)
+            # Each swarm's particle 0 is the shape so far: the summed E never rises.
+            shape, poses, _ = cal.group_step(shape, poses, group, seed + k)
         self.steps += 1
-        changed = e < before  # the swarm's particle 0 is the current shape: never worse
+        self.poses = list(poses)
+        changed = shape != self.shape
         if changed:
             self.shape = shape
-            self.poses = list(poses)
             self.tracker.set_model(HandModel(shape=shape))
             self.changes += 1
         self.seconds += time.perf_counter() - t0
