@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 
-TRACKS = ("default", "calibrated", "true", "refined")
+TRACKS = ("default", "calibrated", "true", "refined", "calibrated_refined")
 
 
 def shape_errors(fit, true) -> dict:
@@ -84,8 +84,8 @@ def main(argv=None) -> int:
                    "taichand.synth.DepthSensor): calibration and tracking use the depth views' objective")
     p.add_argument("--tracks", nargs="+", choices=TRACKS, default=list(TRACKS[:3]),
                    help="which trackings to run: with the default, the calibrated (runs the calibration), the true "
-                        "hand, and the default refined online (taichand.calibrate.OnlineRefiner, its defaults). "
-                        "Default: default calibrated true")
+                        "hand, the default refined online (taichand.calibrate.OnlineRefiner, its defaults) and the "
+                        "calibrated refined online. Default: default calibrated true")
     p.add_argument("--particles", type=int, default=64)
     p.add_argument("--generations", type=int, default=25)
     p.add_argument("--out", type=Path, default=Path("recordings/experiments/shape"))
@@ -126,17 +126,17 @@ def main(argv=None) -> int:
             row = {"hand": h, "views": V, "depth": bool(args.depth), "arch": arch, "frames": args.frames,
                    "hand_length_mm": true.hand_length_mm(), "default": shape_errors(HandShape(), true)}
             models = {"default": HandModel(), "true": true_model}
-            if "calibrated" in args.tracks:
+            if "calibrated" in args.tracks or "calibrated_refined" in args.tracks:
                 t0 = time.perf_counter()
                 res = Calibrator(rig, settings, cs).fit(clip[:args.calib_frames], seq.poses[0])
                 row.update(calibration=asdict(cs), calib_frames=len(res.frames), calib_s=time.perf_counter() - t0,
                            calibrated=shape_errors(res.shape, true),
                            calibration_E=[res.initial_E] + [r["E_after_poses"] for r in res.history])
                 res.shape.save(args.out / f"hand{h}_V{V}{'_depth' if args.depth else ''}.json")
-                models["calibrated"] = HandModel(shape=res.shape)
+                models["calibrated"] = models["calibrated_refined"] = HandModel(shape=res.shape)
             for name in TRACKS:
                 if name in args.tracks:
-                    refine = RefineSettings(calibration=replace(cs, rounds=1)) if name == "refined" else None
+                    refine = RefineSettings(calibration=replace(cs, rounds=1)) if name.endswith("refined") else None
                     row[f"track_{name}"] = track(models.get(name, HandModel()), rig, clip[:args.frames], seq.poses[0],
                                                  truth_ref, settings, f"hand {h} V{V} {name}", refine, true)
             rows.append(row)
