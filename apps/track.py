@@ -206,7 +206,7 @@ def _main(args) -> int:
         return 130
 
 
-def calibrate_first(args, rig, frames_in, n_frames, tracker, settings, model, init_pose, logger, recorder, out):
+def calibrate_first(args, rig, frames_in, n_frames, tracker, settings, model, init_pose, logger, recorder, hand_out):
     """--calibrate: read the first N x K multiframes, fit the hand's shape to every K-th, save it,
     and switch the tracker, logger and recorder to it. Returns (the frames to track: those read
     then the rest, the calibrated model)."""
@@ -232,7 +232,6 @@ def calibrate_first(args, rig, frames_in, n_frames, tracker, settings, model, in
         result = calibrator.fit(observations, init_pose, progress=tqdm.write)
     except ValueError as e:
         fail(f"--calibrate: {e}")
-    hand_out = args.hand_out or Path(out).with_suffix(".hand.json")
     result.shape.save(hand_out)
     model = HandModel(shape=result.shape)
     tracker.set_model(model)
@@ -301,9 +300,10 @@ def run(args) -> int:
            static=True, recording=rec)
 
     frames_in = iter(source)
+    hand_out = args.hand_out or Path(out).with_suffix(".hand.json")  # --calibrate's and --refine's hand
     if args.calibrate is not None:
         frames_in, model = calibrate_first(args, rig, frames_in, n_frames, tracker, settings, model, init_pose, logger,
-                                           recorder, out)
+                                           recorder, hand_out)
 
     refiner = None
     if args.refine:
@@ -311,7 +311,7 @@ def run(args) -> int:
 
         try:
             refine = RefineSettings(every=args.calibrate_every, frames=args.refine_frames, interval=args.refine_interval,
-                                    calibration=CalibrationSettings(rounds=1, every=args.calibrate_every, seed=args.seed))
+                                    calibration=CalibrationSettings(rounds=1, seed=args.seed))
         except ValueError as e:
             fail(f"--refine: {e}")
         refiner = OnlineRefiner(tracker, refine)
@@ -346,7 +346,7 @@ def run(args) -> int:
             if refiner is not None and refiner.update(tracker.last_observations, est) is not None:
                 model = tracker.model
                 recorder.set_model(model)
-                model.shape.save(args.hand_out or Path(out).with_suffix(".hand.json"))  # the latest, should the run fail
+                model.shape.save(hand_out)  # the latest, should the run fail
             dt = time.perf_counter() - t0
             truth_kp, err, _ = frame_error(model, est, truth, n)
             if err is not None:
@@ -374,7 +374,6 @@ def run(args) -> int:
     if args.realtime:
         msg += f"; dropped {dropped} frames"
     if refiner is not None:
-        hand_out = args.hand_out or Path(out).with_suffix(".hand.json")
         refiner.shape.save(hand_out)
         msg += (f"; shape refined {refiner.changes} of {refiner.steps} times ({refiner.seconds:.1f} s of it): "
                 f"{hand_out}")

@@ -55,9 +55,10 @@ class CalibrationSettings:
     tracked multiframe of the clip (consecutive frames see nearly the same pose). sigma_fraction:
     the initial spread, as a fraction of each parameter's search range. lengths ... radius: the
     search box around the starting shape (:func:`taichand.shape.search_bounds`). tile: the tile
-    edge of calibration's own tracking and shape search (None: the tracker settings' tile); a
-    larger tile than tracking's costs time (offline) and resolves the few-millimetre shape
-    differences that tracking's tile cannot (docs/design.md, "Hand shape")."""
+    edge of calibration's own tracking and shape search (None: the tracker settings' tile);
+    measured at 128 against 64 on five random hands with two views: 3-4 times slower, tracking
+    with the result 7.25 against 7.66 mm and the bone lengths no closer (docs/design.md, "Hand
+    shape"), so the default stays None."""
 
     rounds: int = 3
     particles: int = 24

@@ -19,6 +19,14 @@ from .conftest import synth_dataset
 from .test_apps import TRACK, entity_paths
 
 
+def _longer_fingers():
+    """(the default shape, the true bone lengths (5, 3) mm, the true shape): index to little 12 % longer."""
+    d = HandShape()
+    L = np.asarray(d.lengths)
+    L[1:] *= 1.12
+    return d, L, replace(d, lengths=L)
+
+
 def test_calibration_recovers_longer_fingers(cpu):
     """Index to little 12 % longer than the default (3.38 mm per bone on average). Measured on
     this machine (cpu, 3 views, 12 frames of which 4 are used, tile 48, 2 rounds of 16 x 8 with 4
@@ -26,10 +34,7 @@ def test_calibration_recovers_longer_fingers(cpu):
     error 2.10 mm after calibration and the summed E falls from 44.1 to 39.5 (with the default 3
     wide candidates of 4 it is 2.80 mm, with 1 of 4 2.61: they take the local ones' places).
     Bound: 2.54 mm (0.75 x the default's error), a 0.44 mm margin."""
-    d = HandShape()
-    L = np.asarray(d.lengths)
-    L[1:] *= 1.12
-    true = replace(d, lengths=L)
+    d, L, true = _longer_fingers()
     rig = default_rig(3)
     seq = SyntheticSequence(HandModel(shape=true), rig, num_frames=12)
     clip = [seq.frame(n).observations for n in range(12)]
@@ -143,10 +148,7 @@ def test_online_refiner_moves_the_tracked_fingers_toward_the_truth(cpu):
     from taichand.calibrate import OnlineRefiner, RefineSettings
     from taichand.tracker import Tracker
 
-    d = HandShape()
-    L = np.asarray(d.lengths)
-    L[1:] *= 1.12
-    true = replace(d, lengths=L)
+    d, L, true = _longer_fingers()
     rig = default_rig(3)
     seq = SyntheticSequence(HandModel(shape=true), rig, num_frames=20)
     tr = Tracker(HandModel(), rig, TrackerSettings(particles=32, generations=15, tile=48), init_pose=seq.poses[0])
