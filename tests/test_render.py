@@ -231,3 +231,13 @@ def test_screen_boxes_are_tight_and_conservative(cpu, model):
                 assert ii[m].min() >= i0 and ii[m].max() <= i1 and jj[m].min() >= j0 and jj[m].max() <= j1
     area = np.clip(rect[..., 1] - rect[..., 0] + 1, 0, None) * np.clip(rect[..., 3] - rect[..., 2] + 1, 0, None)
     assert area.mean() < 0.1 * 64 * 64
+
+
+def test_default_schedule_follows_taichis_own_arch(arch, monkeypatch):
+    """A program that calls ti.init itself (taichand.backend never told) still gets the bins
+    schedule on the CPU and the pixel schedule on a GPU backend."""
+    from taichand import backend
+    from taichand.render import default_schedule
+
+    monkeypatch.setattr(backend, "_current", None)
+    assert default_schedule() == ("bins" if arch == "cpu" else "pixels")
