@@ -7,7 +7,8 @@
   python -m kernels.bench track --arch cpu              # the paper's Table 1 grid, frames per second
   python -m kernels.bench memory --frames 10000         # resident set over a long run
   python -m kernels.bench startup --arch cpu            # fresh processes, empty / warm kernel cache
-  python -m kernels.bench profile --arch cpu            # per-task kernel profile of one evaluation (P 128, V 4, S 64)
+  python -m kernels.bench profile --arch cpu            # per-task kernel profile of one evaluation (P 128, V 4, S 64),
+                                                        # then of the one-RGB-D-view tracker (kernels against host per frame)
   python -m kernels.bench all --arch all --quick
 
 Each timed region runs after a warm-up that excludes compilation and is bracketed by ti.sync();
@@ -482,6 +483,42 @@ def bench_profile(arch, scenes, particles, views, tile, repeats=30):
              "tiles_per_second": None, "repeats": repeats}]
 
 
+def bench_profile_track(arch, frames, tile, size=(640, 480)):
+    """The one-RGB-D-view tracker at 64 x 25 (the BMVC 2011 rate's setting) under the kernel
+    profiler: per multiframe the wall time, the kernels' time (every offloaded task summed) and
+    what is left, the host's share (observation maps, ROI, tile cut, launches); the per-task
+    table is printed. Frames 2 .. frames + 1 of the synthetic sequence, after two warm-up frames."""
+    import taichi as ti
+
+    from taichand.hand import HandModel
+    from taichand.synth import DepthSensor, SyntheticSequence, default_rig
+    from taichand.tracker import Tracker, TrackerSettings
+
+    model = HandModel()
+    rig = default_rig(1, *size)
+    seq = SyntheticSequence(model, rig, num_frames=frames + 2, depth=DepthSensor())
+    data = [(seq.scene.rgb(seq.poses[n]), [seq.frame(n).observations[0].depth.astype(np.uint16)])
+            for n in range(frames + 2)]
+    tr = Tracker(model, rig, TrackerSettings(particles=64, generations=25, tile=tile), init_pose=seq.poses[0])
+    for n in range(2):
+        tr.track(images=data[n][0], depths=data[n][1])
+    ti.sync()
+    ti.profiler.clear_kernel_profiler_info()
+    wall = []
+    for n in range(2, frames + 2):
+        t0 = time.perf_counter()
+        tr.track(images=data[n][0], depths=data[n][1])
+        wall.append(time.perf_counter() - t0)
+    kernels_ms = ti.profiler.get_kernel_profiler_total_time() * 1e3 / frames
+    frame_ms = 1e3 * sum(wall) / frames
+    print(f"  profile   {arch:6s} 1 RGB-D view {size[0]}x{size[1]}, 64 x 25, tile {tile}, {frames} multiframes: "
+          f"{frame_ms:.1f} ms per multiframe, kernels {kernels_ms:.1f} ms, host {frame_ms - kernels_ms:.1f} ms")
+    ti.profiler.print_kernel_profiler_info("count")
+    return [{"kernel": "profile-track-rgbd", "arch": arch, "particles": 64, "generations": 25, "views": 1, "tile": tile,
+             "image": list(size), "frames": frames, "frame_ms": frame_ms, "kernels_ms": kernels_ms,
+             "host_ms": frame_ms - kernels_ms, "tiles_per_second": None}]
+
+
 def bench_startup(arch):
     """Start-up in fresh processes: an empty offline cache, then the same cache warm. Each child
     (kernels/startup.py) builds a tracker and tracks its first multiframe, then trackers of other
@@ -619,6 +656,7 @@ def main(argv=None) -> int:
             records += bench_startup(arch)
         if "profile" in what:
             records += bench_profile(arch, scenes, args.particles[-1], args.views[len(args.views) // 2], args.tiles[len(args.tiles) // 2])
+            records += bench_profile_track(arch, args.track_frames, args.track_tiles[-1])
     print(table1(records))
     out = args.json or Path(__file__).parent / "results" / f"{args.what}-{args.arch}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
