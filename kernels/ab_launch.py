@@ -35,18 +35,13 @@ def main(argv=None) -> int:
     taichand.init(args.arch)
     from tqdm import tqdm
 
+    from kernels.bench import rgbd_frames
     from taichand.hand import HandModel
     from taichand.launch import fast_launch
-    from taichand.synth import DepthSensor, SyntheticSequence, default_rig
     from taichand.tracker import Tracker, TrackerSettings
 
     model = HandModel()
-    rig = default_rig(1, 320, 240)
-    seq = SyntheticSequence(model, rig, num_frames=args.frames + 1, depth=DepthSensor())
-    data = []
-    for n in range(args.frames + 1):
-        fr = seq.frame(n)
-        data.append((seq.scene.rgb(seq.poses[n]), [fr.observations[0].depth.astype(np.uint16)]))
+    rig, seq, data = rgbd_frames(model, 320, 240, args.frames + 1)
     settings = TrackerSettings(particles=args.particles, generations=args.generations, tile=args.tile)
     modes = {"prepared": True, "taichi": False}
     trackers = {m: Tracker(model, rig, settings, init_pose=seq.poses[0]) for m in modes}

@@ -290,6 +290,19 @@ def bench_track(arch, cells, frames, tile):
     return out
 
 
+def rgbd_frames(model, width: int, height: int, frames: int, sequence_frames: int | None = None):
+    """(rig, sequence, frames): one synthetic RGB-D camera (the sensor model) of ``width`` x
+    ``height``, its sequence of ``sequence_frames`` (default ``frames``; the motion spans the
+    sequence) and the first ``frames`` multiframes as the tracker takes them from a dataset or
+    a RealSense, (colour image list, [16-bit depth])."""
+    from taichand.synth import DepthSensor, SyntheticSequence, default_rig
+
+    rig = default_rig(1, width, height)
+    seq = SyntheticSequence(model, rig, num_frames=sequence_frames or frames, depth=DepthSensor())
+    data = [(seq.scene.rgb(seq.poses[n]), [seq.frame(n).observations[0].depth.astype(np.uint16)]) for n in range(frames)]
+    return rig, seq, data
+
+
 def bench_depth(arch, grid, repeats, frames, image_sizes=((320, 240), (640, 480)), track_tiles=(64,)):
     """Depth views (docs/design.md, "Depth views"). The objective on the same atlas and tiles
     scored as colour views (Eq. 4) and as depth views (BMVC 2011's D), tiles/s each; and the
@@ -342,12 +355,7 @@ def bench_depth(arch, grid, repeats, frames, image_sizes=((320, 240), (640, 480)
                 print(f"  objective {arch:6s} P={Pn:3d} V={V} S={S:3d}: colour {rates['rgb']:9.0f} tiles/s, depth "
                       f"{rates['depth']:9.0f} tiles/s ({100 * rates['depth'] / rates['rgb']:.0f} %)", flush=True)
     for S, (W, H) in ((S, size) for S in track_tiles for size in image_sizes):
-        rig = default_rig(1, W, H)
-        seq = SyntheticSequence(model, rig, num_frames=360, depth=DepthSensor())
-        data = []
-        for n in range(frames + 1):
-            fr = seq.frame(n)
-            data.append((seq.scene.rgb(seq.poses[n]), [fr.observations[0].depth.astype(np.uint16)]))
+        rig, seq, data = rgbd_frames(model, W, H, frames + 1, 360)
         tr = Tracker(model, rig, TrackerSettings(particles=64, generations=25, tile=S), init_pose=seq.poses[0])
         tr.track(images=data[0][0], depths=data[0][1])  # warm-up
         per_frame, ests = [], []
@@ -491,14 +499,10 @@ def bench_profile_track(arch, frames, tile, size=(640, 480)):
     import taichi as ti
 
     from taichand.hand import HandModel
-    from taichand.synth import DepthSensor, SyntheticSequence, default_rig
     from taichand.tracker import Tracker, TrackerSettings
 
     model = HandModel()
-    rig = default_rig(1, *size)
-    seq = SyntheticSequence(model, rig, num_frames=frames + 2, depth=DepthSensor())
-    data = [(seq.scene.rgb(seq.poses[n]), [seq.frame(n).observations[0].depth.astype(np.uint16)])
-            for n in range(frames + 2)]
+    rig, seq, data = rgbd_frames(model, *size, frames + 2)
     tr = Tracker(model, rig, TrackerSettings(particles=64, generations=25, tile=tile), init_pose=seq.poses[0])
     for n in range(2):
         tr.track(images=data[n][0], depths=data[n][1])

@@ -214,6 +214,13 @@ def available(arch: str) -> bool:
         return False
 
 
+def runs_on_cpu() -> bool:
+    """Whether Taichi's current program runs on the CPU backend, read from Taichi's own
+    configuration (so it holds also when a program called ``ti.init`` itself rather than
+    :func:`init`). Taichi must be initialized."""
+    return ti.lang.impl.current_cfg().arch in (ti.x64, ti.arm64)
+
+
 def light_loops_serial() -> bool:
     """Whether the light bookkeeping loops (per particle or per particle and dimension: FK, the
     swarm update, scores, resets) run serially on the launching thread: on the CPU backend, yes.
@@ -222,7 +229,7 @@ def light_loops_serial() -> bool:
     at the batch sizes the tracker uses; GPUs run them in parallel. Evaluated when a kernel is
     compiled (``ti.static``), so it depends on the backend only, never on a size: one compiled
     kernel serves every batch. Taichi must be initialized."""
-    return ti.lang.impl.current_cfg().arch in (ti.x64, ti.arm64)
+    return runs_on_cpu()
 
 
 def sync() -> None:

@@ -31,7 +31,7 @@ import taichi as ti
 from .buffers import (BIN, F32_1D, F32_2D, I32_1D, I32_2D, I32_4D, I32_5D, IVEC4_3D, K_CAPPED, K_JOINT,
                       K_KIND, MAT4_1D, MAT4_2D, MAT4_3D, ModelBuffers, RasterBuffers, VEC3_1D, VEC8_3D,
                       ViewBuffers, pixel)
-from .backend import light_loops_serial
+from .backend import runs_on_cpu
 from .camera import Camera
 from .fk import BatchedKinematics, joints_loop, rigid_inverse
 from .hand import CYLINDER, NUM_PRIMITIVES, HandModel
@@ -396,7 +396,7 @@ def default_schedule() -> str:
     itself instead of :func:`taichand.init` gets the CPU schedule too (measured: a tracker at 64
     particles, one view, tile 32 spent 3.8 ms per generation in the pixel schedule's cast on the
     CPU, 1.6 ms in the bins schedule's)."""
-    return "bins" if light_loops_serial() else "pixels"
+    return "bins" if runs_on_cpu() else "pixels"
 
 
 def resolve_schedule(settings: RenderSettings, cull: bool | None, schedule: str | None) -> tuple[bool, bool]:
