@@ -24,10 +24,10 @@ from .buffers import (BIN, F32_1D, F32_2D, F32_3D, F32_4D, I32_1D, I32_2D, I32_4
                       O_LAM_D, O_LAM_K, O_NEAR, ObservationBuffers, PoseBuffers, RasterBuffers, S_CH, S_DBOTH, S_DSUM,
                       S_DVALID, S_RE, S_RS, S_XOR, ScoreBuffers, U8_4D, V_HAND_DEPTH, V_KIND, V_SKIN, V_WEIGHT,
                       VEC3_1D, VEC8_3D, ViewBuffers, pixel)
-from .backend import light_loops_serial
+from .backend import light_loops_serial, runs_on_cpu
 from .fk import joints_loop
 from .pose import index as pose_index
-from .render import TileRenderer, render_loops, setup_loops
+from .render import TileRenderer, cast_bin, render_loops, setup_loops, shade_bin
 
 #: Pose indices of the base abduction of index, middle, ring, little (kc pairs are neighbours).
 ABDUCTION_INDEX = tuple(pose_index(f"{f}_base_abduction") for f in ("index", "middle", "ring", "little"))
@@ -223,8 +223,81 @@ def _upload_observation(skin: F32_3D, dist: F32_3D, depth: F32_3D,
 
 # ---------------------------------------------------------------------- reduction and score
 @ti.func
+def clear_sums_loop(obs: ti.template(), scores: ti.template(), parts: ti.template()):
+    """Every tile's sums to their start (sum o_s in the XOR slot, see :func:`reduce_bin`)."""
+    ti.loop_config(serialize=ti.static(light_loops_serial()))
+    for p, v in ti.ndrange(scores.sums.shape[0], scores.sums.shape[1]):
+        for k in ti.static(range(NUM_SUMS)):
+            scores.sums[p, v, k] = obs.view_stats[v, V_SKIN] if ti.static(k == S_XOR) else 0.0
+        if ti.static(parts):
+            for g, k in ti.ndrange(NUM_PARTS, NUM_SUMS):
+                scores.part_sums[p, v, g, k] = 0.0
+
+
+@ti.func
+def fused_view(obs: ti.template(), params: ti.template(), v) -> ti.i32:
+    """Whether view v is reduced inside the bins cast (:func:`cast_reduce_bins_loop`): a depth
+    view whose D leaves the edge term out reads no neighbour of a pixel and no normal."""
+    return obs.view_stats[v, V_KIND] == KIND_DEPTH and params[O_DEPTH_VIEW_EDGES] <= 0.0
+
+
+@ti.func
+def reduce_bin(model: ti.template(), views: ti.template(), obs: ti.template(), r: ti.template(),
+               scores: ti.template(), params: ti.template(), parts: ti.template(), p, v, by, bx):
+    """Adds the sums of one shaded 8 x 8 bin of tile (p, v) to the tile's (and, with ``parts``,
+    its hand parts') sums: one atomic add per sum."""
+    V, H, W = r.dims[1], r.dims[2], r.dims[3]
+    cos_t, depth_t, d_max = params[O_COS_EDGE], params[O_DEPTH_EDGE], params[O_DEPTH_CLAMP]
+    with_depth = obs.view_stats[v, V_KIND] == KIND_DEPTH
+    # A depth view's D leaves Eq. 4's edge term out by default: its edge sums would go
+    # unread, and the edge test is most of a pixel's work here.
+    with_edges = not with_depth or params[O_DEPTH_VIEW_EDGES] > 0.0
+    # The tile camera's centre and inverse focals in locals: per pixel only the ray's
+    # norm is computed, from the row's and the column's offsets.
+    cx, cy = views.intrinsics[v, 2], views.intrinsics[v, 3]
+    ifx, ify = views.intrinsics[v, 4], views.intrinsics[v, 5]
+    acc = ti.Vector.zero(ti.f32, NUM_SUMS)
+    part_acc = ti.Matrix.zero(ti.f32, NUM_PARTS, NUM_SUMS)
+    y0, x0 = by * BIN, bx * BIN
+    tile = pixel(V, H, W, p, v, 0, 0)
+    for i in range(y0, ti.min(y0 + BIN, H)):
+        dy = (ti.f32(i) - cy) * ify
+        for j in range(x0, ti.min(x0 + BIN, W)):
+            q = tile + i * W + j
+            k = r.prim_id[q]
+            if k >= 0:
+                o = (v * H + i) * W + j
+                x = ti.Vector.zero(ti.f32, NUM_SUMS)
+                x[S_RS] = 1.0
+                x[S_XOR] = 1.0 - 2.0 * obs.skin[o]
+                if with_edges and is_edge(r, H, W, q, i, j, cos_t, depth_t):
+                    x[S_RE] = 1.0
+                    x[S_CH] = obs.dist[o]
+                if with_depth:
+                    oz = obs.depth[o]
+                    if oz > 0.0:
+                        dx = (ti.f32(j) - cx) * ifx
+                        rz = r.depth[q] * ti.rsqrt(1.0 + dx * dx + dy * dy)
+                        x[S_DSUM] = ti.min(ti.abs(oz - rz), d_max)
+                        x[S_DBOTH] = obs.skin[o]
+                        x[S_DVALID] = 1.0
+                acc += x
+                if ti.static(parts):
+                    g = model.prim_table[k, K_PART]
+                    for m in ti.static(range(NUM_SUMS)):
+                        part_acc[g, m] += x[m]
+    if ti.static(parts):
+        for g in ti.static(range(NUM_PARTS)):
+            for m in ti.static(range(NUM_SUMS)):
+                if part_acc[g, m] != 0.0:
+                    scores.part_sums[p, v, g, m] += part_acc[g, m]
+    for m in ti.static(range(NUM_SUMS)):
+        scores.sums[p, v, m] += acc[m]
+
+
+@ti.func
 def reduce_loops(model: ti.template(), views: ti.template(), obs: ti.template(), r: ti.template(), scores: ti.template(),
-                 params: ti.template(), parts: ti.template()):
+                 params: ti.template(), parts: ti.template(), skip_fused: ti.template()):
     """The sums of every (pose, view) tile of the atlas (and per hand part with ``parts``: a
     compile-time switch, since the split costs the plain sums about a fifth of their time).
 
@@ -233,63 +306,40 @@ def reduce_loops(model: ti.template(), views: ti.template(), obs: ti.template(),
     silhouette, so a thread takes one 8 x 8 bin, skips it when empty, and adds its partial
     sums atomically. The depth sums are the same kind of sum over the silhouette, taken in depth
     views only (the rendered depth along the ray turned into z along the optical axis); the edge
-    sums are taken in depth views only when their D keeps the edge term (``depth_view_edges``)."""
-    P, V, H, W = r.dims[0], r.dims[1], r.dims[2], r.dims[3]
-    cos_t, depth_t, d_max = params[O_COS_EDGE], params[O_DEPTH_EDGE], params[O_DEPTH_CLAMP]
-    ti.loop_config(serialize=ti.static(light_loops_serial()))
-    for p, v in ti.ndrange(P, V):
-        for k in ti.static(range(NUM_SUMS)):
-            scores.sums[p, v, k] = obs.view_stats[v, V_SKIN] if ti.static(k == S_XOR) else 0.0
-        if ti.static(parts):
-            for g, k in ti.ndrange(NUM_PARTS, NUM_SUMS):
-                scores.part_sums[p, v, g, k] = 0.0
-    for p, v, by, bx in ti.ndrange(P, V, r.bin_count.shape[2], r.bin_count.shape[3]):
+    sums are taken in depth views only when their D keeps the edge term (``depth_view_edges``).
+    ``skip_fused``: leave out the views :func:`cast_reduce_bins_loop` reduced already."""
+    clear_sums_loop(obs, scores, parts)
+    reduce_rest_loop(model, views, obs, r, scores, params, parts, skip_fused)
+
+
+@ti.func
+def reduce_rest_loop(model: ti.template(), views: ti.template(), obs: ti.template(), r: ti.template(),
+                     scores: ti.template(), params: ti.template(), parts: ti.template(), skip_fused: ti.template()):
+    """:func:`reduce_loops` after the sums are cleared (the bins of fused views skipped with
+    ``skip_fused``)."""
+    for p, v, by, bx in ti.ndrange(r.dims[0], r.dims[1], r.bin_count.shape[2], r.bin_count.shape[3]):
         if r.bin_count[p, v, by, bx] > 0:
-            with_depth = obs.view_stats[v, V_KIND] == KIND_DEPTH
-            # A depth view's D leaves Eq. 4's edge term out by default: its edge sums would go
-            # unread, and the edge test is most of a pixel's work here.
-            with_edges = not with_depth or params[O_DEPTH_VIEW_EDGES] > 0.0
-            # The tile camera's centre and inverse focals in locals: per pixel only the ray's
-            # norm is computed, from the row's and the column's offsets.
-            cx, cy = views.intrinsics[v, 2], views.intrinsics[v, 3]
-            ifx, ify = views.intrinsics[v, 4], views.intrinsics[v, 5]
-            acc = ti.Vector.zero(ti.f32, NUM_SUMS)
-            part_acc = ti.Matrix.zero(ti.f32, NUM_PARTS, NUM_SUMS)
-            y0, x0 = by * BIN, bx * BIN
-            tile = pixel(V, H, W, p, v, 0, 0)
-            for i in range(y0, ti.min(y0 + BIN, H)):
-                dy = (ti.f32(i) - cy) * ify
-                for j in range(x0, ti.min(x0 + BIN, W)):
-                    q = tile + i * W + j
-                    k = r.prim_id[q]
-                    if k >= 0:
-                        o = (v * H + i) * W + j
-                        x = ti.Vector.zero(ti.f32, NUM_SUMS)
-                        x[S_RS] = 1.0
-                        x[S_XOR] = 1.0 - 2.0 * obs.skin[o]
-                        if with_edges and is_edge(r, H, W, q, i, j, cos_t, depth_t):
-                            x[S_RE] = 1.0
-                            x[S_CH] = obs.dist[o]
-                        if with_depth:
-                            oz = obs.depth[o]
-                            if oz > 0.0:
-                                dx = (ti.f32(j) - cx) * ifx
-                                rz = r.depth[q] * ti.rsqrt(1.0 + dx * dx + dy * dy)
-                                x[S_DSUM] = ti.min(ti.abs(oz - rz), d_max)
-                                x[S_DBOTH] = obs.skin[o]
-                                x[S_DVALID] = 1.0
-                        acc += x
-                        if ti.static(parts):
-                            g = model.prim_table[k, K_PART]
-                            for m in ti.static(range(NUM_SUMS)):
-                                part_acc[g, m] += x[m]
-            if ti.static(parts):
-                for g in ti.static(range(NUM_PARTS)):
-                    for m in ti.static(range(NUM_SUMS)):
-                        if part_acc[g, m] != 0.0:
-                            scores.part_sums[p, v, g, m] += part_acc[g, m]
-            for m in ti.static(range(NUM_SUMS)):
-                scores.sums[p, v, m] += acc[m]
+            if ti.static(skip_fused):
+                if not fused_view(obs, params, v):
+                    reduce_bin(model, views, obs, r, scores, params, parts, p, v, by, bx)
+            else:
+                reduce_bin(model, views, obs, r, scores, params, parts, p, v, by, bx)
+
+
+@ti.func
+def cast_reduce_bins_loop(model: ti.template(), views: ti.template(), r: ti.template(), obs: ti.template(),
+                          scores: ti.template(), params: ti.template(), parts: ti.template(), near):
+    """The bins schedule's cast (:func:`taichand.render.cast_bins_loop`) with the reduction of
+    :func:`fused_view` views folded in: such a bin is shaded without normals and reduced while
+    it is hot, and the later reduction pass skips it. Measured on the one-RGB-D-view tracker
+    (docs/design.md section 7): one pass over those tiles instead of two, and no normals."""
+    for p, v, by, bx in ti.ndrange(r.dims[0], r.dims[1], r.bin_count.shape[2], r.bin_count.shape[3]):
+        if cast_bin(model, views, r, near, p, v, by, bx) > 0:
+            if fused_view(obs, params, v):
+                shade_bin(views, r, p, v, by, bx, False)
+                reduce_bin(model, views, obs, r, scores, params, parts, p, v, by, bx)
+            else:
+                shade_bin(views, r, p, v, by, bx, True)
 
 
 @ti.func
@@ -320,8 +370,16 @@ def evaluation_loops(model: ti.template(), pose: ti.template(), views: ti.templa
     near = params[O_NEAR]
     joints_loop(model.joint_table, model.joint_fixed, pose.poses, pose.joints)
     setup_loops(model, pose.joints, views, r, near)
-    render_loops(model, views, r, near, cull, bins)
-    reduce_loops(model, views, obs, r, scores, params, parts)
+    # Fused on the CPU backend only: Taichi 1.7.4's SPIR-V path (Vulkan) rejects the kernel with
+    # reduce_bin inlined twice and part sums on ("IR broken: MatrixPtrStmt cannot have operand
+    # ConstStmt"); GPUs take the pixel schedule by default anyway.
+    if ti.static(cull and bins and runs_on_cpu()):
+        clear_sums_loop(obs, scores, parts)
+        cast_reduce_bins_loop(model, views, r, obs, scores, params, parts, near)
+        reduce_rest_loop(model, views, obs, r, scores, params, parts, True)
+    else:
+        render_loops(model, views, r, near, cull, bins)
+        reduce_loops(model, views, obs, r, scores, params, parts, False)
     score_loop(pose.poses, obs, scores, params)
 
 
@@ -368,7 +426,7 @@ def reduce_kernel(prim_table: I32_2D, intrinsics: F32_2D, bin_count: I32_4D,
     r = ti.static(RasterBuffers(None, None, None, bin_count, None, dims, depth, normal, prim_id))
     obs = ti.static(ObservationBuffers(skin, dist, obs_depth, view_stats))
     scores = ti.static(ScoreBuffers(sums, part_sums, E))
-    reduce_loops(model, views, obs, r, scores, params, parts)
+    reduce_loops(model, views, obs, r, scores, params, parts, False)
     score_loop(poses, obs, scores, params)
 
 
@@ -443,7 +501,9 @@ class Objective:
 
     def evaluate(self, cull: bool | None = None, schedule: str | None = None) -> None:
         """Render and score every pose in ``renderer.kin.poses``; results in ``result.E`` (device).
-        ``schedule``: as :meth:`TileRenderer.render` ("bins" for CPUs, "pixels" for GPUs)."""
+        ``schedule``: as :meth:`TileRenderer.render` ("bins" for CPUs, "pixels" for GPUs). On the
+        CPU's bins schedule the atlas tiles of depth views without the edge term are left without
+        normals (their reduction needs none); :meth:`TileRenderer.render` writes full tiles."""
         evaluate_kernel(*self.args(), *self.renderer.resolve(cull, schedule), bool(self.settings.part_sums))
 
     def evaluate_steps(self, cull: bool | None = None, schedule: str | None = None) -> None:

@@ -290,56 +290,80 @@ def cast_loop(model: ti.template(), views: ti.template(), r: ti.template(), near
 
 
 @ti.func
-def cast_bins_loop(model: ti.template(), views: ti.template(), r: ti.template(), near):
-    """CPU schedule of the culled cast: one task per 8x8 bin; each listed primitive is swept
-    over its box within the bin, row coefficients hoisted, then the bin is shaded while hot.
-    Per pixel the primitives are still met in ascending order with the same arithmetic, so
-    the result is bit-identical to ``cast_loop`` + ``shade_loop``."""
-    P, V, H, W = r.dims[0], r.dims[1], r.dims[2], r.dims[3]
-    for p, v, by, bx in ti.ndrange(P, V, r.bin_count.shape[2], r.bin_count.shape[3]):
-        y0, x0 = by * BIN, bx * BIN
-        y1, x1 = ti.min(y0 + BIN, H) - 1, ti.min(x0 + BIN, W) - 1
-        cx, cy = views.intrinsics[v, 2], views.intrinsics[v, 3]
-        ifx, ify = views.intrinsics[v, 4], views.intrinsics[v, 5]
-        tile = pixel(V, H, W, p, v, 0, 0)
-        for i in range(y0, y1 + 1):
-            for j in range(x0, x1 + 1):
-                r.prim_id[tile + i * W + j] = -1
-                r.depth[tile + i * W + j] = INF
-        n = r.bin_count[p, v, by, bx]
-        for m in range(n):
-            k = r.bin_list[p, v, by, bx, m]
-            rc = r.rect[p, v, k]
-            kind, capped = model.prim_table[k, K_KIND], model.prim_table[k, K_CAPPED]
-            for i in range(ti.max(rc[0], y0), ti.min(rc[1], y1) + 1):
-                R = row_coeffs(r, p, v, k, (ti.f32(i) - cy) * ify)  # = ray_y, hoisted
-                row = tile + i * W
-                for j in range(ti.max(rc[2], x0), ti.min(rc[3], x1) + 1):
-                    s, surf = hit_at(kind, capped, R, (ti.f32(j) - cx) * ifx, near)  # = ray_x
-                    if s < r.depth[row + j]:
-                        r.depth[row + j] = s
-                        r.prim_id[row + j] = 3 * k + surf
-        if n > 0:
-            for i in range(y0, y1 + 1):
-                for j in range(x0, x1 + 1):
-                    shade_pixel(views, r, p, v, i, j, tile + i * W + j)
+def bin_bounds(r: ti.template(), by, bx):
+    """(y0, y1, x0, x1): the inclusive pixel rows and columns of 8x8 bin (by, bx) of a tile."""
+    y0, x0 = by * BIN, bx * BIN
+    return y0, ti.min(y0 + BIN, r.dims[2]) - 1, x0, ti.min(x0 + BIN, r.dims[3]) - 1
 
 
 @ti.func
-def shade_pixel(views: ti.template(), r: ti.template(), p, v, i, j, q):
+def cast_bin(model: ti.template(), views: ti.template(), r: ti.template(), near, p, v, by, bx):
+    """The bins schedule's cast of one 8x8 bin: cleared, then each listed primitive swept over
+    its box within the bin, row coefficients hoisted; leaves ``hit = 3 k + surface`` in prim_id
+    and the ray parameter in depth, like ``cast_loop``. Returns the bin's list length."""
+    V, H, W = r.dims[1], r.dims[2], r.dims[3]
+    y0, y1, x0, x1 = bin_bounds(r, by, bx)
+    cx, cy = views.intrinsics[v, 2], views.intrinsics[v, 3]
+    ifx, ify = views.intrinsics[v, 4], views.intrinsics[v, 5]
+    tile = pixel(V, H, W, p, v, 0, 0)
+    for i in range(y0, y1 + 1):
+        for j in range(x0, x1 + 1):
+            r.prim_id[tile + i * W + j] = -1
+            r.depth[tile + i * W + j] = INF
+    n = r.bin_count[p, v, by, bx]
+    for m in range(n):
+        k = r.bin_list[p, v, by, bx, m]
+        rc = r.rect[p, v, k]
+        kind, capped = model.prim_table[k, K_KIND], model.prim_table[k, K_CAPPED]
+        for i in range(ti.max(rc[0], y0), ti.min(rc[1], y1) + 1):
+            R = row_coeffs(r, p, v, k, (ti.f32(i) - cy) * ify)  # = ray_y, hoisted
+            row = tile + i * W
+            for j in range(ti.max(rc[2], x0), ti.min(rc[3], x1) + 1):
+                s, surf = hit_at(kind, capped, R, (ti.f32(j) - cx) * ifx, near)  # = ray_x
+                if s < r.depth[row + j]:
+                    r.depth[row + j] = s
+                    r.prim_id[row + j] = 3 * k + surf
+    return n
+
+
+@ti.func
+def shade_bin(views: ti.template(), r: ti.template(), p, v, by, bx, normals: ti.template()):
+    """:func:`shade_pixel` over one bin (``normals``: as there)."""
+    V, H, W = r.dims[1], r.dims[2], r.dims[3]
+    y0, y1, x0, x1 = bin_bounds(r, by, bx)
+    tile = pixel(V, H, W, p, v, 0, 0)
+    for i in range(y0, y1 + 1):
+        for j in range(x0, x1 + 1):
+            shade_pixel(views, r, p, v, i, j, tile + i * W + j, normals)
+
+
+@ti.func
+def cast_bins_loop(model: ti.template(), views: ti.template(), r: ti.template(), near):
+    """CPU schedule of the culled cast: one task per 8x8 bin, cast (:func:`cast_bin`) then
+    shaded while hot. Per pixel the primitives are still met in ascending order with the same
+    arithmetic, so the result is bit-identical to ``cast_loop`` + ``shade_loop``."""
+    for p, v, by, bx in ti.ndrange(r.dims[0], r.dims[1], r.bin_count.shape[2], r.bin_count.shape[3]):
+        if cast_bin(model, views, r, near, p, v, by, bx) > 0:
+            shade_bin(views, r, p, v, by, bx, True)
+
+
+@ti.func
+def shade_pixel(views: ti.template(), r: ti.template(), p, v, i, j, q, normals: ti.template()):
     """Hit -> primitive id, world normal and depth along the ray of atlas pixel (p, v, i, j) at
-    flat index q (one code path for either cast)."""
+    flat index q (one code path for either cast). Without ``normals`` (a compile-time switch) the
+    normal is left unwritten: for tiles whose only reader never looks at it."""
     hit = r.prim_id[q]
     if hit >= 0:
         k, surf = hit // 3, hit % 3
         dx, dy = ray_x(views, v, j), ray_y(views, v, i)
         s = r.depth[q]
-        n_cam = surface_normal(r, p, v, k, surf, dx, dy, s)
-        M = views.view_from_world[v]
-        r.normal[q] = ti.Vector([
-            M[0, 0] * n_cam[0] + M[1, 0] * n_cam[1] + M[2, 0] * n_cam[2],
-            M[0, 1] * n_cam[0] + M[1, 1] * n_cam[1] + M[2, 1] * n_cam[2],
-            M[0, 2] * n_cam[0] + M[1, 2] * n_cam[1] + M[2, 2] * n_cam[2]], ti.f32)
+        if ti.static(normals):
+            n_cam = surface_normal(r, p, v, k, surf, dx, dy, s)
+            M = views.view_from_world[v]
+            r.normal[q] = ti.Vector([
+                M[0, 0] * n_cam[0] + M[1, 0] * n_cam[1] + M[2, 0] * n_cam[2],
+                M[0, 1] * n_cam[0] + M[1, 1] * n_cam[1] + M[2, 1] * n_cam[2],
+                M[0, 2] * n_cam[0] + M[1, 2] * n_cam[1] + M[2, 2] * n_cam[2]], ti.f32)
         r.depth[q] = s * ti.sqrt(dx * dx + dy * dy + 1.0)
         r.prim_id[q] = k
 
@@ -355,7 +379,7 @@ def shade_loop(views: ti.template(), r: ti.template()):
             y0, x0 = by * BIN, bx * BIN
             for i in range(y0, ti.min(y0 + BIN, H)):
                 for j in range(x0, ti.min(x0 + BIN, W)):
-                    shade_pixel(views, r, p, v, i, j, pixel(V, H, W, p, v, i, j))
+                    shade_pixel(views, r, p, v, i, j, pixel(V, H, W, p, v, i, j), True)
 
 
 @ti.func

@@ -39,8 +39,10 @@ OUTSIDE_DISTANCE = 1e6
 _FAR = 1e12  # the envelope's bounds at +-infinity
 _COLUMN_BLOCK = 32  # columns per task of the column pass
 # per view: crop x0, y0, x1, y1, cap, pixel step, sample origin x, y, weight, tile/frame scale, the
-# tile camera's render.view_intrinsics (columns 10-15) and the view's kind (KIND_RGB / KIND_DEPTH)
-_NUM_PARAMS = 17
+# tile camera's render.view_intrinsics (columns 10-15), the view's kind (KIND_RGB / KIND_DEPTH) and
+# whether its objective reads distances (1) or not (0: a depth view without the edge term, whose
+# distance tiles are left at the clamp and whose edge map is not read)
+_NUM_PARAMS = 18
 
 
 def stack_maps(maps: Sequence[np.ndarray], shape: tuple[int, int]) -> np.ndarray:
@@ -90,6 +92,8 @@ def _columns_loop(sc: ti.template(), edges: ti.template(), params: ti.template()
     for v, b in ti.ndrange(V, (Wmax + _COLUMN_BLOCK - 1) // _COLUMN_BLOCK):
         cx0, cy0, cx1, cy1 = _rect(params, v)
         xa, xb = ti.max(cx0, b * _COLUMN_BLOCK), ti.min(cx1, (b + 1) * _COLUMN_BLOCK)
+        if params[v, 17] == 0.0:
+            xb = xa
         cap = ti.cast(params[v, 4], ti.i32)
         for y in range(cy0, cy1):  # nearest edge at or above
             for x in range(xa, xb):
@@ -200,8 +204,9 @@ def _tiles_loop(sc: ti.template(), obs: ti.template(), skin: ti.template(), dept
         sy = step * ti.cast(i, ti.f32) + params[v, 7]
         y0 = ti.cast(ti.floor(sy), ti.i32)
         fy = sy - ti.cast(y0, ti.f32)
-        in0 = y0 >= cy0 and y0 < cy1
-        in1 = y0 + 1 >= cy0 and y0 + 1 < cy1
+        need = params[v, 17] != 0.0
+        in0 = need and y0 >= cy0 and y0 < cy1
+        in1 = need and y0 + 1 >= cy0 and y0 + 1 < cy1
         cap = ti.cast(params[v, 4], ti.i32)
         if in0:
             _row(sc, v, i, 0, y0, cx0, cx1, cap)
@@ -284,6 +289,9 @@ class TileSampler:
         self.scratch = SamplerScratch.allocate(self.V, self.S, self.Hmax, self.Wmax)
         self._no_depth = None  # a device zero depth map for multiframes without depth (made once)
         self._views = None  # the renderer's camera list as this sampler last set it
+        # A depth view's D reads no distance unless it keeps the edge term: its distance pass is
+        # skipped (measured on the one-RGB-D-view tracker, docs/design.md section 7).
+        self.distances_in_depth_views = objective.settings.depth_view_edges > 0
 
     def params(self, boxes: Sequence, view_weight, with_depth=None) -> tuple[np.ndarray, list]:
         """(V, 17) float32 per-view launch parameters from the boxes (x0, y0, size), weights and
@@ -307,7 +315,7 @@ class TileSampler:
             z = cam.zoom(box, self.S)
             out[v] = (*crop_rect(box, cam.width, cam.height, m), m, step, x0 - 0.5 + 0.5 * step,
                       y0 - 0.5 + 0.5 * step, w[v], self.S / size, *view_intrinsics(z),
-                      KIND_DEPTH if kinds[v] else KIND_RGB)
+                      KIND_DEPTH if kinds[v] else KIND_RGB, float(not kinds[v] or self.distances_in_depth_views))
             zoomed.append(z)
         return out, zoomed
 

@@ -29,14 +29,16 @@ def _scene(model, rig, pose, rng):
     return obs, z
 
 
-def test_depth_tiles_match_reference(arch, model):
+@pytest.mark.parametrize("depth_view_edges", [0.0, 1.0])
+def test_depth_tiles_match_reference(arch, model, depth_view_edges):
     """Nearest-sample depth tiles, the hand-with-depth sums and view kinds, boxes inside and off
-    the image; the colour view's tile stays 0 and its kind RGB."""
+    the image; the colour view's tile stays 0 and its kind RGB. The depth view's distance tile
+    is the reference's where its D keeps the edge term, else all at the clamp (not computed)."""
     rng = np.random.default_rng(3)
     rig = CameraRig.ring(2, width=96, height=72)
     tile = 20
     r = TileRenderer(model, 1, 2, tile)
-    obj = Objective(r, ObjectiveSettings())
+    obj = Objective(r, ObjectiveSettings(depth_view_edges=depth_view_edges))
     sampler = TileSampler(obj, list(rig))
     for pose in sample_poses(rng, 2):
         obs, z = _scene(model, rig, pose, rng)
@@ -55,8 +57,15 @@ def test_depth_tiles_match_reference(arch, model):
             assert list(stats[:, V_KIND]) == [KIND_RGB, KIND_DEPTH]
             assert stats[1, V_HAND_DEPTH] == ((skin[1] > 0.5) & (got[1] > 0)).sum()
             assert stats[0, V_HAND_DEPTH] == 0
-            s_ref, _ = tiles_ref(obs[1].skin, obs[1].edges, boxes[1], tile, 5.0)
+            s_ref, d_ref = tiles_ref(obs[1].skin, obs[1].edges, boxes[1], tile, 5.0)
             assert (skin[1] != s_ref).sum() <= 1
+            dist = obj.observation_tiles()[1]
+            if depth_view_edges > 0:
+                np.testing.assert_allclose(dist[1], d_ref, atol=1e-3)
+            else:
+                assert np.all(dist[1] == 5.0)
+            _, d0_ref = tiles_ref(obs[0].skin, obs[0].edges, boxes[0], tile, 5.0)
+            np.testing.assert_allclose(dist[0], d0_ref, atol=1e-3)  # a colour view's always
             if shift == 0:
                 assert stats[1, V_HAND_DEPTH] > 20  # the hand was in the tile, with depth
 

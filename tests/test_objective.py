@@ -7,6 +7,7 @@ from taichand.camera import CameraRig
 from taichand.cues import (Observation, add_disc_noise, distance_transform, make_tiles, observe,
                            roi_box, skin_map)
 from taichand.objective import Objective, ObjectiveSettings
+from taichand.buffers import S_DBOTH, S_DSUM, S_DVALID, S_RE, S_RS, S_XOR
 from taichand.render import TileRenderer
 from taichand.synth import SceneRenderer
 
@@ -205,25 +206,36 @@ def test_tiles_from_box_distances_match_full_frame(cpu, model):
 
 
 @pytest.mark.parametrize("schedule", ["bins", "pixels"])
-def test_fused_evaluation_matches_kernel_by_kernel(arch, model, schedule):
+@pytest.mark.parametrize("with_depth", [False, True])
+def test_fused_evaluation_matches_kernel_by_kernel(arch, model, schedule, with_depth):
     """evaluate() is one launch of the same loops as FK, set-up, cast, reduce and score launched
-    one by one: identical pixel counts; the chamfer sums and E may differ only in the order of
-    the per-bin atomic float additions."""
+    one by one: identical pixel counts; the chamfer and depth sums and E may differ only in the
+    order of the per-bin atomic float additions. ``with_depth``: view 1 is a depth view, which
+    the CPU's bins schedule reduces inside the cast (objective.cast_reduce_bins_loop)."""
     rng = np.random.default_rng(21)
     true = sample_poses(rng, 1)[0]
     rig = CameraRig.ring(2, width=160, height=120)
     _, tiles = build(model, rig, true, 5, 24)
     r = TileRenderer(model, 5, 2, 24)
     r.set_views(tiles.cameras)
+    depth = None
+    if with_depth:  # the true pose's own depth, 10 mm off, as the observation of view 1
+        r.set_poses(np.repeat(true[None], 5, axis=0))
+        r.render()
+        z = r.to_numpy().depth[0, 1]
+        depth = np.stack([np.full_like(z, np.nan), np.where(np.isfinite(z), z + 10.0, 0.0)])
     fused = Objective(r, ObjectiveSettings(part_sums=True))
-    fused.set_observation(tiles.skin, tiles.dist)
+    fused.set_observation(tiles.skin, tiles.dist, depth=depth)
     r.set_poses(sample_poses(rng, 5, centre=true, sigma_scale=1.5))
     fused.evaluate(schedule=schedule)
     E1, s1, p1 = fused.scores(), fused.result.sums.to_numpy(), fused.result.part_sums.to_numpy()
     fused.E.fill(0.0)  # the kernel-by-kernel path must write E itself
     fused.evaluate_steps(schedule=schedule)
     s2, p2 = fused.result.sums.to_numpy(), fused.result.part_sums.to_numpy()
-    assert np.array_equal(s1[..., :3], s2[..., :3]) and np.array_equal(p1[..., :3], p2[..., :3])
-    assert np.allclose(s1[..., 3], s2[..., 3], rtol=1e-6) and np.allclose(p1[..., 3], p2[..., 3], rtol=1e-6, atol=1e-5)
+    counts = [S_RS, S_XOR, S_RE, S_DBOTH, S_DVALID]
+    assert np.array_equal(s1[..., counts], s2[..., counts]) and np.array_equal(p1[..., counts], p2[..., counts])
+    assert np.allclose(s1, s2, rtol=1e-6, atol=1e-3) and np.allclose(p1, p2, rtol=1e-6, atol=1e-3)
     assert np.allclose(E1, fused.scores(), rtol=1e-6)
     assert np.isfinite(E1).all() and np.ptp(E1) > 0
+    if with_depth:
+        assert s1[:, 1, S_DVALID].min() > 30 and s1[:, 1, S_DSUM].max() > 0  # depth compared in view 1
