@@ -171,25 +171,34 @@ class DepthSettings:
 
 
 def hand_mask(skin: np.ndarray, depth: np.ndarray, z_range, camera: Camera | None = None, wrist=None,
-              axis=None, forearm_margin_mm: float = 0.0) -> np.ndarray:
+              axis=None, forearm_margin_mm: float = 0.0, region=None) -> np.ndarray:
     """A depth view's hand mask o_m (H, W) uint8 0/1: skin whose depth is missing or within
     ``z_range`` = (z_min, z_max) mm, less the forearm: skin whose back-projected point lies more than
     ``forearm_margin_mm`` behind the plane through ``wrist`` (3,) world mm with normal ``axis`` (3,)
-    (wrist -> fingers), when both are given with the ideal-pinhole ``camera``."""
+    (wrist -> fingers), when both are given with the ideal-pinhole ``camera``. ``region`` (x0, y0,
+    x1, y1) frame pixels: the mask is computed there only and is 0 elsewhere (for a caller that
+    reads nothing outside it: the tracker cuts its tiles from the ROI)."""
+    H, W = np.shape(skin)
+    x0, y0, x1, y1 = (0, 0, W, H) if region is None else (int(c) for c in region)
+    out = np.zeros((H, W), np.uint8)
+    if x1 <= x0 or y1 <= y0:
+        return out
+    s, d = skin[y0:y1, x0:x1], depth[y0:y1, x0:x1]
     z0, z1 = z_range
-    valid = depth > 0
-    keep = (skin > 0) & (~valid | ((depth >= z0) & (depth <= z1)))
+    valid = d > 0
+    keep = (s > 0) & (~valid | ((d >= z0) & (d <= z1)))
     if wrist is not None and axis is not None and camera is not None and forearm_margin_mm > 0:
         ys, xs = np.nonzero(keep & valid)
         if len(xs):
-            z = depth[ys, xs].astype(np.float64)
+            z = d[ys, xs].astype(np.float64)
             K = camera.K
-            pts = np.stack([(xs - K[0, 2]) / K[0, 0] * z, (ys - K[1, 2]) / K[1, 1] * z, z], axis=1)
+            pts = np.stack([(xs + x0 - K[0, 2]) / K[0, 0] * z, (ys + y0 - K[1, 2]) / K[1, 1] * z, z], axis=1)
             w_cam = camera.R @ np.asarray(wrist, np.float64) + camera.t
             a_cam = camera.R @ np.asarray(axis, np.float64)
             behind = (pts - w_cam) @ a_cam < -forearm_margin_mm
             keep[ys[behind], xs[behind]] = False
-    return keep.astype(np.uint8)
+    out[y0:y1, x0:x1] = keep
+    return out
 
 
 def depth_of_blob(depth: np.ndarray, blob: np.ndarray) -> float | None:

@@ -18,7 +18,7 @@ import numpy as np
 from . import pose as P
 from .camera import Camera, CameraRig
 from .cues import (DepthSettings, EdgeSettings, Observation, SkinSettings, Tiles, Undistorter, box_from_mask, depth_of_blob,
-                   hand_mask, observe, roi_boxes, tile_boxes)
+                   crop_rect, hand_mask, observe, roi_boxes, tile_boxes)
 from .hand import HandModel
 from .objective import Objective, ObjectiveSettings
 from .pso import PSOSettings, Swarm
@@ -376,8 +376,8 @@ class Tracker:
             status = TRACKING
         t0 = time.perf_counter()
         predicted, boxes, points = self._tracking_roi()
-        maps = (self._skin_maps(observations, shape, self._tracking_bands(points), self._keypoints), edges, depth,
-                with_depth)
+        maps = (self._skin_maps(observations, shape, self._tracking_bands(points), self._keypoints, boxes), edges,
+                depth, with_depth)
         timings["roi"] += time.perf_counter() - t0
         pose, score, history, boxes, weights = self._optimize(self.engine, self.pose, maps, frame, timings,
                                                               self.settings.generations, np.asarray(self.settings.sigma),
@@ -434,6 +434,9 @@ class Tracker:
         with_depth = np.array([o.depth is not None for o in observations])
         if not with_depth.any():
             return None, None
+        z = observations[0].depth
+        if len(observations) == 1 and z.shape == shape and z.dtype == np.float32:
+            return z[None], with_depth  # one camera: its map as it is, not a copy
         out = np.zeros((len(observations),) + shape, np.float32)
         for v, o in enumerate(observations):
             if o.depth is not None:
@@ -451,9 +454,11 @@ class Tracker:
             out.append((float(z.min()) - m, float(z.max()) + m))
         return out
 
-    def _skin_maps(self, observations, shape, bands, keypoints=None):
+    def _skin_maps(self, observations, shape, bands, keypoints=None, boxes=None):
         """The stacked skin maps, each depth view's cut to its hand mask (skin in the depth band,
-        less the forearm behind the estimated wrist when ``keypoints`` (21, 3) are known)."""
+        less the forearm behind the estimated wrist when ``keypoints`` (21, 3) are known);
+        ``boxes`` (the ROI boxes the tiles are cut from, None entries for a whole image): the
+        masks are computed within them only (the bilinear samples reach one pixel beyond)."""
         maps = []
         fm = self.settings.depth.forearm_margin_mm
         wrist = axis = None
@@ -461,11 +466,13 @@ class Tracker:
             wrist = keypoints[0]
             a = keypoints[9] - keypoints[0]  # wrist -> middle finger base: the palm's long axis
             axis = a / max(np.linalg.norm(a), 1e-9)
-        for o, cam, band in zip(observations, self.ideal, bands):
+        for v, (o, cam, band) in enumerate(zip(observations, self.ideal, bands)):
             if o.depth is None or band is None:
                 maps.append(o.skin)
             else:
-                maps.append(hand_mask(o.skin, o.depth, band, cam, wrist, axis, fm))
+                box = None if boxes is None else boxes[v]
+                region = None if box is None else crop_rect(box, cam.width, cam.height, 2)
+                maps.append(hand_mask(o.skin, o.depth, band, cam, wrist, axis, fm, region))
         return stack_maps(maps, shape)
 
     def _optimize(self, engine: _Engine, centre, maps, frame, timings, generations, sigma, boxes, salt=0,

@@ -167,6 +167,13 @@ def test_hand_mask_band_holes_and_forearm():
     x_mm = (np.arange(40) - cam.K[0, 2]) / cam.K[0, 0] * z
     np.testing.assert_array_equal(m[0], (x_mm >= -20.0).astype(np.uint8))
     assert 0 < m.sum() < m.size
+    # Within a region only (the tracker's ROI): the same mask there, the forearm cut included
+    # (pixel coordinates keep their frame origin), and 0 outside.
+    r = hand_mask(skin, np.full((30, 40), z, np.float32), (500.0, 700.0), cam, wrist, axis, forearm_margin_mm=20.0,
+                  region=(6, 3, 31, 25))
+    np.testing.assert_array_equal(r[3:25, 6:31], m[3:25, 6:31])
+    assert r.sum() == r[3:25, 6:31].sum() and 0 < r.sum() < m.sum()
+    assert hand_mask(skin, depth, (500.0, 700.0), region=(10, 10, 10, 20)).sum() == 0  # an empty region
 
 
 def test_depth_sensor_model():
