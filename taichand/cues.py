@@ -171,16 +171,20 @@ class DepthSettings:
 
 
 def hand_mask(skin: np.ndarray, depth: np.ndarray, z_range, camera: Camera | None = None, wrist=None,
-              axis=None, forearm_margin_mm: float = 0.0, region=None) -> np.ndarray:
+              axis=None, forearm_margin_mm: float = 0.0, region=None, out: np.ndarray | None = None) -> np.ndarray:
     """A depth view's hand mask o_m (H, W) uint8 0/1: skin whose depth is missing or within
     ``z_range`` = (z_min, z_max) mm, less the forearm: skin whose back-projected point lies more than
     ``forearm_margin_mm`` behind the plane through ``wrist`` (3,) world mm with normal ``axis`` (3,)
     (wrist -> fingers), when both are given with the ideal-pinhole ``camera``. ``region`` (x0, y0,
     x1, y1) frame pixels: the mask is computed there only and is 0 elsewhere (for a caller that
-    reads nothing outside it: the tracker cuts its tiles from the ROI)."""
+    reads nothing outside it: the tracker cuts its tiles from the ROI). ``out``: an (H, W) uint8
+    array of zeros to write the mask into (returned), instead of a new one."""
     H, W = np.shape(skin)
     x0, y0, x1, y1 = (0, 0, W, H) if region is None else (int(c) for c in region)
-    out = np.zeros((H, W), np.uint8)
+    if out is None:
+        out = np.zeros((H, W), np.uint8)
+    elif out.shape != (H, W) or out.dtype != np.uint8:
+        raise ValueError(f"out must be a uint8 array of shape {(H, W)}, got {out.dtype} {out.shape}")
     if x1 <= x0 or y1 <= y0:
         return out
     s, d = skin[y0:y1, x0:x1], depth[y0:y1, x0:x1]

@@ -459,7 +459,7 @@ class Tracker:
         less the forearm behind the estimated wrist when ``keypoints`` (21, 3) are known);
         ``boxes`` (the ROI boxes the tiles are cut from, None entries for a whole image): the
         masks are computed within them only (the bilinear samples reach one pixel beyond)."""
-        maps = []
+        maps = np.zeros((len(observations),) + tuple(shape), np.uint8)  # written in place: no full-frame copies
         fm = self.settings.depth.forearm_margin_mm
         wrist = axis = None
         if keypoints is not None:
@@ -467,13 +467,14 @@ class Tracker:
             a = keypoints[9] - keypoints[0]  # wrist -> middle finger base: the palm's long axis
             axis = a / max(np.linalg.norm(a), 1e-9)
         for v, (o, cam, band) in enumerate(zip(observations, self.ideal, bands)):
+            h, w = o.skin.shape
             if o.depth is None or band is None:
-                maps.append(o.skin)
+                np.not_equal(o.skin, 0, out=maps[v, :h, :w], casting="unsafe")
             else:
                 box = None if boxes is None else boxes[v]
                 region = None if box is None else crop_rect(box, cam.width, cam.height, 2)
-                maps.append(hand_mask(o.skin, o.depth, band, cam, wrist, axis, fm, region))
-        return stack_maps(maps, shape)
+                hand_mask(o.skin, o.depth, band, cam, wrist, axis, fm, region, out=maps[v, :h, :w])
+        return maps
 
     def _optimize(self, engine: _Engine, centre, maps, frame, timings, generations, sigma, boxes, salt=0,
                   spread_centre=None):

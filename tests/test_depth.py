@@ -174,6 +174,13 @@ def test_hand_mask_band_holes_and_forearm():
     np.testing.assert_array_equal(r[3:25, 6:31], m[3:25, 6:31])
     assert r.sum() == r[3:25, 6:31].sum() and 0 < r.sum() < m.sum()
     assert hand_mask(skin, depth, (500.0, 700.0), region=(10, 10, 10, 20)).sum() == 0  # an empty region
+    stacked = np.zeros((2, 30, 40), np.uint8)  # written in place into a view, as the tracker does
+    hand_mask(skin, np.full((30, 40), z, np.float32), (500.0, 700.0), cam, wrist, axis, forearm_margin_mm=20.0,
+              region=(6, 3, 31, 25), out=stacked[1])
+    np.testing.assert_array_equal(stacked[1], r)
+    assert stacked[0].sum() == 0
+    with pytest.raises(ValueError, match="out must be"):
+        hand_mask(skin, depth, (500.0, 700.0), out=np.zeros((30, 40), np.float32))
 
 
 def test_depth_sensor_model():
