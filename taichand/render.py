@@ -72,6 +72,37 @@ def view_intrinsics(camera: Camera) -> tuple[float, float, float, float, float, 
 
 # ---------------------------------------------------------------------- per-primitive set-up
 @ti.func
+def rigid_product(A, B, b_rigid: ti.template()):
+    """``A @ B`` for a rigid ``A`` (last row 0 0 0 1) and a 4x4 ``B``, rigid too with
+    ``b_rigid``: the products with the known zeros and ones are left out, and since the terms
+    kept are summed in the same order the result is bit for bit the full product's (up to the
+    sign of a zero: -0 + 0 is +0)."""
+    out = ti.Matrix.zero(ti.f32, 4, 4)
+    for i, j in ti.static(ti.ndrange(3, 4)):
+        if ti.static(b_rigid):
+            out[i, j] = A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j]
+            if ti.static(j == 3):
+                out[i, j] += A[i, 3]
+        else:
+            out[i, j] = A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j] + A[i, 3] * B[3, j]
+    for j in ti.static(range(4)):
+        out[3, j] = B[3, j]
+    return out
+
+
+@ti.func
+def times_rigid(A, R):
+    """``A @ R`` for a 4x4 ``A`` and a rigid ``R`` (last row 0 0 0 1), bit for bit the full
+    product's up to the sign of a zero."""
+    out = ti.Matrix.zero(ti.f32, 4, 4)
+    for i, j in ti.static(ti.ndrange(4, 4)):
+        out[i, j] = A[i, 0] * R[0, j] + A[i, 1] * R[1, j] + A[i, 2] * R[2, j]
+        if ti.static(j == 3):
+            out[i, j] += A[i, 3]
+    return out
+
+
+@ti.func
 def quadric_form(M, q2):
     """``M^T diag(1, 1, q2, -1) M`` written out (a diagonal middle factor: far less code for
     Taichi to compile than two general 4x4 products)."""
@@ -115,8 +146,10 @@ def setup_loops(model: ti.template(), joints: ti.template(), views: ti.template(
     P, V, H, W = r.dims[0], r.dims[1], r.dims[2], r.dims[3]
     for p, v, k in ti.ndrange(P, V, K_PRIM):
         s = p % model.prim_shape.shape[0]
-        G = views.view_from_world[v] @ joints[p, model.prim_table[k, K_JOINT]]
-        Tinv = model.prim_shape[s, k, 1] @ rigid_inverse(G)
+        # G and its inverse are rigid: products that skip the known zeros and ones (the set-up
+        # is a fifth of a generation on the CPU), the full ones' values bit for bit.
+        G = rigid_product(views.view_from_world[v], joints[p, model.prim_table[k, K_JOINT]], True)
+        Tinv = times_rigid(model.prim_shape[s, k, 1], rigid_inverse(G))
         cylinder = model.prim_table[k, K_KIND] == CYLINDER
         r.quadric[p, v, k] = quadric_form(Tinv, 0.0 if cylinder else 1.0)
         r.zw_rows[p, v, k] = ti.Vector([Tinv[2, 0], Tinv[2, 1], Tinv[2, 2], Tinv[2, 3],
@@ -124,7 +157,7 @@ def setup_loops(model: ti.template(), joints: ti.template(), views: ti.template(
         # Screen box: exact for an ellipsoid, from its dual quadric; a frustum is the convex hull
         # of its two end discs (flat ellipsoids: the unit frame's z column zeroed, moved to z = end),
         # so its box is the union of theirs. One loop, so the box code is compiled once.
-        Tcam = G @ model.prim_shape[s, k, 0]
+        Tcam = rigid_product(G, model.prim_shape[s, k, 0], False)
         box = ti.Vector([INF, -INF, INF, -INF], ti.f32)
         n_ends = 2 if cylinder else 1
         n_front, n_behind = 0, 0

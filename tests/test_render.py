@@ -241,3 +241,45 @@ def test_default_schedule_follows_taichis_own_arch(arch, monkeypatch):
 
     monkeypatch.setattr(backend, "_current", None)
     assert default_schedule() == ("bins" if arch == "cpu" else "pixels")
+
+
+@pytest.mark.parametrize("b_rigid", [True, False])
+def test_rigid_products_equal_full_products_bit_for_bit(arch, b_rigid):
+    """The set-up's products that skip a rigid factor's known zeros and ones (render.rigid_product,
+    render.times_rigid) give the full 4x4 products' values bit for bit (up to a zero's sign), on
+    random rigid and projective factors."""
+    import taichi as ti
+
+    from taichand.render import rigid_product, times_rigid
+
+    rng = np.random.default_rng(4)
+    n = 64
+
+    def rigid(k):
+        q, _ = np.linalg.qr(rng.normal(size=(k, 3, 3)))
+        m = np.zeros((k, 4, 4), np.float32)
+        m[:, :3, :3], m[:, :3, 3], m[:, 3, 3] = q, rng.normal(0, 100, (k, 3)), 1.0
+        return m
+
+    A = rigid(n)
+    B = rigid(n) if b_rigid else rng.normal(size=(n, 4, 4)).astype(np.float32)
+    mats = ti.types.ndarray(dtype=ti.math.mat4, ndim=1)
+
+    @ti.kernel
+    def products(a: mats, b: mats, fast: mats, full: mats, fast_r: mats, full_r: mats):
+        for i in range(a.shape[0]):
+            fast[i] = rigid_product(a[i], b[i], b_rigid)
+            full[i] = a[i] @ b[i]
+            fast_r[i] = times_rigid(b[i], a[i])
+            full_r[i] = b[i] @ a[i]
+
+    arrays = [ti.ndarray(ti.math.mat4, (n,)) for _ in range(6)]
+    arrays[0].from_numpy(A)
+    arrays[1].from_numpy(B)
+    products(*arrays)
+    fast, full, fast_r, full_r = (a.to_numpy() for a in arrays[2:])
+    for got, want in ((fast, full), (fast_r, full_r)):
+        assert np.array_equal(got, want)  # equal values; bits too, but a zero's sign may differ
+        nonzero = want != 0
+        assert np.array_equal(got[nonzero].view(np.uint32), want[nonzero].view(np.uint32))
+    np.testing.assert_allclose(full, A @ B, rtol=1e-5, atol=1e-3)  # and both are the product
