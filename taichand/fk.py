@@ -45,20 +45,61 @@ def rigid_inverse(M):
 
 
 @ti.func
+def rigid_product(A, B, b_rigid: ti.template()):
+    """``A @ B`` for a rigid ``A`` (last row 0 0 0 1) and a 4x4 ``B``, rigid too with
+    ``b_rigid``: the products with the known zeros and ones are left out, and since the terms
+    kept are summed in the same order the result is bit for bit the full product's (up to the
+    sign of a zero: -0 + 0 is +0)."""
+    out = ti.Matrix.zero(ti.f32, 4, 4)
+    for i, j in ti.static(ti.ndrange(3, 4)):
+        if ti.static(b_rigid):
+            out[i, j] = A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j]
+            if ti.static(j == 3):
+                out[i, j] += A[i, 3]
+        else:
+            out[i, j] = A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j] + A[i, 3] * B[3, j]
+    for j in ti.static(range(4)):
+        out[3, j] = B[3, j]
+    return out
+
+
+@ti.func
+def times_rigid(A, R):
+    """``A @ R`` for a 4x4 ``A`` and a rigid ``R`` (last row 0 0 0 1), bit for bit the full
+    product's up to the sign of a zero."""
+    out = ti.Matrix.zero(ti.f32, 4, 4)
+    for i, j in ti.static(ti.ndrange(4, 4)):
+        out[i, j] = A[i, 0] * R[0, j] + A[i, 1] * R[1, j] + A[i, 2] * R[2, j]
+        if ti.static(j == 3):
+            out[i, j] += A[i, 3]
+    return out
+
+
+@ti.func
 def joint_local(joint_table: ti.template(), joint_fixed: ti.template(), poses: ti.template(), p, j, shape):
     """F_j . Rz(abduction) . Rx(-flexion) of joint j for pose p (fixed frames of shape ``shape``)."""
     M = joint_fixed[shape, j]
     ia = joint_table[j, J_ABDUCTION]
     if ia >= 0:
         a = poses[p, ia]
-        c, s = ti.cos(a), ti.sin(a)
-        M = M @ ti.Matrix([[c, -s, 0.0, 0.0], [s, c, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]], ti.f32)
+        M = turn_columns(M, 0, 1, ti.cos(a), ti.sin(a))  # M . Rz(a)
     iff = joint_table[j, J_FLEXION]
     if iff >= 0:
         b = -poses[p, iff]
-        c, s = ti.cos(b), ti.sin(b)
-        M = M @ ti.Matrix([[1.0, 0.0, 0.0, 0.0], [0.0, c, -s, 0.0], [0.0, s, c, 0.0], [0.0, 0.0, 0.0, 1.0]], ti.f32)
+        M = turn_columns(M, 1, 2, ti.cos(b), ti.sin(b))  # M . Rx(b)
     return M
+
+
+@ti.func
+def turn_columns(M, u: ti.template(), w: ti.template(), c, s):
+    """``M . R`` for the rotation R by (c, s) in the plane of axes u, w (u -> w): only columns u
+    and w change, each as the full 4x4 product computes it (the same sums, less the terms
+    multiplied by zero)."""
+    out = M
+    for i in ti.static(range(4)):
+        out[i, u] = M[i, u] * c + M[i, w] * s
+        out[i, w] = M[i, u] * (-s) + M[i, w] * c
+    return out
 
 
 @ti.func
@@ -77,7 +118,8 @@ def joints_loop(joint_table: ti.template(), joint_fixed: ti.template(), poses: t
         joints[p, 0] = root
         # Parents precede children in the table, so one pass in order suffices.
         for j in range(1, NUM_JOINTS):
-            joints[p, j] = joints[p, joint_table[j, J_PARENT]] @ joint_local(joint_table, joint_fixed, poses, p, j, shape)
+            joints[p, j] = rigid_product(joints[p, joint_table[j, J_PARENT]],
+                                         joint_local(joint_table, joint_fixed, poses, p, j, shape), True)
 
 
 @ti.kernel

@@ -33,7 +33,7 @@ from .buffers import (BIN, F32_1D, F32_2D, I32_1D, I32_2D, I32_4D, I32_5D, IVEC4
                       ViewBuffers, pixel)
 from .backend import runs_on_cpu
 from .camera import Camera
-from .fk import BatchedKinematics, joints_loop, rigid_inverse
+from .fk import BatchedKinematics, joints_loop, rigid_inverse, rigid_product, times_rigid
 from .hand import CYLINDER, NUM_PRIMITIVES, HandModel
 
 K_PRIM = NUM_PRIMITIVES
@@ -71,37 +71,6 @@ def view_intrinsics(camera: Camera) -> tuple[float, float, float, float, float, 
 
 
 # ---------------------------------------------------------------------- per-primitive set-up
-@ti.func
-def rigid_product(A, B, b_rigid: ti.template()):
-    """``A @ B`` for a rigid ``A`` (last row 0 0 0 1) and a 4x4 ``B``, rigid too with
-    ``b_rigid``: the products with the known zeros and ones are left out, and since the terms
-    kept are summed in the same order the result is bit for bit the full product's (up to the
-    sign of a zero: -0 + 0 is +0)."""
-    out = ti.Matrix.zero(ti.f32, 4, 4)
-    for i, j in ti.static(ti.ndrange(3, 4)):
-        if ti.static(b_rigid):
-            out[i, j] = A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j]
-            if ti.static(j == 3):
-                out[i, j] += A[i, 3]
-        else:
-            out[i, j] = A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j] + A[i, 3] * B[3, j]
-    for j in ti.static(range(4)):
-        out[3, j] = B[3, j]
-    return out
-
-
-@ti.func
-def times_rigid(A, R):
-    """``A @ R`` for a 4x4 ``A`` and a rigid ``R`` (last row 0 0 0 1), bit for bit the full
-    product's up to the sign of a zero."""
-    out = ti.Matrix.zero(ti.f32, 4, 4)
-    for i, j in ti.static(ti.ndrange(4, 4)):
-        out[i, j] = A[i, 0] * R[0, j] + A[i, 1] * R[1, j] + A[i, 2] * R[2, j]
-        if ti.static(j == 3):
-            out[i, j] += A[i, 3]
-    return out
-
-
 @ti.func
 def quadric_form(M, q2):
     """``M^T diag(1, 1, q2, -1) M`` written out (a diagonal middle factor: far less code for

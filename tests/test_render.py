@@ -245,12 +245,12 @@ def test_default_schedule_follows_taichis_own_arch(arch, monkeypatch):
 
 @pytest.mark.parametrize("b_rigid", [True, False])
 def test_rigid_products_equal_full_products_bit_for_bit(arch, b_rigid):
-    """The set-up's products that skip a rigid factor's known zeros and ones (render.rigid_product,
-    render.times_rigid) give the full 4x4 products' values bit for bit (up to a zero's sign), on
+    """The set-up's products that skip a rigid factor's known zeros and ones (fk.rigid_product,
+    fk.times_rigid) give the full 4x4 products' values bit for bit (up to a zero's sign), on
     random rigid and projective factors."""
     import taichi as ti
 
-    from taichand.render import rigid_product, times_rigid
+    from taichand.fk import rigid_product, times_rigid
 
     rng = np.random.default_rng(4)
     n = 64
