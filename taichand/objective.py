@@ -332,10 +332,12 @@ def cast_reduce_bins_loop(model: ti.template(), views: ti.template(), r: ti.temp
     """The bins schedule's cast (:func:`taichand.render.cast_bins_loop`) with the reduction of
     :func:`fused_view` views folded in: such a bin is shaded without normals and reduced while
     it is hot, and the later reduction pass skips it. Measured on the one-RGB-D-view tracker
-    (docs/design.md section 7): one pass over those tiles instead of two, and no normals."""
+    (docs/design.md section 7): one pass over those tiles instead of two, and no normals. Their
+    empty bins are not cleared either: nothing reads them (no neighbour test in those views)."""
     for p, v, by, bx in ti.ndrange(r.dims[0], r.dims[1], r.bin_count.shape[2], r.bin_count.shape[3]):
-        if cast_bin(model, views, r, near, p, v, by, bx) > 0:
-            if fused_view(obs, params, v):
+        fused = fused_view(obs, params, v)
+        if cast_bin(model, views, r, near, p, v, by, bx, not fused) > 0:
+            if fused:
                 shade_bin(views, r, p, v, by, bx, False)
                 reduce_bin(model, views, obs, r, scores, params, parts, p, v, by, bx)
             else:
@@ -503,7 +505,8 @@ class Objective:
         """Render and score every pose in ``renderer.kin.poses``; results in ``result.E`` (device).
         ``schedule``: as :meth:`TileRenderer.render` ("bins" for CPUs, "pixels" for GPUs). On the
         CPU's bins schedule the atlas tiles of depth views without the edge term are left without
-        normals (their reduction needs none); :meth:`TileRenderer.render` writes full tiles."""
+        normals and their empty bins uncleared (their reduction reads neither);
+        :meth:`TileRenderer.render` writes full tiles."""
         evaluate_kernel(*self.args(), *self.renderer.resolve(cull, schedule), bool(self.settings.part_sums))
 
     def evaluate_steps(self, cull: bool | None = None, schedule: str | None = None) -> None:

@@ -299,20 +299,23 @@ def bin_bounds(r: ti.template(), by, bx):
 
 
 @ti.func
-def cast_bin(model: ti.template(), views: ti.template(), r: ti.template(), near, p, v, by, bx):
+def cast_bin(model: ti.template(), views: ti.template(), r: ti.template(), near, p, v, by, bx, clear_empty):
     """The bins schedule's cast of one 8x8 bin: cleared, then each listed primitive swept over
     its box within the bin, row coefficients hoisted; leaves ``hit = 3 k + surface`` in prim_id
-    and the ray parameter in depth, like ``cast_loop``. Returns the bin's list length."""
+    and the ray parameter in depth, like ``cast_loop``. Returns the bin's list length. A bin no
+    primitive's box meets is cleared only with ``clear_empty`` (for tiles whose only reader skips
+    empty bins, it is left as it was)."""
     V, H, W = r.dims[1], r.dims[2], r.dims[3]
     y0, y1, x0, x1 = bin_bounds(r, by, bx)
     cx, cy = views.intrinsics[v, 2], views.intrinsics[v, 3]
     ifx, ify = views.intrinsics[v, 4], views.intrinsics[v, 5]
     tile = pixel(V, H, W, p, v, 0, 0)
-    for i in range(y0, y1 + 1):
-        for j in range(x0, x1 + 1):
-            r.prim_id[tile + i * W + j] = -1
-            r.depth[tile + i * W + j] = INF
     n = r.bin_count[p, v, by, bx]
+    if n > 0 or clear_empty:
+        for i in range(y0, y1 + 1):
+            for j in range(x0, x1 + 1):
+                r.prim_id[tile + i * W + j] = -1
+                r.depth[tile + i * W + j] = INF
     for m in range(n):
         k = r.bin_list[p, v, by, bx, m]
         rc = r.rect[p, v, k]
@@ -345,7 +348,7 @@ def cast_bins_loop(model: ti.template(), views: ti.template(), r: ti.template(),
     shaded while hot. Per pixel the primitives are still met in ascending order with the same
     arithmetic, so the result is bit-identical to ``cast_loop`` + ``shade_loop``."""
     for p, v, by, bx in ti.ndrange(r.dims[0], r.dims[1], r.bin_count.shape[2], r.bin_count.shape[3]):
-        if cast_bin(model, views, r, near, p, v, by, bx) > 0:
+        if cast_bin(model, views, r, near, p, v, by, bx, True) > 0:
             shade_bin(views, r, p, v, by, bx, True)
 
 

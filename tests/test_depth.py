@@ -93,6 +93,7 @@ def test_depth_objective_and_recombination_match_reference(arch, model, depth_vi
     poses = sample_poses(rng, P_, centre=true, sigma_scale=1.5)
     r.set_poses(poses)
     obj.evaluate()
+    r.render()  # the full atlas: evaluate() leaves a fused depth view's normals and empty bins unwritten
     buf = r.to_numpy()
     skin, dist = obj.observation_tiles()
     obs_depth = obj.observed_depth_tiles().astype(np.float64)
