@@ -243,9 +243,13 @@ def fused_view(obs: ti.template(), params: ti.template(), v) -> ti.i32:
 
 @ti.func
 def reduce_bin(model: ti.template(), views: ti.template(), obs: ti.template(), r: ti.template(),
-               scores: ti.template(), params: ti.template(), parts: ti.template(), p, v, by, bx):
+               scores: ti.template(), params: ti.template(), parts: ti.template(), p, v, by, bx,
+               from_hits: ti.template()):
     """Adds the sums of one shaded 8 x 8 bin of tile (p, v) to the tile's (and, with ``parts``,
-    its hand parts') sums: one atomic add per sum."""
+    its hand parts') sums: one atomic add per sum. ``from_hits``: the bin is read as the cast
+    leaves it, unshaded (hit = 3 k + surface, the ray parameter), for a view without the edge
+    test; its depth is turned into z with the same operations as shading and then reducing would
+    apply, so the sums are the same bits."""
     V, H, W = r.dims[1], r.dims[2], r.dims[3]
     cos_t, depth_t, d_max = params[O_COS_EDGE], params[O_DEPTH_EDGE], params[O_DEPTH_CLAMP]
     with_depth = obs.view_stats[v, V_KIND] == KIND_DEPTH
@@ -265,19 +269,25 @@ def reduce_bin(model: ti.template(), views: ti.template(), obs: ti.template(), r
         for j in range(x0, ti.min(x0 + BIN, W)):
             q = tile + i * W + j
             k = r.prim_id[q]
+            if ti.static(from_hits):
+                k = k // 3 if k >= 0 else -1
             if k >= 0:
                 o = (v * H + i) * W + j
                 x = ti.Vector.zero(ti.f32, NUM_SUMS)
                 x[S_RS] = 1.0
                 x[S_XOR] = 1.0 - 2.0 * obs.skin[o]
-                if with_edges and is_edge(r, H, W, q, i, j, cos_t, depth_t):
-                    x[S_RE] = 1.0
-                    x[S_CH] = obs.dist[o]
+                if ti.static(not from_hits):
+                    if with_edges and is_edge(r, H, W, q, i, j, cos_t, depth_t):
+                        x[S_RE] = 1.0
+                        x[S_CH] = obs.dist[o]
                 if with_depth:
                     oz = obs.depth[o]
                     if oz > 0.0:
                         dx = (ti.f32(j) - cx) * ifx
-                        rz = r.depth[q] * ti.rsqrt(1.0 + dx * dx + dy * dy)
+                        along = r.depth[q]
+                        if ti.static(from_hits):  # shade_pixel's depth along the ray, from the ray parameter
+                            along = along * ti.sqrt(dx * dx + dy * dy + 1.0)
+                        rz = along * ti.rsqrt(1.0 + dx * dx + dy * dy)
                         x[S_DSUM] = ti.min(ti.abs(oz - rz), d_max)
                         x[S_DBOTH] = obs.skin[o]
                         x[S_DVALID] = 1.0
@@ -321,27 +331,27 @@ def reduce_rest_loop(model: ti.template(), views: ti.template(), obs: ti.templat
         if r.bin_count[p, v, by, bx] > 0:
             if ti.static(skip_fused):
                 if not fused_view(obs, params, v):
-                    reduce_bin(model, views, obs, r, scores, params, parts, p, v, by, bx)
+                    reduce_bin(model, views, obs, r, scores, params, parts, p, v, by, bx, False)
             else:
-                reduce_bin(model, views, obs, r, scores, params, parts, p, v, by, bx)
+                reduce_bin(model, views, obs, r, scores, params, parts, p, v, by, bx, False)
 
 
 @ti.func
 def cast_reduce_bins_loop(model: ti.template(), views: ti.template(), r: ti.template(), obs: ti.template(),
                           scores: ti.template(), params: ti.template(), parts: ti.template(), near):
     """The bins schedule's cast (:func:`taichand.render.cast_bins_loop`) with the reduction of
-    :func:`fused_view` views folded in: such a bin is shaded without normals and reduced while
-    it is hot, and the later reduction pass skips it. Measured on the one-RGB-D-view tracker
-    (docs/design.md section 7): one pass over those tiles instead of two, and no normals. Their
-    empty bins are not cleared either: nothing reads them (no neighbour test in those views)."""
+    :func:`fused_view` views folded in: such a bin is reduced from its unshaded hits while it is
+    hot (no normals, no shading pass), and the later reduction pass skips it; its empty bins are
+    not cleared either (no neighbour test reads them). Those tiles of the atlas are left as the
+    cast writes them, not as an image. Measured on the one-RGB-D-view tracker: docs/design.md
+    section 7."""
     for p, v, by, bx in ti.ndrange(r.dims[0], r.dims[1], r.bin_count.shape[2], r.bin_count.shape[3]):
         fused = fused_view(obs, params, v)
         if cast_bin(model, views, r, near, p, v, by, bx, not fused) > 0:
             if fused:
-                shade_bin(views, r, p, v, by, bx, False)
-                reduce_bin(model, views, obs, r, scores, params, parts, p, v, by, bx)
+                reduce_bin(model, views, obs, r, scores, params, parts, p, v, by, bx, True)
             else:
-                shade_bin(views, r, p, v, by, bx, True)
+                shade_bin(views, r, p, v, by, bx)
 
 
 @ti.func
@@ -504,9 +514,9 @@ class Objective:
     def evaluate(self, cull: bool | None = None, schedule: str | None = None) -> None:
         """Render and score every pose in ``renderer.kin.poses``; results in ``result.E`` (device).
         ``schedule``: as :meth:`TileRenderer.render` ("bins" for CPUs, "pixels" for GPUs). On the
-        CPU's bins schedule the atlas tiles of depth views without the edge term are left without
-        normals and their empty bins uncleared (their reduction reads neither);
-        :meth:`TileRenderer.render` writes full tiles."""
+        CPU's bins schedule the atlas tiles of depth views without the edge term are left as the
+        cast writes them (hits, not shaded; empty bins not cleared): their reduction reads them
+        so. :meth:`TileRenderer.render` writes full tiles."""
         evaluate_kernel(*self.args(), *self.renderer.resolve(cull, schedule), bool(self.settings.part_sums))
 
     def evaluate_steps(self, cull: bool | None = None, schedule: str | None = None) -> None:

@@ -332,14 +332,14 @@ def cast_bin(model: ti.template(), views: ti.template(), r: ti.template(), near,
 
 
 @ti.func
-def shade_bin(views: ti.template(), r: ti.template(), p, v, by, bx, normals: ti.template()):
-    """:func:`shade_pixel` over one bin (``normals``: as there)."""
+def shade_bin(views: ti.template(), r: ti.template(), p, v, by, bx):
+    """:func:`shade_pixel` over one bin."""
     V, H, W = r.dims[1], r.dims[2], r.dims[3]
     y0, y1, x0, x1 = bin_bounds(r, by, bx)
     tile = pixel(V, H, W, p, v, 0, 0)
     for i in range(y0, y1 + 1):
         for j in range(x0, x1 + 1):
-            shade_pixel(views, r, p, v, i, j, tile + i * W + j, normals)
+            shade_pixel(views, r, p, v, i, j, tile + i * W + j)
 
 
 @ti.func
@@ -349,26 +349,24 @@ def cast_bins_loop(model: ti.template(), views: ti.template(), r: ti.template(),
     arithmetic, so the result is bit-identical to ``cast_loop`` + ``shade_loop``."""
     for p, v, by, bx in ti.ndrange(r.dims[0], r.dims[1], r.bin_count.shape[2], r.bin_count.shape[3]):
         if cast_bin(model, views, r, near, p, v, by, bx, True) > 0:
-            shade_bin(views, r, p, v, by, bx, True)
+            shade_bin(views, r, p, v, by, bx)
 
 
 @ti.func
-def shade_pixel(views: ti.template(), r: ti.template(), p, v, i, j, q, normals: ti.template()):
+def shade_pixel(views: ti.template(), r: ti.template(), p, v, i, j, q):
     """Hit -> primitive id, world normal and depth along the ray of atlas pixel (p, v, i, j) at
-    flat index q (one code path for either cast). Without ``normals`` (a compile-time switch) the
-    normal is left unwritten: for tiles whose only reader never looks at it."""
+    flat index q (one code path for either cast)."""
     hit = r.prim_id[q]
     if hit >= 0:
         k, surf = hit // 3, hit % 3
         dx, dy = ray_x(views, v, j), ray_y(views, v, i)
         s = r.depth[q]
-        if ti.static(normals):
-            n_cam = surface_normal(r, p, v, k, surf, dx, dy, s)
-            M = views.view_from_world[v]
-            r.normal[q] = ti.Vector([
-                M[0, 0] * n_cam[0] + M[1, 0] * n_cam[1] + M[2, 0] * n_cam[2],
-                M[0, 1] * n_cam[0] + M[1, 1] * n_cam[1] + M[2, 1] * n_cam[2],
-                M[0, 2] * n_cam[0] + M[1, 2] * n_cam[1] + M[2, 2] * n_cam[2]], ti.f32)
+        n_cam = surface_normal(r, p, v, k, surf, dx, dy, s)
+        M = views.view_from_world[v]
+        r.normal[q] = ti.Vector([
+            M[0, 0] * n_cam[0] + M[1, 0] * n_cam[1] + M[2, 0] * n_cam[2],
+            M[0, 1] * n_cam[0] + M[1, 1] * n_cam[1] + M[2, 1] * n_cam[2],
+            M[0, 2] * n_cam[0] + M[1, 2] * n_cam[1] + M[2, 2] * n_cam[2]], ti.f32)
         r.depth[q] = s * ti.sqrt(dx * dx + dy * dy + 1.0)
         r.prim_id[q] = k
 
@@ -384,7 +382,7 @@ def shade_loop(views: ti.template(), r: ti.template()):
             y0, x0 = by * BIN, bx * BIN
             for i in range(y0, ti.min(y0 + BIN, H)):
                 for j in range(x0, ti.min(x0 + BIN, W)):
-                    shade_pixel(views, r, p, v, i, j, pixel(V, H, W, p, v, i, j), True)
+                    shade_pixel(views, r, p, v, i, j, pixel(V, H, W, p, v, i, j))
 
 
 @ti.func
