@@ -307,7 +307,7 @@ def reduce_bin(model: ti.template(), views: ti.template(), obs: ti.template(), r
 
 @ti.func
 def reduce_loops(model: ti.template(), views: ti.template(), obs: ti.template(), r: ti.template(), scores: ti.template(),
-                 params: ti.template(), parts: ti.template(), skip_fused: ti.template()):
+                 params: ti.template(), parts: ti.template()):
     """The sums of every (pose, view) tile of the atlas (and per hand part with ``parts``: a
     compile-time switch, since the split costs the plain sums about a fifth of their time).
 
@@ -316,10 +316,9 @@ def reduce_loops(model: ti.template(), views: ti.template(), obs: ti.template(),
     silhouette, so a thread takes one 8 x 8 bin, skips it when empty, and adds its partial
     sums atomically. The depth sums are the same kind of sum over the silhouette, taken in depth
     views only (the rendered depth along the ray turned into z along the optical axis); the edge
-    sums are taken in depth views only when their D keeps the edge term (``depth_view_edges``).
-    ``skip_fused``: leave out the views :func:`cast_reduce_bins_loop` reduced already."""
+    sums are taken in depth views only when their D keeps the edge term (``depth_view_edges``)."""
     clear_sums_loop(obs, scores, parts)
-    reduce_rest_loop(model, views, obs, r, scores, params, parts, skip_fused)
+    reduce_rest_loop(model, views, obs, r, scores, params, parts, False)
 
 
 @ti.func
@@ -328,12 +327,11 @@ def reduce_rest_loop(model: ti.template(), views: ti.template(), obs: ti.templat
     """:func:`reduce_loops` after the sums are cleared (the bins of fused views skipped with
     ``skip_fused``)."""
     for p, v, by, bx in ti.ndrange(r.dims[0], r.dims[1], r.bin_count.shape[2], r.bin_count.shape[3]):
-        if r.bin_count[p, v, by, bx] > 0:
-            if ti.static(skip_fused):
-                if not fused_view(obs, params, v):
-                    reduce_bin(model, views, obs, r, scores, params, parts, p, v, by, bx, False)
-            else:
-                reduce_bin(model, views, obs, r, scores, params, parts, p, v, by, bx, False)
+        skip = 0
+        if ti.static(skip_fused):
+            skip = fused_view(obs, params, v)
+        if r.bin_count[p, v, by, bx] > 0 and not skip:
+            reduce_bin(model, views, obs, r, scores, params, parts, p, v, by, bx, False)
 
 
 @ti.func
@@ -391,7 +389,7 @@ def evaluation_loops(model: ti.template(), pose: ti.template(), views: ti.templa
         reduce_rest_loop(model, views, obs, r, scores, params, parts, True)
     else:
         render_loops(model, views, r, near, cull, bins)
-        reduce_loops(model, views, obs, r, scores, params, parts, False)
+        reduce_loops(model, views, obs, r, scores, params, parts)
     score_loop(pose.poses, obs, scores, params)
 
 
@@ -438,7 +436,7 @@ def reduce_kernel(prim_table: I32_2D, intrinsics: F32_2D, bin_count: I32_4D,
     r = ti.static(RasterBuffers(None, None, None, bin_count, None, dims, depth, normal, prim_id))
     obs = ti.static(ObservationBuffers(skin, dist, obs_depth, view_stats))
     scores = ti.static(ScoreBuffers(sums, part_sums, E))
-    reduce_loops(model, views, obs, r, scores, params, parts, False)
+    reduce_loops(model, views, obs, r, scores, params, parts)
     score_loop(poses, obs, scores, params)
 
 

@@ -294,7 +294,7 @@ class TileSampler:
         self.distances_in_depth_views = objective.settings.depth_view_edges > 0
 
     def params(self, boxes: Sequence, view_weight, with_depth=None) -> tuple[np.ndarray, list]:
-        """(V, 17) float32 per-view launch parameters from the boxes (x0, y0, size), weights and
+        """(V, 18) float32 per-view launch parameters from the boxes (x0, y0, size), weights and
         (V,) bools ``with_depth`` (None: no view has depth), and the boxes' zoomed cameras."""
         if len(boxes) != self.V:
             raise ValueError(f"expected {self.V} boxes (one per view), got {len(boxes)}")
