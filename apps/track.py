@@ -73,8 +73,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --calibrate: shape / pose alternations (default 3)")
     p.add_argument("--refine", action="store_true",
                    help="keep refining the hand's shape while tracking (taichand.calibrate.OnlineRefiner: a calibration "
-                        "round on the last --refine-frames kept frames, every --calibrate-every-th tracked one, every "
+                        "round on the last --refine-frames kept frames, every --refine-every-th tracked one, every "
                         "--refine-interval tracked frames; slow, off by default); the result goes to --hand-out")
+    p.add_argument("--refine-every", type=int, default=3, metavar="K",
+                   help="with --refine: keep every K-th tracked multiframe for the fit (default 3)")
     p.add_argument("--refine-frames", type=int, default=10, metavar="N",
                    help="with --refine: frames the shape is fitted on (default 10)")
     p.add_argument("--refine-interval", type=int, default=30, metavar="K",
@@ -310,7 +312,7 @@ def run(args) -> int:
         from taichand.calibrate import CalibrationSettings, OnlineRefiner, RefineSettings
 
         try:
-            refine = RefineSettings(every=args.calibrate_every, frames=args.refine_frames, interval=args.refine_interval,
+            refine = RefineSettings(every=args.refine_every, frames=args.refine_frames, interval=args.refine_interval,
                                     calibration=CalibrationSettings(rounds=1, seed=args.seed))
         except ValueError as e:
             fail(f"--refine: {e}")

@@ -58,7 +58,7 @@ def _generation_body(cull, bins, parts):
                          ti.static(RasterBuffers(quadric, zw_rows, rect, bin_count, bin_list, dims, depth, normal,
                                                  prim_id)),
                          obs, scores, params, ti.static(cull), ti.static(bins), ti.static(parts))
-        tell_loops(sw, E, g)
+        tell_loops(sw, E, g, dims[0])  # the poses evaluated: all but inside TileRenderer.live_poses
         propose_loop(sw, scores, obs, rec, params, step)
         step_loop(sw, seed, g, K, c1, c2, step)
         inject_loop(sw, rec, step)

@@ -16,6 +16,7 @@ it off (every call through Taichi's path).
 """
 from __future__ import annotations
 
+import operator
 import os
 import weakref
 from contextlib import contextmanager
@@ -25,6 +26,8 @@ from taichi.lang import impl
 from taichi.lang.util import cook_dtype
 from taichi.types.utils import is_signed
 from taichi.types import primitive_types
+
+_ARRAY = operator.attrgetter("arr")  # an ndarray argument: its C++ array, read at each launch
 
 
 def fast_launch_enabled() -> bool:
@@ -55,18 +58,21 @@ class PreparedKernel:
     def __init__(self, kernel):
         self.kernel = kernel
         primal = kernel._primal
-        self._setters = []
+        # One (setter name, converter) per argument; the setters are looked up on the launch
+        # context's class once, when the first fast launch makes a context.
+        self._kinds = []
         for a in primal.arguments:
             ann = a.annotation
             if isinstance(ann, ti.types.ndarray_type.NdarrayType):
-                self._setters.append("ndarray")
+                self._kinds.append(("set_arg_ndarray", _ARRAY))
             elif id(ann) in primitive_types.real_type_ids:
-                self._setters.append("float")
+                self._kinds.append(("set_arg_float", float))
             elif id(ann) in primitive_types.integer_type_ids:
-                self._setters.append("int" if is_signed(cook_dtype(ann)) else "uint")
+                self._kinds.append(("set_arg_int" if is_signed(cook_dtype(ann)) else "set_arg_uint", int))
             else:
                 raise TypeError(f"{primal.func.__name__}: argument {a.name!r} of type {ann} is not an ndarray or a "
                                 "scalar; PreparedKernel launches only those")
+        self._plan = None  # per argument (unbound setter, its index tuple, converter)
         if primal.return_type is not None:
             raise TypeError(f"{primal.func.__name__} returns a value; PreparedKernel launches only kernels without one")
         # What the prepared call used, by weak reference or by key only: nothing here keeps a
@@ -77,8 +83,8 @@ class PreparedKernel:
         self._key = None  # the compiled kernel's key in the Kernel's own cache (Taichi empties it on reset)
 
     def __call__(self, *args) -> None:
-        if len(args) != len(self._setters):
-            raise TypeError(f"expected {len(self._setters)} arguments, got {len(args)}")
+        if len(args) != len(self._kinds):
+            raise TypeError(f"expected {len(self._kinds)} arguments, got {len(args)}")
         runtime = impl.get_runtime()
         t_kernel = None
         arrays = self._arrays
@@ -91,20 +97,16 @@ class PreparedKernel:
                 self._prepare(runtime, args)
             return
         ctx = t_kernel.make_launch_context()
-        for i, (kind, v) in enumerate(zip(self._setters, args)):
-            if kind == "ndarray":
-                ctx.set_arg_ndarray((i,), v.arr)
-            elif kind == "float":
-                ctx.set_arg_float((i,), float(v))
-            elif kind == "int":
-                ctx.set_arg_int((i,), int(v))
-            else:
-                ctx.set_arg_uint((i,), int(v))
+        if self._plan is None:
+            cls = type(ctx)
+            self._plan = [(getattr(cls, name), (i,), convert) for i, (name, convert) in enumerate(self._kinds)]
+        for (setter, index, convert), v in zip(self._plan, args):
+            setter(ctx, index, convert(v))
         prog = runtime.prog
         prog.launch_kernel(prog.compile_kernel(prog.config(), prog.get_device_caps(), t_kernel), ctx)
 
     def _prepare(self, runtime, args) -> None:
-        arrays = [(i, a) for i, (kind, a) in enumerate(zip(self._setters, args)) if kind == "ndarray"]
+        arrays = [(i, a) for i, ((_, convert), a) in enumerate(zip(self._kinds, args)) if convert is _ARRAY]
         # Arrays with gradients take another setter; external (numpy) arrays are copied per call: Taichi's path.
         if not all(isinstance(a, ti.lang._ndarray.Ndarray) and a.grad is None for _, a in arrays):
             self._arrays = None

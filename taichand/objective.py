@@ -223,10 +223,11 @@ def _upload_observation(skin: F32_3D, dist: F32_3D, depth: F32_3D,
 
 # ---------------------------------------------------------------------- reduction and score
 @ti.func
-def clear_sums_loop(obs: ti.template(), scores: ti.template(), parts: ti.template()):
-    """Every tile's sums to their start (sum o_s in the XOR slot, see :func:`reduce_bin`)."""
+def clear_sums_loop(obs: ti.template(), scores: ti.template(), parts: ti.template(), P):
+    """The sums of the first ``P`` poses' tiles to their start (sum o_s in the XOR slot, see
+    :func:`reduce_bin`)."""
     ti.loop_config(serialize=ti.static(light_loops_serial()))
-    for p, v in ti.ndrange(scores.sums.shape[0], scores.sums.shape[1]):
+    for p, v in ti.ndrange(P, scores.sums.shape[1]):
         for k in ti.static(range(NUM_SUMS)):
             scores.sums[p, v, k] = obs.view_stats[v, V_SKIN] if ti.static(k == S_XOR) else 0.0
         if ti.static(parts):
@@ -317,7 +318,7 @@ def reduce_loops(model: ti.template(), views: ti.template(), obs: ti.template(),
     sums atomically. The depth sums are the same kind of sum over the silhouette, taken in depth
     views only (the rendered depth along the ray turned into z along the optical axis); the edge
     sums are taken in depth views only when their D keeps the edge term (``depth_view_edges``)."""
-    clear_sums_loop(obs, scores, parts)
+    clear_sums_loop(obs, scores, parts, r.dims[0])
     reduce_rest_loop(model, views, obs, r, scores, params, parts, False)
 
 
@@ -359,11 +360,11 @@ def sums_of(sums: ti.template(), p, v):
 
 
 @ti.func
-def score_loop(poses: ti.template(), obs: ti.template(), scores: ti.template(), params: ti.template()):
-    """E[p] (Eq. 3) from the sums and the poses' abductions (Eq. 5)."""
+def score_loop(poses: ti.template(), obs: ti.template(), scores: ti.template(), params: ti.template(), P):
+    """E[p] (Eq. 3) of the first ``P`` poses from the sums and the poses' abductions (Eq. 5)."""
     lam_k = params[O_LAM_K]
     ti.loop_config(serialize=ti.static(light_loops_serial()))
-    for p in range(scores.E.shape[0]):
+    for p in range(P):
         e = 0.0
         for v in range(scores.sums.shape[1]):
             e += obs.view_stats[v, V_WEIGHT] * view_score(obs, params, v, sums_of(scores.sums, p, v))
@@ -384,13 +385,13 @@ def evaluation_loops(model: ti.template(), pose: ti.template(), views: ti.templa
     # reduce_bin inlined twice and part sums on ("IR broken: MatrixPtrStmt cannot have operand
     # ConstStmt"); GPUs take the pixel schedule by default anyway.
     if ti.static(cull and bins and runs_on_cpu()):
-        clear_sums_loop(obs, scores, parts)
+        clear_sums_loop(obs, scores, parts, r.dims[0])
         cast_reduce_bins_loop(model, views, r, obs, scores, params, parts, near)
         reduce_rest_loop(model, views, obs, r, scores, params, parts, True)
     else:
         render_loops(model, views, r, near, cull, bins)
         reduce_loops(model, views, obs, r, scores, params, parts)
-    score_loop(pose.poses, obs, scores, params)
+    score_loop(pose.poses, obs, scores, params, r.dims[0])
 
 
 def evaluation_args(model, pose, views, raster, obs, scores, params) -> tuple:
@@ -437,7 +438,7 @@ def reduce_kernel(prim_table: I32_2D, intrinsics: F32_2D, bin_count: I32_4D,
     obs = ti.static(ObservationBuffers(skin, dist, obs_depth, view_stats))
     scores = ti.static(ScoreBuffers(sums, part_sums, E))
     reduce_loops(model, views, obs, r, scores, params, parts)
-    score_loop(poses, obs, scores, params)
+    score_loop(poses, obs, scores, params, r.dims[0])
 
 
 class Objective:

@@ -90,11 +90,12 @@ def clear_bests(sw: ti.template()):
 
 
 @ti.func
-def tell_loops(sw: ti.template(), scores: ti.template(), g):
-    """Personal bests from ``scores`` (P,), then the global best and history[g]."""
+def tell_loops(sw: ti.template(), scores: ti.template(), g, scored):
+    """Personal bests of the first ``scored`` particles from ``scores`` (P,) (the others were not
+    evaluated this time), then the global best over all and history[g]."""
     P, D = sw.x.shape[0], sw.x.shape[1]
     ti.loop_config(serialize=ti.static(light_loops_serial()))
-    for p in range(P):
+    for p in range(scored):
         s = scores[p]
         if s < sw.pbest_score[p]:  # NaN never wins
             sw.pbest_score[p] = s
@@ -169,7 +170,7 @@ def reset_uniform_kernel(x: F32_2D, v: F32_2D, pbest: F32_2D, pbest_score: F32_1
 @ti.kernel
 def tell_kernel(x: F32_2D, v: F32_2D, pbest: F32_2D, pbest_score: F32_1D, box: F32_2D, best: F32_1D,
                 scores: F32_1D, g: ti.i32):
-    tell_loops(ti.static(SwarmBuffers(x, v, pbest, pbest_score, box, best)), scores, g)
+    tell_loops(ti.static(SwarmBuffers(x, v, pbest, pbest_score, box, best)), scores, g, x.shape[0])
 
 
 @ti.kernel

@@ -22,6 +22,7 @@ arrays), wrapped in module-level kernels: one compile per backend serves every b
 and tile size. Multi-viewport clipping is implicit: each tile is its own slice of the atlas.
 """
 
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import NamedTuple, Sequence
 
@@ -417,6 +418,12 @@ def render_kernel(joint_table: I32_2D, joint_fixed: MAT4_2D,
     render_loops(model, views, r, near, cull, bins)
 
 
+@ti.kernel
+def _set_live_poses(dims: I32_1D, n: ti.i32):
+    """RasterBuffers.dims[0] (the live P) := n, in stream order (TileRenderer.live_poses)."""
+    dims[0] = n
+
+
 def default_schedule() -> str:
     """The default schedule: "bins" on the CPU backend, "pixels" on GPUs (Taichi must be
     initialized). Read from Taichi's own configuration, so a program that calls ``ti.init``
@@ -482,6 +489,23 @@ class TileRenderer:
 
     def resolve(self, cull: bool | None, schedule: str | None) -> tuple[bool, bool]:
         return resolve_schedule(self.settings, cull, schedule)
+
+    @contextmanager
+    def live_poses(self, n: int):
+        """Inside the block only poses 0 .. n-1 are rendered, reduced, scored and told (the live
+        P in ``RasterBuffers.dims``); the atlas tiles, sums and E of the others are left as they
+        were. For evaluating a few poses in a large batch (the tracker's hold) at their cost."""
+        n = int(n)
+        if not 1 <= n <= self.P:
+            raise ValueError(f"live poses must be 1..{self.P}, got {n}")
+        # Written by a kernel, not from the host: a launch is ordered with the kernels before and
+        # after it on every backend, where a host write to device memory is not (measured on
+        # Vulkan: the restoring write landed before the queued generation ran).
+        _set_live_poses(self.raster.dims, n)
+        try:
+            yield
+        finally:
+            _set_live_poses(self.raster.dims, self.P)
 
     # ------------------------------------------------------------------ public
     def render(self, cull: bool | None = None, schedule: str | None = None) -> None:

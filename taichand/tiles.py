@@ -45,12 +45,15 @@ _COLUMN_BLOCK = 32  # columns per task of the column pass
 _NUM_PARAMS = 18
 
 
-def stack_maps(maps: Sequence[np.ndarray], shape: tuple[int, int]) -> np.ndarray:
+def stack_maps(maps: Sequence[np.ndarray | None], shape: tuple[int, int]) -> np.ndarray:
     """V (H_v, W_v) maps (any non-zero value is set) -> one (V, H, W) uint8 0/1 array,
-    zero-padded to ``shape`` = (H, W) (zero = no skin, no edge)."""
+    zero-padded to ``shape`` = (H, W) (zero = no skin, no edge). A None entry leaves its view
+    zero, for a caller that writes that view itself."""
     H, W = shape
     out = np.zeros((len(maps), H, W), np.uint8)
     for v, m in enumerate(maps):
+        if m is None:
+            continue
         m = np.asarray(m)
         if m.ndim != 2 or m.shape[0] > H or m.shape[1] > W:
             raise ValueError(f"map {v} has shape {m.shape}; expected a 2D map of at most {shape}")

@@ -197,7 +197,8 @@ class _Engine:
         after a run: one evaluation + tell (a pose that beats the swarm's best becomes it)."""
         poses = np.asarray(poses)
         self.swarm.set_particles(np.arange(len(poses)), poses)
-        self.search.run_generation(step=False)
+        with self.renderer.live_poses(len(poses)):  # the other particles are not rendered again
+            self.search.run_generation(step=False)
         return self.objective.scores()[:len(poses)]
 
     def hold_fingers(self, best, score: float, previous, tolerance: float):
@@ -459,7 +460,9 @@ class Tracker:
         less the forearm behind the estimated wrist when ``keypoints`` (21, 3) are known);
         ``boxes`` (the ROI boxes the tiles are cut from, None entries for a whole image): the
         masks are computed within them only (the bilinear samples reach one pixel beyond)."""
-        maps = np.zeros((len(observations),) + tuple(shape), np.uint8)  # written in place: no full-frame copies
+        cut = [o.depth is not None and band is not None for o, band in zip(observations, bands)]
+        # Depth views are written in place below: no full-frame copies.
+        maps = stack_maps([None if c else o.skin for o, c in zip(observations, cut)], shape)
         fm = self.settings.depth.forearm_margin_mm
         wrist = axis = None
         if keypoints is not None:
@@ -467,10 +470,8 @@ class Tracker:
             a = keypoints[9] - keypoints[0]  # wrist -> middle finger base: the palm's long axis
             axis = a / max(np.linalg.norm(a), 1e-9)
         for v, (o, cam, band) in enumerate(zip(observations, self.ideal, bands)):
-            h, w = o.skin.shape
-            if o.depth is None or band is None:
-                np.not_equal(o.skin, 0, out=maps[v, :h, :w], casting="unsafe")
-            else:
+            if cut[v]:
+                h, w = o.skin.shape
                 box = None if boxes is None else boxes[v]
                 region = None if box is None else crop_rect(box, cam.width, cam.height, 2)
                 hand_mask(o.skin, o.depth, band, cam, wrist, axis, fm, region, out=maps[v, :h, :w])

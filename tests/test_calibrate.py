@@ -107,7 +107,7 @@ def test_track_refine_writes_the_refined_hand(odd_hand, tmp_path, capsys):
     frames, the refined hand written beside the poses; bad refine settings are one line, exit 2."""
     poses = tmp_path / "ref.jsonl"
     assert track_app.main([str(odd_hand), "--refine", "--refine-frames", "2", "--refine-interval", "2",
-                           "--calibrate-every", "1", "--headless", "--out", str(poses)] + TRACK) == 0
+                           "--refine-every", "1", "--headless", "--out", str(poses)] + TRACK) == 0
     out = capsys.readouterr().out
     assert re.search(r"shape refined [12] of 2 times", out), out
     assert HandShape.load(tmp_path / "ref.hand.json") != HandShape()

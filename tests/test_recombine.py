@@ -175,3 +175,41 @@ def test_run_generations_falls_back_to_launches(cpu, model, monkeypatch, graphs)
         runs.append((swarm.x.to_numpy(), swarm.result().history))
     for a, b in zip(*runs):
         assert np.allclose(a, b, rtol=1e-5, atol=1e-5)
+
+
+def test_live_poses_evaluate_and_tell_only_the_first_n(arch, model):
+    """Inside TileRenderer.live_poses(n) a generation renders, scores and tells poses 0..n-1
+    only (the tracker's hold): with all six particles moved, the first two's E equal a full
+    evaluation's, the others' E and personal bests stay those of where they were, and the live
+    count is P again after the block."""
+    rng = np.random.default_rng(4)
+    true = sample_poses(rng, 1)[0]
+    first = sample_poses(rng, 6, centre=true, sigma_scale=1.5)
+    obj, _, swarm, _ = recombination_setup(model, true, first)
+    search = HandSearch(obj, swarm, recombine=False)
+    swarm.reset_around(true, np.zeros(P.NUM_PARAMS), seed=0)
+    swarm.set_particles(np.arange(6), first)
+    search.run_generation(step=False)
+    E_first, pbest_first = obj.scores(), swarm.buffers.pbest_score.to_numpy()
+    second = sample_poses(rng, 6, centre=true, sigma_scale=1.5)
+    obj.renderer.set_poses(second)
+    obj.evaluate()
+    E_second = obj.scores()
+    obj.renderer.set_poses(first)
+    obj.evaluate()
+    assert np.abs(E_second - E_first).min() > 0  # the two batches score apart everywhere
+    swarm.set_particles(np.arange(6), second)  # all six move; only two are evaluated and told
+    with obj.renderer.live_poses(2):
+        search.run_generation(step=False)
+        with pytest.raises(ValueError):
+            with obj.renderer.live_poses(7):
+                pass
+    E = obj.scores()
+    np.testing.assert_allclose(E[:2], E_second[:2], rtol=1e-6)
+    np.testing.assert_array_equal(E[2:], E_first[2:])
+    pbest = swarm.buffers.pbest_score.to_numpy()
+    np.testing.assert_array_equal(pbest[2:], pbest_first[2:])
+    np.testing.assert_allclose(pbest[:2], np.minimum(pbest_first[:2], E_second[:2]), rtol=1e-6)
+    assert obj.renderer.raster.dims.to_numpy()[0] == 6
+    obj.evaluate()
+    np.testing.assert_allclose(obj.scores(), E_second, rtol=1e-6)  # all six again
