@@ -126,18 +126,22 @@ def check_depth(depth: np.ndarray, camera: Camera | None, what: str = "depth map
 def observe(camera: Camera, rgb: np.ndarray | None = None, mask: np.ndarray | None = None,
             edges: np.ndarray | None = None, skin: SkinSettings = SkinSettings(),
             edge: EdgeSettings = EdgeSettings(), undistorter: Undistorter | None = None,
-            distance: bool = True, depth: np.ndarray | None = None) -> Observation:
+            distance: bool = True, depth: np.ndarray | None = None, edges_needed: bool = True) -> Observation:
     """One view's observation cues. ``mask`` / ``edges`` (0/1 or 0/255) replace skin detection /
     Canny; ``rgb`` is needed for whichever is not given. Distorted cameras are undistorted first.
     ``distance=False`` leaves ``dist`` None (computed per tile by :func:`make_tiles`). ``depth``:
     the view's depth map registered to ``rgb`` (:func:`check_depth`), resampled nearest when
-    undistorted (no value mixes a measurement with a hole)."""
-    if rgb is None and (mask is None or edges is None):
+    undistorted (no value mixes a measurement with a hole). ``edges_needed=False``: no Canny
+    when no edge map is given, ``edges`` all 0 (for a depth view whose D reads no edges)."""
+    if rgb is None and (mask is None or (edges is None and edges_needed)):
         raise ValueError(f"camera {camera.name!r}: need an RGB image unless both a mask and an edge map are given")
     if rgb is not None:
         rgb = _check_image(rgb, camera, f"camera {camera.name!r}: image", 3)
     s = (_check_image(mask, camera, f"camera {camera.name!r}: mask", 1) > 0).astype(np.uint8) if mask is not None else skin_map(rgb, skin)
-    e = (_check_image(edges, camera, f"camera {camera.name!r}: edge map", 1) > 0).astype(np.uint8) if edges is not None else edge_map(rgb, edge)
+    if edges is not None:
+        e = (_check_image(edges, camera, f"camera {camera.name!r}: edge map", 1) > 0).astype(np.uint8)
+    else:
+        e = edge_map(rgb, edge) if edges_needed else np.zeros(s.shape, np.uint8)
     z = None if depth is None else check_depth(depth, camera, f"camera {camera.name!r}: depth map")
     if camera.has_distortion:
         und = undistorter or Undistorter(camera)
@@ -192,15 +196,16 @@ def hand_mask(skin: np.ndarray, depth: np.ndarray, z_range, camera: Camera | Non
     valid = d > 0
     keep = (s > 0) & (~valid | ((d >= z0) & (d <= z1)))
     if wrist is not None and axis is not None and camera is not None and forearm_margin_mm > 0:
-        ys, xs = np.nonzero(keep & valid)
-        if len(xs):
-            z = d[ys, xs].astype(np.float64)
-            K = camera.K
-            pts = np.stack([(xs + x0 - K[0, 2]) / K[0, 0] * z, (ys + y0 - K[1, 2]) / K[1, 1] * z, z], axis=1)
-            w_cam = camera.R @ np.asarray(wrist, np.float64) + camera.t
-            a_cam = camera.R @ np.asarray(axis, np.float64)
-            behind = (pts - w_cam) @ a_cam < -forearm_margin_mm
-            keep[ys[behind], xs[behind]] = False
+        # The pixel's point p = z ((x - cx) / fx, (y - cy) / fy, 1) is behind the plane when
+        # (p - wrist) . axis = z L(x, y) - wrist . axis < -margin, L affine in the pixel: one
+        # product per pixel of the region instead of gathering its hand pixels' points.
+        K = camera.K
+        w_cam = camera.R @ np.asarray(wrist, np.float64) + camera.t
+        a_cam = camera.R @ np.asarray(axis, np.float64)
+        lx = (np.arange(x0, x1) - K[0, 2]) / K[0, 0] * a_cam[0]
+        ly = (np.arange(y0, y1) - K[1, 2]) / K[1, 1] * a_cam[1] + a_cam[2]
+        behind = d * (ly[:, None] + lx[None, :]) < float(w_cam @ a_cam) - forearm_margin_mm
+        keep &= ~(valid & behind)
     out[y0:y1, x0:x1] = keep
     return out
 

@@ -320,9 +320,12 @@ class Tracker:
             if val is not None and len(val) != V:
                 raise ValueError(f"{name}: expected {V} (one per camera), got {len(val)}")
             lists[name] = val if val is not None else [None] * V
-        # Distances are left to make_tiles, which computes them around each ROI only.
+        # Distances are left to make_tiles, which computes them around each ROI only; a depth
+        # view whose D has no edge term gets no Canny (its tiles' distances are never read).
+        edges_in_depth_views = self.engine.sampler.distances_in_depth_views
         return [observe(c, lists["images"][v], lists["masks"][v], lists["edges"][v], skin, edge, self._undistort.get(c.name),
-                        distance=False, depth=lists["depths"][v])
+                        distance=False, depth=lists["depths"][v],
+                        edges_needed=lists["depths"][v] is None or edges_in_depth_views)
                 for v, c in enumerate(self.rig)]
 
     def track(self, images=None, masks=None, edges=None, depths=None) -> Estimate:

@@ -5,7 +5,7 @@ import pytest
 
 from taichand.buffers import KIND_DEPTH, KIND_RGB, V_HAND_DEPTH, V_KIND
 from taichand.camera import CameraRig
-from taichand.cues import hand_mask, roi_box
+from taichand.cues import edge_map, hand_mask, roi_box
 from taichand.metrics import summarize
 from taichand.objective import Objective, ObjectiveSettings
 from taichand.pso import Swarm
@@ -238,3 +238,20 @@ def test_automatic_initialization_from_one_rgbd_view(cpu, model, rgbd_clip):
     err = summarize(np.array([e.reference_points for e in est]), model.reference_points(seq.poses[:4]))
     assert np.linalg.norm(est[0].pose[:3] - seq.poses[0, :3]) < 30.0
     assert err.per_frame_mm[-1] < 20.0, err.per_frame_mm
+
+
+def test_depth_views_skip_canny_unless_their_D_reads_edges(cpu, model, rgbd_clip):
+    """Tracker.observe computes no edge map for a depth view whose D leaves the edge term out
+    (its distance tiles are never read: the default), and Canny's for a view without depth or
+    when depth_view_edges > 0."""
+    seq, _ = rgbd_clip
+    rgb, depth = seq.scene.rgb(seq.poses[3])[0], seq.frame(3).observations[0].depth
+    canny = edge_map(rgb)
+    assert canny.sum() > 50  # the hand has edges to find
+    small = dict(particles=8, generations=2)
+    tr = Tracker(model, seq.rig, TrackerSettings(**small), init_pose=seq.poses[0])
+    assert tr.observe(images=[rgb], depths=[depth])[0].edges.sum() == 0
+    np.testing.assert_array_equal(tr.observe(images=[rgb])[0].edges, canny)
+    keep = TrackerSettings(**small, objective=ObjectiveSettings(depth_view_edges=0.5))
+    tr = Tracker(model, seq.rig, keep, init_pose=seq.poses[0])
+    np.testing.assert_array_equal(tr.observe(images=[rgb], depths=[depth])[0].edges, canny)
