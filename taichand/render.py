@@ -36,6 +36,7 @@ from .backend import runs_on_cpu
 from .camera import Camera
 from .fk import BatchedKinematics, joints_loop, pose_joints, rigid_inverse, rigid_product, times_rigid
 from .hand import CYLINDER, NUM_PRIMITIVES, HandModel
+from .launch import PreparedKernel
 
 K_PRIM = NUM_PRIMITIVES
 INF = 1e30
@@ -453,6 +454,9 @@ def _set_live_poses(dims: I32_1D, n: ti.i32):
     dims[0] = n
 
 
+_SET_LIVE_POSES = PreparedKernel(_set_live_poses)  # twice per hold: Taichi's per-call path costs more than the kernel
+
+
 def default_schedule() -> str:
     """The default schedule: "bins" on the CPU backend, "pixels" on GPUs (Taichi must be
     initialized). Read from Taichi's own configuration, so a program that calls ``ti.init``
@@ -530,11 +534,11 @@ class TileRenderer:
         # Written by a kernel, not from the host: a launch is ordered with the kernels before and
         # after it on every backend, where a host write to device memory is not (measured on
         # Vulkan: the restoring write landed before the queued generation ran).
-        _set_live_poses(self.raster.dims, n)
+        _SET_LIVE_POSES(self.raster.dims, n)
         try:
             yield
         finally:
-            _set_live_poses(self.raster.dims, self.P)
+            _SET_LIVE_POSES(self.raster.dims, self.P)
 
     # ------------------------------------------------------------------ public
     def render(self, cull: bool | None = None, schedule: str | None = None) -> None:
