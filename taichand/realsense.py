@@ -155,6 +155,12 @@ class RealSenseSource:
             cfg.enable_stream(rs.stream.depth)
             what = f"recording {path}"
         else:
+            # Ask which cameras are there first: with none (or not the one named) pipeline.start()
+            # waits 15 s for one to appear before it fails.
+            connected = [d.get_info(rs.camera_info.serial_number) for d in rs.context().query_devices()]
+            if not connected or (serial and str(serial) not in connected):
+                found = f"connected: {', '.join(connected)}" if connected else "none is connected"
+                raise DatasetError(f"cannot start RealSense camera{' ' + str(serial) if serial else ''}: {found}")
             if serial:
                 cfg.enable_device(str(serial))
             cfg.enable_stream(rs.stream.color, int(width), int(height), rs.format.rgb8, int(fps))

@@ -261,5 +261,6 @@ def test_errors(rs, tmp_path):
     sd, _ = _software_device(rs)
     with pytest.raises(DatasetError, match=f"device has no rgb8 color stream at {2 * W}x{2 * H}, 30 fps"):
         realsense.RealSenseSource(width=2 * W, height=2 * H, device=sd)
-    with pytest.raises(DatasetError, match="cannot start RealSense camera no-such-serial"):
+    # Said at once (pipeline.start() would wait 15 s for a camera first), with what is there.
+    with pytest.raises(DatasetError, match="cannot start RealSense camera no-such-serial: (none is connected|connected: )"):
         realsense.RealSenseSource("no-such-serial")
