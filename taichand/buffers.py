@@ -183,18 +183,22 @@ class ObservationBuffers(NamedTuple):
     at (v H + i) W + j.
     view_stats: (V, 4) f32 sum o_s, the view's weight in Eq. 3, its kind (KIND_RGB / KIND_DEPTH)
     and the number of hand pixels with a depth measurement, sum (o_m AND o_z > 0).
+    rest_views: (V + 1,) i32 the number n of views whose tiles the reduction pass after the cast
+    reads (on the CPU's bins schedule all but the depth views reduced inside the cast,
+    :func:`taichand.objective.fused_view`), then those n view indices; written with view_stats.
     """
 
     skin: ti.Ndarray
     dist: ti.Ndarray
     depth: ti.Ndarray
     view_stats: ti.Ndarray
+    rest_views: ti.Ndarray
 
     @classmethod
     def allocate(cls, num_views: int, height: int, width: int) -> "ObservationBuffers":
         n = num_views * height * width
         return cls(ti.ndarray(ti.f32, (n,)), ti.ndarray(ti.f32, (n,)), ti.ndarray(ti.f32, (n,)),
-                   ti.ndarray(ti.f32, (num_views, 4)))
+                   ti.ndarray(ti.f32, (num_views, 4)), ti.ndarray(ti.i32, (num_views + 1,)))
 
 
 class ScoreBuffers(NamedTuple):

@@ -26,7 +26,7 @@ from .buffers import (BIN, F32_1D, F32_2D, F32_3D, F32_4D, I32_1D, I32_2D, I32_4
                       VEC3_1D, VEC8_3D, ViewBuffers, pixel)
 from .backend import light_loops_serial, runs_on_cpu
 from .pose import index as pose_index
-from .render import TileRenderer, cast_bin, pose_setup, pose_setup_loops, render_loops, shade_bin
+from .render import TileRenderer, cast_bin, pose_setup_loops, render_loops, shade_bin
 
 #: Pose indices of the base abduction of index, middle, ring, little (kc pairs are neighbours).
 ABDUCTION_INDEX = tuple(pose_index(f"{f}_base_abduction") for f in ("index", "middle", "ring", "little"))
@@ -197,7 +197,7 @@ class EdgeDetector:
 def _upload_observation(skin: F32_3D, dist: F32_3D, depth: F32_3D,
                         weight: F32_1D, kind: F32_1D,
                         obs_skin: F32_1D, obs_dist: F32_1D, obs_depth: F32_1D,
-                        view_stats: F32_2D, clamp: ti.f32):
+                        view_stats: F32_2D, rest_views: I32_1D, params: F32_1D, clamp: ti.f32):
     # One launch per multiframe: tiles thresholded and clamped, weights, per-view sum o_s, one
     # serial pass per view summing in a local (no atomics, no result that depends on their order).
     ti.loop_config(serialize=ti.static(light_loops_serial()))
@@ -218,6 +218,7 @@ def _upload_observation(skin: F32_3D, dist: F32_3D, depth: F32_3D,
         view_stats[v, V_WEIGHT] = weight[v]
         view_stats[v, V_KIND] = kind[v]
         view_stats[v, V_HAND_DEPTH] = hand_depth
+    list_rest_views(ti.static(ObservationBuffers(None, None, None, view_stats, rest_views)), params)
 
 
 # ---------------------------------------------------------------------- reduction and score
@@ -227,24 +228,32 @@ def clear_sums_loop(obs: ti.template(), scores: ti.template(), parts: ti.templat
     :func:`reduce_bin`)."""
     ti.loop_config(serialize=ti.static(light_loops_serial()))
     for p, v in ti.ndrange(P, scores.sums.shape[1]):
-        clear_sums(obs, scores, parts, p, v)
-
-
-@ti.func
-def clear_sums(obs: ti.template(), scores: ti.template(), parts: ti.template(), p, v):
-    """Tile (p, v)'s sums to their start."""
-    for k in ti.static(range(NUM_SUMS)):
-        scores.sums[p, v, k] = obs.view_stats[v, V_SKIN] if ti.static(k == S_XOR) else 0.0
-    if ti.static(parts):
-        for g, k in ti.ndrange(NUM_PARTS, NUM_SUMS):
-            scores.part_sums[p, v, g, k] = 0.0
+        for k in ti.static(range(NUM_SUMS)):
+            scores.sums[p, v, k] = obs.view_stats[v, V_SKIN] if ti.static(k == S_XOR) else 0.0
+        if ti.static(parts):
+            for g, k in ti.ndrange(NUM_PARTS, NUM_SUMS):
+                scores.part_sums[p, v, g, k] = 0.0
 
 
 @ti.func
 def fused_view(obs: ti.template(), params: ti.template(), v) -> ti.i32:
-    """Whether view v is reduced bin by bin inside the CPU's cast (:func:`pose_tasks_loop`): a
-    depth view whose D leaves the edge term out reads no neighbour of a pixel and no normal."""
+    """Whether view v is reduced inside the bins cast (:func:`cast_reduce_bins_loop`): a depth
+    view whose D leaves the edge term out reads no neighbour of a pixel and no normal."""
     return obs.view_stats[v, V_KIND] == KIND_DEPTH and params[O_DEPTH_VIEW_EDGES] <= 0.0
+
+
+@ti.func
+def list_rest_views(obs: ti.template(), params: ti.template()):
+    """obs.rest_views from the view kinds just written to obs.view_stats: the views that
+    :func:`fused_view` leaves to the reduction pass after the cast (one serial task)."""
+    ti.loop_config(serialize=True)
+    for _ in range(1):
+        n = 0
+        for v in range(obs.view_stats.shape[0]):
+            if not fused_view(obs, params, v):
+                obs.rest_views[1 + n] = v
+                n += 1
+        obs.rest_views[0] = n
 
 
 @ti.func
@@ -324,40 +333,39 @@ def reduce_loops(model: ti.template(), views: ti.template(), obs: ti.template(),
     views only (the rendered depth along the ray turned into z along the optical axis); the edge
     sums are taken in depth views only when their D keeps the edge term (``depth_view_edges``)."""
     clear_sums_loop(obs, scores, parts, r.dims[0])
-    for p, v, by, bx in ti.ndrange(r.dims[0], r.dims[1], r.bin_count.shape[2], r.bin_count.shape[3]):
+    reduce_rest_loop(model, views, obs, r, scores, params, parts, False)
+
+
+@ti.func
+def reduce_rest_loop(model: ti.template(), views: ti.template(), obs: ti.template(), r: ti.template(),
+                     scores: ti.template(), params: ti.template(), parts: ti.template(), skip_fused: ti.template()):
+    """:func:`reduce_loops` after the sums are cleared (the bins of fused views skipped with
+    ``skip_fused``)."""
+    # Over the listed views only: a rig of fused views alone makes this an empty loop, which
+    # costs a few microseconds where a loop over all the bins cost tens (docs/design.md section 7).
+    n_views = obs.rest_views[0] if ti.static(skip_fused) else r.dims[1]
+    for p, m, by, bx in ti.ndrange(r.dims[0], n_views, r.bin_count.shape[2], r.bin_count.shape[3]):
+        v = obs.rest_views[1 + m] if ti.static(skip_fused) else m
         if r.bin_count[p, v, by, bx] > 0:
             reduce_bin(model, views, obs, r, scores, params, parts, p, v, by, bx, False)
 
 
 @ti.func
-def pose_tasks_loop(model: ti.template(), pose: ti.template(), views: ti.template(), r: ti.template(),
-                    obs: ti.template(), scores: ti.template(), params: ti.template(), parts: ti.template(), near):
-    """The CPU's evaluation up to E: one task per pose does it all for that pose (joint frames,
-    set-up, bin lists, then tile by tile the bins cast and reduced). A :func:`fused_view` view's
-    bin is reduced from its unshaded hits right after its cast, while it is in cache (no normals,
-    no shading pass; its empty bins are not cleared either, no neighbour test reads them), so
-    such tiles of the atlas are left as the cast writes them, not as an image. Any other view's
-    bins are shaded after their cast and reduced once its whole tile is cast (the edge test reads
-    neighbours). One parallel loop per generation where the loops of :func:`setup_loops`,
-    :func:`taichand.render.cast_bins_loop` and :func:`reduce_loops` are four: on this 2-core box
-    a parallel loop costs tens of microseconds to start (docs/design.md section 7). The same
-    arithmetic per tile as those loops, in a fixed order."""
-    BY, BX = r.bin_count.shape[2], r.bin_count.shape[3]
-    for p in range(r.dims[0]):
-        pose_setup(model, pose, views, r, near, p)
-        for v in range(r.dims[1]):
-            clear_sums(obs, scores, parts, p, v)
-            fused = fused_view(obs, params, v)
-            for by, bx in ti.ndrange(BY, BX):
-                if cast_bin(model, views, r, near, p, v, by, bx, not fused) > 0:
-                    if fused:
-                        reduce_bin(model, views, obs, r, scores, params, parts, p, v, by, bx, True)
-                    else:
-                        shade_bin(views, r, p, v, by, bx)
-            if not fused:
-                for by, bx in ti.ndrange(BY, BX):
-                    if r.bin_count[p, v, by, bx] > 0:
-                        reduce_bin(model, views, obs, r, scores, params, parts, p, v, by, bx, False)
+def cast_reduce_bins_loop(model: ti.template(), views: ti.template(), r: ti.template(), obs: ti.template(),
+                          scores: ti.template(), params: ti.template(), parts: ti.template(), near):
+    """The bins schedule's cast (:func:`taichand.render.cast_bins_loop`) with the reduction of
+    :func:`fused_view` views folded in: such a bin is reduced from its unshaded hits while it is
+    hot (no normals, no shading pass), and the later reduction pass skips it; its empty bins are
+    not cleared either (no neighbour test reads them). Those tiles of the atlas are left as the
+    cast writes them, not as an image. Measured on the one-RGB-D-view tracker: docs/design.md
+    section 7."""
+    for p, v, by, bx in ti.ndrange(r.dims[0], r.dims[1], r.bin_count.shape[2], r.bin_count.shape[3]):
+        fused = fused_view(obs, params, v)
+        if cast_bin(model, views, r, near, p, v, by, bx, not fused) > 0:
+            if fused:
+                reduce_bin(model, views, obs, r, scores, params, parts, p, v, by, bx, True)
+            else:
+                shade_bin(views, r, p, v, by, bx)
 
 
 @ti.func
@@ -386,13 +394,15 @@ def evaluation_loops(model: ti.template(), pose: ti.template(), views: ti.templa
     cast, reduce, E. One launch instead of a dozen: on CPUs a launch costs tens of microseconds
     of Python, as much as a small batch's pixels."""
     near = params[O_NEAR]
-    # Per-pose tasks on the CPU backend only: Taichi 1.7.4's SPIR-V path (Vulkan) rejects a
-    # kernel with reduce_bin inlined twice and part sums on ("IR broken: MatrixPtrStmt cannot
-    # have operand ConstStmt"), and GPUs want a thread per pixel (the pixel schedule) anyway.
+    pose_setup_loops(model, pose, views, r, near)
+    # Fused on the CPU backend only: Taichi 1.7.4's SPIR-V path (Vulkan) rejects the kernel with
+    # reduce_bin inlined twice and part sums on ("IR broken: MatrixPtrStmt cannot have operand
+    # ConstStmt"); GPUs take the pixel schedule by default anyway.
     if ti.static(cull and bins and runs_on_cpu()):
-        pose_tasks_loop(model, pose, views, r, obs, scores, params, parts, near)
+        clear_sums_loop(obs, scores, parts, r.dims[0])
+        cast_reduce_bins_loop(model, views, r, obs, scores, params, parts, near)
+        reduce_rest_loop(model, views, obs, r, scores, params, parts, True)
     else:
-        pose_setup_loops(model, pose, views, r, near)
         render_loops(model, views, r, near, cull, bins)
         reduce_loops(model, views, obs, r, scores, params, parts)
     score_loop(pose.poses, obs, scores, params, r.dims[0])
@@ -415,7 +425,7 @@ def evaluate_kernel(joint_table: I32_2D, joint_fixed: MAT4_2D,
                     depth: F32_1D, normal: VEC3_1D,
                     prim_id: I32_1D,
                     skin: F32_1D, dist: F32_1D, obs_depth: F32_1D,
-                    view_stats: F32_2D, sums: F32_3D,
+                    view_stats: F32_2D, rest_views: I32_1D, sums: F32_3D,
                     part_sums: F32_4D, E: F32_1D,
                     params: F32_1D, cull: ti.template(), bins: ti.template(),
                     parts: ti.template()):
@@ -423,7 +433,7 @@ def evaluate_kernel(joint_table: I32_2D, joint_fixed: MAT4_2D,
     evaluation_loops(ti.static(ModelBuffers(joint_table, joint_fixed, prim_table, prim_shape)),
                      ti.static(PoseBuffers(poses, joints)), ti.static(ViewBuffers(view_from_world, intrinsics)),
                      ti.static(RasterBuffers(quadric, zw_rows, rect, bin_count, bin_list, dims, depth, normal, prim_id)),
-                     ti.static(ObservationBuffers(skin, dist, obs_depth, view_stats)),
+                     ti.static(ObservationBuffers(skin, dist, obs_depth, view_stats, rest_views)),
                      ti.static(ScoreBuffers(sums, part_sums, E)), params, cull, bins, parts)
 
 
@@ -432,14 +442,14 @@ def reduce_kernel(prim_table: I32_2D, intrinsics: F32_2D, bin_count: I32_4D,
                   dims: I32_1D, depth: F32_1D,
                   normal: VEC3_1D, prim_id: I32_1D, skin: F32_1D,
                   dist: F32_1D, obs_depth: F32_1D, view_stats: F32_2D,
-                  sums: F32_3D, part_sums: F32_4D,
+                  rest_views: I32_1D, sums: F32_3D, part_sums: F32_4D,
                   E: F32_1D, poses: F32_2D,
                   params: F32_1D, parts: ti.template()):
     """Stage kernel: sums and E from a rendered atlas and the observation tiles."""
     model = ti.static(ModelBuffers(None, None, prim_table, None))
     views = ti.static(ViewBuffers(None, intrinsics))
     r = ti.static(RasterBuffers(None, None, None, bin_count, None, dims, depth, normal, prim_id))
-    obs = ti.static(ObservationBuffers(skin, dist, obs_depth, view_stats))
+    obs = ti.static(ObservationBuffers(skin, dist, obs_depth, view_stats, rest_views))
     scores = ti.static(ScoreBuffers(sums, part_sums, E))
     reduce_loops(model, views, obs, r, scores, params, parts)
     score_loop(poses, obs, scores, params, r.dims[0])
@@ -493,7 +503,7 @@ class Objective:
         if np.isinf(depth).any() or (depth < 0).any():
             raise ValueError("depth tiles must be finite and >= 0 (0 = no measurement)")
         _upload_observation(np.ascontiguousarray(skin), np.ascontiguousarray(dist), np.ascontiguousarray(depth), w, kind,
-                            *self.obs, float(self.settings.dist_clamp))
+                            *self.obs, self.params, float(self.settings.dist_clamp))
 
     def observation_tiles(self) -> tuple[np.ndarray, np.ndarray]:
         """The observation tiles on the device, read back: skin and distance, (V, H, W) each."""

@@ -128,7 +128,7 @@ def propose_kernel(x: F32_2D, v: F32_2D, pbest: F32_2D, pbest_score: F32_1D, box
                    E: F32_1D, view_stats: F32_2D, params: F32_1D, proposal: F32_1D,
                    choice: I32_1D, predicted: F32_1D, total: F32_2D):
     propose_loop(ti.static(SwarmBuffers(x, v, pbest, pbest_score, box, best)), ti.static(ScoreBuffers(sums, part_sums, E)),
-                 ti.static(ObservationBuffers(None, None, None, view_stats)),
+                 ti.static(ObservationBuffers(None, None, None, view_stats, None)),
                  ti.static(RecombinationBuffers(proposal, choice, predicted, total)), params)
 
 

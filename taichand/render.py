@@ -129,20 +129,14 @@ def pose_setup_loops(model: ti.template(), pose: ti.template(), views: ti.templa
     which keep a GPU's threads busy. The same arithmetic either way."""
     if ti.static(runs_on_cpu()):
         for p in range(r.dims[0]):
-            pose_setup(model, pose, views, r, near, p)
+            pose_joints(model.joint_table, model.joint_fixed, pose.poses, pose.joints, p)
+            for v, k in ti.ndrange(r.dims[1], K_PRIM):
+                setup_primitive(model, pose.joints, views, r, near, p, v, k)
+            for v, by in ti.ndrange(r.dims[1], r.bin_count.shape[2]):
+                list_bin_row(r, p, v, by)
     else:
         joints_loop(model.joint_table, model.joint_fixed, pose.poses, pose.joints)
         setup_loops(model, pose.joints, views, r, near)
-
-
-@ti.func
-def pose_setup(model: ti.template(), pose: ti.template(), views: ti.template(), r: ti.template(), near, p):
-    """Pose p's joint frames, its primitives' set-up in every view and its bin lists."""
-    pose_joints(model.joint_table, model.joint_fixed, pose.poses, pose.joints, p)
-    for v, k in ti.ndrange(r.dims[1], K_PRIM):
-        setup_primitive(model, pose.joints, views, r, near, p, v, k)
-    for v, by in ti.ndrange(r.dims[1], r.bin_count.shape[2]):
-        list_bin_row(r, p, v, by)
 
 
 @ti.func

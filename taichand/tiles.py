@@ -25,12 +25,12 @@ from typing import NamedTuple, Sequence
 import numpy as np
 import taichi as ti
 
-from .buffers import (F32_1D, F32_2D, F32_3D, F32_4D, I32_3D, I32_4D, KIND_DEPTH, KIND_RGB, ObservationBuffers, U8_3D,
+from .buffers import (F32_1D, F32_2D, F32_3D, F32_4D, I32_1D, I32_3D, I32_4D, KIND_DEPTH, KIND_RGB, ObservationBuffers, U8_3D,
                       V_HAND_DEPTH, V_KIND, V_SKIN, V_WEIGHT)
 from .backend import light_loops_serial
 from .camera import Camera
 from .cues import crop_margin, crop_rect
-from .objective import Objective
+from .objective import Objective, list_rest_views
 from .render import view_intrinsics
 
 
@@ -245,11 +245,12 @@ def _tiles_loop(sc: ti.template(), obs: ti.template(), skin: ti.template(), dept
 @ti.kernel
 def sample_kernel(skin: U8_3D, edges: U8_3D, depth: F32_3D, params: F32_2D, column: I32_3D, site: I32_4D,
                   bound: F32_4D, row_dist: F32_4D, obs_skin: F32_1D, obs_dist: F32_1D, obs_depth: F32_1D,
-                  view_stats: F32_2D, intrinsics: F32_2D, clamp: ti.f32):
+                  view_stats: F32_2D, rest_views: I32_1D, intrinsics: F32_2D, obj_params: F32_1D, clamp: ti.f32):
     """Stage kernel: full-frame maps + per-view parameters -> ObservationBuffers and the tile
-    cameras' ViewBuffers.intrinsics."""
+    cameras' ViewBuffers.intrinsics (``obj_params``: the objective's settings array, which says
+    which views its reduction pass reads)."""
     sc = ti.static(SamplerScratch(column, site, bound, row_dist))
-    obs = ti.static(ObservationBuffers(obs_skin, obs_dist, obs_depth, view_stats))
+    obs = ti.static(ObservationBuffers(obs_skin, obs_dist, obs_depth, view_stats, rest_views))
     ti.loop_config(serialize=True)
     for v in range(params.shape[0]):
         view_stats[v, V_SKIN] = 0.0
@@ -258,6 +259,7 @@ def sample_kernel(skin: U8_3D, edges: U8_3D, depth: F32_3D, params: F32_2D, colu
         view_stats[v, V_HAND_DEPTH] = 0.0
         for c in ti.static(range(6)):
             intrinsics[v, c] = params[v, 10 + c]
+    list_rest_views(obs, obj_params)
     _columns_loop(sc, edges, params)
     _tiles_loop(sc, obs, skin, depth, params, clamp)
 
@@ -357,5 +359,5 @@ class TileSampler:
             r.set_views(zoomed)
         r.cameras = self._views = zoomed
         sample_kernel(np.ascontiguousarray(skin), np.ascontiguousarray(edges), depth_arg, params, *self.scratch,
-                      *self.objective.obs, r.views.intrinsics, self.clamp)
+                      *self.objective.obs, r.views.intrinsics, self.objective.params, self.clamp)
         return zoomed

@@ -211,7 +211,7 @@ def test_fused_evaluation_matches_kernel_by_kernel(arch, model, schedule, with_d
     """evaluate() is one launch of the same loops as FK, set-up, cast, reduce and score launched
     one by one: identical pixel counts; the chamfer and depth sums and E may differ only in the
     order of the per-bin atomic float additions. ``with_depth``: view 1 is a depth view, which
-    the CPU's bins schedule reduces inside the cast (objective.pose_tasks_loop)."""
+    the CPU's bins schedule reduces inside the cast (objective.cast_reduce_bins_loop)."""
     rng = np.random.default_rng(21)
     true = sample_poses(rng, 1)[0]
     rig = CameraRig.ring(2, width=160, height=120)
