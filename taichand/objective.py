@@ -25,8 +25,9 @@ from .buffers import (BIN, F32_1D, F32_2D, F32_3D, F32_4D, I32_1D, I32_2D, I32_4
                       S_DVALID, S_RE, S_RS, S_XOR, ScoreBuffers, U8_4D, V_HAND_DEPTH, V_KIND, V_SKIN, V_WEIGHT,
                       VEC3_1D, VEC8_3D, ViewBuffers, pixel)
 from .backend import light_loops_serial, runs_on_cpu
+from .fk import joints_loop
 from .pose import index as pose_index
-from .render import TileRenderer, cast_bin, pose_setup_loops, render_loops, shade_bin
+from .render import TileRenderer, cast_bin, render_loops, setup_loops, shade_bin
 
 #: Pose indices of the base abduction of index, middle, ring, little (kc pairs are neighbours).
 ABDUCTION_INDEX = tuple(pose_index(f"{f}_base_abduction") for f in ("index", "middle", "ring", "little"))
@@ -394,7 +395,8 @@ def evaluation_loops(model: ti.template(), pose: ti.template(), views: ti.templa
     cast, reduce, E. One launch instead of a dozen: on CPUs a launch costs tens of microseconds
     of Python, as much as a small batch's pixels."""
     near = params[O_NEAR]
-    pose_setup_loops(model, pose, views, r, near)
+    joints_loop(model.joint_table, model.joint_fixed, pose.poses, pose.joints)
+    setup_loops(model, pose.joints, views, r, near)
     # Fused on the CPU backend only: Taichi 1.7.4's SPIR-V path (Vulkan) rejects the kernel with
     # reduce_bin inlined twice and part sums on ("IR broken: MatrixPtrStmt cannot have operand
     # ConstStmt"); GPUs take the pixel schedule by default anyway.

@@ -30,11 +30,11 @@ import numpy as np
 import taichi as ti
 
 from .buffers import (BIN, F32_1D, F32_2D, I32_1D, I32_2D, I32_4D, I32_5D, IVEC4_3D, K_CAPPED, K_JOINT,
-                      K_KIND, MAT4_1D, MAT4_2D, MAT4_3D, ModelBuffers, PoseBuffers, RasterBuffers, VEC3_1D, VEC8_3D,
+                      K_KIND, MAT4_1D, MAT4_2D, MAT4_3D, ModelBuffers, RasterBuffers, VEC3_1D, VEC8_3D,
                       ViewBuffers, pixel)
 from .backend import runs_on_cpu
 from .camera import Camera
-from .fk import BatchedKinematics, joints_loop, pose_joints, rigid_inverse, rigid_product, times_rigid
+from .fk import BatchedKinematics, joints_loop, rigid_inverse, rigid_product, times_rigid
 from .hand import CYLINDER, NUM_PRIMITIVES, HandModel
 from .launch import PreparedKernel
 
@@ -118,25 +118,6 @@ def setup_loops(model: ti.template(), joints: ti.template(), views: ti.template(
         setup_primitive(model, joints, views, r, near, p, v, k)
     for p, v, by in ti.ndrange(r.dims[0], r.dims[1], r.bin_count.shape[2]):
         list_bin_row(r, p, v, by)
-
-
-@ti.func
-def pose_setup_loops(model: ti.template(), pose: ti.template(), views: ti.template(), r: ti.template(), near):
-    """Joint frames (``pose.poses`` -> ``pose.joints``), then :func:`setup_loops`' set-up. On the
-    CPU one task per pose does all three for it (its joints, its primitives in every view, its
-    bin rows): one parallel loop instead of a serial and two parallel ones, each of which costs
-    tens of microseconds to start there (docs/design.md section 7); elsewhere the three loops,
-    which keep a GPU's threads busy. The same arithmetic either way."""
-    if ti.static(runs_on_cpu()):
-        for p in range(r.dims[0]):
-            pose_joints(model.joint_table, model.joint_fixed, pose.poses, pose.joints, p)
-            for v, k in ti.ndrange(r.dims[1], K_PRIM):
-                setup_primitive(model, pose.joints, views, r, near, p, v, k)
-            for v, by in ti.ndrange(r.dims[1], r.bin_count.shape[2]):
-                list_bin_row(r, p, v, by)
-    else:
-        joints_loop(model.joint_table, model.joint_fixed, pose.poses, pose.joints)
-        setup_loops(model, pose.joints, views, r, near)
 
 
 @ti.func
@@ -444,7 +425,8 @@ def render_kernel(joint_table: I32_2D, joint_fixed: MAT4_2D,
     model = ti.static(ModelBuffers(joint_table, joint_fixed, prim_table, prim_shape))
     views = ti.static(ViewBuffers(view_from_world, intrinsics))
     r = ti.static(RasterBuffers(quadric, zw_rows, rect, bin_count, bin_list, dims, depth, normal, prim_id))
-    pose_setup_loops(model, ti.static(PoseBuffers(poses, joints)), views, r, near)
+    joints_loop(joint_table, joint_fixed, poses, joints)
+    setup_loops(model, joints, views, r, near)
     render_loops(model, views, r, near, cull, bins)
 
 
