@@ -108,24 +108,18 @@ def joints_loop(joint_table: ti.template(), joint_fixed: ti.template(), poses: t
     the calling kernel."""
     ti.loop_config(serialize=ti.static(light_loops_serial()))
     for p in range(poses.shape[0]):
-        pose_joints(joint_table, joint_fixed, poses, joints, p)
-
-
-@ti.func
-def pose_joints(joint_table: ti.template(), joint_fixed: ti.template(), poses: ti.template(), joints: ti.template(), p):
-    """The joint frames of pose p (shape p mod S) into joints[p, :]."""
-    shape = p % joint_fixed.shape[0]
-    R = quat_rotation(poses[p, 3], poses[p, 4], poses[p, 5], poses[p, 6])
-    root = ti.Matrix.identity(ti.f32, 4)
-    for a, b in ti.static(ti.ndrange(3, 3)):
-        root[a, b] = R[a, b]
-    for a in ti.static(range(3)):
-        root[a, 3] = poses[p, a]
-    joints[p, 0] = root
-    # Parents precede children in the table, so one pass in order suffices.
-    for j in range(1, NUM_JOINTS):
-        joints[p, j] = rigid_product(joints[p, joint_table[j, J_PARENT]],
-                                     joint_local(joint_table, joint_fixed, poses, p, j, shape), True)
+        shape = p % joint_fixed.shape[0]
+        R = quat_rotation(poses[p, 3], poses[p, 4], poses[p, 5], poses[p, 6])
+        root = ti.Matrix.identity(ti.f32, 4)
+        for a, b in ti.static(ti.ndrange(3, 3)):
+            root[a, b] = R[a, b]
+        for a in ti.static(range(3)):
+            root[a, 3] = poses[p, a]
+        joints[p, 0] = root
+        # Parents precede children in the table, so one pass in order suffices.
+        for j in range(1, NUM_JOINTS):
+            joints[p, j] = rigid_product(joints[p, joint_table[j, J_PARENT]],
+                                         joint_local(joint_table, joint_fixed, poses, p, j, shape), True)
 
 
 @ti.kernel

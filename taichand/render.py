@@ -114,76 +114,65 @@ def dual_box(views: ti.template(), M, v, near):
 def setup_loops(model: ti.template(), joints: ti.template(), views: ti.template(), r: ti.template(), near):
     """Per (pose, view, primitive) quadrics and screen boxes, then the bin lists (two top-level
     loops of the calling kernel). Reads ``joints`` (P, 16); writes ``r``'s set-up buffers."""
-    for p, v, k in ti.ndrange(r.dims[0], r.dims[1], K_PRIM):
-        setup_primitive(model, joints, views, r, near, p, v, k)
-    for p, v, by in ti.ndrange(r.dims[0], r.dims[1], r.bin_count.shape[2]):
-        list_bin_row(r, p, v, by)
-
-
-@ti.func
-def setup_primitive(model: ti.template(), joints: ti.template(), views: ti.template(), r: ti.template(), near, p, v, k):
-    """Primitive k of pose p in view v: its quadric, z/w rows and screen box (``r.rect``)."""
-    H, W = r.dims[2], r.dims[3]
-    s = p % model.prim_shape.shape[0]
-    # G and its inverse are rigid: products that skip the known zeros and ones (the set-up
-    # is a fifth of a generation on the CPU), the full ones' values bit for bit.
-    G = rigid_product(views.view_from_world[v], joints[p, model.prim_table[k, K_JOINT]], True)
-    Tinv = times_rigid(model.prim_shape[s, k, 1], rigid_inverse(G))
-    cylinder = model.prim_table[k, K_KIND] == CYLINDER
-    r.quadric[p, v, k] = quadric_form(Tinv, 0.0 if cylinder else 1.0)
-    r.zw_rows[p, v, k] = ti.Vector([Tinv[2, 0], Tinv[2, 1], Tinv[2, 2], Tinv[2, 3],
-                                    Tinv[3, 0], Tinv[3, 1], Tinv[3, 2], Tinv[3, 3]], ti.f32)
-    # Screen box: exact for an ellipsoid, from its dual quadric; a frustum is the convex hull
-    # of its two end discs (flat ellipsoids: the unit frame's z column zeroed, moved to z = end),
-    # so its box is the union of theirs. One loop, so the box code is compiled once.
-    Tcam = rigid_product(G, model.prim_shape[s, k, 0], False)
-    box = ti.Vector([INF, -INF, INF, -INF], ti.f32)
-    n_ends = 2 if cylinder else 1
-    n_front, n_behind = 0, 0
-    for end in range(n_ends):
-        M = Tcam
-        if cylinder:
-            for a in ti.static(range(4)):
-                M[a, 3] = Tcam[a, 3] + ti.cast(end, ti.f32) * Tcam[a, 2]
-                M[a, 2] = 0.0
-        b, st = dual_box(views, M, v, near)
-        box = ti.Vector([ti.min(box[0], b[0]), ti.max(box[1], b[1]), ti.min(box[2], b[2]), ti.max(box[3], b[3])])
-        if st == 0:
-            n_front += 1
-        elif st == 2:
-            n_behind += 1
-    # 0: in front, 1: crosses the near plane (whole tile), 2: wholly behind
-    state = 0 if n_front == n_ends else (2 if n_behind == n_ends else 1)
-    i0, i1, j0, j1 = 0, H - 1, 0, W - 1
-    if state == 2:
-        i0, i1, j0, j1 = 1, 0, 1, 0
-    elif state == 0:
-        u0, u1, w0, w1 = box[0], box[1], box[2], box[3]
-        if u1 < -2.0 or u0 > W + 1.0 or w1 < -2.0 or w0 > H + 1.0:
+    P, V, H, W = r.dims[0], r.dims[1], r.dims[2], r.dims[3]
+    for p, v, k in ti.ndrange(P, V, K_PRIM):
+        s = p % model.prim_shape.shape[0]
+        # G and its inverse are rigid: products that skip the known zeros and ones (the set-up
+        # is a fifth of a generation on the CPU), the full ones' values bit for bit.
+        G = rigid_product(views.view_from_world[v], joints[p, model.prim_table[k, K_JOINT]], True)
+        Tinv = times_rigid(model.prim_shape[s, k, 1], rigid_inverse(G))
+        cylinder = model.prim_table[k, K_KIND] == CYLINDER
+        r.quadric[p, v, k] = quadric_form(Tinv, 0.0 if cylinder else 1.0)
+        r.zw_rows[p, v, k] = ti.Vector([Tinv[2, 0], Tinv[2, 1], Tinv[2, 2], Tinv[2, 3],
+                                        Tinv[3, 0], Tinv[3, 1], Tinv[3, 2], Tinv[3, 3]], ti.f32)
+        # Screen box: exact for an ellipsoid, from its dual quadric; a frustum is the convex hull
+        # of its two end discs (flat ellipsoids: the unit frame's z column zeroed, moved to z = end),
+        # so its box is the union of theirs. One loop, so the box code is compiled once.
+        Tcam = rigid_product(G, model.prim_shape[s, k, 0], False)
+        box = ti.Vector([INF, -INF, INF, -INF], ti.f32)
+        n_ends = 2 if cylinder else 1
+        n_front, n_behind = 0, 0
+        for end in range(n_ends):
+            M = Tcam
+            if cylinder:
+                for a in ti.static(range(4)):
+                    M[a, 3] = Tcam[a, 3] + ti.cast(end, ti.f32) * Tcam[a, 2]
+                    M[a, 2] = 0.0
+            b, st = dual_box(views, M, v, near)
+            box = ti.Vector([ti.min(box[0], b[0]), ti.max(box[1], b[1]), ti.min(box[2], b[2]), ti.max(box[3], b[3])])
+            if st == 0:
+                n_front += 1
+            elif st == 2:
+                n_behind += 1
+        # 0: in front, 1: crosses the near plane (whole tile), 2: wholly behind
+        state = 0 if n_front == n_ends else (2 if n_behind == n_ends else 1)
+        i0, i1, j0, j1 = 0, H - 1, 0, W - 1
+        if state == 2:
             i0, i1, j0, j1 = 1, 0, 1, 0
-        else:
-            # Clamp before the integer cast so far-off boxes cannot overflow it.
-            j0 = ti.max(ti.i32(ti.floor(ti.max(u0, -4.0))) - 1, 0)
-            j1 = ti.min(ti.i32(ti.ceil(ti.min(u1, W + 4.0))) + 1, W - 1)
-            i0 = ti.max(ti.i32(ti.floor(ti.max(w0, -4.0))) - 1, 0)
-            i1 = ti.min(ti.i32(ti.ceil(ti.min(w1, H + 4.0))) + 1, H - 1)
-    r.rect[p, v, k] = ti.Vector([i0, i1, j0, j1])
-
-
-@ti.func
-def list_bin_row(r: ti.template(), p, v, by):
-    """The bin lists of bin row ``by`` of tile (p, v): each primitive (in ascending order, so
-    lists are deterministic) appended to the bins its box spans."""
-    for bx in range(r.bin_count.shape[3]):
-        r.bin_count[p, v, by, bx] = 0
-    y0, y1 = by * BIN, by * BIN + BIN - 1
-    for k in range(K_PRIM):
-        rc = r.rect[p, v, k]
-        if rc[0] <= y1 and rc[1] >= y0 and rc[0] <= rc[1] and rc[2] <= rc[3]:
-            for bx in range(rc[2] // BIN, rc[3] // BIN + 1):
-                n = r.bin_count[p, v, by, bx]
-                r.bin_list[p, v, by, bx, n] = k
-                r.bin_count[p, v, by, bx] = n + 1
+        elif state == 0:
+            u0, u1, w0, w1 = box[0], box[1], box[2], box[3]
+            if u1 < -2.0 or u0 > W + 1.0 or w1 < -2.0 or w0 > H + 1.0:
+                i0, i1, j0, j1 = 1, 0, 1, 0
+            else:
+                # Clamp before the integer cast so far-off boxes cannot overflow it.
+                j0 = ti.max(ti.i32(ti.floor(ti.max(u0, -4.0))) - 1, 0)
+                j1 = ti.min(ti.i32(ti.ceil(ti.min(u1, W + 4.0))) + 1, W - 1)
+                i0 = ti.max(ti.i32(ti.floor(ti.max(w0, -4.0))) - 1, 0)
+                i1 = ti.min(ti.i32(ti.ceil(ti.min(w1, H + 4.0))) + 1, H - 1)
+        r.rect[p, v, k] = ti.Vector([i0, i1, j0, j1])
+    # Bin lists, one bin row per task: each primitive (in ascending order, so lists are
+    # deterministic) is appended to the bins its box spans.
+    for p, v, by in ti.ndrange(P, V, r.bin_count.shape[2]):
+        for bx in range(r.bin_count.shape[3]):
+            r.bin_count[p, v, by, bx] = 0
+        y0, y1 = by * BIN, by * BIN + BIN - 1
+        for k in range(K_PRIM):
+            rc = r.rect[p, v, k]
+            if rc[0] <= y1 and rc[1] >= y0 and rc[0] <= rc[1] and rc[2] <= rc[3]:
+                for bx in range(rc[2] // BIN, rc[3] // BIN + 1):
+                    n = r.bin_count[p, v, by, bx]
+                    r.bin_list[p, v, by, bx, n] = k
+                    r.bin_count[p, v, by, bx] = n + 1
 
 
 # ---------------------------------------------------------------------- ray tests
