@@ -329,11 +329,12 @@ def grid_cells(args, frames: int) -> list[tuple[str, str, dict]]:
                     cell("budget", views=V, particles=Pn, generations=G, seed=args.seed, label=f"budget V{V} {Pn}x{G}")
     if "views" in args.only:
         Pn, G = (32, 15) if q else (128, 35)
-        for V in ((1, 2, 4, 8) if q else range(1, 9)):
+        for V in (args.view_counts or ((1, 2, 4, 8) if q else range(1, 9))):
             cell("views", views=V, particles=Pn, generations=G, seed=args.seed, label=f"views V{V}")
     if "noise" in args.only:
         Pn, G = (32, 15) if q else (128, 35)
-        for noise in ((0.0, 0.1, 0.3) if q else (0.0, 0.05, 0.1, 0.2, 0.3, 0.4)):
+        levels = [p / 100 for p in args.noise_levels] if args.noise_levels else None
+        for noise in (levels or ((0.0, 0.1, 0.3) if q else (0.0, 0.05, 0.1, 0.2, 0.3, 0.4))):
             cell("noise", views=8, particles=Pn, generations=G, noise=noise, seed=args.seed, label=f"noise {noise:.2f}")
     if "depth" in args.only:
         sensors = {"noise-free": DepthSensor(noise_scale=0.0), "sensor": DepthSensor()}
@@ -357,6 +358,13 @@ def grid_cells(args, frames: int) -> list[tuple[str, str, dict]]:
                 cell("stereo", views=[0, 1], particles=64, generations=25, seed=sd, depth=d, cache="pair",
                      label=f"stereo {'rgb-d' if d else 'rgb'} seed {sd}")
     return cells
+
+
+def cell_cost(spec: dict) -> float:
+    """A cell's expected tracking time, up to a constant: frames x particles x generations x
+    views, x (1 + noise) (noisy maps measured up to twice as slow at 30 %)."""
+    v = spec["views"] if isinstance(spec["views"], int) else len(spec["views"])
+    return spec["frames"] * spec["particles"] * spec["generations"] * v * (1 + 3 * spec.get("noise", 0.0))
 
 
 def _run_key(spec: dict, arch: str) -> dict:
@@ -396,6 +404,11 @@ def main(argv=None) -> int:
                         "stored in each cell's spec, name and results.csv")
     p.add_argument("--budget-views", type=int, nargs="+", default=[2, 8], choices=range(1, 9), metavar="V",
                    help="budget study: the view counts of its particles x generations grids (default 2 8, the paper's)")
+    p.add_argument("--view-counts", type=int, nargs="+", default=None, choices=range(1, 9), metavar="V",
+                   help="views study: the view counts to run (default 1-8; --quick 1 2 4 8)")
+    p.add_argument("--noise-levels", type=float, nargs="+", default=None, metavar="PCT",
+                   help="noise study: skin-noise levels in percent of the map's pixels (default 0 5 10 20 30 40; "
+                        "--quick 0 10 30); the edge maps get a third of it, as in the paper")
     p.add_argument("--tile", type=int, default=None, metavar="S",
                    help="every run: the tile edge in pixels (default 64, the tracker's; cell names gain T<S>)")
     p.add_argument("--depth-set", choices=("all", "targets"), default="all",
@@ -416,6 +429,9 @@ def main(argv=None) -> int:
         return EXIT_BAD_INPUT
     if args.workers is not None and args.workers < 1:
         print("error: --workers must be >= 1", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    if args.noise_levels and not all(0 <= n < 100 for n in args.noise_levels):
+        print("error: --noise-levels must lie in [0, 100) percent", file=sys.stderr)
         return EXIT_BAD_INPUT
     try:
         args.tracker_overrides = parse_overrides(args.overrides)
@@ -469,8 +485,16 @@ def main(argv=None) -> int:
     if cells:
         runs.mkdir(exist_ok=True)
     finished: dict[str, dict | None] = {}  # task name -> result (None: failed)
+    # Cells of two studies with the same settings (the noise study's 0 % and the views study's 8
+    # views, both at 128 x 35) run once; the later one takes the first one's result.
+    same_as: dict[str, str] = {}
+    first_by_key: dict[str, str] = {}
     for study, name, spec in cells:
-        prev = None if args.redo else load_run(runs / f"{name}.json", spec, arch)
+        key = json.dumps(_run_key(spec, arch), sort_keys=True)
+        if first_by_key.setdefault(key, name) != name:
+            same_as[name] = first_by_key[key]
+    for study, name, spec in cells:
+        prev = None if args.redo else load_run(runs / f"{same_as.get(name, name)}.json", spec, arch)
         if prev is not None:
             finished[name] = prev
     loaded = len(finished)
@@ -484,13 +508,19 @@ def main(argv=None) -> int:
         nonlocal emitted
         while emitted < len(cells):
             study, name, _ = cells[emitted]
+            if name not in finished and same_as.get(name) in finished:
+                finished[name] = finished[same_as[name]]
             if name not in finished and not upto_gaps:
                 return
             emitted += 1
             if finished.get(name) is not None:
                 add(study, finished[name])
 
-    todo = [Task(name, "apps.experiments:run_cell", spec, arch=arch) for _, name, spec in cells if name not in finished]
+    todo = [Task(name, "apps.experiments:run_cell", spec, arch=arch) for _, name, spec in cells
+            if name not in finished and name not in same_as]
+    # Longest first, so that the last cell to start is a short one (shorter runs with several
+    # workers); the rows are still added in the grid's order.
+    todo.sort(key=lambda t: -cell_cost(t.spec))
     workers = args.workers if args.workers is not None else (None if args.address else 1)
     interrupted = False
     emit()

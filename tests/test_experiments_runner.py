@@ -148,3 +148,33 @@ def test_tracker_overrides_reach_the_cells_and_bad_ones_are_refused(tmp_path, ca
         rc = experiments.main(GRID + bad + ["--out", str(tmp_path / "bad")])
         assert rc == experiments.EXIT_BAD_INPUT and says in capsys.readouterr().err
     assert not (tmp_path / "bad").exists()
+
+
+def test_cells_shared_by_two_studies_run_once_longest_first(first, tmp_path, monkeypatch, capsys):
+    """The noise study's 0 % cell has the views study's 8-view settings: it runs once and both
+    rows carry its result; the cells start longest first (8 views with noise before 8 without,
+    1 view last); --view-counts / --noise-levels pick the grid and a bad level is refused."""
+    _, ref = first
+    template = json.loads((ref / "runs" / f"{CELLS[0]}.json").read_text())["result"]
+    calls = []
+
+    def fake(cache, model, views, particles, generations, noise=0.0, tile=64, seed=0, label="", depth=None,
+             objective=None, init="true", tracker=None):
+        calls.append((views, noise))
+        return {**template, "views": views, "particles": particles, "generations": generations, "noise": noise,
+                "mean_error_mm": 10.0 * views + 100 * noise}
+
+    monkeypatch.setattr(experiments, "run_sequence", fake)
+    out = tmp_path / "vn"
+    args = ["--only", "views", "noise", "--quick", "--frames", "2", "--arch", "cpu", "--out", str(out)]
+    assert experiments.main(args + ["--view-counts", "1", "8", "--noise-levels", "0", "10"]) == 0
+    assert calls == [(8, 0.1), (8, 0.0), (1, 0.0)]
+    rows = [(r["study"], int(r["views"]), float(r["noise"]), float(r["mean_error_mm"])) for r in results(out)]
+    assert rows == [("views", 1, 0.0, 10.0), ("views", 8, 0.0, 80.0), ("noise", 8, 0.0, 80.0), ("noise", 8, 0.1, 90.0)]
+    assert sorted(saved(out)) == ["noise-V8-32x15-N10-s0", "views-V1-32x15-s0", "views-V8-32x15-s0"]
+    # A rerun loads all three, the shared cell through the views study's file.
+    assert experiments.main(args + ["--view-counts", "1", "8", "--noise-levels", "0", "10"]) == 0
+    assert len(calls) == 3
+    capsys.readouterr()
+    assert experiments.main(args + ["--noise-levels", "120"]) == experiments.EXIT_BAD_INPUT
+    assert "--noise-levels" in capsys.readouterr().err
