@@ -80,6 +80,9 @@ def main(argv=None) -> int:
                    help="calibration: of them, drawn anywhere in a finger's bounds (default: the library's)")
     p.add_argument("--calib-tile", type=int, default=None,
                    help="calibration's tile edge (default: the library's, i.e. the tracking tile)")
+    p.add_argument("--thumb-sweep", type=float, default=None, metavar="MM",
+                   help="calibration: try the thumb's base on a 3 x 3 x 3 grid within +-MM first "
+                        "(CalibrationSettings.thumb_sweep_mm; default: the library's)")
     p.add_argument("--depth", action="store_true", help="every camera RGB-D (the synthetic sensor model, "
                    "taichand.synth.DepthSensor): calibration and tracking use the depth views' objective")
     p.add_argument("--tracks", nargs="+", choices=TRACKS, default=list(TRACKS[:3]),
@@ -121,6 +124,8 @@ def main(argv=None) -> int:
                 cs = replace(cs, candidates=args.candidates)
             if args.wide_candidates is not None:
                 cs = replace(cs, wide_candidates=args.wide_candidates)
+            if args.thumb_sweep is not None:
+                cs = replace(cs, thumb_sweep_mm=args.thumb_sweep)
             if args.calib_tile is not None:
                 cs = replace(cs, tile=args.calib_tile)
             row = {"hand": h, "views": V, "depth": bool(args.depth), "arch": arch, "frames": args.frames,
@@ -128,7 +133,8 @@ def main(argv=None) -> int:
             models = {"default": HandModel(), "true": true_model}
             if "calibrated" in args.tracks or "calibrated_refined" in args.tracks:
                 t0 = time.perf_counter()
-                res = Calibrator(rig, settings, cs).fit(clip[:args.calib_frames], seq.poses[0])
+                res = Calibrator(rig, settings, cs).fit(clip[:args.calib_frames], seq.poses[0],
+                                                        progress=lambda m: print(f"  hand {h} V{V}: {m}", flush=True))
                 row.update(calibration=asdict(cs), calib_frames=len(res.frames), calib_s=time.perf_counter() - t0,
                            calibrated=shape_errors(res.shape, true),
                            calibration_E=[res.initial_E] + [r["E_after_poses"] for r in res.history])

@@ -71,6 +71,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --calibrate: use every K-th multiframe of the first N x K (default 3)")
     p.add_argument("--calibrate-rounds", type=int, default=3, metavar="R",
                    help="with --calibrate: shape / pose alternations (default 3)")
+    p.add_argument("--calibrate-thumb-sweep", type=float, default=None, metavar="MM",
+                   help="with --calibrate: first try the thumb's base on a 3 x 3 x 3 grid within +-MM, each with "
+                        "the poses re-fitted from the thumb at rest (default 10; 0 = off; docs/design.md section 10)")
     p.add_argument("--refine", action="store_true",
                    help="keep refining the hand's shape while tracking (taichand.calibrate.OnlineRefiner: a calibration "
                         "round on the last --refine-frames kept frames, every --refine-every-th tracked one, every "
@@ -228,7 +231,12 @@ def calibrate_first(args, rig, frames_in, n_frames, tracker, settings, model, in
         fail(f"--calibrate: the source has only {len(clip_items)} multiframe(s)")
     observations = [item.observations if isinstance(item, SyntheticFrame)
                     else tracker.observe(item.images, item.masks, item.edges, depths=item.depths) for item in clip_items]
-    cal_settings = CalibrationSettings(rounds=args.calibrate_rounds, every=args.calibrate_every, seed=args.seed)
+    try:
+        cal_settings = CalibrationSettings(rounds=args.calibrate_rounds, every=args.calibrate_every, seed=args.seed,
+                                           **({} if args.calibrate_thumb_sweep is None
+                                              else {"thumb_sweep_mm": args.calibrate_thumb_sweep}))
+    except ValueError as e:  # e.g. a sweep beyond the search box
+        fail(f"--calibrate-thumb-sweep: {e}")
     calibrator = Calibrator(rig, settings, cal_settings, shape=model.shape)
     try:
         result = calibrator.fit(observations, init_pose, progress=tqdm.write)

@@ -3,7 +3,9 @@
 Alternating search over the shape and the poses of N calibration multiframes (docs/design.md,
 "Hand shape"):
 
-1. track the clip with the starting shape (the tracker as it is, any poses);
+1. track the clip with the starting shape (the tracker as it is, any poses); with
+   ``thumb_sweep_mm`` > 0, try the thumb's base on a grid, each offset with every frame's pose
+   re-fitted from the thumb at rest (:meth:`Calibrator.thumb_sweep`), and keep the best;
 2. shape step: a PSO over the shape vector (one group of it at a time), minimizing the profile
    objective sum_n min_k E(candidate_nk, shape) against the N frames' observation tiles, the
    candidates being each frame's pose, local perturbations of it and wide draws of the group's
@@ -39,7 +41,7 @@ from . import pose as P
 from .pose import NUM_PARAMS
 from .pso import PSOSettings, Swarm
 from .render import TileRenderer
-from .shape import FINGERS, NUM_SHAPE, HandShape, group_indices, search_bounds
+from .shape import FINGERS, NUM_SHAPE, SH_BASES, HandShape, group_indices, search_bounds
 from .tracker import LOST, TRACKING, Tracker, TrackerSettings
 
 SEARCHES = ("groups", "all")
@@ -58,7 +60,11 @@ class CalibrationSettings:
     edge of calibration's own tracking and shape search (None: the tracker settings' tile);
     measured at 128 against 64 on five random hands with two views: 3-4 times slower, tracking
     with the result 7.25 against 7.66 mm and the bone lengths no closer (docs/design.md, "Hand
-    shape"), so the default stays None."""
+    shape"), so the default stays None. thumb_sweep_mm: before the rounds, the thumb's base
+    position is tried on a grid of thumb_sweep_steps^3 offsets within +-thumb_sweep_mm of the
+    start, every frame's pose re-fitted for each from the pose with the thumb's angles at rest
+    (:meth:`Calibrator.thumb_sweep`); 0 = off. Measured on five random hands (README "Hand
+    shape"): calibrated tracking 4.84 -> 2.38 mm with 8 views, 7.66 -> 6.15 with 2."""
 
     rounds: int = 3
     particles: int = 24
@@ -77,6 +83,8 @@ class CalibrationSettings:
     palm: float = 0.15
     radius: float = 0.25
     tile: int | None = None
+    thumb_sweep_mm: float = 10.0
+    thumb_sweep_steps: int = 3
     pso: PSOSettings = PSOSettings()
 
     def __post_init__(self):
@@ -92,6 +100,11 @@ class CalibrationSettings:
             raise ValueError(f"CalibrationSettings.search must be one of {SEARCHES}, got {self.search!r}")
         if not (np.isfinite(self.candidate_sigma) and self.candidate_sigma >= 0):
             raise ValueError(f"CalibrationSettings.candidate_sigma must be >= 0, got {self.candidate_sigma!r}")
+        if not (np.isfinite(self.thumb_sweep_mm) and 0 <= self.thumb_sweep_mm <= self.thumb_base_mm):
+            raise ValueError(f"CalibrationSettings.thumb_sweep_mm must be in [0, thumb_base_mm = {self.thumb_base_mm:g}], "
+                             f"got {self.thumb_sweep_mm!r}")
+        if not isinstance(self.thumb_sweep_steps, (int, np.integer)) or self.thumb_sweep_steps < 2:
+            raise ValueError(f"CalibrationSettings.thumb_sweep_steps must be an integer >= 2, got {self.thumb_sweep_steps!r}")
         if not 0 < self.sigma_fraction <= 1:
             raise ValueError(f"CalibrationSettings.sigma_fraction must be in (0, 1], got {self.sigma_fraction!r}")
 
@@ -337,6 +350,50 @@ class Calibrator:
         self.search.set_poses(poses)
         return poses, e
 
+    def thumb_sweep(self, shape: HandShape, poses: np.ndarray, observations,
+                    say: Callable[[str], None] = lambda msg: None) -> tuple[HandShape, np.ndarray, float]:
+        """The thumb's base position on a grid (``settings.thumb_sweep_steps`` per axis within
+        +-``thumb_sweep_mm``), each offset scored by a pose step from the poses with the thumb's
+        four angles at rest (0, the open hand), against the pose step from the poses as they are
+        with ``shape``; returns the lowest summed E's (shape, poses, E), its tiles in
+        ``self.search``.
+
+        Why: the thumb's CMC and metacarpal carry no primitive, so its base shows only through
+        the bones after it; with a base 10-15 mm off, the first pass hides the thumb in the palm
+        (its abduction at the bound) and no shape step moves it back, since each scores a shape
+        with poses that keep the thumb hidden. Measured on random hand 0 with 8 views
+        (docs/design.md section 10): with the true thumb, re-fitting from the rest thumb gave a
+        summed E of 300 over 10 frames (thumb tip 0.9 mm) against 416 from the hidden poses
+        (60 mm) and 321 for the default hand as tracked."""
+        s = self.settings
+        lo_all, hi_all = self._bounds
+        i0 = SH_BASES  # the thumb's base position: the first of the five (x, y, z)
+        ts = P.finger_slice("thumb")
+        rest = np.array(poses, np.float64)
+        rest[:, ts] = P.clip_to_bounds(np.zeros(NUM_PARAMS))[ts]
+        best_p, best_e = self.pose_step(shape, poses, observations)
+        best = (shape, best_p, best_e, None)
+        steps = np.linspace(-s.thumb_sweep_mm, s.thumb_sweep_mm, s.thumb_sweep_steps)
+        for o in np.stack(np.meshgrid(steps, steps, steps, indexing="ij"), -1).reshape(-1, 3):
+            x = shape.to_vector()
+            x[i0:i0 + 3] = np.clip(x[i0:i0 + 3] + o, lo_all[i0:i0 + 3], hi_all[i0:i0 + 3])
+            cand = HandShape.from_vector(x)
+            p, e = self.pose_step(cand, rest, observations)
+            if e < best[2]:
+                best = (cand, p, e, o)
+        last = best[3] is not None and np.array_equal(o, best[3])
+        if best[3] is None:
+            what = "kept the thumb base and the tracked poses"
+        elif not np.any(best[3]):
+            what = "kept the thumb base, the thumb re-fitted from rest"
+        else:
+            what = f"moved the thumb base by {np.round(best[3], 1).tolist()} mm"
+        say(f"calibration: thumb sweep {what}, summed E {best[2]:.2f}")
+        if not last:  # the frames' tiles are the last pose step's: redo the best one's
+            p, e = self.pose_step(best[0], best[1], observations)
+            return best[0], p, e
+        return best[0], best[1], best[2]
+
     def fit(self, clip: Sequence[Sequence[Observation]], init_pose=None,
             progress: Callable[[str], None] | None = None) -> CalibrationResult:
         """Track ``clip`` (multiframes of observations, :meth:`Tracker.observe`) with the starting
@@ -366,6 +423,10 @@ class Calibrator:
         initial = self.search.score(shape)
         say(f"calibration: {len(frames)} frames, summed E {initial:.2f} with the starting shape")
         history = []
+        if s.thumb_sweep_mm > 0:
+            shape, poses, e = self.thumb_sweep(shape, poses, obs_of, say)
+            history.append({"round": -1, "thumb_sweep": True, "E_after_poses": e,
+                            "thumb_base_offset_mm": (np.array(shape.bases[0]) - np.array(self.start.bases[0])).tolist()})
         for r in range(s.rounds):
             seed = int(np.random.SeedSequence([s.seed, r]).generate_state(1)[0])
             if s.search == "all":

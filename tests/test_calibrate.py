@@ -40,6 +40,7 @@ def test_calibration_recovers_longer_fingers(cpu):
     clip = [seq.frame(n).observations for n in range(12)]
     cal = Calibrator(rig, TrackerSettings(particles=32, generations=15, tile=48),
                      CalibrationSettings(rounds=2, particles=16, generations=8, candidates=4, wide_candidates=0,
+                                         thumb_sweep_mm=0.0,
                                          every=3))
     res = cal.fit(clip, seq.poses[0])
     err = lambda s: float(np.abs(np.asarray(s.lengths)[1:] - L[1:]).mean())
@@ -58,6 +59,10 @@ def test_calibration_settings_are_checked():
         CalibrationSettings(rounds=0)
     with pytest.raises(ValueError, match="tile"):
         CalibrationSettings(tile=0)
+    with pytest.raises(ValueError, match="thumb_sweep_mm"):
+        CalibrationSettings(thumb_sweep_mm=20.0)  # beyond the search box's thumb_base_mm = 15
+    with pytest.raises(ValueError, match="thumb_sweep_steps"):
+        CalibrationSettings(thumb_sweep_steps=1)
 
 
 def test_calibration_tile_is_its_own(cpu):
@@ -100,6 +105,10 @@ def test_track_with_the_true_hand_and_calibrate(odd_hand, tmp_path, capsys):
     assert [json.loads(l)["frame"] for l in poses2.read_text().splitlines()] == [0, 1, 2, 3]
     paths = entity_paths(rrd2)
     assert {"/calibration/hand/primitives", "/calibration/hand_json", "/calibration/E"} <= paths, paths
+    with pytest.raises(SystemExit) as e:  # a sweep wider than calibration's search box
+        track_app.main([str(odd_hand), "--calibrate", "2", "--calibrate-thumb-sweep", "20", "--headless",
+                        "--out", str(tmp_path / "bad.jsonl")] + TRACK)
+    assert e.value.code == 2 and "--calibrate-thumb-sweep" in capsys.readouterr().err
 
 
 def test_track_refine_writes_the_refined_hand(odd_hand, tmp_path, capsys):
@@ -186,3 +195,31 @@ def test_shape_study_runs_the_chosen_trackings(cpu, tmp_path):
     assert row["track_refined"]["per_frame_mm"] == row["track_default"]["per_frame_mm"]
     assert row["track_refined"]["refine_steps"] == 0
     assert "| 0 | 2 |" in (tmp_path / "table.md").read_text()
+
+
+def test_thumb_sweep_finds_a_moved_thumb_base(cpu):
+    """The default hand with its thumb's base moved by (10, -10, 10) mm, a point of the sweep's
+    grid: the sweep (CalibrationSettings.thumb_sweep_mm = 10, 3 steps per axis) moves the start's
+    base to it or to one of its three grid neighbours 10 mm away (every other grid point is 14 mm
+    or more from it, the start 17.3), and the summed E after it is below the starting shape's.
+    Measured: it picked (0, -10, 10), the x offset being the one the views see least. On this clip
+    (4 views, 32 x 15, tile 48, frames 0, 3, 6; apps.thumb_probe's two starts): the default hand
+    tracks the thumb tip 15 mm off; re-fitted from the thumb at rest the true hand scores 41.25
+    (thumb tip 2.4 mm) against 43.82 for the default as tracked. The round after the sweep runs
+    shape swarms of one generation, whose particle 0 is the sweep's shape."""
+    d = HandShape()
+    offset = np.array([10.0, -10.0, 10.0])
+    b = np.asarray(d.bases)
+    b[0] += offset
+    true = replace(d, bases=b)
+    rig = default_rig(4)
+    seq = SyntheticSequence(HandModel(shape=true), rig, num_frames=7)
+    clip = [seq.frame(n).observations for n in range(7)]
+    cal = Calibrator(rig, TrackerSettings(particles=32, generations=15, tile=48),
+                     CalibrationSettings(rounds=1, particles=4, generations=1, candidates=2, wide_candidates=0,
+                                         every=3, thumb_sweep_mm=10.0))
+    res = cal.fit(clip, seq.poses[0])
+    sweep = res.history[0]
+    assert sweep["thumb_sweep"] and sweep["E_after_poses"] < res.initial_E
+    found = np.asarray(sweep["thumb_base_offset_mm"])
+    assert np.linalg.norm(found - offset) <= 10.0 + 1e-6, found
