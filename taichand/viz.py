@@ -264,8 +264,9 @@ class RerunLogger:
         self._log("calibration/hand_json", rr.TextDocument(hand_json, media_type=rr.MediaType.TEXT), static=True)
         rr.set_time("calibration_round", sequence=0, recording=self.rec)
         self._log("calibration/E", rr.Scalars(result.initial_E))
-        for h in result.history:
-            rr.set_time("calibration_round", sequence=h["round"] + 1, recording=self.rec)
+        # Step 0: the starting shape; then the thumb sweep (when on) and each round, in order.
+        for step, h in enumerate(result.history, 1):
+            rr.set_time("calibration_round", sequence=step, recording=self.rec)
             self._log("calibration/E", rr.Scalars(h["E_after_poses"]))
         rr.reset_time(recording=self.rec)
 
