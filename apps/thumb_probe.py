@@ -62,7 +62,7 @@ def main(argv=None) -> int:
     from taichand.hand import HandModel
     from taichand.shape import HandShape
     from taichand.synth import SyntheticSequence, default_rig
-    from taichand.tracker import LOST, TrackerSettings
+    from taichand.tracker import TrackerSettings
 
     arch = taichand.init(args.arch)
     true = HandShape.random(np.random.default_rng([args.hand, 15]))  # = apps.synth --hand random --seed h
@@ -71,16 +71,9 @@ def main(argv=None) -> int:
     seq = SyntheticSequence(true_model, rig, num_frames=args.frames)
     clip = [seq.frame(n).observations for n in range(args.frames)]
     cal = Calibrator(rig, TrackerSettings(particles=args.particles, generations=args.generations),
-                     CalibrationSettings(rounds=1))
-    tr = cal.tracker
-    tr.reset(seq.poses[0])
-    kept, poses = [], []
-    for n, obs in enumerate(clip):
-        est = tr.step(obs)
-        if n % args.every == 0 and est.status != LOST:
-            kept.append(n)
-            poses.append(est.pose)
-    poses, obs_of = np.array(poses), [clip[n] for n in kept]
+                     CalibrationSettings(rounds=1, every=args.every))
+    kept, poses = cal.first_pass(clip, seq.poses[0])
+    kept, obs_of = kept.tolist(), [clip[n] for n in kept]
     truth = true_model.reference_points(seq.poses[kept])
     ts = P.finger_slice("thumb")
     rest = poses.copy()

@@ -394,31 +394,40 @@ class Calibrator:
             return best[0], p, e
         return best[0], best[1], best[2]
 
-    def fit(self, clip: Sequence[Sequence[Observation]], init_pose=None,
-            progress: Callable[[str], None] | None = None) -> CalibrationResult:
-        """Track ``clip`` (multiframes of observations, :meth:`Tracker.observe`) with the starting
-        shape from ``init_pose`` (None: find the hand), keep every ``settings.every``-th frame the
-        tracker did not lose, and alternate shape and pose steps over them."""
-        t0 = time.perf_counter()
-        s, tr = self.settings, self.tracker
-        say = progress or (lambda msg: None)
+    def first_pass(self, clip: Sequence[Sequence[Observation]], init_pose=None) -> tuple[np.ndarray, np.ndarray]:
+        """Track ``clip`` with the starting shape from ``init_pose`` (None: find the hand) and keep
+        every ``settings.every``-th frame the tracker did not lose, its tiles copied to
+        ``self.search``. Returns (frames (N,) their indices in the clip, poses (N, 27))."""
+        tr = self.tracker
         tr.set_model(HandModel(shape=self.start))
         tr.reset(init_pose)
         self.search.frames.clear()
         frames, poses = [], []
         for n, obs in enumerate(clip):
             est = tr.step(obs)
-            if n % s.every == 0 and est.status != LOST and est.score is not None:
+            if n % self.settings.every == 0 and est.status != LOST and est.score is not None:
                 # The tracker reuses its buffers next frame: copy them now.
                 self.search.set_frame(len(frames), _tile_buffers(tr))
                 frames.append(n)
                 poses.append(est.pose)
+        poses = np.array(poses).reshape(-1, NUM_PARAMS)
+        if len(frames):
+            self.search.set_poses(poses)
+        return np.array(frames, dtype=int), poses
+
+    def fit(self, clip: Sequence[Sequence[Observation]], init_pose=None,
+            progress: Callable[[str], None] | None = None) -> CalibrationResult:
+        """Track ``clip`` (multiframes of observations, :meth:`Tracker.observe`) with the starting
+        shape from ``init_pose`` (None: find the hand), keep every ``settings.every``-th frame the
+        tracker did not lose, and alternate shape and pose steps over them."""
+        t0 = time.perf_counter()
+        s = self.settings
+        say = progress or (lambda msg: None)
+        frames, poses = self.first_pass(clip, init_pose)
         if len(frames) < 2:
             raise ValueError(f"calibration needs at least 2 tracked frames, got {len(frames)} of {len(clip)} "
                              f"(every {s.every}-th frame of the clip is used)")
         obs_of = [clip[n] for n in frames]
-        poses = np.array(poses)
-        self.search.set_poses(poses)
         shape = self.start
         initial = self.search.score(shape)
         say(f"calibration: {len(frames)} frames, summed E {initial:.2f} with the starting shape")
