@@ -14,6 +14,8 @@ Examples:
   python -m apps.synth out/rgbd1 --views 1 --depth          # one RGB-D camera
   python -m apps.synth out/rgbd2 --views 2 --depth --depth-noise 0   # two, noise-free depth
   python -m apps.synth out/hand3 --hand random --seed 3   # a hand of other proportions
+  python -m apps.synth out/pair --rig pair --depth        # a short-baseline RGB-D pair
+  python -m apps.synth out/kinect --rig kinect --depth --hand random --seed 2
 """
 from __future__ import annotations
 
@@ -23,16 +25,25 @@ from pathlib import Path
 
 import numpy as np
 
+#: taichand.synth.RIG_PRESETS' names (kept here so --help does not import Taichi; a test checks they agree)
+RIG_PRESETS = {"ring": "the paper-like 8-camera ring (default; --views picks complementary ones)",
+               "pair": "two cameras 120 mm apart, 600 mm above the back of the hand, parallel axes",
+               "kinect": "one 640 x 480 camera with Kinect-like intrinsics (fx = 525 px), 650 mm away"}
 
 
 def build_parser():
     p = argparse.ArgumentParser(prog="python -m apps.synth", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("out", type=Path, help="dataset folder to write")
-    p.add_argument("--views", type=int, default=8, help="cameras of the 8-camera ring, chosen complementary (default 8)")
+    p.add_argument("--rig", default="ring", metavar="ring|pair|kinect|FILE",
+                   help="the cameras: " + "; ".join(f"'{k}': {v}" for k, v in RIG_PRESETS.items())
+                        + "; or a calibration.json (one image size for all cameras)")
+    p.add_argument("--views", type=int, default=None,
+                   help="with --rig ring: cameras of the 8-camera ring, chosen complementary (default 8)")
     p.add_argument("--frames", type=int, default=360, help="number of multiframes (default 360)")
     p.add_argument("--noise", type=float, default=0.0, help="fraction of skin-mask pixels flipped (edges: a third)")
-    p.add_argument("--image-size", type=int, nargs=2, default=(320, 240), metavar=("W", "H"))
+    p.add_argument("--image-size", type=int, nargs=2, default=None, metavar=("W", "H"),
+                   help="with --rig ring or pair (default 320 240; kinect is 640 480, a file gives its own)")
     p.add_argument("--seed", type=int, default=0, help="motion variation and noise seed (0 = canonical motion)")
     p.add_argument("--rgb-only", action="store_true", help="write RGB only (the tracker then detects skin and edges itself)")
     p.add_argument("--depth", action="store_true", help="also write depth maps (every camera, or those of --depth-views)")
@@ -52,11 +63,20 @@ def build_parser():
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    if args.frames < 1 or not 1 <= args.views <= 8 or not 0 <= args.noise < 1 or min(args.image_size) < 16:
+    preset = args.rig in RIG_PRESETS
+    if args.views is not None and args.rig != "ring":
+        print(f"error: --views chooses cameras of the ring; --rig {args.rig} has its own", file=sys.stderr)
+        return 2
+    if args.image_size is not None and args.rig not in ("ring", "pair"):
+        print(f"error: --image-size applies to --rig ring or pair; --rig {args.rig} has its own", file=sys.stderr)
+        return 2
+    views = 8 if args.views is None else args.views
+    size = (320, 240) if args.image_size is None else tuple(args.image_size)
+    if args.frames < 1 or not 1 <= views <= 8 or not 0 <= args.noise < 1 or min(size) < 16:
         print("error: need --frames >= 1, 1 <= --views <= 8, 0 <= --noise < 1 and an image at least 16 x 16", file=sys.stderr)
         return 2
-    if args.depth_views is not None and (not args.depth or any(not 0 <= v < args.views for v in args.depth_views)):
-        print(f"error: --depth-views needs --depth and indices in 0..{args.views - 1}", file=sys.stderr)
+    if not preset and not Path(args.rig).is_file():
+        print(f"error: --rig: not one of {', '.join(RIG_PRESETS)} and no such file: {args.rig}", file=sys.stderr)
         return 2
     if not (args.depth_noise >= 0 and args.wall >= 0):
         print("error: --depth-noise and --wall must be >= 0", file=sys.stderr)
@@ -67,12 +87,24 @@ def main(argv=None) -> int:
     from taichand.hand import HandModel
     from taichand.io import DatasetError, DatasetWriter
     from taichand.shape import HandShape
-    from taichand.synth import DepthSensor, SyntheticSequence, backgrounds, default_rig
+    from taichand.camera import CameraRig
+    from taichand.synth import DepthSensor, SyntheticSequence, backgrounds, default_rig, kinect_rig, stereo_pair_rig
 
     try:
+        if args.rig == "ring":
+            rig = default_rig(views, *size)
+        elif args.rig == "pair":
+            rig = stereo_pair_rig(width=size[0], height=size[1])
+        elif args.rig == "kinect":
+            rig = kinect_rig()
+        else:
+            rig = CameraRig.load(args.rig)
+            if len({c.size for c in rig}) != 1:
+                raise ValueError(f"{args.rig}: the synthetic renderer needs cameras of one image size")
+        if args.depth_views is not None and (not args.depth or any(not 0 <= v < len(rig) for v in args.depth_views)):
+            raise ValueError(f"--depth-views needs --depth and indices in 0..{len(rig) - 1}")
         taichand.init(args.arch)
-        rig = default_rig(args.views, *args.image_size)
-        depth_views = tuple(range(args.views) if args.depth_views is None else args.depth_views) if args.depth else ()
+        depth_views = tuple(range(len(rig)) if args.depth_views is None else args.depth_views) if args.depth else ()
         writer = DatasetWriter(args.out, rig, overwrite=args.overwrite, depth_cameras=[rig[v].name for v in depth_views])
         sensor = DepthSensor(noise_scale=args.depth_noise, wall_mm=args.wall) if args.depth else None
         if args.hand is None:

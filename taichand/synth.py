@@ -12,7 +12,7 @@ from typing import NamedTuple, Sequence
 import numpy as np
 
 from . import pose as P
-from .camera import CameraRig, z_along_axis
+from .camera import Camera, CameraRig, z_along_axis
 from .cues import Observation, distance_transform, noisy_observation
 from .hand import HandModel
 
@@ -310,3 +310,33 @@ class SyntheticSequence:
 def default_rig(n_views: int = 8, width: int = 320, height: int = 240) -> CameraRig:
     """The paper-like rig: an 8-camera ring at 650 mm, subset to ``n_views`` complementary views."""
     return CameraRig.ring(8, radius=650.0, width=width, height=height).subset(view_subset(n_views))
+
+
+def stereo_pair_rig(baseline_mm: float = 120.0, distance_mm: float = 600.0, width: int = 320, height: int = 240,
+                    fov_deg: float = 40.0) -> CameraRig:
+    """Two cameras ``baseline_mm`` apart, ``distance_mm`` above the hand's rest position, both
+    facing the back of the hand (+z in the model frame) with parallel optical axes: the
+    short-baseline pair a desk rig gives, where most of the hand is seen from one side."""
+    if not (baseline_mm > 0 and distance_mm > 0):
+        raise ValueError(f"a stereo pair needs baseline_mm > 0 and distance_mm > 0, got {baseline_mm}, {distance_mm}")
+    target = np.array([0.0, 40.0, 0.0])  # the palm's middle at rest
+    cams = []
+    for i, side in enumerate((-0.5, 0.5)):
+        pos = target + np.array([side * baseline_mm, 0.0, distance_mm])
+        cams.append(Camera.look_at(f"cam{i}", pos, pos - [0.0, 0.0, distance_mm], width, height, fov_deg,
+                                   up=(0.0, 1.0, 0.0)))
+    return CameraRig(cams)
+
+
+def kinect_rig(distance_mm: float = 650.0, azimuth_deg: float = 0.0, elevation_deg: float = 25.0) -> CameraRig:
+    """One 640 x 480 camera with a Kinect v1's colour intrinsics (fx = fy = 525 px, about 62
+    degrees across) ``distance_mm`` from the hand, placed like the ring's camera 0 by default."""
+    az, el = np.radians(azimuth_deg), np.radians(elevation_deg)
+    pos = distance_mm * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+    cam = Camera.look_at("cam0", pos, (0.0, 0.0, 0.0), 640, 480)
+    K = np.array([[525.0, 0.0, 319.5], [0.0, 525.0, 239.5], [0.0, 0.0, 1.0]])
+    return CameraRig([Camera(cam.name, 640, 480, K, cam.R, cam.t)])
+
+
+#: The rigs ``apps.synth --rig`` names (besides a calibration.json file).
+RIG_PRESETS = ("ring", "pair", "kinect")

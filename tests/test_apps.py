@@ -280,3 +280,42 @@ def test_default_tile_follows_the_rig(depth_dataset):
                                                          depth_views=(1,))) == 1
     rs = track_app.build_parser().parse_args(["--realsense-bag", "x.bag"])
     assert track_app.depth_views(rs, None) == 1
+
+
+def test_synth_rig_presets_and_files(cpu, tmp_path):
+    from taichand import synth
+    from taichand.camera import CameraRig
+
+    assert tuple(synth_app.RIG_PRESETS) == synth.RIG_PRESETS
+    pair = tmp_path / "pair"
+    assert synth_app.main([str(pair), "--rig", "pair", "--depth", "--frames", "1", "--arch", "cpu", "--no-progress"]) == 0
+    rig = CameraRig.load(pair / "calibration.json")
+    assert len(rig) == 2 and np.linalg.norm(rig[0].centre - rig[1].centre) == pytest.approx(120.0)
+    # both face the back of the hand (+z at rest): parallel axes pointing down -z
+    for cam in rig:
+        assert cam.R[2] == pytest.approx([0.0, 0.0, -1.0], abs=1e-12)
+        depth = cv2.imread(str(pair / cam.name / "depth" / "000000.png"), cv2.IMREAD_UNCHANGED)
+        hand = cv2.imread(str(pair / cam.name / "mask" / "000000.png"), cv2.IMREAD_GRAYSCALE) > 0
+        assert depth.dtype == np.uint16 and 500 < np.median(depth[hand & (depth > 0)]) < 620
+    kinect = tmp_path / "kinect"
+    assert synth_app.main([str(kinect), "--rig", "kinect", "--frames", "1", "--arch", "cpu", "--no-progress"]) == 0
+    cam, = CameraRig.load(kinect / "calibration.json")
+    assert cam.size == (640, 480) and cam.K[0, 0] == cam.K[1, 1] == 525.0
+    assert cv2.imread(str(kinect / "cam0" / "rgb" / "000000.png")).shape == (480, 640, 3)
+    # any calibration.json: here the pair's, at its own size
+    again = tmp_path / "again"
+    assert synth_app.main([str(again), "--rig", str(pair / "calibration.json"), "--frames", "1", "--arch", "cpu",
+                           "--no-progress"]) == 0
+    assert CameraRig.load(again / "calibration.json").to_dict() == rig.to_dict()
+
+
+@pytest.mark.parametrize("args, match", [
+    (["--rig", "pair", "--views", "2"], "--views chooses cameras of the ring"),
+    (["--rig", "kinect", "--image-size", "320", "240"], "--image-size applies"),
+    (["--rig", "nowhere.json"], "no such file: nowhere.json"),
+    (["--rig", "pair", "--depth", "--depth-views", "2"], "indices in 0..1"),
+])
+def test_synth_bad_rig_is_one_line_and_nonzero(tmp_path, capsys, args, match):
+    assert synth_app.main([str(tmp_path / "out"), "--frames", "1", "--arch", "cpu"] + args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: ") and match in err[0], err
