@@ -16,6 +16,7 @@ Examples:
   python -m apps.synth out/hand3 --hand random --seed 3   # a hand of other proportions
   python -m apps.synth out/pair --rig pair --depth        # a short-baseline RGB-D pair
   python -m apps.synth out/kinect --rig kinect --depth --hand random --seed 2
+  python -m apps.synth out/arm --views 4 --forearm --rgb-only   # with an arm, skin detected from RGB
 """
 from __future__ import annotations
 
@@ -55,6 +56,8 @@ def build_parser():
     p.add_argument("--hand", default=None, metavar="FILE|random",
                    help="the hand's shape: a hand.json, or 'random' (drawn with --seed within the ranges of "
                         "taichand.shape.HandShape.random); written to hand_true.json (default: the average hand)")
+    p.add_argument("--forearm", action="store_true",
+                   help="add a skin-coloured forearm from the wrist (taichand.synth.Forearm; the tracker's model has none)")
     p.add_argument("--overwrite", action="store_true", help="write into a non-empty folder")
     p.add_argument("--arch", default=None, help="Taichi backend (default: $TAICHAND_ARCH or auto)")
     p.add_argument("--no-progress", action="store_true")
@@ -88,7 +91,7 @@ def main(argv=None) -> int:
     from taichand.io import DatasetError, DatasetWriter
     from taichand.shape import HandShape
     from taichand.camera import CameraRig
-    from taichand.synth import DepthSensor, SyntheticSequence, backgrounds, default_rig, kinect_rig, stereo_pair_rig
+    from taichand.synth import DepthSensor, Forearm, SyntheticSequence, backgrounds, default_rig, kinect_rig, stereo_pair_rig
 
     try:
         if args.rig == "ring":
@@ -118,7 +121,7 @@ def main(argv=None) -> int:
         return 2
     model = HandModel() if shape is None else HandModel(shape=shape)
     seq = SyntheticSequence(model, rig, num_frames=args.frames, noise=args.noise, seed=args.seed, depth=sensor,
-                            depth_views=depth_views or None)
+                            depth_views=depth_views or None, forearm=Forearm() if args.forearm else None)
     bgs = backgrounds(rig, seed=args.seed)
     for n in tqdm(range(args.frames), unit="frame", disable=args.no_progress, desc="synthesizing"):
         f = seq.frame(n)

@@ -38,7 +38,7 @@ class SceneRenderer:
 
     Needs Taichi initialized (:func:`taichand.init`)."""
 
-    def __init__(self, model: HandModel, rig: CameraRig, settings=None):
+    def __init__(self, model: HandModel, rig: CameraRig, settings=None, forearm: "Forearm | None" = None):
         from .objective import EdgeDetector, ObjectiveSettings
         from .render import TileRenderer
 
@@ -46,20 +46,43 @@ class SceneRenderer:
         if len(sizes) != 1:
             raise ValueError(f"SceneRenderer needs cameras of one size, got {sorted(sizes)}")
         (W, H), = sizes
-        self.model, self.rig = model, rig
+        self.model, self.rig, self.forearm = model, rig, forearm
         self.renderer = TileRenderer(model, 1, len(rig), H, W)
         self.renderer.set_views(list(rig))
         self.edges = EdgeDetector(self.renderer, settings or ObjectiveSettings())
 
     def render(self, pose):
+        """The hand's atlas (one pose, every camera), with the forearm, when there is one,
+        composited in (nearer surface wins; its pixels get primitive id -2)."""
         self.renderer.set_poses(np.asarray(pose, np.float64).reshape(1, -1))
         self.renderer.render()
-        return self.renderer.to_numpy()
+        buf = self.renderer.to_numpy()
+        if self.forearm is None:
+            return buf
+        kp = self.model.keypoints(np.asarray(pose, np.float64)[None])[0]
+        depth, normal, prim = buf.depth.copy(), buf.normal.copy(), buf.primitive.copy()
+        for v, cam in enumerate(self.rig):
+            d, n = self.forearm.cast(cam, kp)
+            arm = d < depth[0, v]
+            depth[0, v][arm], normal[0, v][arm], prim[0, v][arm] = d[arm], n[arm], -2
+        return buf._replace(depth=depth, normal=normal, primitive=prim, silhouette=prim != -1)
 
     def observations(self, pose) -> list[Observation]:
-        """Skin = rendered silhouette, edges = rendered edges, their distance transform."""
+        """Skin = rendered silhouette, edges = rendered edges, their distance transform. With a
+        forearm: the hand's edges where the arm does not cover them, plus the arm's outline."""
         buf = self.render(pose)
         edges = self.edges.edge_map()[0]
+        if self.forearm is not None:
+            arm = buf.primitive[0] == -2
+            outline = np.zeros_like(arm)
+            for axis in (1, 2):
+                step = np.diff(arm, axis=axis)
+                lo = [slice(None)] * 3
+                hi = [slice(None)] * 3
+                lo[axis], hi[axis] = slice(None, -1), slice(1, None)
+                outline[tuple(lo)] |= step & arm[tuple(lo)]
+                outline[tuple(hi)] |= step & arm[tuple(hi)]
+            edges = np.where(arm, outline, edges).astype(np.uint8)
         self.last_z = [z_along_axis(buf.depth[0, v], cam) for v, cam in enumerate(self.rig)]
         return [Observation(buf.silhouette[0, v].astype(np.uint8), edges[v], distance_transform(edges[v]))
                 for v in range(len(self.rig))]
@@ -75,6 +98,77 @@ class SceneRenderer:
             img = np.where(buf.silhouette[0, v][..., None], SKIN_RGB * shade, bgs[v])
             out.append(np.clip(img, 0, 255).astype(np.uint8))
         return out
+
+
+@dataclass(frozen=True)
+class Forearm:
+    """A skin-coloured forearm for synthetic frames (the tracker's model has none, as in the
+    paper): an elliptic cylinder ``width_mm`` across the palm's width and ``thickness_mm`` along
+    its normal, ``length_mm`` long, starting ``overlap_mm`` inside the palm past the wrist
+    (keypoint 0) and running away from the fingers along the palm's long axis (middle finger base
+    -> wrist), rigid with the palm. Its wrist end is a flat cap; the far end lies outside any
+    tile. Real data has an arm; ``apps.synth --forearm`` gives one to the tests."""
+
+    length_mm: float = 250.0
+    width_mm: float = 56.0
+    thickness_mm: float = 36.0
+    overlap_mm: float = 10.0
+
+    def __post_init__(self):
+        for name in ("length_mm", "width_mm", "thickness_mm", "overlap_mm"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v >= 0) or (name != "overlap_mm" and v == 0):
+                raise ValueError(f"Forearm.{name} must be a finite number > 0 (overlap >= 0), got {v!r}")
+
+    def frame(self, keypoints: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(start (3,), axes (3, 3): rows across, along, thickness; world, unit) from the hand's
+        (21, 3) world keypoints."""
+        wrist, middle, index, little = keypoints[0], keypoints[9], keypoints[5], keypoints[17]
+        along = wrist - middle
+        along /= np.linalg.norm(along)
+        across = little - index
+        across -= along * (across @ along)
+        across /= np.linalg.norm(across)
+        return wrist - self.overlap_mm * along, np.stack([across, along, np.cross(across, along)])
+
+    def cast(self, camera, keypoints: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The forearm seen by ``camera``: ((H, W) distance along each pixel's ray, mm, inf where
+        it is not; (H, W, 3) unit world normals facing the camera, 0 where it is not)."""
+        H, W = camera.height, camera.width
+        K_inv = np.linalg.inv(camera.K)
+        pix = np.stack(list(np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))) + [np.ones((H, W))], -1)
+        d = (pix @ K_inv.T) @ camera.R  # camera -> world: R^T d, row-wise
+        d /= np.linalg.norm(d, axis=-1, keepdims=True)
+        start, axes = self.frame(keypoints)
+        o = axes @ (camera.centre - start)  # camera centre in the forearm's frame
+        dl = d @ axes.T
+        a2, b2 = (0.5 * self.width_mm) ** 2, (0.5 * self.thickness_mm) ** 2
+        A = dl[..., 0] ** 2 / a2 + dl[..., 2] ** 2 / b2
+        B = 2.0 * (o[0] * dl[..., 0] / a2 + o[2] * dl[..., 2] / b2)
+        C = o[0] ** 2 / a2 + o[2] ** 2 / b2 - 1.0
+        disc = B * B - 4.0 * A * C
+        best = np.full((H, W), np.inf)
+        side = np.zeros((H, W), bool)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            sq = np.sqrt(np.maximum(disc, 0.0))
+            for sign in (-1.0, 1.0):
+                t = (-B + sign * sq) / (2.0 * A)
+                u = o[1] + t * dl[..., 1]
+                ok = (disc >= 0) & (A > 0) & (t > 0) & (u >= 0) & (u <= self.length_mm) & (t < best)
+                best, side = np.where(ok, t, best), side | ok
+            t = -o[1] / dl[..., 1]  # the wrist cap, u = 0
+            x, z = o[0] + t * dl[..., 0], o[2] + t * dl[..., 2]
+            cap = np.isfinite(t) & (t > 0) & (x * x / a2 + z * z / b2 <= 1.0) & (t < best)
+        best = np.where(cap, t, best)
+        hit = np.isfinite(best)
+        p = o + np.where(hit, best, 0.0)[..., None] * dl  # hit points, forearm frame
+        n_local = np.stack([p[..., 0] / a2, np.zeros((H, W)), p[..., 2] / b2], -1)
+        n_local[cap] = (0.0, -1.0, 0.0)
+        n = n_local @ axes
+        n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-30)
+        n = np.where(((n * d).sum(-1) > 0)[..., None], -n, n)
+        n[~hit] = 0.0
+        return best.astype(np.float32), n.astype(np.float32)
 
 
 @dataclass(frozen=True)
@@ -267,6 +361,7 @@ class SyntheticSequence:
         seed: motion variation and noise seed.
         depth: the depth sensor of the cameras that have one (None: colour only).
         depth_views: which cameras (indices into the rig) have depth; None = all, when ``depth``.
+        forearm: a :class:`Forearm` in every frame (None: the hand alone, as in the paper).
     """
 
     model: HandModel
@@ -276,6 +371,7 @@ class SyntheticSequence:
     seed: int = 0
     depth: DepthSensor | None = None
     depth_views: tuple | None = None
+    forearm: Forearm | None = None
 
     def __post_init__(self):
         self.poses = motion(self.num_frames, self.seed)
@@ -284,7 +380,7 @@ class SyntheticSequence:
     @property
     def scene(self) -> SceneRenderer:
         if self._scene is None:
-            self._scene = SceneRenderer(self.model, self.rig)
+            self._scene = SceneRenderer(self.model, self.rig, forearm=self.forearm)
         return self._scene
 
     def __len__(self) -> int:

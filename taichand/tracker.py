@@ -296,7 +296,9 @@ class Tracker:
         self.pose = None if pose is None else normalize_pose(pose)
         self._previous = None
         self._roi_joints = None
-        self._keypoints = None  # (21, 3) of the last tracked estimate (a depth view's forearm cut)
+        # (21, 3) of the last tracked estimate, for a depth view's forearm cut; a given start pose
+        # is trusted like one (without it the first frame's arm pulled the hand down it)
+        self._keypoints = None if pose is None else self.model.keypoints(self.pose[None])[0]
         self._good_scores: list[float] = []  # E per seeing view of the last good frames
         self._bad = 0
 

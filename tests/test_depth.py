@@ -255,3 +255,68 @@ def test_depth_views_skip_canny_unless_their_D_reads_edges(cpu, model, rgbd_clip
     keep = TrackerSettings(**small, objective=ObjectiveSettings(depth_view_edges=0.5))
     tr = Tracker(model, seq.rig, keep, init_pose=seq.poses[0])
     np.testing.assert_array_equal(tr.observe(images=[rgb], depths=[depth])[0].edges, canny)
+
+
+def test_forearm_cast_is_exact():
+    """The synthetic forearm against its geometry: a camera 300 mm off the arm's side, looking
+    along the thickness axis at a point 100 mm down the arm, sees its surface at 300 - t/2 along
+    the central ray, with the normal facing it, and nothing beyond half the width."""
+    from taichand.camera import Camera
+    from taichand.hand import HandModel
+    from taichand.pose import rest_pose
+    from taichand.synth import Forearm
+
+    arm = Forearm()
+    kp = HandModel().keypoints(rest_pose()[None])[0]
+    start, (across, along, thick) = arm.frame(kp)
+    assert np.allclose([across @ along, across @ thick, along @ thick], 0, atol=1e-12)
+    target = start + 100.0 * along
+    cam = Camera.look_at("side", target + 300.0 * thick, target, 65, 65, 40.0, up=along)
+    d, n = arm.cast(cam, kp)
+    assert cam.project(target[None])[0] == pytest.approx([32.0, 32.0], abs=1e-9)
+    assert d[32, 32] == pytest.approx(300.0 - arm.thickness_mm / 2, abs=1e-3)
+    assert n[32, 32] == pytest.approx(thick, abs=1e-5)
+    # across the image row through the centre the arm spans its width: rays beyond it miss
+    half_px = cam.K[0, 0] * (arm.width_mm / 2) / 300.0
+    row = np.isfinite(d[32])
+    cols = np.nonzero(row)[0] - 32
+    assert cols.min() >= -np.ceil(half_px) and cols.max() <= np.ceil(half_px) and row.sum() >= 2 * np.floor(half_px * 0.9)
+    assert not np.isfinite(d[32, 0])
+
+
+def test_forearm_in_the_scene_and_cut_from_the_first_frame(cpu, model):
+    """SceneRenderer with a forearm adds skin beyond the wrist and its outline to the edges, and
+    keeps the hand's pixels where the hand is nearer. A tracker started from a given pose cuts
+    the arm from a depth view's hand mask on that very first frame (the pose's wrist is trusted).
+    Measured here: 106 tile pixels of hand without the arm, 142 with the arm and the cut off,
+    122 with the cut (the arm within forearm_margin_mm of the wrist stays), so the cut removes
+    56 % of the arm's pixels; asserted: over 30 %. Without the start pose's wrist it removed
+    none on this frame."""
+    from taichand.cues import DepthSettings
+    from taichand.synth import Forearm, kinect_rig
+
+    rig = kinect_rig()
+    pose = SyntheticSequence(model, rig, num_frames=1).poses[0]
+    plain = SceneRenderer(model, rig)
+    armed = SceneRenderer(model, rig, forearm=Forearm())
+    o0, o1 = plain.observations(pose)[0], armed.observations(pose)[0]
+    hand, with_arm = o0.skin > 0, o1.skin > 0
+    assert (with_arm | hand).sum() == with_arm.sum() and with_arm.sum() > 1.5 * hand.sum()
+    kept = hand & (armed.render(pose).primitive[0, 0] >= 0)
+    assert kept.sum() > 0.9 * hand.sum()  # the arm hides little of the hand from this camera
+    assert (o1.edges[with_arm & ~hand] > 0).sum() > 100  # the arm's outline
+    sensor = DepthSensor(noise_scale=0.0)
+    obs = {}
+    for name, scene in (("plain", plain), ("armed", armed)):
+        o = scene.observations(pose)[0]
+        obs[name] = [o._replace(depth=sensor.measure(scene.last_z[0], np.random.default_rng(0)).astype(np.float32))]
+
+    def tile_skin(name, margin):
+        settings = TrackerSettings(particles=8, generations=2, tile=32, depth=DepthSettings(forearm_margin_mm=margin))
+        tr = Tracker(model, rig, settings, init_pose=pose)
+        tr.step(obs[name])
+        return float(tr.observation_tiles()[0].sum())
+
+    none, cut, uncut = tile_skin("plain", 25.0), tile_skin("armed", 25.0), tile_skin("armed", 0.0)
+    assert uncut > 1.2 * none, (none, cut, uncut)  # the arm reaches into the tile
+    assert cut < uncut - 0.3 * (uncut - none), (none, cut, uncut)
