@@ -240,53 +240,76 @@ def bench_pso(arch, grid, repeats):
     return out
 
 
-def bench_track(arch, cells, frames, tile):
+def bench_track(arch, cells, frames, tile, rounds: int = 1):
     """Whole tracker per multiframe on RGB input (skin detection, Canny, distance transform, ROI,
-    PSO): the paper's Table 1 configurations."""
+    PSO): the paper's Table 1 configurations. With ``rounds`` > 1 the whole grid is timed that
+    many times, one cell after another in each round, so a slow stretch of a shared machine
+    falls on one round of a cell rather than on all its frames; a cell's figure is then the
+    median of its rounds' medians (the best round is recorded beside it)."""
     from taichand.hand import HandModel
     from taichand.metrics import summarize
     from taichand.synth import SyntheticSequence, default_rig
     from taichand.tracker import Tracker, TrackerSettings
 
     model = HandModel()
-    out = []
     by_views = {}
-    for (Pn, G, V) in cells:
-        if V not in by_views:
-            rig = default_rig(V)
-            seq = SyntheticSequence(model, rig, num_frames=360)
-            by_views[V] = (rig, seq, [seq.scene.rgb(seq.poses[n]) for n in range(frames + 1)])
+    timed = {cell: [] for cell in cells}  # cell -> per round (per-frame seconds, estimates, stages, wall)
+    for r in range(rounds):
+        if rounds > 1:
+            print(f"  track round {r + 1}/{rounds}", flush=True)
+        for (Pn, G, V) in cells:
+            if V not in by_views:
+                rig = default_rig(V)
+                seq = SyntheticSequence(model, rig, num_frames=360)
+                by_views[V] = (rig, seq, [seq.scene.rgb(seq.poses[n]) for n in range(frames + 1)])
+            rig, seq, rgb = by_views[V]
+            tr = Tracker(model, rig, TrackerSettings(particles=Pn, generations=G, tile=tile), init_pose=seq.poses[0])
+            tr.track(images=rgb[0])  # warm-up: compiles every kernel
+            ests, stages, per_frame = [], {}, []
+            t0 = time.perf_counter()
+            for n in range(1, frames + 1):
+                t1 = time.perf_counter()
+                e = tr.track(images=rgb[n])
+                per_frame.append(time.perf_counter() - t1)
+                ests.append(e.reference_points)
+                for k, v in e.timings.items():
+                    stages[k] = stages.get(k, 0.0) + v
+            timed[(Pn, G, V)].append((per_frame, ests, stages, time.perf_counter() - t0))
+            # The median frame, so one frame slowed by another process on a shared machine does
+            # not set the figure; the mean and the spread are recorded beside it.
+            fps = 1.0 / statistics.median(per_frame)
+            paper = PAPER_TABLE1.get((Pn, G, V))
+            print(f"  track     {arch:6s} P={Pn:3d} G={G:2d} V={V}: {fps:7.2f} fps median "
+                  f"({1.0 / max(per_frame):.2f}-{1.0 / min(per_frame):.2f})"
+                  + (f" (paper {paper:.2f}, x{fps / paper:.1f})" if paper else "")
+                  + f", {fps * Pn * G * V:.0f} tiles/s (over {frames} frames)", flush=True)
+    out = []
+    for (Pn, G, V), runs in timed.items():
         rig, seq, rgb = by_views[V]
-        tr = Tracker(model, rig, TrackerSettings(particles=Pn, generations=G, tile=tile), init_pose=seq.poses[0])
-        tr.track(images=rgb[0])  # warm-up: compiles every kernel
-        ests, stages, per_frame = [], {}, []
-        t0 = time.perf_counter()
-        for n in range(1, frames + 1):
-            t1 = time.perf_counter()
-            e = tr.track(images=rgb[n])
-            per_frame.append(time.perf_counter() - t1)
-            ests.append(e.reference_points)
-            for k, v in e.timings.items():
+        medians = [1.0 / statistics.median(pf) for pf, _, _, _ in runs]
+        fps = statistics.median(medians)
+        per_frame = [t for pf, _, _, _ in runs for t in pf]
+        wall = sum(w for _, _, _, w in runs)
+        stages = {}
+        for _, _, st, _ in runs:
+            for k, v in st.items():
                 stages[k] = stages.get(k, 0.0) + v
-        wall = time.perf_counter() - t0
-        # The median frame, so one frame slowed by another process on a shared machine does not
-        # set the figure; the mean and the spread are recorded beside it.
-        fps = 1.0 / statistics.median(per_frame)
-        err = summarize(np.array(ests), model.reference_points(seq.poses[1:frames + 1])).mean_mm
+        truth = model.reference_points(seq.poses[1:frames + 1])
+        err = float(np.mean([summarize(np.array(ests), truth).mean_mm for _, ests, _, _ in runs]))
         paper = PAPER_TABLE1.get((Pn, G, V))
         host = sum(v for k, v in stages.items() if k in ("observe", "roi", "finish"))
-        rec = {"kernel": "track", "arch": arch, "particles": Pn, "views": V, "tile": tile, "generations": G,
-               "frames_per_second": fps, "frames_per_second_mean": frames / wall,
-               "frames_per_second_min": 1.0 / max(per_frame), "frames_per_second_max": 1.0 / min(per_frame),
-               "tiles_per_second": fps * Pn * G * V, "frames": frames, "mean_error_mm": err,
-               "paper_fps": paper, "ratio_to_paper": fps / paper if paper else None,
-               "stage_ms": {k: 1e3 * v / frames for k, v in stages.items()}, "host_share": host / wall}
-        out.append(rec)
-        print(f"  track     {arch:6s} P={Pn:3d} G={G:2d} V={V}: {fps:7.2f} fps median "
-              f"({rec['frames_per_second_min']:.2f}-{rec['frames_per_second_max']:.2f})"
-              + (f" (paper {paper:.2f}, x{fps / paper:.1f})" if paper else "")
-              + f", {rec['tiles_per_second']:.0f} tiles/s, host {100 * rec['host_share']:.1f} %, err {err:.1f} mm "
-              f"(over {frames} frames)", flush=True)
+        n = frames * len(runs)
+        out.append({"kernel": "track", "arch": arch, "particles": Pn, "views": V, "tile": tile, "generations": G,
+                    "frames_per_second": fps, "frames_per_second_mean": n / wall,
+                    "frames_per_second_min": 1.0 / max(per_frame), "frames_per_second_max": 1.0 / min(per_frame),
+                    "frames_per_second_rounds": medians, "frames_per_second_best_round": max(medians),
+                    "tiles_per_second": fps * Pn * G * V, "frames": frames, "rounds": len(runs), "mean_error_mm": err,
+                    "paper_fps": paper, "ratio_to_paper": fps / paper if paper else None,
+                    "stage_ms": {k: 1e3 * v / n for k, v in stages.items()}, "host_share": host / wall})
+        if rounds > 1:
+            print(f"  track     {arch:6s} P={Pn:3d} G={G:2d} V={V}: {fps:7.2f} fps, median of {len(runs)} rounds "
+                  f"({', '.join(f'{m:.2f}' for m in medians)})" + (f" (paper {paper:.2f}, x{fps / paper:.2f})" if paper else "")
+                  + f", err {err:.1f} mm", flush=True)
     return out
 
 
@@ -600,6 +623,9 @@ def main(argv=None) -> int:
     p.add_argument("--tiles", type=int, nargs="+", default=[32, 64, 128])
     p.add_argument("--repeats", type=int, default=7)
     p.add_argument("--track-frames", type=int, default=8, help="timed multiframes per Table 1 cell (after one warm-up)")
+    p.add_argument("--track-rounds", type=int, default=1,
+                   help="time the Table 1 grid this many times, cell after cell in each round; a cell's figure is "
+                        "the median of its rounds (spreads a shared machine's slow stretches; default 1)")
     p.add_argument("--track-particles", type=int, nargs="+", default=[16, 128])
     p.add_argument("--track-generations", type=int, nargs="+", default=list(TABLE1_GENERATIONS))
     p.add_argument("--track-tiles", type=int, nargs="+", default=[64],
@@ -611,6 +637,8 @@ def main(argv=None) -> int:
     if args.quick:
         args.particles, args.views, args.tiles = [16, 64], [2, 8], [64]
         args.track_generations, args.track_frames = [15, 40], 4
+    if args.track_rounds < 1 or args.track_frames < 1:
+        p.error("--track-rounds and --track-frames must be >= 1")
     archs = ARCHS if args.arch == "all" else (args.arch,)
     for a in archs:
         if a not in ARCHS:
@@ -649,7 +677,7 @@ def main(argv=None) -> int:
         if "track" in what:
             cells = [(Pn, G, V) for Pn in args.track_particles for G in args.track_generations for V in args.views]
             for S in args.track_tiles:
-                records += bench_track(arch, cells, args.track_frames, S)
+                records += bench_track(arch, cells, args.track_frames, S, args.track_rounds)
         if "depth" in what:
             records += bench_depth(arch, grid, args.repeats, args.track_frames, track_tiles=args.track_tiles)
         if "graph" in what:
