@@ -240,6 +240,10 @@ def bench_pso(arch, grid, repeats):
     return out
 
 
+#: Tracker stages (``Estimate.timings``) spent on the host.
+HOST_STAGES = ("observe", "roi", "finish")
+
+
 def bench_track(arch, cells, frames, tile, rounds: int = 1):
     """Whole tracker per multiframe on RGB input (skin detection, Canny, distance transform, ROI,
     PSO): the paper's Table 1 configurations. With ``rounds`` > 1 the whole grid is timed that
@@ -274,15 +278,19 @@ def bench_track(arch, cells, frames, tile, rounds: int = 1):
                 ests.append(e.reference_points)
                 for k, v in e.timings.items():
                     stages[k] = stages.get(k, 0.0) + v
-            timed[(Pn, G, V)].append((per_frame, ests, stages, time.perf_counter() - t0))
+            wall = time.perf_counter() - t0
+            timed[(Pn, G, V)].append((per_frame, ests, stages, wall))
             # The median frame, so one frame slowed by another process on a shared machine does
             # not set the figure; the mean and the spread are recorded beside it.
             fps = 1.0 / statistics.median(per_frame)
             paper = PAPER_TABLE1.get((Pn, G, V))
+            err = summarize(np.array(ests), model.reference_points(seq.poses[1:frames + 1])).mean_mm
+            host = sum(v for k, v in stages.items() if k in HOST_STAGES) / wall
             print(f"  track     {arch:6s} P={Pn:3d} G={G:2d} V={V}: {fps:7.2f} fps median "
                   f"({1.0 / max(per_frame):.2f}-{1.0 / min(per_frame):.2f})"
                   + (f" (paper {paper:.2f}, x{fps / paper:.1f})" if paper else "")
-                  + f", {fps * Pn * G * V:.0f} tiles/s (over {frames} frames)", flush=True)
+                  + f", {fps * Pn * G * V:.0f} tiles/s, host {100 * host:.1f} %, err {err:.1f} mm "
+                  f"(over {frames} frames)", flush=True)
     out = []
     for (Pn, G, V), runs in timed.items():
         rig, seq, rgb = by_views[V]
@@ -297,7 +305,7 @@ def bench_track(arch, cells, frames, tile, rounds: int = 1):
         truth = model.reference_points(seq.poses[1:frames + 1])
         err = float(np.mean([summarize(np.array(ests), truth).mean_mm for _, ests, _, _ in runs]))
         paper = PAPER_TABLE1.get((Pn, G, V))
-        host = sum(v for k, v in stages.items() if k in ("observe", "roi", "finish"))
+        host = sum(v for k, v in stages.items() if k in HOST_STAGES)
         n = frames * len(runs)
         out.append({"kernel": "track", "arch": arch, "particles": Pn, "views": V, "tile": tile, "generations": G,
                     "frames_per_second": fps, "frames_per_second_mean": n / wall,

@@ -50,13 +50,22 @@ class SceneRenderer:
         self.renderer = TileRenderer(model, 1, len(rig), H, W)
         self.renderer.set_views(list(rig))
         self.edges = EdgeDetector(self.renderer, settings or ObjectiveSettings())
+        self._last = None  # (pose (1, 27), the atlas of its last render)
 
     def render(self, pose):
         """The hand's atlas (one pose, every camera), with the forearm, when there is one,
-        composited in (nearer surface wins; its pixels get primitive id -2)."""
-        self.renderer.set_poses(np.asarray(pose, np.float64).reshape(1, -1))
+        composited in (nearer surface wins; its pixels get primitive id -2). The same pose twice in
+        a row (a frame's observations, then its RGB) is rendered once."""
+        pose = np.asarray(pose, np.float64).reshape(1, -1)
+        if self._last is not None and np.array_equal(self._last[0], pose):
+            return self._last[1]
+        self.renderer.set_poses(pose)
         self.renderer.render()
-        buf = self.renderer.to_numpy()
+        buf = self._composite(pose[0], self.renderer.to_numpy())
+        self._last = (pose, buf)
+        return buf
+
+    def _composite(self, pose, buf):
         if self.forearm is None:
             return buf
         kp = self.model.keypoints(np.asarray(pose, np.float64)[None])[0]
@@ -73,16 +82,14 @@ class SceneRenderer:
         buf = self.render(pose)
         edges = self.edges.edge_map()[0]
         if self.forearm is not None:
-            arm = buf.primitive[0] == -2
-            outline = np.zeros_like(arm)
-            for axis in (1, 2):
-                step = np.diff(arm, axis=axis)
-                lo = [slice(None)] * 3
-                hi = [slice(None)] * 3
-                lo[axis], hi[axis] = slice(None, -1), slice(1, None)
-                outline[tuple(lo)] |= step & arm[tuple(lo)]
-                outline[tuple(hi)] |= step & arm[tuple(hi)]
-            edges = np.where(arm, outline, edges).astype(np.uint8)
+            import cv2
+
+            cross = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
+            for v in range(len(self.rig)):
+                arm = (buf.primitive[0, v] == -2).astype(np.uint8)
+                # the arm's outline: arm pixels with a 4-neighbour that is not arm (beyond the image counts as arm)
+                outline = arm & (cv2.erode(arm, cross, borderType=cv2.BORDER_CONSTANT, borderValue=1) == 0)
+                edges[v] = np.where(arm > 0, outline, edges[v])
         self.last_z = [z_along_axis(buf.depth[0, v], cam) for v, cam in enumerate(self.rig)]
         return [Observation(buf.silhouette[0, v].astype(np.uint8), edges[v], distance_transform(edges[v]))
                 for v in range(len(self.rig))]
@@ -148,14 +155,13 @@ class Forearm:
         C = o[0] ** 2 / a2 + o[2] ** 2 / b2 - 1.0
         disc = B * B - 4.0 * A * C
         best = np.full((H, W), np.inf)
-        side = np.zeros((H, W), bool)
         with np.errstate(invalid="ignore", divide="ignore"):
             sq = np.sqrt(np.maximum(disc, 0.0))
             for sign in (-1.0, 1.0):
                 t = (-B + sign * sq) / (2.0 * A)
                 u = o[1] + t * dl[..., 1]
                 ok = (disc >= 0) & (A > 0) & (t > 0) & (u >= 0) & (u <= self.length_mm) & (t < best)
-                best, side = np.where(ok, t, best), side | ok
+                best = np.where(ok, t, best)
             t = -o[1] / dl[..., 1]  # the wrist cap, u = 0
             x, z = o[0] + t * dl[..., 0], o[2] + t * dl[..., 2]
             cap = np.isfinite(t) & (t > 0) & (x * x / a2 + z * z / b2 <= 1.0) & (t < best)
