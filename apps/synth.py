@@ -58,6 +58,9 @@ def build_parser():
                         "taichand.shape.HandShape.random); written to hand_true.json (default: the average hand)")
     p.add_argument("--forearm", action="store_true",
                    help="add a skin-coloured forearm from the wrist (taichand.synth.Forearm; the tracker's model has none)")
+    p.add_argument("--forearm-bend", type=float, nargs=2, default=None, metavar=("FLEX", "DEV"),
+                   help="with --forearm: the wrist bent FLEX degrees towards the palm and DEV degrees towards the "
+                        "little finger (negative: the other way; default 0 0, the arm in line with the palm)")
     p.add_argument("--overwrite", action="store_true", help="write into a non-empty folder")
     p.add_argument("--arch", default=None, help="Taichi backend (default: $TAICHAND_ARCH or auto)")
     p.add_argument("--no-progress", action="store_true")
@@ -106,6 +109,12 @@ def main(argv=None) -> int:
                 raise ValueError(f"{args.rig}: the synthetic renderer needs cameras of one image size")
         if args.depth_views is not None and (not args.depth or any(not 0 <= v < len(rig) for v in args.depth_views)):
             raise ValueError(f"--depth-views needs --depth and indices in 0..{len(rig) - 1}")
+        if args.forearm_bend is not None and not args.forearm:
+            raise ValueError("--forearm-bend needs --forearm")
+        forearm = None
+        if args.forearm:
+            flex, dev = args.forearm_bend or (0.0, 0.0)
+            forearm = Forearm(flexion_deg=flex, deviation_deg=dev)
         taichand.init(args.arch)
         depth_views = tuple(range(len(rig)) if args.depth_views is None else args.depth_views) if args.depth else ()
         writer = DatasetWriter(args.out, rig, overwrite=args.overwrite, depth_cameras=[rig[v].name for v in depth_views])
@@ -121,7 +130,7 @@ def main(argv=None) -> int:
         return 2
     model = HandModel() if shape is None else HandModel(shape=shape)
     seq = SyntheticSequence(model, rig, num_frames=args.frames, noise=args.noise, seed=args.seed, depth=sensor,
-                            depth_views=depth_views or None, forearm=Forearm() if args.forearm else None)
+                            depth_views=depth_views or None, forearm=forearm)
     bgs = backgrounds(rig, seed=args.seed)
     for n in tqdm(range(args.frames), unit="frame", disable=args.no_progress, desc="synthesizing"):
         f = seq.frame(n)

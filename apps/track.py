@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -94,6 +94,12 @@ def build_parser() -> argparse.ArgumentParser:
                    "sensor's noise and dropouts (default 1; 0 = exact)")
     p.add_argument("--depth-view-edges", type=float, default=None, metavar="W",
                    help="weight of Eq. 4's edge term in depth views (default: ObjectiveSettings'; 0 drops it)")
+    p.add_argument("--forearm-cut", choices=("hypothesis", "estimate", "off"), default=None,
+                   help="how depth views keep the forearm out of the hand mask: 'hypothesis' (default): each "
+                   "hypothesis drops the skin behind its own wrist; 'estimate': the skin behind the previous "
+                   "estimate's wrist is dropped once per frame; 'off' (docs/design.md section 9)")
+    p.add_argument("--forearm-margin", type=float, default=None, metavar="MM",
+                   help="how far behind the wrist plane skin still counts as hand (default: DepthSettings')")
     p.add_argument("--image-size", type=int, nargs=2, default=(320, 240), metavar=("W", "H"), help="synthetic image size")
     p.add_argument("--realtime", action="store_true", help="pace to the source frame rate; frames that arrive while "
                    "the tracker is busy are dropped (and counted)")
@@ -297,6 +303,12 @@ def run(args) -> int:
         if not args.depth_view_edges >= 0:
             fail(f"--depth-view-edges must be >= 0, got {args.depth_view_edges}")
         settings = replace(settings, objective=replace(settings.objective, depth_view_edges=args.depth_view_edges))
+    if args.forearm_margin is not None and not (math.isfinite(args.forearm_margin) and args.forearm_margin >= 0):
+        fail(f"--forearm-margin must be a number >= 0, got {args.forearm_margin}")
+    cut = {k: v for k, v in (("forearm_cut", args.forearm_cut), ("forearm_margin_mm", args.forearm_margin))
+           if v is not None}
+    if cut:
+        settings = replace(settings, depth=replace(settings.depth, **cut))
     tracker = Tracker(model, rig, settings, init_pose=init_pose)
 
     if args.save and not (args.connect or args.serve or getattr(args, "stdout", False)):

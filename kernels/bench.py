@@ -336,12 +336,14 @@ def rgbd_frames(model, width: int, height: int, frames: int, sequence_frames: in
 
 def bench_depth(arch, grid, repeats, frames, image_sizes=((320, 240), (640, 480)), track_tiles=(64,)):
     """Depth views (docs/design.md, "Depth views"). The objective on the same atlas and tiles
-    scored as colour views (Eq. 4) and as depth views (BMVC 2011's D), tiles/s each; and the
-    whole tracker on one RGB-D camera at 64 x 25 (colour + 16-bit depth in, as from a dataset or
-    a RealSense), per image size."""
+    scored as colour views (Eq. 4), as depth views (BMVC 2011's D) and as depth views that cut
+    the forearm per hypothesis (ObjectiveSettings.forearm_cut, the tracker's default), tiles/s
+    each; and the whole tracker on one RGB-D camera at 64 x 25 (colour + 16-bit depth in, as from
+    a dataset or a RealSense), per image size, with that cut and without it, one after the other."""
+    from taichand.cues import DepthSettings
     from taichand.hand import HandModel
     from taichand.metrics import summarize
-    from taichand.objective import Objective
+    from taichand.objective import Objective, ObjectiveSettings
     from taichand.render import TileRenderer
     from taichand.synth import DepthSensor, SyntheticSequence, default_rig
     from taichand.tiles import TileSampler, stack_maps
@@ -363,31 +365,36 @@ def bench_depth(arch, grid, repeats, frames, image_sizes=((320, 240), (640, 480)
         for S in grid["tiles"]:
             for Pn in grid["particles"]:
                 r = TileRenderer(model, Pn, V, S)
-                obj = Objective(r)
-                sampler = TileSampler(obj, list(rig))
+                obj, obj_cut = Objective(r), Objective(r, ObjectiveSettings(forearm_cut=True))
+                sampler, sampler_cut = TileSampler(obj, list(rig)), TileSampler(obj_cut, list(rig))
                 from taichand import pose as P
 
                 x = P.clip_to_bounds(f.pose + rng.normal(0, 1, (Pn, 27)) * P.DEFAULT_SIGMA)
                 r.set_poses(x)
-                # Colour and depth alternate over three rounds, the median round each, so a
-                # neighbour's load on a shared machine hits both alike.
-                samples = {"rgb": [], "depth": []}
+                # The kinds alternate over three rounds, the median round each, so a
+                # neighbour's load on a shared machine hits all alike.
+                samples = {"rgb": [], "depth": [], "depth-cut": []}
+                kinds = (("rgb", obj, sampler, np.zeros(V, bool)), ("depth", obj, sampler, np.ones(V, bool)),
+                         ("depth-cut", obj_cut, sampler_cut, np.ones(V, bool)))
                 for _ in range(3):
-                    for kind, flags in (("rgb", np.zeros(V, bool)), ("depth", np.ones(V, bool))):
-                        sampler.sample(*maps, boxes, np.ones(V), depth, flags)
-                        samples[kind].append(timed(obj.evaluate, repeats))
+                    for kind, o, smp, flags in kinds:
+                        smp.sample(*maps, boxes, np.ones(V), depth, flags)
+                        samples[kind].append(timed(o.evaluate, repeats))
                 rates = {}
                 for kind, ts in samples.items():
                     t = sorted(ts, key=lambda x: x["median_s"])[1]
                     rec = record(f"objective-{kind}", arch, Pn, V, S, t, Pn * V)
                     rates[kind] = rec["tiles_per_second"]
                     out.append(rec)
-                out[-1]["depth_to_rgb"] = rates["depth"] / rates["rgb"]
+                out[-2]["depth_to_rgb"] = rates["depth"] / rates["rgb"]
+                out[-1]["depth_to_rgb"] = rates["depth-cut"] / rates["rgb"]
                 print(f"  objective {arch:6s} P={Pn:3d} V={V} S={S:3d}: colour {rates['rgb']:9.0f} tiles/s, depth "
-                      f"{rates['depth']:9.0f} tiles/s ({100 * rates['depth'] / rates['rgb']:.0f} %)", flush=True)
-    for S, (W, H) in ((S, size) for S in track_tiles for size in image_sizes):
+                      f"{rates['depth']:9.0f} tiles/s ({100 * rates['depth'] / rates['rgb']:.0f} %), with the forearm "
+                      f"cut {rates['depth-cut']:9.0f} ({100 * rates['depth-cut'] / rates['rgb']:.0f} %)", flush=True)
+    for S, (W, H), cut in ((S, size, cut) for S in track_tiles for size in image_sizes for cut in ("hypothesis", "off")):
         rig, seq, data = rgbd_frames(model, W, H, frames + 1, 360)
-        tr = Tracker(model, rig, TrackerSettings(particles=64, generations=25, tile=S), init_pose=seq.poses[0])
+        settings = TrackerSettings(particles=64, generations=25, tile=S, depth=DepthSettings(forearm_cut=cut))
+        tr = Tracker(model, rig, settings, init_pose=seq.poses[0])
         tr.track(images=data[0][0], depths=data[0][1])  # warm-up
         per_frame, ests = [], []
         for n in range(1, frames + 1):
@@ -398,10 +405,10 @@ def bench_depth(arch, grid, repeats, frames, image_sizes=((320, 240), (640, 480)
         fps = 1.0 / statistics.median(per_frame)
         err = summarize(np.array(ests), model.reference_points(seq.poses[1:frames + 1])).mean_mm
         out.append({"kernel": "track-rgbd", "arch": arch, "particles": 64, "generations": 25, "views": 1, "tile": S,
-                    "image": [W, H], "frames_per_second": fps, "frames_per_second_min": 1.0 / max(per_frame),
+                    "image": [W, H], "forearm_cut": cut, "frames_per_second": fps, "frames_per_second_min": 1.0 / max(per_frame),
                     "frames_per_second_max": 1.0 / min(per_frame), "frames": frames, "mean_error_mm": err,
                     "bmvc2011_fps": 15.0})
-        print(f"  track     {arch:6s} 1 RGB-D view {W}x{H}, 64 x 25, tile {S}: {fps:.2f} fps median "
+        print(f"  track     {arch:6s} 1 RGB-D view {W}x{H}, 64 x 25, tile {S}, forearm cut {cut}: {fps:.2f} fps median "
               f"({1.0 / max(per_frame):.2f}-{1.0 / min(per_frame):.2f}; BMVC 2011: 15 on a GPU), err {err:.1f} mm "
               f"(over {frames} frames)", flush=True)
     return out

@@ -45,9 +45,15 @@ def pixel(V, H, W, p, v, i, j):
 BIN = 8
 #: Sums per (particle, view): sum r_s, sum (o_s XOR r_s), sum r_e, sum o_d r_e (Eq. 4), then the
 #: depth term's sums over rendered pixels with a depth measurement (docs/design.md, "Depth views"):
-#: sum min(|o_z - r_z|, d_M), the number of them that are also observed hand, the number of them.
-NUM_SUMS = 7
-S_RS, S_XOR, S_RE, S_CH, S_DSUM, S_DBOTH, S_DVALID = range(NUM_SUMS)
+#: sum min(|o_z - r_z|, d_M), the number of them that are also observed hand, the number of them;
+#: these NUM_RENDER_SUMS are what the reduction adds up over rendered pixels. Then the observed
+#: side as this particle sees it: sum o_s, and sum (o_s AND o_z > 0) in a depth view. They are the
+#: view's (ObservationBuffers.view_stats) unless the objective cuts the forearm per hypothesis
+#: (ObjectiveSettings.forearm_cut): then only the observed pixels in front of the particle's own
+#: wrist plane count.
+NUM_SUMS = 9
+NUM_RENDER_SUMS = 7
+S_RS, S_XOR, S_RE, S_CH, S_DSUM, S_DBOTH, S_DVALID, S_OBS, S_OBS_DEPTH = range(NUM_SUMS)
 #: Hand parts: the palm and the five fingers (HandModel.primitive_part).
 NUM_PARTS = 6
 
@@ -57,11 +63,13 @@ K_JOINT, K_KIND, K_CAPPED, K_PART = 0, 1, 2, 3
 
 # Entries of ObjectiveBuffers.params (objective settings as data: no recompile when they change).
 (O_EPS, O_LAM, O_LAM_K, O_CLAMP, O_COS_EDGE, O_DEPTH_EDGE, O_NEAR, O_DEPTH_CLAMP, O_LAM_D,
- O_DEPTH_VIEW_EDGES) = range(10)
-NUM_OBJECTIVE_PARAMS = 10
+ O_DEPTH_VIEW_EDGES, O_FOREARM_CUT, O_FOREARM_MARGIN) = range(12)
+NUM_OBJECTIVE_PARAMS = 12
 
 # Columns of ObservationBuffers.view_stats.
 V_SKIN, V_WEIGHT, V_KIND, V_HAND_DEPTH = range(4)
+# Columns of ObservationBuffers.hand_bins.
+HB_NO_DEPTH, HB_DEPTH, HB_Z_MIN, HB_Z_MAX = range(4)
 #: View kinds (ObservationBuffers.view_stats[:, V_KIND]): colour only (Eq. 4), colour + depth (BMVC 2011).
 KIND_RGB, KIND_DEPTH = 0, 1
 
@@ -186,6 +194,10 @@ class ObservationBuffers(NamedTuple):
     rest_views: (V + 1,) i32 the number n of views whose tiles the reduction pass after the cast
     reads (on the CPU's bins schedule all but the depth views reduced inside the cast,
     :func:`taichand.objective.fused_view`), then those n view indices; written with view_stats.
+    hand_bins: (V, BY, BX, 4) f32 per 8 x 8 bin of each tile, its observed hand pixels without
+    and with a depth measurement and the least and greatest measured z (mm; 1e30 / 0 when none):
+    what the per-hypothesis forearm cut counts whole bins with
+    (:func:`taichand.objective.clear_sums_loop`). Written with the tiles.
     """
 
     skin: ti.Ndarray
@@ -193,18 +205,23 @@ class ObservationBuffers(NamedTuple):
     depth: ti.Ndarray
     view_stats: ti.Ndarray
     rest_views: ti.Ndarray
+    hand_bins: ti.Ndarray
 
     @classmethod
     def allocate(cls, num_views: int, height: int, width: int) -> "ObservationBuffers":
         n = num_views * height * width
+        BY, BX = -(-height // BIN), -(-width // BIN)
         return cls(ti.ndarray(ti.f32, (n,)), ti.ndarray(ti.f32, (n,)), ti.ndarray(ti.f32, (n,)),
-                   ti.ndarray(ti.f32, (num_views, 4)), ti.ndarray(ti.i32, (num_views + 1,)))
+                   ti.ndarray(ti.f32, (num_views, 4)), ti.ndarray(ti.i32, (num_views + 1,)),
+                   ti.ndarray(ti.f32, (num_views, BY, BX, 4)))
 
 
 class ScoreBuffers(NamedTuple):
-    """sums: (P, V, NUM_SUMS) f32 the Eq. 4 and depth sums. part_sums: (P, V, 6, NUM_SUMS) f32 the same split by the hand
-    part seen at each pixel, with the XOR column as sum over r_s of (1 - 2 o_s) (written when the
-    objective's part-sums flag is on). E: (P,) f32 the objective (Eq. 3)."""
+    """sums: (P, V, NUM_SUMS) f32 the Eq. 4 and depth sums, then the observed sums as each
+    particle sees them (S_OBS, S_OBS_DEPTH). part_sums: (P, V, 6, NUM_SUMS) f32 the rendered sums
+    split by the hand part seen at each pixel, with the XOR column as sum over r_s of (1 - 2 o_s)
+    and the observed columns 0 (written when the objective's part-sums flag is on). E: (P,) f32
+    the objective (Eq. 3)."""
 
     sums: ti.Ndarray
     part_sums: ti.Ndarray

@@ -151,6 +151,12 @@ def observe(camera: Camera, rgb: np.ndarray | None = None, mask: np.ndarray | No
 
 
 # ----------------------------------------------------------------------------- depth views
+#: DepthSettings.forearm_cut's choices.
+FOREARM_CUTS = ("hypothesis", "estimate", "off")
+#: Each cut's default margin, mm (measured: docs/design.md section 9).
+FOREARM_MARGINS = {"hypothesis": 0.0, "estimate": 25.0, "off": 0.0}
+
+
 @dataclass(frozen=True)
 class DepthSettings:
     """How a depth view's hand mask o_m is cut from its skin map (docs/design.md, "Depth views").
@@ -158,20 +164,37 @@ class DepthSettings:
     band_margin_mm: while tracking, skin counts as hand where its depth lies within the estimated
     hand's depth range (its surface points, z in that camera, over the pose and its prediction)
     grown by this margin. init_band_mm: at (re)initialization, within this of the skin blob's
-    median depth. forearm_margin_mm: skin with depth more than this behind the plane through the
-    estimated wrist, normal to the palm's long axis, is forearm (skin, and as near as the hand)
-    and is dropped; 0 disables the cut. Skin without a measurement stays hand (a hole in the
-    depth is not evidence against it)."""
+    median depth. The forearm is skin, and as near as the hand; ``forearm_cut`` says how it is kept
+    out: "hypothesis" (the default): every hypothesis the swarm scores drops the skin that lies
+    more than ``forearm_margin_mm`` behind its own wrist plane (through its wrist keypoint,
+    normal to its palm's long axis; in the objective's kernels, ObjectiveSettings.forearm_cut);
+    "estimate": the mask drops, once per frame, the skin more than ``forearm_margin_mm`` behind
+    the previous estimate's wrist plane (0 disables it); "off": no cut. ``forearm_margin_mm``
+    None (the default) takes each cut's measured default, :data:`FOREARM_MARGINS`
+    (docs/design.md section 9). Skin without a measurement stays hand (a hole in the depth is
+    not evidence against it)."""
 
     band_margin_mm: float = 60.0
     init_band_mm: float = 150.0
-    forearm_margin_mm: float = 25.0
+    forearm_cut: str = "hypothesis"
+    forearm_margin_mm: float | None = None
 
     def __post_init__(self):
+        if self.forearm_cut not in FOREARM_CUTS:
+            raise ValueError(f"DepthSettings.forearm_cut must be one of {', '.join(FOREARM_CUTS)}, "
+                             f"got {self.forearm_cut!r}")
         for name in ("band_margin_mm", "init_band_mm", "forearm_margin_mm"):
             v = getattr(self, name)
+            if v is None and name == "forearm_margin_mm":
+                continue
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"DepthSettings.{name} must be a finite number >= 0, got {v!r}")
+
+    @property
+    def margin_mm(self) -> float:
+        """The forearm cut's margin in force: ``forearm_margin_mm``, or the cut's default."""
+        m = self.forearm_margin_mm
+        return FOREARM_MARGINS[self.forearm_cut] if m is None else float(m)
 
 
 def hand_mask(skin: np.ndarray, depth: np.ndarray, z_range, camera: Camera | None = None, wrist=None,

@@ -41,7 +41,7 @@ def _generation_body(cull, bins, parts):
                           bin_list: I32_5D, dims: I32_1D,
                           depth: F32_1D, normal: VEC3_1D, prim_id: I32_1D,
                           skin: F32_1D, dist: F32_1D, obs_depth: F32_1D,
-                          view_stats: F32_2D, rest_views: I32_1D, sums: F32_3D,
+                          view_stats: F32_2D, rest_views: I32_1D, hand_bins: F32_4D, sums: F32_3D,
                           part_sums: F32_4D, E: F32_1D, params: F32_1D,
                           v: F32_2D, pbest: F32_2D, pbest_score: F32_1D, box: F32_2D, best: F32_1D,
                           proposal: F32_1D, choice: I32_1D, predicted: F32_1D, total: F32_2D,
@@ -50,7 +50,7 @@ def _generation_body(cull, bins, parts):
         :func:`taichand.objective.evaluation_args`, the swarm's buffers but ``x`` (= ``poses``),
         the recombination buffers, then the step's scalars (:meth:`Swarm.step_args`)."""
         sw = ti.static(SwarmBuffers(poses, v, pbest, pbest_score, box, best))
-        obs = ti.static(ObservationBuffers(skin, dist, obs_depth, view_stats, rest_views))
+        obs = ti.static(ObservationBuffers(skin, dist, obs_depth, view_stats, rest_views, hand_bins))
         scores = ti.static(ScoreBuffers(sums, part_sums, E))
         rec = ti.static(RecombinationBuffers(proposal, choice, predicted, total))
         evaluation_loops(ti.static(ModelBuffers(joint_table, joint_fixed, prim_table, prim_shape)),

@@ -20,14 +20,24 @@ import taichi as ti
 
 from .buffers import (BIN, F32_1D, F32_2D, F32_3D, F32_4D, I32_1D, I32_2D, I32_4D, I32_5D, IVEC4_3D, K_PART,
                       KIND_DEPTH, KIND_RGB, MAT4_1D, MAT4_2D, MAT4_3D, ModelBuffers, NUM_OBJECTIVE_PARAMS, NUM_PARTS,
-                      NUM_SUMS, O_CLAMP, O_COS_EDGE, O_DEPTH_CLAMP, O_DEPTH_EDGE, O_DEPTH_VIEW_EDGES, O_EPS, O_LAM,
-                      O_LAM_D, O_LAM_K, O_NEAR, ObservationBuffers, PoseBuffers, RasterBuffers, S_CH, S_DBOTH, S_DSUM,
-                      S_DVALID, S_RE, S_RS, S_XOR, ScoreBuffers, U8_4D, V_HAND_DEPTH, V_KIND, V_SKIN, V_WEIGHT,
-                      VEC3_1D, VEC8_3D, ViewBuffers, pixel)
+                      NUM_RENDER_SUMS, NUM_SUMS, O_CLAMP, O_COS_EDGE, O_DEPTH_CLAMP, O_DEPTH_EDGE, O_DEPTH_VIEW_EDGES,
+                      O_EPS, O_FOREARM_CUT, O_FOREARM_MARGIN, O_LAM, O_LAM_D, O_LAM_K, O_NEAR, ObservationBuffers,
+                      HB_DEPTH, HB_NO_DEPTH, HB_Z_MAX, HB_Z_MIN, PoseBuffers, RasterBuffers, S_CH, S_DBOTH, S_DSUM,
+                      S_DVALID, S_OBS, S_OBS_DEPTH, S_RE, S_RS,
+                      S_XOR, ScoreBuffers, U8_4D, V_HAND_DEPTH, V_KIND, V_SKIN, V_WEIGHT, VEC3_1D, VEC8_3D,
+                      ViewBuffers, pixel)
 from .backend import light_loops_serial, runs_on_cpu
 from .fk import joints_loop
 from .pose import index as pose_index
 from .render import TileRenderer, cast_bin, render_loops, setup_loops, shade_bin
+from .shape import WRIST_BELOW_PALM_FRACTION
+
+#: The wrist keypoint's hand-frame y over the palm cylinder's wrist-end y (HandModel: the palm
+#: runs from -L/2 to L/2, the wrist keypoint sits WRIST_BELOW_PALM_FRACTION L below it).
+WRIST_OVER_PALM_END = 1.0 + 2.0 * WRIST_BELOW_PALM_FRACTION
+#: How far (mm) a bin's bound on a . q must clear the wrist plane before the bin counts as a
+#: whole: float32 rounding of the bound and of the per-pixel test differ by far less.
+BOUND_SLACK_MM = 0.05
 
 #: Pose indices of the base abduction of index, middle, ring, little (kc pairs are neighbours).
 ABDUCTION_INDEX = tuple(pose_index(f"{f}_base_abduction") for f in ("index", "middle", "ring", "little"))
@@ -73,15 +83,16 @@ def depth_view_distance(obs_hand_sum, obs_hand_depth, rs, xor, re, ch, dsum, dbo
 @ti.func
 def view_score(obs: ti.template(), params: ti.template(), v, s):
     """The unweighted distance of view v from its sums ``s`` (a NUM_SUMS vector; S_XOR holds
-    sum (o_s XOR r_s)): Eq. 4 for a colour view, BMVC 2011's D for a depth view."""
+    sum (o_s XOR r_s), S_OBS and S_OBS_DEPTH the observed sums): Eq. 4 for a colour view, BMVC
+    2011's D for a depth view."""
     eps, lam, clamp = params[O_EPS], params[O_LAM], params[O_CLAMP]
     e = 0.0
     if obs.view_stats[v, V_KIND] == KIND_DEPTH:
-        e = depth_view_distance(obs.view_stats[v, V_SKIN], obs.view_stats[v, V_HAND_DEPTH], s[S_RS], s[S_XOR],
+        e = depth_view_distance(s[S_OBS], s[S_OBS_DEPTH], s[S_RS], s[S_XOR],
                                 s[S_RE], s[S_CH], s[S_DSUM], s[S_DBOTH], s[S_DVALID], eps, lam, clamp,
                                 params[O_DEPTH_CLAMP], params[O_LAM_D], params[O_DEPTH_VIEW_EDGES])
     else:
-        e = view_distance(obs.view_stats[v, V_SKIN], s[S_RS], s[S_XOR], s[S_RE], s[S_CH], eps, lam, clamp)
+        e = view_distance(s[S_OBS], s[S_RS], s[S_XOR], s[S_RE], s[S_CH], eps, lam, clamp)
     return e
 
 
@@ -109,6 +120,11 @@ class ObjectiveSettings:
     primitive whose normal turns more than this angle or whose depth jumps more than this, or where
     the silhouette ends. dist_clamp: o_d clamp in tile pixels. part_sums: also split the sums by
     hand part (palm, each finger) by the primitive seen at each pixel (for finger recombination).
+    forearm_cut: in a depth view, an observed hand pixel whose measured point lies more than
+    forearm_margin_mm behind the hypothesis' own wrist plane (through its wrist keypoint, normal
+    to its palm's long axis) is forearm, not hand, for that hypothesis: each hypothesis cuts the
+    arm where it puts the wrist, so a pose that slides down the arm must explain the arm it
+    uncovers (docs/design.md section 9). Pixels without a measurement stay hand.
 
     A hypothesis that renders no edge in a view that observes skin is charged the clamp as its
     chamfer mean: Eq. 4's ratio is 0/eps there, which made "render nothing" (E = 1 per view) beat
@@ -124,9 +140,12 @@ class ObjectiveSettings:
     depth_clamp_mm: float = 40.0
     lam_d: float = 20.0
     depth_view_edges: float = 0.0
+    forearm_cut: bool = False
+    forearm_margin_mm: float = 0.0
 
     def __post_init__(self):
-        for name in ("lam", "lam_k", "eps", "edge_depth_mm", "dist_clamp", "depth_clamp_mm", "lam_d", "depth_view_edges"):
+        for name in ("lam", "lam_k", "eps", "edge_depth_mm", "dist_clamp", "depth_clamp_mm", "lam_d", "depth_view_edges",
+                     "forearm_margin_mm"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float, np.floating, np.integer)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"ObjectiveSettings.{name} must be a finite number >= 0, got {v!r}")
@@ -135,9 +154,10 @@ class ObjectiveSettings:
         """The settings as the kernels read them (:data:`taichand.buffers.O_EPS` ...)."""
         out = np.zeros(NUM_OBJECTIVE_PARAMS, np.float32)
         out[[O_EPS, O_LAM, O_LAM_K, O_CLAMP, O_COS_EDGE, O_DEPTH_EDGE, O_NEAR, O_DEPTH_CLAMP, O_LAM_D,
-             O_DEPTH_VIEW_EDGES]] = (
+             O_DEPTH_VIEW_EDGES, O_FOREARM_CUT, O_FOREARM_MARGIN]] = (
             self.eps, self.lam, self.lam_k, self.dist_clamp, math.cos(math.radians(self.edge_angle_deg)),
-            self.edge_depth_mm, near, self.depth_clamp_mm, self.lam_d, self.depth_view_edges)
+            self.edge_depth_mm, near, self.depth_clamp_mm, self.lam_d, self.depth_view_edges,
+            1.0 if self.forearm_cut else 0.0, self.forearm_margin_mm)
         return out
 
 
@@ -194,11 +214,34 @@ class EdgeDetector:
 
 
 # ---------------------------------------------------------------------- observation upload (host path)
+@ti.func
+def hand_bins_loop(obs: ti.template(), H, W):
+    """obs.hand_bins from the observation tiles (H x W each): per 8 x 8 bin its observed hand
+    pixels without and with a measurement and their z range."""
+    for v, by, bx in ti.ndrange(obs.hand_bins.shape[0], obs.hand_bins.shape[1], obs.hand_bins.shape[2]):
+        n0, n1, z0, z1 = 0.0, 0.0, 1e30, 0.0
+        for i in range(by * BIN, ti.min(by * BIN + BIN, H)):
+            for j in range(bx * BIN, ti.min(bx * BIN + BIN, W)):
+                o = (v * H + i) * W + j
+                if obs.skin[o] > 0.0:
+                    z = obs.depth[o]
+                    if z > 0.0:
+                        n1 += 1.0
+                        z0 = ti.min(z0, z)
+                        z1 = ti.max(z1, z)
+                    else:
+                        n0 += 1.0
+        obs.hand_bins[v, by, bx, HB_NO_DEPTH] = n0
+        obs.hand_bins[v, by, bx, HB_DEPTH] = n1
+        obs.hand_bins[v, by, bx, HB_Z_MIN] = z0
+        obs.hand_bins[v, by, bx, HB_Z_MAX] = z1
+
+
 @ti.kernel
 def _upload_observation(skin: F32_3D, dist: F32_3D, depth: F32_3D,
                         weight: F32_1D, kind: F32_1D,
                         obs_skin: F32_1D, obs_dist: F32_1D, obs_depth: F32_1D,
-                        view_stats: F32_2D, rest_views: I32_1D, params: F32_1D, clamp: ti.f32):
+                        view_stats: F32_2D, rest_views: I32_1D, hand_bins: F32_4D, params: F32_1D, clamp: ti.f32):
     # One launch per multiframe: tiles thresholded and clamped, weights, per-view sum o_s, one
     # serial pass per view summing in a local (no atomics, no result that depends on their order).
     ti.loop_config(serialize=ti.static(light_loops_serial()))
@@ -219,21 +262,99 @@ def _upload_observation(skin: F32_3D, dist: F32_3D, depth: F32_3D,
         view_stats[v, V_WEIGHT] = weight[v]
         view_stats[v, V_KIND] = kind[v]
         view_stats[v, V_HAND_DEPTH] = hand_depth
-    list_rest_views(ti.static(ObservationBuffers(None, None, None, view_stats, rest_views)), params)
+    obs = ti.static(ObservationBuffers(obs_skin, obs_dist, obs_depth, view_stats, rest_views, hand_bins))
+    list_rest_views(obs, params)
+    hand_bins_loop(obs, skin.shape[1], skin.shape[2])
 
 
 # ---------------------------------------------------------------------- reduction and score
 @ti.func
-def clear_sums_loop(obs: ti.template(), scores: ti.template(), parts: ti.template(), P):
-    """The sums of the first ``P`` poses' tiles to their start (sum o_s in the XOR slot, see
-    :func:`reduce_bin`)."""
+def cuts_forearm(obs: ti.template(), params: ti.template(), v) -> ti.i32:
+    """Whether view v's observed hand is cut per hypothesis at its wrist (a depth view, with
+    ObjectiveSettings.forearm_cut)."""
+    return obs.view_stats[v, V_KIND] == KIND_DEPTH and params[O_FOREARM_CUT] > 0.0
+
+
+@ti.func
+def wrist_plane(model: ti.template(), pose: ti.template(), views: ti.template(), params: ti.template(), p, v):
+    """Pose p's wrist plane in view v's camera frame, (a, c): a camera-frame point q is forearm
+    when a . q < c (a the palm's long axis, wrist -> fingers, unit; c = a . wrist - margin). The
+    wrist keypoint from the palm primitive's C (primitive 0, its wrist end at hand-frame y =
+    C[1, 3]) of pose p's shape."""
+    y = model.prim_shape[p % model.prim_shape.shape[0], 0, 0][1, 3] * WRIST_OVER_PALM_END
+    M = views.view_from_world[v] @ pose.joints[p, 0]
+    a = ti.Vector([M[0, 1], M[1, 1], M[2, 1]], ti.f32)
+    w = ti.Vector([M[0, 3] + y * M[0, 1], M[1, 3] + y * M[1, 1], M[2, 3] + y * M[2, 1]], ti.f32)
+    return a, a.dot(w) - params[O_FOREARM_MARGIN]
+
+
+@ti.func
+def clear_sums_loop(model: ti.template(), pose: ti.template(), views: ti.template(), obs: ti.template(),
+                    r: ti.template(), scores: ti.template(), params: ti.template(), parts: ti.template()):
+    """The sums of the atlas' poses' tiles to their start: the observed sums each pose sees
+    (S_OBS, S_OBS_DEPTH, and sum o_s in the XOR slot, see :func:`reduce_bin`), the rest 0. A view
+    that :func:`cuts_forearm` counts its observed hand in front of each pose's wrist plane (one
+    pass over the tile's bins per pose, in a loop of its own: the clearing is too light to run
+    in parallel on CPUs): a bin wholly in front of the plane or wholly behind it by its z range
+    (ObservationBuffers.hand_bins) counts at once, only bins the plane crosses pixel by pixel.
+    Any other view takes its view_stats."""
+    P = r.dims[0]
     ti.loop_config(serialize=ti.static(light_loops_serial()))
     for p, v in ti.ndrange(P, scores.sums.shape[1]):
         for k in ti.static(range(NUM_SUMS)):
-            scores.sums[p, v, k] = obs.view_stats[v, V_SKIN] if ti.static(k == S_XOR) else 0.0
+            scores.sums[p, v, k] = 0.0
+        o_sum = obs.view_stats[v, V_SKIN]
+        scores.sums[p, v, S_XOR] = o_sum
+        scores.sums[p, v, S_OBS] = o_sum
+        scores.sums[p, v, S_OBS_DEPTH] = obs.view_stats[v, V_HAND_DEPTH]
         if ti.static(parts):
             for g, k in ti.ndrange(NUM_PARTS, NUM_SUMS):
                 scores.part_sums[p, v, g, k] = 0.0
+    H, W = r.dims[2], r.dims[3]
+    for p, v in ti.ndrange(P, scores.sums.shape[1]):
+        if cuts_forearm(obs, params, v):
+            a, c = wrist_plane(model, pose, views, params, p, v)
+            cx, cy = views.intrinsics[v, 2], views.intrinsics[v, 3]
+            ifx, ify = views.intrinsics[v, 4], views.intrinsics[v, 5]
+            o_sum, o_depth = 0.0, 0.0
+            for by, bx in ti.ndrange(obs.hand_bins.shape[1], obs.hand_bins.shape[2]):
+                o_sum += obs.hand_bins[v, by, bx, HB_NO_DEPTH]  # no measurement: hand for every pose
+                n = obs.hand_bins[v, by, bx, HB_DEPTH]
+                if n > 0.0:
+                    i0, j0 = by * BIN, bx * BIN
+                    i1, j1 = ti.min(i0 + BIN, H) - 1, ti.min(j0 + BIN, W) - 1
+                    # a . q = z (a0 dx + a1 dy + a2) over the bin: bilinear in z and the affine
+                    # L(dx, dy), so its range is at the corners of z's and L's ranges.
+                    dxa, dxb = a[0] * (ti.f32(j0) - cx) * ifx, a[0] * (ti.f32(j1) - cx) * ifx
+                    dya, dyb = a[1] * (ti.f32(i0) - cy) * ify, a[1] * (ti.f32(i1) - cy) * ify
+                    l0 = a[2] + ti.min(dxa, dxb) + ti.min(dya, dyb)
+                    l1 = a[2] + ti.max(dxa, dxb) + ti.max(dya, dyb)
+                    z0, z1 = obs.hand_bins[v, by, bx, HB_Z_MIN], obs.hand_bins[v, by, bx, HB_Z_MAX]
+                    lo = ti.min(ti.min(z0 * l0, z0 * l1), ti.min(z1 * l0, z1 * l1))
+                    hi = ti.max(ti.max(z0 * l0, z0 * l1), ti.max(z1 * l0, z1 * l1))
+                    if lo >= c + BOUND_SLACK_MM:  # the whole bin in front of the wrist
+                        o_sum += n
+                        o_depth += n
+                    elif hi >= c - BOUND_SLACK_MM:  # the plane crosses it: pixel by pixel
+                        for i in range(i0, i1 + 1):
+                            dy = (ti.f32(i) - cy) * ify
+                            for j in range(j0, j1 + 1):
+                                o = (v * H + i) * W + j
+                                z = obs.depth[o]
+                                if obs.skin[o] > 0.0 and z > 0.0:
+                                    if not forearm_pixel(a, c, z, (ti.f32(j) - cx) * ifx, dy):
+                                        o_sum += 1.0
+                                        o_depth += 1.0
+            scores.sums[p, v, S_XOR] = o_sum
+            scores.sums[p, v, S_OBS] = o_sum
+            scores.sums[p, v, S_OBS_DEPTH] = o_depth
+
+
+@ti.func
+def forearm_pixel(a, c, z, dx, dy) -> ti.i32:
+    """Whether a pixel with measured depth z (> 0) and normalized ray (dx, dy, 1) lies behind the
+    wrist plane (a, c) of :func:`wrist_plane`."""
+    return z * (a[0] * dx + a[1] * dy + a[2]) < c
 
 
 @ti.func
@@ -258,26 +379,31 @@ def list_rest_views(obs: ti.template(), params: ti.template()):
 
 
 @ti.func
-def reduce_bin(model: ti.template(), views: ti.template(), obs: ti.template(), r: ti.template(),
+def reduce_bin(model: ti.template(), pose: ti.template(), views: ti.template(), obs: ti.template(), r: ti.template(),
                scores: ti.template(), params: ti.template(), parts: ti.template(), p, v, by, bx,
                from_hits: ti.template()):
     """Adds the sums of one shaded 8 x 8 bin of tile (p, v) to the tile's (and, with ``parts``,
     its hand parts') sums: one atomic add per sum. ``from_hits``: the bin is read as the cast
     leaves it, unshaded (hit = 3 k + surface, the ray parameter), for a view without the edge
     test; its depth is turned into z with the same operations as shading and then reducing would
-    apply, so the sums are the same bits."""
+    apply, so the sums are the same bits. In a view that :func:`cuts_forearm`, o_s is 0 at the
+    observed pixels behind pose p's wrist plane (the test :func:`clear_sums_loop` counts with)."""
     V, H, W = r.dims[1], r.dims[2], r.dims[3]
     cos_t, depth_t, d_max = params[O_COS_EDGE], params[O_DEPTH_EDGE], params[O_DEPTH_CLAMP]
     with_depth = obs.view_stats[v, V_KIND] == KIND_DEPTH
     # A depth view's D leaves Eq. 4's edge term out by default: its edge sums would go
     # unread, and the edge test is most of a pixel's work here.
     with_edges = not with_depth or params[O_DEPTH_VIEW_EDGES] > 0.0
+    cut = cuts_forearm(obs, params, v)
+    a, c = ti.Vector.zero(ti.f32, 3), 0.0
+    if cut:
+        a, c = wrist_plane(model, pose, views, params, p, v)
     # The tile camera's centre and inverse focals in locals: per pixel only the ray's
     # norm is computed, from the row's and the column's offsets.
     cx, cy = views.intrinsics[v, 2], views.intrinsics[v, 3]
     ifx, ify = views.intrinsics[v, 4], views.intrinsics[v, 5]
-    acc = ti.Vector.zero(ti.f32, NUM_SUMS)
-    part_acc = ti.Matrix.zero(ti.f32, NUM_PARTS, NUM_SUMS)
+    acc = ti.Vector.zero(ti.f32, NUM_RENDER_SUMS)
+    part_acc = ti.Matrix.zero(ti.f32, NUM_PARTS, NUM_RENDER_SUMS)
     y0, x0 = by * BIN, bx * BIN
     tile = pixel(V, H, W, p, v, 0, 0)
     for i in range(y0, ti.min(y0 + BIN, H)):
@@ -289,41 +415,48 @@ def reduce_bin(model: ti.template(), views: ti.template(), obs: ti.template(), r
                 k = k // 3 if k >= 0 else -1
             if k >= 0:
                 o = (v * H + i) * W + j
-                x = ti.Vector.zero(ti.f32, NUM_SUMS)
+                x = ti.Vector.zero(ti.f32, NUM_RENDER_SUMS)
+                o_s = obs.skin[o]
+                oz = 0.0
+                dx = 0.0
+                if with_depth:
+                    oz = obs.depth[o]
+                    dx = (ti.f32(j) - cx) * ifx
+                    if cut and o_s > 0.0 and oz > 0.0:
+                        if forearm_pixel(a, c, oz, dx, dy):
+                            o_s = 0.0
                 x[S_RS] = 1.0
-                x[S_XOR] = 1.0 - 2.0 * obs.skin[o]
+                x[S_XOR] = 1.0 - 2.0 * o_s
                 if ti.static(not from_hits):
                     if with_edges and is_edge(r, H, W, q, i, j, cos_t, depth_t):
                         x[S_RE] = 1.0
                         x[S_CH] = obs.dist[o]
                 if with_depth:
-                    oz = obs.depth[o]
                     if oz > 0.0:
-                        dx = (ti.f32(j) - cx) * ifx
                         along = r.depth[q]
                         if ti.static(from_hits):  # shade_pixel's depth along the ray, from the ray parameter
                             along = along * ti.sqrt(dx * dx + dy * dy + 1.0)
                         rz = along * ti.rsqrt(1.0 + dx * dx + dy * dy)
                         x[S_DSUM] = ti.min(ti.abs(oz - rz), d_max)
-                        x[S_DBOTH] = obs.skin[o]
+                        x[S_DBOTH] = o_s
                         x[S_DVALID] = 1.0
                 acc += x
                 if ti.static(parts):
                     g = model.prim_table[k, K_PART]
-                    for m in ti.static(range(NUM_SUMS)):
+                    for m in ti.static(range(NUM_RENDER_SUMS)):
                         part_acc[g, m] += x[m]
     if ti.static(parts):
         for g in ti.static(range(NUM_PARTS)):
-            for m in ti.static(range(NUM_SUMS)):
+            for m in ti.static(range(NUM_RENDER_SUMS)):
                 if part_acc[g, m] != 0.0:
                     scores.part_sums[p, v, g, m] += part_acc[g, m]
-    for m in ti.static(range(NUM_SUMS)):
+    for m in ti.static(range(NUM_RENDER_SUMS)):
         scores.sums[p, v, m] += acc[m]
 
 
 @ti.func
-def reduce_loops(model: ti.template(), views: ti.template(), obs: ti.template(), r: ti.template(), scores: ti.template(),
-                 params: ti.template(), parts: ti.template()):
+def reduce_loops(model: ti.template(), pose: ti.template(), views: ti.template(), obs: ti.template(), r: ti.template(),
+                 scores: ti.template(), params: ti.template(), parts: ti.template()):
     """The sums of every (pose, view) tile of the atlas (and per hand part with ``parts``: a
     compile-time switch, since the split costs the plain sums about a fifth of their time).
 
@@ -333,13 +466,14 @@ def reduce_loops(model: ti.template(), views: ti.template(), obs: ti.template(),
     sums atomically. The depth sums are the same kind of sum over the silhouette, taken in depth
     views only (the rendered depth along the ray turned into z along the optical axis); the edge
     sums are taken in depth views only when their D keeps the edge term (``depth_view_edges``)."""
-    clear_sums_loop(obs, scores, parts, r.dims[0])
-    reduce_rest_loop(model, views, obs, r, scores, params, parts, False)
+    clear_sums_loop(model, pose, views, obs, r, scores, params, parts)
+    reduce_rest_loop(model, pose, views, obs, r, scores, params, parts, False)
 
 
 @ti.func
-def reduce_rest_loop(model: ti.template(), views: ti.template(), obs: ti.template(), r: ti.template(),
-                     scores: ti.template(), params: ti.template(), parts: ti.template(), skip_fused: ti.template()):
+def reduce_rest_loop(model: ti.template(), pose: ti.template(), views: ti.template(), obs: ti.template(),
+                     r: ti.template(), scores: ti.template(), params: ti.template(), parts: ti.template(),
+                     skip_fused: ti.template()):
     """:func:`reduce_loops` after the sums are cleared (the bins of fused views skipped with
     ``skip_fused``)."""
     # Over the listed views only: a rig of fused views alone makes this an empty loop, which
@@ -348,12 +482,12 @@ def reduce_rest_loop(model: ti.template(), views: ti.template(), obs: ti.templat
     for p, m, by, bx in ti.ndrange(r.dims[0], n_views, r.bin_count.shape[2], r.bin_count.shape[3]):
         v = obs.rest_views[1 + m] if ti.static(skip_fused) else m
         if r.bin_count[p, v, by, bx] > 0:
-            reduce_bin(model, views, obs, r, scores, params, parts, p, v, by, bx, False)
+            reduce_bin(model, pose, views, obs, r, scores, params, parts, p, v, by, bx, False)
 
 
 @ti.func
-def cast_reduce_bins_loop(model: ti.template(), views: ti.template(), r: ti.template(), obs: ti.template(),
-                          scores: ti.template(), params: ti.template(), parts: ti.template(), near):
+def cast_reduce_bins_loop(model: ti.template(), pose: ti.template(), views: ti.template(), r: ti.template(),
+                          obs: ti.template(), scores: ti.template(), params: ti.template(), parts: ti.template(), near):
     """The bins schedule's cast (:func:`taichand.render.cast_bins_loop`) with the reduction of
     :func:`fused_view` views folded in: such a bin is reduced from its unshaded hits while it is
     hot (no normals, no shading pass), and the later reduction pass skips it; its empty bins are
@@ -364,7 +498,7 @@ def cast_reduce_bins_loop(model: ti.template(), views: ti.template(), r: ti.temp
         fused = fused_view(obs, params, v)
         if cast_bin(model, views, r, near, p, v, by, bx, not fused) > 0:
             if fused:
-                reduce_bin(model, views, obs, r, scores, params, parts, p, v, by, bx, True)
+                reduce_bin(model, pose, views, obs, r, scores, params, parts, p, v, by, bx, True)
             else:
                 shade_bin(views, r, p, v, by, bx)
 
@@ -401,12 +535,12 @@ def evaluation_loops(model: ti.template(), pose: ti.template(), views: ti.templa
     # reduce_bin inlined twice and part sums on ("IR broken: MatrixPtrStmt cannot have operand
     # ConstStmt"); GPUs take the pixel schedule by default anyway.
     if ti.static(cull and bins and runs_on_cpu()):
-        clear_sums_loop(obs, scores, parts, r.dims[0])
-        cast_reduce_bins_loop(model, views, r, obs, scores, params, parts, near)
-        reduce_rest_loop(model, views, obs, r, scores, params, parts, True)
+        clear_sums_loop(model, pose, views, obs, r, scores, params, parts)
+        cast_reduce_bins_loop(model, pose, views, r, obs, scores, params, parts, near)
+        reduce_rest_loop(model, pose, views, obs, r, scores, params, parts, True)
     else:
         render_loops(model, views, r, near, cull, bins)
-        reduce_loops(model, views, obs, r, scores, params, parts)
+        reduce_loops(model, pose, views, obs, r, scores, params, parts)
     score_loop(pose.poses, obs, scores, params, r.dims[0])
 
 
@@ -427,7 +561,7 @@ def evaluate_kernel(joint_table: I32_2D, joint_fixed: MAT4_2D,
                     depth: F32_1D, normal: VEC3_1D,
                     prim_id: I32_1D,
                     skin: F32_1D, dist: F32_1D, obs_depth: F32_1D,
-                    view_stats: F32_2D, rest_views: I32_1D, sums: F32_3D,
+                    view_stats: F32_2D, rest_views: I32_1D, hand_bins: F32_4D, sums: F32_3D,
                     part_sums: F32_4D, E: F32_1D,
                     params: F32_1D, cull: ti.template(), bins: ti.template(),
                     parts: ti.template()):
@@ -435,25 +569,27 @@ def evaluate_kernel(joint_table: I32_2D, joint_fixed: MAT4_2D,
     evaluation_loops(ti.static(ModelBuffers(joint_table, joint_fixed, prim_table, prim_shape)),
                      ti.static(PoseBuffers(poses, joints)), ti.static(ViewBuffers(view_from_world, intrinsics)),
                      ti.static(RasterBuffers(quadric, zw_rows, rect, bin_count, bin_list, dims, depth, normal, prim_id)),
-                     ti.static(ObservationBuffers(skin, dist, obs_depth, view_stats, rest_views)),
+                     ti.static(ObservationBuffers(skin, dist, obs_depth, view_stats, rest_views, hand_bins)),
                      ti.static(ScoreBuffers(sums, part_sums, E)), params, cull, bins, parts)
 
 
 @ti.kernel
-def reduce_kernel(prim_table: I32_2D, intrinsics: F32_2D, bin_count: I32_4D,
-                  dims: I32_1D, depth: F32_1D,
+def reduce_kernel(prim_table: I32_2D, prim_shape: MAT4_3D, view_from_world: MAT4_1D, intrinsics: F32_2D,
+                  bin_count: I32_4D, dims: I32_1D, depth: F32_1D,
                   normal: VEC3_1D, prim_id: I32_1D, skin: F32_1D,
                   dist: F32_1D, obs_depth: F32_1D, view_stats: F32_2D,
-                  rest_views: I32_1D, sums: F32_3D, part_sums: F32_4D,
-                  E: F32_1D, poses: F32_2D,
+                  rest_views: I32_1D, hand_bins: F32_4D, sums: F32_3D, part_sums: F32_4D,
+                  E: F32_1D, poses: F32_2D, joints: MAT4_2D,
                   params: F32_1D, parts: ti.template()):
-    """Stage kernel: sums and E from a rendered atlas and the observation tiles."""
-    model = ti.static(ModelBuffers(None, None, prim_table, None))
-    views = ti.static(ViewBuffers(None, intrinsics))
+    """Stage kernel: sums and E from a rendered atlas, its poses' joint frames and the
+    observation tiles."""
+    model = ti.static(ModelBuffers(None, None, prim_table, prim_shape))
+    pose = ti.static(PoseBuffers(poses, joints))
+    views = ti.static(ViewBuffers(view_from_world, intrinsics))
     r = ti.static(RasterBuffers(None, None, None, bin_count, None, dims, depth, normal, prim_id))
-    obs = ti.static(ObservationBuffers(skin, dist, obs_depth, view_stats, rest_views))
+    obs = ti.static(ObservationBuffers(skin, dist, obs_depth, view_stats, rest_views, hand_bins))
     scores = ti.static(ScoreBuffers(sums, part_sums, E))
-    reduce_loops(model, views, obs, r, scores, params, parts)
+    reduce_loops(model, pose, views, obs, r, scores, params, parts)
     score_loop(poses, obs, scores, params, r.dims[0])
 
 
@@ -539,9 +675,10 @@ class Objective:
         profiling the stages and for checking the fused launch against them."""
         r = self.renderer
         r.render(cull, schedule)
-        reduce_kernel(r.kin.tables.prim_table, r.views.intrinsics, r.raster.bin_count, r.raster.dims, r.raster.depth,
-                      r.raster.normal, r.raster.prim_id,
-                      *self.obs, *self.result, r.kin.poses, self.params, bool(self.settings.part_sums))
+        reduce_kernel(r.kin.tables.prim_table, r.kin.tables.prim_shape, r.views.view_from_world, r.views.intrinsics,
+                      r.raster.bin_count, r.raster.dims, r.raster.depth, r.raster.normal, r.raster.prim_id,
+                      *self.obs, *self.result, r.kin.poses, r.kin.batch.joints, self.params,
+                      bool(self.settings.part_sums))
 
     def scores(self) -> np.ndarray:
         """E (P,) read back to the host."""

@@ -19,8 +19,8 @@ import numpy as np
 import taichi as ti
 
 from .buffers import (C_CHANGED, C_ENABLED, F32_1D, F32_2D, F32_3D, F32_4D, I32_1D, NUM_PARTS, NUM_SUMS,
-                      O_LAM_K, ObservationBuffers, RecombinationBuffers, S_XOR, ScoreBuffers, SwarmBuffers, V_SKIN,
-                      V_WEIGHT)
+                      O_LAM_K, ObservationBuffers, RecombinationBuffers, S_OBS, S_OBS_DEPTH, S_XOR, ScoreBuffers,
+                      SwarmBuffers, V_WEIGHT)
 from .objective import ABDUCTION_INDEX, Objective, kc_penalty, view_score
 from .pose import FINGERS, NUM_PARAMS, finger_slice
 from .pso import Swarm
@@ -41,7 +41,11 @@ def _approx_E(sw: ti.template(), scores: ti.template(), obs: ti.template(), rec:
     for v in range(rec.total.shape[0]):
         t = ti.Vector([rec.total[v, m] - ps[cur, v, swap_part, m] + ps[q, v, swap_part, m]
                        for m in ti.static(range(NUM_SUMS))], ti.f32)
-        t[S_XOR] += obs.view_stats[v, V_SKIN]  # part sums hold sum over r_s of (1 - 2 o_s)
+        # Part sums hold sum over r_s of (1 - 2 o_s) and no observed sums: those are the base
+        # particle's, whose palm (and so wrist plane) the proposal keeps.
+        t[S_XOR] += scores.sums[cur, v, S_OBS]
+        t[S_OBS] = scores.sums[cur, v, S_OBS]
+        t[S_OBS_DEPTH] = scores.sums[cur, v, S_OBS_DEPTH]
         e += obs.view_stats[v, V_WEIGHT] * view_score(obs, params, v, t)
     a_q = abd
     for a in ti.static(range(4)):
@@ -128,7 +132,7 @@ def propose_kernel(x: F32_2D, v: F32_2D, pbest: F32_2D, pbest_score: F32_1D, box
                    E: F32_1D, view_stats: F32_2D, params: F32_1D, proposal: F32_1D,
                    choice: I32_1D, predicted: F32_1D, total: F32_2D):
     propose_loop(ti.static(SwarmBuffers(x, v, pbest, pbest_score, box, best)), ti.static(ScoreBuffers(sums, part_sums, E)),
-                 ti.static(ObservationBuffers(None, None, None, view_stats, None)),
+                 ti.static(ObservationBuffers(None, None, None, view_stats, None, None)),
                  ti.static(RecombinationBuffers(proposal, choice, predicted, total)), params)
 
 

@@ -114,18 +114,28 @@ class Forearm:
     its normal, ``length_mm`` long, starting ``overlap_mm`` inside the palm past the wrist
     (keypoint 0) and running away from the fingers along the palm's long axis (middle finger base
     -> wrist), rigid with the palm. Its wrist end is a flat cap; the far end lies outside any
-    tile. Real data has an arm; ``apps.synth --forearm`` gives one to the tests."""
+    tile. Real data has an arm; ``apps.synth --forearm`` gives one to the tests. A real wrist
+    bends, the palm's axis then no longer the arm's: ``flexion_deg`` bends the wrist about the
+    palm's width axis (positive: the hand flexed towards its palm, so the arm leaves towards the
+    back of the hand), ``deviation_deg`` about the palm's normal (positive: ulnar, the hand bent
+    towards the little finger, the arm leaving towards the thumb's side); both 0 keep it in line."""
 
     length_mm: float = 250.0
     width_mm: float = 56.0
     thickness_mm: float = 36.0
     overlap_mm: float = 10.0
+    flexion_deg: float = 0.0
+    deviation_deg: float = 0.0
 
     def __post_init__(self):
         for name in ("length_mm", "width_mm", "thickness_mm", "overlap_mm"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0) or (name != "overlap_mm" and v == 0):
                 raise ValueError(f"Forearm.{name} must be a finite number > 0 (overlap >= 0), got {v!r}")
+        for name in ("flexion_deg", "deviation_deg"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and abs(v) <= 80):
+                raise ValueError(f"Forearm.{name} must be a finite angle within +-80 degrees, got {v!r}")
 
     def frame(self, keypoints: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(start (3,), axes (3, 3): rows across, along, thickness; world, unit) from the hand's
@@ -136,7 +146,12 @@ class Forearm:
         across = little - index
         across -= along * (across @ along)
         across /= np.linalg.norm(across)
-        return wrist - self.overlap_mm * along, np.stack([across, along, np.cross(across, along)])
+        back = np.cross(along, across)  # out of the back of the hand (a right hand)
+        f, d = np.radians(self.flexion_deg), np.radians(self.deviation_deg)
+        # Flexion turns (along, back) about the width axis, deviation (along, across) about the normal.
+        along, back = np.cos(f) * along + np.sin(f) * back, np.cos(f) * back - np.sin(f) * along
+        along, across = np.cos(d) * along - np.sin(d) * across, np.cos(d) * across + np.sin(d) * along
+        return wrist - self.overlap_mm * along, np.stack([across, along, back])
 
     def cast(self, camera, keypoints: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The forearm seen by ``camera``: ((H, W) distance along each pixel's ray, mm, inf where

@@ -30,7 +30,7 @@ from .buffers import (F32_1D, F32_2D, F32_3D, F32_4D, I32_1D, I32_3D, I32_4D, KI
 from .backend import light_loops_serial
 from .camera import Camera
 from .cues import crop_margin, crop_rect
-from .objective import Objective, list_rest_views
+from .objective import Objective, hand_bins_loop, list_rest_views
 from .render import view_intrinsics
 
 
@@ -245,12 +245,13 @@ def _tiles_loop(sc: ti.template(), obs: ti.template(), skin: ti.template(), dept
 @ti.kernel
 def sample_kernel(skin: U8_3D, edges: U8_3D, depth: F32_3D, params: F32_2D, column: I32_3D, site: I32_4D,
                   bound: F32_4D, row_dist: F32_4D, obs_skin: F32_1D, obs_dist: F32_1D, obs_depth: F32_1D,
-                  view_stats: F32_2D, rest_views: I32_1D, intrinsics: F32_2D, obj_params: F32_1D, clamp: ti.f32):
+                  view_stats: F32_2D, rest_views: I32_1D, hand_bins: F32_4D, intrinsics: F32_2D, obj_params: F32_1D,
+                  clamp: ti.f32):
     """Stage kernel: full-frame maps + per-view parameters -> ObservationBuffers and the tile
     cameras' ViewBuffers.intrinsics (``obj_params``: the objective's settings array, which says
     which views its reduction pass reads)."""
     sc = ti.static(SamplerScratch(column, site, bound, row_dist))
-    obs = ti.static(ObservationBuffers(obs_skin, obs_dist, obs_depth, view_stats, rest_views))
+    obs = ti.static(ObservationBuffers(obs_skin, obs_dist, obs_depth, view_stats, rest_views, hand_bins))
     ti.loop_config(serialize=True)
     for v in range(params.shape[0]):
         view_stats[v, V_SKIN] = 0.0
@@ -262,6 +263,7 @@ def sample_kernel(skin: U8_3D, edges: U8_3D, depth: F32_3D, params: F32_2D, colu
     list_rest_views(obs, obj_params)
     _columns_loop(sc, edges, params)
     _tiles_loop(sc, obs, skin, depth, params, clamp)
+    hand_bins_loop(obs, sc.site.shape[1], sc.site.shape[1])
 
 
 class TileSampler:

@@ -91,7 +91,10 @@ class TrackerSettings:
     frames' (once lost_min_history of them exist; 0 disables): a fixed threshold alone misses a
     fit that degrades from a low score, and what E a good fit reaches depends on the rig, the
     views' kinds and the data. lost_frames: that many bad frames in a row = lost. init_*: the
-    wide search. depth: how depth views cut the hand mask.
+    wide search; init_flip: the frame that (re)initializes is tracked from the wide search's pose
+    and from that pose turned 180 degrees about the palm's long axis (palm and back of the hand
+    swapped, the thumb on the other side: the mirror image a flat hand's silhouette barely tells
+    apart), and the lower E wins. depth: how depth views cut the hand mask.
     """
 
     particles: int = 64
@@ -111,6 +114,7 @@ class TrackerSettings:
     init_generations: int = 40
     init_restarts: int = 3
     init_position_sigma_mm: float = 40.0
+    init_flip: bool = True
     min_blob_pixels: int = 30
     predict: float = 1.0
     refine_share: float = 0.5
@@ -161,6 +165,20 @@ class Estimate(NamedTuple):
     boxes: list
 
 
+def _per_view(result) -> float:
+    """E per seeing view of a :meth:`Tracker._optimize` result."""
+    return result[1] / max(float(result[4].sum()), 1.0)
+
+
+def flipped_about_long_axis(pose: np.ndarray) -> np.ndarray:
+    """``pose`` (27,) turned 180 degrees about its palm's long axis (the hand frame's +y, through
+    the palm centre): palm and back swapped, joint angles kept."""
+    out = np.array(pose, np.float64)
+    R = P.quat_to_matrix(out[3:7] / np.linalg.norm(out[3:7])) @ np.diag([-1.0, 1.0, -1.0])
+    out[3:7] = P.matrix_to_quat(R)
+    return out
+
+
 class _Engine:
     """Renderer + objective + tile sampler + swarm for one batch size, the swarm writing the poses
     in place."""
@@ -170,7 +188,9 @@ class _Engine:
         self.renderer = TileRenderer(model, particles, len(cameras), tile)
         # Part sums on for every engine (the wide initial search does not recombine): the main and
         # the wide search then share one compiled generation kernel.
-        obj_settings = replace(settings.objective, part_sums=True)
+        depth = settings.depth
+        obj_settings = replace(settings.objective, part_sums=True, forearm_cut=depth.forearm_cut == "hypothesis",
+                               forearm_margin_mm=depth.margin_mm)
         self.objective = Objective(self.renderer, obj_settings)
         self.swarm = Swarm(particles, P.NUM_PARAMS, P.LOWER, P.UPPER, settings.pso, max_generations=max_generations,
                            positions=self.renderer.kin.poses)
@@ -380,15 +400,22 @@ class Tracker:
             self._keypoints = None  # no forearm cut from a pose the wide search just found
         else:
             status = TRACKING
-        t0 = time.perf_counter()
-        predicted, boxes, points = self._tracking_roi()
-        maps = (self._skin_maps(observations, shape, self._tracking_bands(points), self._keypoints, boxes), edges,
-                depth, with_depth)
-        timings["roi"] += time.perf_counter() - t0
-        pose, score, history, boxes, weights = self._optimize(self.engine, self.pose, maps, frame, timings,
-                                                              self.settings.generations, np.asarray(self.settings.sigma),
-                                                              boxes, spread_centre=predicted)
-        per_view = score / max(float(weights.sum()), 1.0)
+        run = (observations, shape, edges, depth, with_depth, frame, timings)
+        if status != TRACKING and self.settings.init_flip:
+            # The mirror image first, so that the run whose tiles stay on the device is the
+            # winner's without a third run unless the mirror wins (docs/design.md section 4).
+            found = self.pose
+            self.pose = flipped_about_long_axis(found)
+            mirror = self._track_from_pose(*run)
+            self.pose = found
+            result = self._track_from_pose(*run)
+            if _per_view(mirror) < _per_view(result):
+                self.pose = flipped_about_long_axis(found)
+                result = self._track_from_pose(*run)
+        else:
+            result = self._track_from_pose(*run)
+        pose, score, history, boxes, weights = result
+        per_view = _per_view(result)
         bad = self._is_bad(per_view, status)
         self._bad = self._bad + 1 if bad else 0
         if status == TRACKING and self._bad >= self.settings.lost_frames:
@@ -396,6 +423,17 @@ class Tracker:
         self._previous = self.pose if status == TRACKING else None
         self.pose = pose
         return self._estimate(frame, pose, score, history, timings, status, boxes, t_start)
+
+    def _track_from_pose(self, observations, shape, edges, depth, with_depth, frame, timings):
+        """One tracking run of this multiframe from ``self.pose``: the ROI, the hand masks and the
+        optimization; returns :meth:`_optimize`'s (pose, score, history, boxes, weights)."""
+        t0 = time.perf_counter()
+        predicted, boxes, points = self._tracking_roi()
+        maps = (self._skin_maps(observations, shape, self._tracking_bands(points), self._keypoints, boxes), edges,
+                depth, with_depth)
+        timings["roi"] += time.perf_counter() - t0
+        return self._optimize(self.engine, self.pose, maps, frame, timings, self.settings.generations,
+                              np.asarray(self.settings.sigma), boxes, spread_centre=predicted)
 
     def _is_bad(self, per_view: float, status: str) -> bool:
         """Whether a frame's E per seeing view says the fit failed (TrackerSettings.lost_*); good
@@ -468,9 +506,9 @@ class Tracker:
         cut = [o.depth is not None and band is not None for o, band in zip(observations, bands)]
         # Depth views are written in place below: no full-frame copies.
         maps = stack_maps([None if c else o.skin for o, c in zip(observations, cut)], shape)
-        fm = self.settings.depth.forearm_margin_mm
+        fm = self.settings.depth.margin_mm
         wrist = axis = None
-        if keypoints is not None:
+        if keypoints is not None and self.settings.depth.forearm_cut == "estimate":
             wrist = keypoints[0]
             a = keypoints[9] - keypoints[0]  # wrist -> middle finger base: the palm's long axis
             axis = a / max(np.linalg.norm(a), 1e-9)

@@ -63,6 +63,7 @@ def test_track_dataset_writes_poses_and_a_valid_recording(dataset, tmp_path):
     ("wrong_size", "calibration says 96x72"),
     ("unreadable", "cannot read image"),
     ("bad_init", "need 27"),
+    ("bad_forearm_margin", "--forearm-margin must be a number >= 0"),
 ])
 def test_bad_input_is_one_line_and_nonzero(dataset, tmp_path, capsys, case, match):
     d = tmp_path / "ds"
@@ -83,6 +84,8 @@ def test_bad_input_is_one_line_and_nonzero(dataset, tmp_path, capsys, case, matc
         f = tmp_path / "init.json"
         f.write_text(json.dumps({"pose": [0.0] * 26}))
         extra = ["--init", str(f)]
+    elif case == "bad_forearm_margin":
+        extra = ["--forearm-cut", "estimate", "--forearm-margin", "-5"]
     with pytest.raises(SystemExit) as e:
         track_app.main([str(d), "--save", str(tmp_path / "r.rrd")] + TRACK + extra)
     assert e.value.code == 2
@@ -314,6 +317,8 @@ def test_synth_rig_presets_and_files(cpu, tmp_path):
     (["--rig", "kinect", "--image-size", "320", "240"], "--image-size applies"),
     (["--rig", "nowhere.json"], "no such file: nowhere.json"),
     (["--rig", "pair", "--depth", "--depth-views", "2"], "indices in 0..1"),
+    (["--forearm-bend", "20", "0"], "--forearm-bend needs --forearm"),
+    (["--forearm", "--forearm-bend", "95", "0"], "Forearm.flexion_deg must be a finite angle within +-80"),
 ])
 def test_synth_bad_rig_is_one_line_and_nonzero(tmp_path, capsys, args, match):
     assert synth_app.main([str(tmp_path / "out"), "--frames", "1", "--arch", "cpu"] + args) == 2

@@ -16,14 +16,15 @@ from taichand.tiles import TileSampler, stack_maps
 from taichand.tracker import Tracker, TrackerSettings
 
 from .conftest import sample_poses
-from .reference.objective_ref import objective as objective_ref, part_sums as part_sums_ref
+from .reference.objective_ref import hand_bins, objective as objective_ref, part_sums as part_sums_ref, wrist_planes
 from .reference.recombine_ref import propose as propose_ref
 from .reference.tiles_ref import depth_tile, tiles as tiles_ref
 
 
-def _scene(model, rig, pose, rng):
-    """Observations of ``pose`` with sensor depth in view 1 (view 0 colour only)."""
-    scene = SceneRenderer(model, rig)
+def _scene(model, rig, pose, rng, forearm=None):
+    """Observations of ``pose`` with sensor depth in view 1 (view 0 colour only); ``forearm``:
+    a :class:`taichand.synth.Forearm` in the scene."""
+    scene = SceneRenderer(model, rig, forearm=forearm)
     obs = scene.observations(pose)
     z = DepthSensor().measure(scene.last_z[1], rng).astype(np.float32)
     return obs, z
@@ -56,6 +57,7 @@ def test_depth_tiles_match_reference(arch, model, depth_view_edges):
             assert np.all(got[0] == 0)
             assert list(stats[:, V_KIND]) == [KIND_RGB, KIND_DEPTH]
             assert stats[1, V_HAND_DEPTH] == ((skin[1] > 0.5) & (got[1] > 0)).sum()
+            np.testing.assert_array_equal(obj.obs.hand_bins.to_numpy(), hand_bins(skin, got).astype(np.float32))
             assert stats[0, V_HAND_DEPTH] == 0
             s_ref, d_ref = tiles_ref(obs[1].skin, obs[1].edges, boxes[1], tile, 5.0)
             assert (skin[1] != s_ref).sum() <= 1
@@ -70,17 +72,21 @@ def test_depth_tiles_match_reference(arch, model, depth_view_edges):
                 assert stats[1, V_HAND_DEPTH] > 20  # the hand was in the tile, with depth
 
 
-@pytest.mark.parametrize("depth_view_edges", [0.0, 1.0])
-def test_depth_objective_and_recombination_match_reference(arch, model, depth_view_edges):
+@pytest.mark.parametrize("depth_view_edges,forearm_cut", [(0.0, False), (1.0, False), (0.0, True), (1.0, True)])
+def test_depth_objective_and_recombination_match_reference(arch, model, depth_view_edges, forearm_cut):
     """The fused evaluation on a mixed rig (view 0 colour, view 1 depth) against the per-pixel
     numpy objective, the part sums against theirs, and the recombination proposal against the
-    numpy greedy search on the same sums."""
+    numpy greedy search on the same sums; with ``forearm_cut``, each pose's own wrist plane
+    cutting view 1's observed hand, which then shows an arm (the proposal keeps its base
+    particle's cut)."""
+    from taichand.synth import Forearm
+
     rng = np.random.default_rng(5)
     true = sample_poses(rng, 1)[0]
     rig = CameraRig.ring(2, width=160, height=120)
-    obs, z = _scene(model, rig, true, rng)
+    obs, z = _scene(model, rig, true, rng, Forearm() if forearm_cut else None)
     tile, P_ = 24, 6
-    settings = ObjectiveSettings(part_sums=True, depth_view_edges=depth_view_edges)
+    settings = ObjectiveSettings(part_sums=True, depth_view_edges=depth_view_edges, forearm_cut=forearm_cut)
     r = TileRenderer(model, P_, 2, tile)
     obj = Objective(r, settings)
     sampler = TileSampler(obj, list(rig))
@@ -98,20 +104,23 @@ def test_depth_objective_and_recombination_match_reference(arch, model, depth_vi
     skin, dist = obj.observation_tiles()
     obs_depth = obj.observed_depth_tiles().astype(np.float64)
     obs_depth[0] = np.nan  # the colour view
+    planes = wrist_planes(model, poses, r.cameras, settings.forearm_margin_mm) if forearm_cut else None
     E_ref, sums_ref = objective_ref(buf.primitive, buf.normal, buf.depth, skin, dist, poses, settings, obs_depth=obs_depth,
-                                    cameras=r.cameras)
+                                    cameras=r.cameras, planes=planes)
     assert sums_ref[:, 1, 6].min() > 30 and sums_ref[:, 1, 4].max() > 0  # depth compared in view 1
+    if forearm_cut:  # the perturbed poses' wrists cut into the observed hand, each its own amount
+        assert sums_ref[:, 1, 7].min() < skin[1].sum() and len(set(sums_ref[:, 1, 7])) > 2
     np.testing.assert_allclose(obj.result.sums.to_numpy(), sums_ref, rtol=1e-4, atol=2e-2)
     np.testing.assert_allclose(obj.scores(), E_ref, rtol=1e-4)
     parts = part_sums_ref(buf.primitive, buf.normal, buf.depth, skin, dist, model.primitive_part, settings, obs_depth,
-                          r.cameras)
+                          r.cameras, planes)
     np.testing.assert_allclose(obj.result.part_sums.to_numpy(), parts, rtol=1e-4, atol=2e-2)
 
     rec = FingerRecombination(obj, swarm)
     rec.propose()
     stats = obj.obs.view_stats.to_numpy()
-    prop, choice, value = propose_ref(poses, obj.scores(), obj.result.part_sums.to_numpy(), stats[:, 0], stats[:, 1],
-                                      settings, kinds=stats[:, V_KIND], hand_depth=stats[:, V_HAND_DEPTH])
+    prop, choice, value = propose_ref(poses, obj.scores(), obj.result.part_sums.to_numpy(), sums_ref[:, :, 7], stats[:, 1],
+                                      settings, kinds=stats[:, V_KIND], hand_depth=sums_ref[:, :, 8])
     np.testing.assert_array_equal(rec.choice, choice)
     np.testing.assert_allclose(rec.predicted, value, rtol=1e-4)
 
@@ -240,6 +249,27 @@ def test_automatic_initialization_from_one_rgbd_view(cpu, model, rgbd_clip):
     assert err.per_frame_mm[-1] < 20.0, err.per_frame_mm
 
 
+def test_mirror_image_is_flipped_and_scores_worse(cpu, model, rgbd_clip):
+    """TrackerSettings.init_flip's candidate: the pose turned 180 degrees about the palm's long
+    axis keeps the wrist and the long axis, reverses the palm's normal and undoes itself; from
+    one RGB-D view the objective tells it from the truth. Measured: E 1.25 true, 28.31 mirrored;
+    asserted: the mirror at least 10 higher."""
+    from taichand.tracker import flipped_about_long_axis
+
+    seq, frames = rgbd_clip
+    x = seq.poses[0]
+    f = flipped_about_long_axis(x)
+    (jx, jf) = model.joint_transforms(np.stack([x, f]))[:, 0, :3, :3]
+    assert jx[:, 1] @ jf[:, 1] == pytest.approx(1.0) and jx[:, 2] @ jf[:, 2] == pytest.approx(-1.0)
+    kx, kf = model.keypoints(x), model.keypoints(f)
+    assert np.linalg.norm(kx[0] - kf[0]) < 1e-6 and np.linalg.norm(kx[4] - kf[4]) > 50.0  # wrist kept, thumb moved
+    np.testing.assert_allclose(model.keypoints(flipped_about_long_axis(f)), kx, atol=1e-6)
+    tr = Tracker(model, seq.rig, TrackerSettings(particles=8, generations=2), init_pose=x)
+    tr.step(frames[0])
+    e_true, e_mirror = tr.score_poses(np.stack([x, f]))
+    assert e_mirror > e_true + 10.0, (e_true, e_mirror)
+
+
 def test_depth_views_skip_canny_unless_their_D_reads_edges(cpu, model, rgbd_clip):
     """Tracker.observe computes no edge map for a depth view whose D leaves the edge term out
     (its distance tiles are never read: the default), and Canny's for a view without depth or
@@ -284,14 +314,47 @@ def test_forearm_cast_is_exact():
     assert not np.isfinite(d[32, 0])
 
 
+def test_depth_settings_forearm_cut_and_margins():
+    from taichand.cues import DepthSettings
+
+    assert DepthSettings().forearm_cut == "hypothesis" and DepthSettings().margin_mm == 0.0
+    assert DepthSettings(forearm_cut="estimate").margin_mm == 25.0
+    assert DepthSettings(forearm_cut="estimate", forearm_margin_mm=5).margin_mm == 5.0
+    with pytest.raises(ValueError, match="forearm_cut must be one of hypothesis, estimate, off"):
+        DepthSettings(forearm_cut="arm")
+    with pytest.raises(ValueError, match="forearm_margin_mm"):
+        DepthSettings(forearm_margin_mm=-1.0)
+
+
+def test_forearm_bends_at_the_wrist(model):
+    """Forearm's flexion and deviation turn its axis by those angles about the palm's width axis
+    and normal, to the side each names, the palm's axis unchanged."""
+    from taichand.synth import Forearm
+
+    kp = model.keypoints(sample_poses(np.random.default_rng(2), 1)[0])
+    _, (across, along, back) = Forearm().frame(kp)
+    for flex, dev in ((30.0, 0.0), (-25.0, 0.0), (0.0, 15.0), (-25.0, 15.0)):
+        start, (a1, l1, b1) = Forearm(flexion_deg=flex, deviation_deg=dev).frame(kp)
+        f, d = np.radians(flex), np.radians(dev)
+        # flexed towards the palm: the arm leaves to the back; ulnar: to the thumb's side (-across)
+        assert l1 @ np.stack([along, back, across]).T == pytest.approx(
+            [np.cos(d) * np.cos(f), np.cos(d) * np.sin(f), -np.sin(d)], abs=1e-9)
+        assert np.allclose(np.stack([a1, l1, b1]) @ np.stack([a1, l1, b1]).T, np.eye(3), atol=1e-9)
+        assert np.linalg.norm(start - (kp[0] - 10.0 * l1)) < 1e-9  # 10 mm inside the palm past the wrist
+    with pytest.raises(ValueError, match="deviation_deg"):
+        Forearm(deviation_deg=float("nan"))
+
+
 def test_forearm_in_the_scene_and_cut_from_the_first_frame(cpu, model):
     """SceneRenderer with a forearm adds skin beyond the wrist and its outline to the edges, and
     keeps the hand's pixels where the hand is nearer. A tracker started from a given pose cuts
     the arm from a depth view's hand mask on that very first frame (the pose's wrist is trusted).
-    Measured here: 106 tile pixels of hand without the arm, 142 with the arm and the cut off,
-    122 with the cut (the arm within forearm_margin_mm of the wrist stays), so the cut removes
-    56 % of the arm's pixels; asserted: over 30 %. Without the start pose's wrist it removed
-    none on this frame."""
+    Measured here, cutting at the estimate's wrist ("estimate"): 106 tile pixels of hand without
+    the arm, 142 with the arm and the cut off, 122 with the cut (the arm within
+    forearm_margin_mm of the wrist stays), so the cut removes 56 % of the arm's pixels; asserted:
+    over 30 %. Without the start pose's wrist it removed none on this frame. Cut per hypothesis (the default) the tile keeps the arm and the true
+    pose's E is 3.93 against 2.10 without the arm and 14.69 uncut; asserted: within a quarter of
+    the way from the armless E to the uncut one."""
     from taichand.cues import DepthSettings
     from taichand.synth import Forearm, kinect_rig
 
@@ -311,12 +374,21 @@ def test_forearm_in_the_scene_and_cut_from_the_first_frame(cpu, model):
         o = scene.observations(pose)[0]
         obs[name] = [o._replace(depth=sensor.measure(scene.last_z[0], np.random.default_rng(0)).astype(np.float32))]
 
-    def tile_skin(name, margin):
-        settings = TrackerSettings(particles=8, generations=2, tile=32, depth=DepthSettings(forearm_margin_mm=margin))
-        tr = Tracker(model, rig, settings, init_pose=pose)
+    def tracked(name, cut, margin):
+        depth = DepthSettings(forearm_cut=cut, forearm_margin_mm=margin)
+        tr = Tracker(model, rig, TrackerSettings(particles=8, generations=2, tile=32, depth=depth), init_pose=pose)
         tr.step(obs[name])
-        return float(tr.observation_tiles()[0].sum())
+        return tr
 
-    none, cut, uncut = tile_skin("plain", 25.0), tile_skin("armed", 25.0), tile_skin("armed", 0.0)
+    def tile_skin(name, cut, margin=0.0):
+        return float(tracked(name, cut, margin).observation_tiles()[0].sum())
+
+    none, cut, uncut = tile_skin("plain", "estimate", 25.0), tile_skin("armed", "estimate", 25.0), tile_skin("armed", "off")
     assert uncut > 1.2 * none, (none, cut, uncut)  # the arm reaches into the tile
     assert cut < uncut - 0.3 * (uncut - none), (none, cut, uncut)
+    # Cut per hypothesis, the tile keeps the arm and the true pose's own wrist plane removes it
+    # from what that pose must explain: its E is near the armless scene's, far from the uncut one.
+    assert tile_skin("armed", "hypothesis") == uncut
+    e_plain, e_hyp, e_off = (float(tracked(n, c, 0.0).score_poses(pose[None])[0])
+                             for n, c in (("plain", "hypothesis"), ("armed", "hypothesis"), ("armed", "off")))
+    assert e_hyp < e_plain + 0.25 * (e_off - e_plain), (e_plain, e_hyp, e_off)

@@ -36,7 +36,9 @@ def test_part_sums_match_reference_and_add_up(arch, model):
     assert np.allclose(got, ref, rtol=1e-4, atol=1e-3)
     assert (ref[..., 1:, 0] > 0).sum() > 10  # fingers were seen
     totals = got.sum(axis=2)
-    totals[..., 1] += obj.obs.view_stats.to_numpy()[:, 0][None, :]
+    observed = obj.obs.view_stats.to_numpy()[:, 0][None, :]
+    totals[..., 1] += observed
+    totals[..., 7] += observed  # the observed sum, which no part holds
     assert np.allclose(totals, obj.result.sums.to_numpy(), rtol=1e-4, atol=1e-2)
 
 

@@ -73,13 +73,59 @@ def depth_view_distance(o_m, o_z, r_m, r_z, re_sum, ch_sum, settings):
     return out
 
 
+def wrist_planes(model, poses, cameras, margin_mm):
+    """(P, V) wrist planes (a (3,), c) of ObjectiveSettings.forearm_cut in each camera's frame:
+    a the palm's long axis (the root frame's +y), c = a . wrist keypoint - margin."""
+    M = model.joint_transforms(poses)
+    wrist = model.keypoints(poses, M)[:, 0]
+    out = []
+    for p in range(len(poses)):
+        row = []
+        for cam in cameras:
+            a = cam.R @ M[p, 0, :3, 1]
+            w = cam.R @ wrist[p] + cam.t
+            row.append((a, float(a @ w) - margin_mm))
+        out.append(row)
+    return out
+
+
+def hand_bins(obs_skin, obs_depth, bin_size=8):
+    """(V, H, W) observation tiles -> (V, BY, BX, 4): per bin the observed hand pixels without
+    and with a measurement, and the least and greatest measured z (1e30 / 0 when none)."""
+    V, H, W = obs_skin.shape
+    BY, BX = -(-H // bin_size), -(-W // bin_size)
+    out = np.zeros((V, BY, BX, 4))
+    for v in range(V):
+        for by in range(BY):
+            for bx in range(BX):
+                s = obs_skin[v, by * bin_size:(by + 1) * bin_size, bx * bin_size:(bx + 1) * bin_size] > 0.5
+                z = obs_depth[v, by * bin_size:(by + 1) * bin_size, bx * bin_size:(bx + 1) * bin_size]
+                zs = z[s & (z > 0)]
+                out[v, by, bx] = ((s & ~(z > 0)).sum(), len(zs), zs.min() if len(zs) else 1e30,
+                                  zs.max() if len(zs) else 0.0)
+    return out
+
+
+def forearm_cut(os_, oz, camera, plane):
+    """The observed hand o_s (H, W) less the pixels whose measured point (oz > 0, mm of z)
+    lies behind ``plane`` (a, c): a . point < c."""
+    H, W = os_.shape
+    K = camera.K
+    x = (np.arange(W) - K[0, 2]) / K[0, 0]
+    y = (np.arange(H) - K[1, 2]) / K[1, 1]
+    a, c = plane
+    along = oz * (a[0] * x[None, :] + a[1] * y[:, None] + a[2])
+    return np.where((oz > 0) & (along < c), 0.0, os_)
+
+
 def _pixel_sums(prim, normal, depth, os_, od, oz, camera, settings):
-    """Per-pixel contributions (H, W, 7) of one tile to the kernels' sums."""
+    """Per-pixel contributions (H, W, 9) of one tile to the kernels' sums (the observed sums,
+    the last two, are per tile: 0 here)."""
     rs = prim >= 0
     re = rendered_edges(prim, normal, depth, settings).astype(np.float64) * rs
     if oz is not None and settings.depth_view_edges == 0:
         re[:] = 0.0  # a depth view without the edge term takes no edge sums
-    out = np.zeros(prim.shape + (7,))
+    out = np.zeros(prim.shape + (9,))
     out[..., 0] = rs
     out[..., 1] = np.where(rs, 1.0 - 2.0 * os_, 0.0)
     out[..., 2] = re
@@ -92,49 +138,61 @@ def _pixel_sums(prim, normal, depth, os_, od, oz, camera, settings):
     return out
 
 
-def objective(prim, normal, depth, obs_skin, obs_dist, poses, settings, view_weight=None, obs_depth=None, cameras=None):
-    """Atlas (P, V, H, W ...) + observation tiles (V, H, W) -> E (P,), sums (P, V, 7).
+def _observed(os_, obs_depth, v, cameras, planes, p):
+    """View v's observed hand (H, W) as pose p sees it, and its depth tile (None without depth)."""
+    oz = None
+    o = os_[v]
+    if obs_depth is not None and not np.isnan(obs_depth[v]).all():
+        oz = np.asarray(obs_depth[v], np.float64)
+        if planes is not None:
+            o = forearm_cut(o, oz, cameras[v], planes[p][v])
+    return o, oz
+
+
+def objective(prim, normal, depth, obs_skin, obs_dist, poses, settings, view_weight=None, obs_depth=None, cameras=None,
+              planes=None):
+    """Atlas (P, V, H, W ...) + observation tiles (V, H, W) -> E (P,), sums (P, V, 9).
 
     obs_depth: None (colour only) or (V, H, W) mm, 0 = no measurement, NaN everywhere in a view
-    without depth; ``cameras`` the V tile cameras (for z along the optical axis)."""
+    without depth; ``cameras`` the V tile cameras (for z along the optical axis). ``planes``:
+    :func:`wrist_planes` to cut each pose's observed hand in the depth views (forearm_cut)."""
     P, V = prim.shape[:2]
     w = np.ones(V) if view_weight is None else np.asarray(view_weight, np.float64)
     os_ = (obs_skin > 0.5).astype(np.float64)
     od = np.minimum(obs_dist, settings.dist_clamp).astype(np.float64)
-    sums = np.zeros((P, V, 7))
+    sums = np.zeros((P, V, 9))
     E = np.zeros(P)
     for p in range(P):
         for v in range(V):
-            oz = None
-            if obs_depth is not None and not np.isnan(obs_depth[v]).all():
-                oz = np.asarray(obs_depth[v], np.float64)
-            px = _pixel_sums(prim[p, v], normal[p, v], depth[p, v], os_[v], od[v], oz,
+            o, oz = _observed(os_, obs_depth, v, cameras, planes, p)
+            px = _pixel_sums(prim[p, v], normal[p, v], depth[p, v], o, od[v], oz,
                              None if cameras is None else cameras[v], settings)
             rs = prim[p, v] >= 0
-            sums[p, v] = px.reshape(-1, 7).sum(axis=0)
-            sums[p, v, 1] = np.logical_xor(rs, os_[v] > 0).sum()
+            sums[p, v] = px.reshape(-1, 9).sum(axis=0)
+            sums[p, v, 1] = np.logical_xor(rs, o > 0).sum()
+            sums[p, v, 7] = o.sum()
+            sums[p, v, 8] = 0.0 if oz is None else ((o > 0) & (oz > 0)).sum()
             if oz is None:
-                E[p] += w[v] * view_distance(os_[v].sum(), *sums[p, v, :4], settings)
+                E[p] += w[v] * view_distance(o.sum(), *sums[p, v, :4], settings)
             else:
-                E[p] += w[v] * depth_view_distance(os_[v] > 0, oz, rs, rendered_z(depth[p, v], cameras[v]),
+                E[p] += w[v] * depth_view_distance(o > 0, oz, rs, rendered_z(depth[p, v], cameras[v]),
                                                    sums[p, v, 2], sums[p, v, 3], settings)
         E[p] += settings.lam_k * kc(poses[p])
     return E, sums
 
 
-def part_sums(prim, normal, depth, obs_skin, obs_dist, part_of, settings, obs_depth=None, cameras=None):
-    """Atlas (P, V, H, W ...) -> (P, V, 6, 7) sums by the hand part of the primitive at each pixel:
-    r_s, sum over r_s of (1 - 2 o_s), r_e, o_d * r_e, and the depth sums (see :func:`objective`)."""
+def part_sums(prim, normal, depth, obs_skin, obs_dist, part_of, settings, obs_depth=None, cameras=None, planes=None):
+    """Atlas (P, V, H, W ...) -> (P, V, 6, 9) sums by the hand part of the primitive at each pixel:
+    r_s, sum over r_s of (1 - 2 o_s), r_e, o_d * r_e, and the depth sums (see :func:`objective`);
+    the observed sums' columns 0."""
     P, V = prim.shape[:2]
     os_ = (obs_skin > 0.5).astype(np.float64)
     od = np.minimum(obs_dist, settings.dist_clamp).astype(np.float64)
-    out = np.zeros((P, V, 6, 7))
+    out = np.zeros((P, V, 6, 9))
     for p in range(P):
         for v in range(V):
-            oz = None
-            if obs_depth is not None and not np.isnan(obs_depth[v]).all():
-                oz = np.asarray(obs_depth[v], np.float64)
-            px = _pixel_sums(prim[p, v], normal[p, v], depth[p, v], os_[v], od[v], oz,
+            o, oz = _observed(os_, obs_depth, v, cameras, planes, p)
+            px = _pixel_sums(prim[p, v], normal[p, v], depth[p, v], o, od[v], oz,
                              None if cameras is None else cameras[v], settings)
             for i, j in zip(*np.nonzero(prim[p, v] >= 0)):
                 out[p, v, part_of[prim[p, v, i, j]]] += px[i, j]

@@ -19,11 +19,11 @@ def depth_view_distance_from_sums(o_sum, o_depth, rs, xor, re, ch, dsum, dboth, 
 
 
 def approx_E(total, obs_skin_sum, weights, pose, settings, kinds=None, hand_depth=None):
-    """E of combined sums total (V, 7) (XOR sum without sum o_s) and a pose's abductions;
+    """E of combined sums total (V, 9 or 7) (XOR sum without sum o_s) and a pose's abductions;
     ``kinds`` (V,) 1 for a depth view, ``hand_depth`` its sum (o_m AND o_z > 0)."""
     e = 0.0
     for v in range(len(weights)):
-        rs, xo, re, ch, dsum, dboth, dvalid = total[v]
+        rs, xo, re, ch, dsum, dboth, dvalid = total[v][:7]
         if kinds is not None and kinds[v] == 1:
             e += weights[v] * depth_view_distance_from_sums(obs_skin_sum[v], hand_depth[v], rs, obs_skin_sum[v] + xo, re,
                                                             ch, dsum, dboth, dvalid, settings)
@@ -33,11 +33,16 @@ def approx_E(total, obs_skin_sum, weights, pose, settings, kinds=None, hand_dept
 
 
 def propose(x, E, part_sums, obs_skin_sum, weights, settings, kinds=None, hand_depth=None):
-    """x (P, D), E (P,), part_sums (P, V, 6, 7) -> proposal (D,), choice (6,), predicted E.
+    """x (P, D), E (P,), part_sums (P, V, 6, 9) -> proposal (D,), choice (6,), predicted E.
 
     Start from the best particle; for each finger in turn take the particle whose finger sums
-    (and angles) give the lowest approximate E of the combination so far."""
+    (and angles) give the lowest approximate E of the combination so far. ``obs_skin_sum`` and
+    ``hand_depth``: per view (V,), or per particle and view (P, V) when each particle sees its
+    own observed hand (the forearm cut): the best particle's are used, its palm is kept."""
     b = int(np.argmin(E))
+    if np.ndim(obs_skin_sum) == 2:
+        obs_skin_sum = obs_skin_sum[b]
+        hand_depth = None if hand_depth is None else np.asarray(hand_depth)[b]
     choice = [b] * 6
     prop = x[b].copy()
     total = part_sums[b].sum(axis=1)
