@@ -176,7 +176,9 @@ class ShapeSearch:
         self.P, self.K = int(particles), int(candidates)
         kin = BatchedKinematics(model, self.P * self.K, num_shapes=self.P)
         self.renderer = TileRenderer(model, self.P * self.K, num_views, tile, kinematics=kin)
-        self.objective = Objective(self.renderer, replace(settings.objective, part_sums=False))
+        # The tracker's E, its forearm cut included: the frames' tiles are the tracker's, whose
+        # depth views keep the arm for each hypothesis to cut.
+        self.objective = Objective(self.renderer, settings.objective_settings(part_sums=False))
         self.total = ti.ndarray(ti.f32, (self.P,))
         self.swarm = Swarm(self.P, NUM_SHAPE, np.zeros(NUM_SHAPE), np.zeros(NUM_SHAPE), pso,
                            max_generations=max(int(max_generations), 1))

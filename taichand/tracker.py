@@ -125,6 +125,13 @@ class TrackerSettings:
     hold_tolerance: float = 0.0
     depth: DepthSettings = field(default_factory=DepthSettings)
 
+    def objective_settings(self, part_sums: bool) -> ObjectiveSettings:
+        """The objective's settings as every engine of this tracker scores with them (and
+        calibration from its tiles): ``objective`` with ``part_sums`` and the depth views'
+        forearm cut per hypothesis when ``depth`` asks for it."""
+        return replace(self.objective, part_sums=part_sums, forearm_cut=self.depth.forearm_cut == "hypothesis",
+                       forearm_margin_mm=self.depth.margin_mm)
+
     def __post_init__(self):
         for name in ("particles", "generations", "tile", "init_particles", "init_generations", "init_restarts", "lost_frames",
                      "lost_window", "lost_min_history"):
@@ -188,10 +195,7 @@ class _Engine:
         self.renderer = TileRenderer(model, particles, len(cameras), tile)
         # Part sums on for every engine (the wide initial search does not recombine): the main and
         # the wide search then share one compiled generation kernel.
-        depth = settings.depth
-        obj_settings = replace(settings.objective, part_sums=True, forearm_cut=depth.forearm_cut == "hypothesis",
-                               forearm_margin_mm=depth.margin_mm)
-        self.objective = Objective(self.renderer, obj_settings)
+        self.objective = Objective(self.renderer, settings.objective_settings(part_sums=True))
         self.swarm = Swarm(particles, P.NUM_PARAMS, P.LOWER, P.UPPER, settings.pso, max_generations=max_generations,
                            positions=self.renderer.kin.poses)
         self.search = HandSearch(self.objective, self.swarm, recombine)

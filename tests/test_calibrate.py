@@ -223,3 +223,36 @@ def test_thumb_sweep_finds_a_moved_thumb_base(cpu):
     assert sweep["thumb_sweep"] and sweep["E_after_poses"] < res.initial_E
     found = np.asarray(sweep["thumb_base_offset_mm"])
     assert np.linalg.norm(found - offset) <= 10.0 + 1e-6, found
+
+
+@pytest.mark.parametrize("cut", ["hypothesis", "estimate"])
+def test_shape_search_scores_what_the_tracker_scores_with_an_arm(cpu, model, cut):
+    """Calibration's objective is the tracker's, its forearm cut included: on a depth frame with
+    an arm in view, the shape search's E of the true pose and the default shape is the tracker's
+    E of that pose on the same tiles (with the cut per hypothesis the tiles keep the arm, so a
+    search without the cut would score the arm too)."""
+    from taichand.calibrate import ShapeSearch
+    from taichand.cues import DepthSettings
+    from taichand.synth import DepthSensor, Forearm, SceneRenderer, kinect_rig
+    from taichand.tracker import Tracker
+
+    rig = kinect_rig()
+    pose = SyntheticSequence(model, rig, num_frames=1).poses[0]
+    scene = SceneRenderer(model, rig, forearm=Forearm())
+    o = scene.observations(pose)[0]
+    obs = [o._replace(depth=DepthSensor(noise_scale=0.0).measure(scene.last_z[0], np.random.default_rng(0))
+                      .astype(np.float32))]
+    settings = TrackerSettings(particles=8, generations=2, tile=32, depth=DepthSettings(forearm_cut=cut))
+    tr = Tracker(model, rig, settings, init_pose=pose)
+    tr.step(obs)
+    e_tracker = float(tr.score_poses(pose[None])[0])
+    search = ShapeSearch(model, 1, 32, particles=2, settings=settings, max_generations=1)
+    search.set_frame(0, tr.tile_buffers())
+    search.set_poses(pose[None])
+    assert search.score(HandShape()) == pytest.approx(e_tracker, rel=1e-3)
+    uncut = ShapeSearch(model, 1, 32, particles=2, settings=replace(settings, depth=DepthSettings(forearm_cut="off")),
+                        max_generations=1)
+    uncut.set_frame(0, tr.tile_buffers())
+    uncut.set_poses(pose[None])
+    if cut == "hypothesis":  # the arm is in the tiles: scoring it without the cut costs the true pose
+        assert uncut.score(HandShape()) > e_tracker + 2.0
