@@ -9,7 +9,9 @@ Entity paths follow the physical hierarchy::
     world/hand/estimate/{skeleton,keypoints,primitives}
     world/hand/truth/{skeleton,keypoints}
     world/hand/observed_points          the depth views' observed hand pixels back-projected (mm, world)
-    tiles/<cam>/{observed,rendered}     observation tile / best hypothesis over it
+    tiles/<cam>/{observed,rendered}     observation tile / best hypothesis over it (a depth view's
+                                        observed tile, like the point cloud, keeps the forearm:
+                                        each hypothesis cuts it at its own wrist, DepthSettings)
     tiles/<cam>/depth/{observed,rendered}   a depth view's observed / best rendered depth tile
                                         (DepthImage, uint16 mm of z, 0 = none, one colour range)
     tiles/<cam>/depth/residual          min(|observed - rendered|, depth clamp) where both exist, as a
