@@ -91,10 +91,12 @@ class TrackerSettings:
     frames' (once lost_min_history of them exist; 0 disables): a fixed threshold alone misses a
     fit that degrades from a low score, and what E a good fit reaches depends on the rig, the
     views' kinds and the data. lost_frames: that many bad frames in a row = lost. init_*: the
-    wide search; init_flip: the frame that (re)initializes is tracked from the wide search's pose
-    and from that pose turned 180 degrees about the palm's long axis (palm and back of the hand
-    swapped, the thumb on the other side: the mirror image a flat hand's silhouette barely tells
-    apart), and the lower E wins. depth: how depth views cut the hand mask.
+    wide search (with one depth view its restarts start at the skin blob's centre and at its two
+    ends: an arm in the blob drags the centre away from the hand); the frame that (re)initializes
+    is then tracked from every restart's result and, with init_flip, from each one turned 180
+    degrees about the palm's long axis (palm and back of the hand swapped, the thumb on the
+    other side: the mirror image a flat hand's silhouette barely tells apart), and the lowest E
+    per seeing view wins (docs/design.md section 4). depth: how depth views cut the hand mask.
     """
 
     particles: int = 64
@@ -276,6 +278,24 @@ def triangulate(cameras: Sequence[Camera], points_px: Sequence[np.ndarray]) -> n
     return X[:3] / X[3]
 
 
+def blob_halves(mask: np.ndarray) -> list:
+    """The two halves of a blob (H, W) bool split across its long axis at its centroid: a list of
+    (centroid (u, v), half mask), the non-empty ones."""
+    ys, xs = np.nonzero(mask)
+    if len(xs) < 2:
+        return []
+    d = np.stack([xs, ys], 1).astype(np.float64)
+    d -= d.mean(axis=0)
+    t = d @ np.linalg.eigh(d.T @ d)[1][:, -1]  # along the major axis
+    out = []
+    for side in (t > 0, t < 0):
+        if side.any():
+            half = np.zeros_like(mask, dtype=bool)
+            half[ys[side], xs[side]] = True
+            out.append(((float(xs[side].mean()), float(ys[side].mean())), half))
+    return out
+
+
 def largest_blob(skin: np.ndarray):
     """(pixel count, centroid (u, v), mask) of the largest connected skin blob, or None."""
     n, labels, stats, cents = cv2.connectedComponentsWithStats(skin.astype(np.uint8), connectivity=8)
@@ -396,26 +416,17 @@ class Tracker:
         timings["roi"] = time.perf_counter() - t0
         if self.pose is None or self._bad >= self.settings.lost_frames:
             status = INITIALIZED if self.pose is None else REINITIALIZED
-            found = self._initialize(observations, edges, depth, with_depth, frame, timings)
-            if found is None:
+            starts = self._initialize(observations, edges, depth, with_depth, frame, timings)
+            if starts is None:
                 return self._estimate(frame, self.pose, None, np.zeros(0), timings, LOST, [None] * len(self.rig), t_start)
-            self.pose = found
+            self.pose = starts[0]
             self._bad = 0
             self._keypoints = None  # no forearm cut from a pose the wide search just found
         else:
             status = TRACKING
         run = (observations, shape, edges, depth, with_depth, frame, timings)
-        if status != TRACKING and self.settings.init_flip:
-            # The mirror image first, so that the run whose tiles stay on the device is the
-            # winner's without a third run unless the mirror wins (docs/design.md section 4).
-            found = self.pose
-            self.pose = flipped_about_long_axis(found)
-            mirror = self._track_from_pose(*run)
-            self.pose = found
-            result = self._track_from_pose(*run)
-            if _per_view(mirror) < _per_view(result):
-                self.pose = flipped_about_long_axis(found)
-                result = self._track_from_pose(*run)
+        if status != TRACKING:
+            result = self._track_from_starts(starts, run)
         else:
             result = self._track_from_pose(*run)
         pose, score, history, boxes, weights = result
@@ -427,6 +438,25 @@ class Tracker:
         self._previous = self.pose if status == TRACKING else None
         self.pose = pose
         return self._estimate(frame, pose, score, history, timings, status, boxes, t_start)
+
+    def _track_from_starts(self, starts, run):
+        """The (re)initializing frame tracked from each of the wide search's results (best wide E
+        first) and, with ``init_flip``, from each one's mirror image; the lowest E per seeing view
+        wins. The main engine judges: the wide engine's E, on the blob's box at the wide search's
+        budget, picked wrong starts (docs/design.md section 4). The winner runs last (again, if
+        it was not), so the tiles left on the device are its."""
+        cands = [p for start in starts for p in ((start, flipped_about_long_axis(start)) if self.settings.init_flip
+                                                  else (start,))]
+        scores = []
+        for c in cands:
+            self.pose = c
+            result = self._track_from_pose(*run)
+            scores.append(_per_view(result))
+        k = int(np.argmin(scores))
+        if k != len(cands) - 1:
+            self.pose = cands[k]
+            result = self._track_from_pose(*run)
+        return result
 
     def _track_from_pose(self, observations, shape, edges, depth, with_depth, frame, timings):
         """One tracking run of this multiframe from ``self.pose``: the ROI, the hand masks and the
@@ -575,7 +605,7 @@ class Tracker:
         fingers."""
         t0 = time.perf_counter()
         s = self.settings
-        cams, cents, boxes, bands, located = [], [], [], [], []
+        cams, cents, boxes, bands, located, ends = [], [], [], [], [], []
         for cam, o in zip(self.ideal, observations):
             blob = largest_blob(o.skin)
             band = None if o.depth is None else (0.0, np.inf)  # narrowed below when the blob has depth
@@ -591,13 +621,22 @@ class Tracker:
                 band = (z - s.depth.init_band_mm, z + s.depth.init_band_mm)
                 ray = np.linalg.solve(cam.K, [blob[1][0], blob[1][1], 1.0])
                 located.append(cam.R.T @ (ray * z - cam.t))
+                for (u, v), half in blob_halves(blob[2]):
+                    zh = depth_of_blob(o.depth, half)
+                    if zh is not None:
+                        ends.append(cam.R.T @ (np.linalg.solve(cam.K, [u, v, 1.0]) * zh - cam.t))
             bands.append(band)
         if not cams:
             return None
+        centres = None
         if len(cams) >= 2:
             position = triangulate(cams, cents)
         elif located:  # one view with depth: the blob's centre at its median measured depth
             position = located[0]
+            # ... and its two halves' centres: with the forearm in the blob the hand lies at one
+            # end, so the restarts start at the centre and at each end in turn (docs/design.md
+            # section 4).
+            centres = [position] + ends
         else:  # one view: depth from the blob's size against a typical hand extent
             cam, (u, v) = cams[0], cents[0]
             size = [b for b in boxes if b is not None][0][2]
@@ -606,27 +645,27 @@ class Tracker:
             position = cam.R.T @ (ray * z - cam.t)
         shape = (self.engine.sampler.Hmax, self.engine.sampler.Wmax)
         maps = (self._skin_maps(observations, shape, bands), edges, depth, with_depth)
-        # Views that see no blob still constrain the search (absence of skin), via the predicted box.
-        guess = P.rest_pose(position)
-        guess[7:] = np.clip([0.3, 0.0, 0.3, 0.2] * 5, P.LOWER[7:], P.UPPER[7:])  # a relaxed hand
-        pts = self.model.surface_points(guess)
-        boxes = [b if b is not None else wide for b, wide in zip(boxes, roi_boxes(self.ideal, pts, 0.5))]
         if self._wide is None:
             self._wide = _Engine(self.model, self.ideal, s.init_particles, s.tile, s, s.init_generations)
         sigma = np.r_[[s.init_position_sigma_mm] * 3, [1.0] * 4, [0.6] * 20]
-        # A search window around the triangulated point: without it the swarm can escape to poses
-        # that render nothing (E = 1 per view), which beat any misaligned hand's chamfer term.
-        lo, hi = P.LOWER.copy(), P.UPPER.copy()
-        lo[:3], hi[:3] = position - 2.5 * s.init_position_sigma_mm, position + 2.5 * s.init_position_sigma_mm
-        self._wide.swarm.set_bounds(lo, hi)
-        best = None
+        found = []
         for r in range(s.init_restarts):
+            centre = position if centres is None else centres[r % len(centres)]
+            # Views that see no blob still constrain the search (absence of skin), via the guess's box.
+            guess = P.rest_pose(centre)
+            guess[7:] = np.clip([0.3, 0.0, 0.3, 0.2] * 5, P.LOWER[7:], P.UPPER[7:])  # a relaxed hand
+            pts = self.model.surface_points(guess)
+            run_boxes = [b if b is not None else wide for b, wide in zip(boxes, roi_boxes(self.ideal, pts, 0.5))]
+            # A search window around the start: without it the swarm can escape to poses that
+            # render nothing (E = 1 per view), which beat any misaligned hand's chamfer term.
+            lo, hi = P.LOWER.copy(), P.UPPER.copy()
+            lo[:3], hi[:3] = centre - 2.5 * s.init_position_sigma_mm, centre + 2.5 * s.init_position_sigma_mm
+            self._wide.swarm.set_bounds(lo, hi)
             pose, score, _, _, _ = self._optimize(self._wide, guess, maps, frame, timings, s.init_generations,
-                                                  sigma, boxes=boxes, salt=100 + r)
-            if best is None or score < best[1]:
-                best = (pose, score)
+                                                  sigma, boxes=run_boxes, salt=100 + r)
+            found.append((score, r, pose))
         timings["initialize"] = time.perf_counter() - t0
-        return best[0]
+        return [pose for _, _, pose in sorted(found, key=lambda f: (f[0], f[1]))]
 
     def _estimate(self, frame, pose, score, history, timings, status, boxes, t_start) -> Estimate:
         t0 = time.perf_counter()

@@ -128,6 +128,25 @@ def test_bad_input(seq, model):
         TrackerSettings(particles=0)
 
 
+def test_blob_halves_split_along_the_long_axis():
+    """An arm-and-hand-like blob (a long bar, a wider block at one end): the halves' centroids lie
+    on either side of the centroid along the bar, each half has its pixels, none is lost."""
+    from taichand.tracker import blob_halves
+
+    mask = np.zeros((60, 120), bool)
+    mask[25:35, 10:100] = True  # the arm
+    mask[15:45, 80:110] = True  # the hand
+    halves = blob_halves(mask)
+    assert len(halves) == 2
+    (c0, h0), (c1, h1) = halves
+    ys, xs = np.nonzero(mask)
+    cu = xs.mean()
+    assert sorted([c0[0], c1[0]])[0] < cu - 20 and sorted([c0[0], c1[0]])[1] > cu + 20
+    assert abs(c0[1] - 30) < 2 and abs(c1[1] - 30) < 2
+    assert not (h0 & h1).any() and (h0 | h1).sum() >= mask.sum() - 30  # only pixels on the split line drop
+    assert blob_halves(np.zeros((5, 5), bool)) == []
+
+
 def test_triangulate(model):
     rig = default_rig(3)
     X = np.array([12.0, -30.0, 45.0])
