@@ -391,8 +391,9 @@ def bench_depth(arch, grid, repeats, frames, image_sizes=((320, 240), (640, 480)
                 print(f"  objective {arch:6s} P={Pn:3d} V={V} S={S:3d}: colour {rates['rgb']:9.0f} tiles/s, depth "
                       f"{rates['depth']:9.0f} tiles/s ({100 * rates['depth'] / rates['rgb']:.0f} %), with the forearm "
                       f"cut {rates['depth-cut']:9.0f} ({100 * rates['depth-cut'] / rates['rgb']:.0f} %)", flush=True)
+    sequences = {size: rgbd_frames(model, *size, frames + 1, 360) for size in image_sizes}  # rendered once per size
     for S, (W, H), cut in ((S, size, cut) for S in track_tiles for size in image_sizes for cut in ("hypothesis", "off")):
-        rig, seq, data = rgbd_frames(model, W, H, frames + 1, 360)
+        rig, seq, data = sequences[(W, H)]
         settings = TrackerSettings(particles=64, generations=25, tile=S, depth=DepthSettings(forearm_cut=cut))
         tr = Tracker(model, rig, settings, init_pose=seq.poses[0])
         tr.track(images=data[0][0], depths=data[0][1])  # warm-up

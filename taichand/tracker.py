@@ -605,7 +605,7 @@ class Tracker:
         fingers."""
         t0 = time.perf_counter()
         s = self.settings
-        cams, cents, boxes, bands, located, ends = [], [], [], [], [], []
+        cams, cents, boxes, bands, located = [], [], [], [], []
         for cam, o in zip(self.ideal, observations):
             blob = largest_blob(o.skin)
             band = None if o.depth is None else (0.0, np.inf)  # narrowed below when the blob has depth
@@ -620,11 +620,7 @@ class Tracker:
             if z is not None:
                 band = (z - s.depth.init_band_mm, z + s.depth.init_band_mm)
                 ray = np.linalg.solve(cam.K, [blob[1][0], blob[1][1], 1.0])
-                located.append(cam.R.T @ (ray * z - cam.t))
-                for (u, v), half in blob_halves(blob[2]):
-                    zh = depth_of_blob(o.depth, half)
-                    if zh is not None:
-                        ends.append(cam.R.T @ (np.linalg.solve(cam.K, [u, v, 1.0]) * zh - cam.t))
+                located.append((cam.R.T @ (ray * z - cam.t), cam, o.depth, blob[2]))
             bands.append(band)
         if not cams:
             return None
@@ -632,11 +628,15 @@ class Tracker:
         if len(cams) >= 2:
             position = triangulate(cams, cents)
         elif located:  # one view with depth: the blob's centre at its median measured depth
-            position = located[0]
+            position, cam, z_map, mask = located[0]
             # ... and its two halves' centres: with the forearm in the blob the hand lies at one
             # end, so the restarts start at the centre and at each end in turn (docs/design.md
             # section 4).
-            centres = [position] + ends
+            centres = [position]
+            for (u, v), half in blob_halves(mask):
+                zh = depth_of_blob(z_map, half)
+                if zh is not None:
+                    centres.append(cam.R.T @ (np.linalg.solve(cam.K, [u, v, 1.0]) * zh - cam.t))
         else:  # one view: depth from the blob's size against a typical hand extent
             cam, (u, v) = cams[0], cents[0]
             size = [b for b in boxes if b is not None][0][2]

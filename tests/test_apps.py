@@ -312,6 +312,14 @@ def test_synth_rig_presets_and_files(cpu, tmp_path):
     assert CameraRig.load(again / "calibration.json").to_dict() == rig.to_dict()
 
 
+def test_track_forearm_cut_choices_are_the_settings():
+    """apps.track lists the cuts itself (its --help imports no Taichi); they must be DepthSettings'."""
+    from taichand.cues import FOREARM_CUTS
+
+    action = next(a for a in track_app.build_parser()._actions if a.dest == "forearm_cut")
+    assert tuple(action.choices) == FOREARM_CUTS
+
+
 @pytest.mark.parametrize("args, match", [
     (["--rig", "pair", "--views", "2"], "--views chooses cameras of the ring"),
     (["--rig", "kinect", "--image-size", "320", "240"], "--image-size applies"),
