@@ -321,15 +321,15 @@ def bench_track(arch, cells, frames, tile, rounds: int = 1):
     return out
 
 
-def rgbd_frames(model, width: int, height: int, frames: int, sequence_frames: int | None = None):
+def rgbd_frames(model, width: int, height: int, frames: int, sequence_frames: int | None = None, forearm=None):
     """(rig, sequence, frames): one synthetic RGB-D camera (the sensor model) of ``width`` x
     ``height``, its sequence of ``sequence_frames`` (default ``frames``; the motion spans the
     sequence) and the first ``frames`` multiframes as the tracker takes them from a dataset or
-    a RealSense, (colour image list, [16-bit depth])."""
+    a RealSense, (colour image list, [16-bit depth]). ``forearm``: a ``synth.Forearm`` in view."""
     from taichand.synth import DepthSensor, SyntheticSequence, default_rig
 
     rig = default_rig(1, width, height)
-    seq = SyntheticSequence(model, rig, num_frames=sequence_frames or frames, depth=DepthSensor())
+    seq = SyntheticSequence(model, rig, num_frames=sequence_frames or frames, depth=DepthSensor(), forearm=forearm)
     data = [(seq.scene.rgb(seq.poses[n]), [seq.frame(n).observations[0].depth.astype(np.uint16)]) for n in range(frames)]
     return rig, seq, data
 
