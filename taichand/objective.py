@@ -382,6 +382,69 @@ def list_rest_views(obs: ti.template(), params: ti.template()):
 def reduce_bin(model: ti.template(), pose: ti.template(), views: ti.template(), obs: ti.template(), r: ti.template(),
                scores: ti.template(), params: ti.template(), parts: ti.template(), p, v, by, bx,
                from_hits: ti.template()):
+    """Adds the sums of one 8 x 8 bin of tile (p, v) to the tile's (and, with ``parts``, its
+    hand parts') sums: a colour view's four (:func:`reduce_colour_bin`), a depth view's seven
+    (:func:`reduce_depth_bin`, which ``from_hits`` reads unshaded)."""
+    if ti.static(from_hits):
+        reduce_depth_bin(model, pose, views, obs, r, scores, params, parts, p, v, by, bx, True)
+    else:
+        if obs.view_stats[v, V_KIND] == KIND_DEPTH:
+            reduce_depth_bin(model, pose, views, obs, r, scores, params, parts, p, v, by, bx, False)
+        else:
+            reduce_colour_bin(model, obs, r, scores, params, parts, p, v, by, bx)
+
+
+assert (S_RS, S_XOR, S_RE, S_CH) == (0, 1, 2, 3)  # reduce_colour_bin's four sums
+
+
+@ti.func
+def reduce_colour_bin(model: ti.template(), obs: ti.template(), r: ti.template(), scores: ti.template(),
+                      params: ti.template(), parts: ti.template(), p, v, by, bx):
+    """:func:`reduce_depth_bin`'s sums for a colour view, which has only Eq. 4's four (S_RS,
+    S_XOR, S_RE, S_CH; the depth sums stay as cleared): the same additions in the same pixel
+    order, so the same bits, without the depth view's branches and zero terms (the colour
+    reduction took 25 % longer with them than with four sums, measured at 128 x 4 x 64)."""
+    V, H, W = r.dims[1], r.dims[2], r.dims[3]
+    cos_t, depth_t = params[O_COS_EDGE], params[O_DEPTH_EDGE]
+    rs, xor, re, ch = 0.0, 0.0, 0.0, 0.0
+    part_acc = ti.Matrix.zero(ti.f32, NUM_PARTS, 4)
+    y0, x0 = by * BIN, bx * BIN
+    tile = pixel(V, H, W, p, v, 0, 0)
+    for i in range(y0, ti.min(y0 + BIN, H)):
+        for j in range(x0, ti.min(x0 + BIN, W)):
+            q = tile + i * W + j
+            k = r.prim_id[q]
+            if k >= 0:
+                o = (v * H + i) * W + j
+                x_xor = 1.0 - 2.0 * obs.skin[o]
+                x_re, x_ch = 0.0, 0.0
+                if is_edge(r, H, W, q, i, j, cos_t, depth_t):
+                    x_re, x_ch = 1.0, obs.dist[o]
+                rs += 1.0
+                xor += x_xor
+                re += x_re
+                ch += x_ch
+                if ti.static(parts):
+                    g = model.prim_table[k, K_PART]
+                    part_acc[g, 0] += 1.0
+                    part_acc[g, 1] += x_xor
+                    part_acc[g, 2] += x_re
+                    part_acc[g, 3] += x_ch
+    if ti.static(parts):
+        for g in ti.static(range(NUM_PARTS)):
+            for m in ti.static(range(4)):
+                if part_acc[g, m] != 0.0:
+                    scores.part_sums[p, v, g, m] += part_acc[g, m]  # S_RS .. S_CH are 0 .. 3
+    scores.sums[p, v, S_RS] += rs
+    scores.sums[p, v, S_XOR] += xor
+    scores.sums[p, v, S_RE] += re
+    scores.sums[p, v, S_CH] += ch
+
+
+@ti.func
+def reduce_depth_bin(model: ti.template(), pose: ti.template(), views: ti.template(), obs: ti.template(),
+                     r: ti.template(), scores: ti.template(), params: ti.template(), parts: ti.template(), p, v, by,
+                     bx, from_hits: ti.template()):
     """Adds the sums of one shaded 8 x 8 bin of tile (p, v) to the tile's (and, with ``parts``,
     its hand parts') sums: one atomic add per sum. ``from_hits``: the bin is read as the cast
     leaves it, unshaded (hit = 3 k + surface, the ray parameter), for a view without the edge
