@@ -74,6 +74,24 @@ def test_whole_tracker_gives_the_same_poses_with_and_without_prepared_launches(c
     assert "identical poses: True" in capsys.readouterr().out
 
 
+def test_forearm_cut_ab_tracks_both_sides_on_frames_with_an_arm(cpu, capsys, tmp_path):
+    """kernels.ab_launch --compare forearm-cut: the cut per hypothesis against no cut, frame by
+    frame on frames with a forearm; both sides' times and errors are reported and written."""
+    import json
+
+    from kernels import ab_launch
+
+    out = tmp_path / "ab.json"
+    assert ab_launch.main(["--compare", "forearm-cut", "--frames", "2", "--particles", "8", "--generations", "3",
+                           "--tile", "16", "--json", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "forearm in view" in text and "hypothesis" in text and "off" in text
+    rec = json.loads(out.read_text())
+    assert set(rec["sides"]) == {"hypothesis", "off"}
+    for side in rec["sides"].values():
+        assert len(side["per_frame_ms"]) == 2 and side["mean_error_mm"] > 0
+
+
 def test_fast_launch_block_restores_the_setting(monkeypatch):
     from taichand.launch import fast_launch, fast_launch_enabled
 
