@@ -73,7 +73,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --calibrate: shape / pose alternations (default 3)")
     p.add_argument("--calibrate-thumb-sweep", type=float, default=None, metavar="MM",
                    help="with --calibrate: first try the thumb's base on a 3 x 3 x 3 grid within +-MM, each with "
-                        "the poses re-fitted from the thumb at rest (default 10; 0 = off; docs/design.md section 10)")
+                        "the poses re-fitted from the thumb at rest (default: 10 with two cameras or more, 0 = off with one; "
+                        "docs/design.md section 10)")
     p.add_argument("--refine", action="store_true",
                    help="keep refining the hand's shape while tracking (taichand.calibrate.OnlineRefiner: a calibration "
                         "round on the last --refine-frames kept frames, every --refine-every-th tracked one, every "

@@ -3,9 +3,10 @@
 Alternating search over the shape and the poses of N calibration multiframes (docs/design.md,
 "Hand shape"):
 
-1. track the clip with the starting shape (the tracker as it is, any poses); with
-   ``thumb_sweep_mm`` > 0, try the thumb's base on a grid, each offset with every frame's pose
-   re-fitted from the thumb at rest (:meth:`Calibrator.thumb_sweep`), and keep the best;
+1. track the clip with the starting shape (the tracker as it is, any poses); with the thumb
+   sweep on (``thumb_sweep_mm`` > 0; by default with two cameras or more), try the thumb's base
+   on a grid, each offset with every frame's pose re-fitted from the thumb at rest
+   (:meth:`Calibrator.thumb_sweep`), and keep the best;
 2. shape step: a PSO over the shape vector (one group of it at a time), minimizing the profile
    objective sum_n min_k E(candidate_nk, shape) against the N frames' observation tiles, the
    candidates being each frame's pose, local perturbations of it and wide draws of the group's
@@ -63,8 +64,11 @@ class CalibrationSettings:
     shape"), so the default stays None. thumb_sweep_mm: before the rounds, the thumb's base
     position is tried on a grid of thumb_sweep_steps^3 offsets within +-thumb_sweep_mm of the
     start, every frame's pose re-fitted for each from the pose with the thumb's angles at rest
-    (:meth:`Calibrator.thumb_sweep`); 0 = off. Measured on five random hands (README "Hand
-    shape"): calibrated tracking 4.84 -> 2.38 mm with 8 views, 7.66 -> 6.15 with 2."""
+    (:meth:`Calibrator.thumb_sweep`); 0 = off; None (the default): :func:`default_thumb_sweep`
+    for the rig, 10 mm with two cameras or more, off with one. Measured on five random hands
+    (README "Hand shape"): calibrated tracking 4.84 -> 2.38 mm with 8 views, 7.66 -> 6.15 with 2;
+    from one Kinect-like RGB-D camera with the forearm in view, six hands, 13.03 mm with the
+    sweep against 11.29 without (worse on 5 of 6; the default hand 12.59)."""
 
     rounds: int = 3
     particles: int = 24
@@ -83,7 +87,7 @@ class CalibrationSettings:
     palm: float = 0.15
     radius: float = 0.25
     tile: int | None = None
-    thumb_sweep_mm: float = 10.0
+    thumb_sweep_mm: float | None = None
     thumb_sweep_steps: int = 3
     pso: PSOSettings = PSOSettings()
 
@@ -100,7 +104,9 @@ class CalibrationSettings:
             raise ValueError(f"CalibrationSettings.search must be one of {SEARCHES}, got {self.search!r}")
         if not (np.isfinite(self.candidate_sigma) and self.candidate_sigma >= 0):
             raise ValueError(f"CalibrationSettings.candidate_sigma must be >= 0, got {self.candidate_sigma!r}")
-        if not (np.isfinite(self.thumb_sweep_mm) and 0 <= self.thumb_sweep_mm <= self.thumb_base_mm):
+        if self.thumb_sweep_mm is not None and not (isinstance(self.thumb_sweep_mm, (int, float, np.number))
+                                                    and np.isfinite(self.thumb_sweep_mm)
+                                                    and 0 <= self.thumb_sweep_mm <= self.thumb_base_mm):
             raise ValueError(f"CalibrationSettings.thumb_sweep_mm must be in [0, thumb_base_mm = {self.thumb_base_mm:g}], "
                              f"got {self.thumb_sweep_mm!r}")
         if not isinstance(self.thumb_sweep_steps, (int, np.integer)) or self.thumb_sweep_steps < 2:
@@ -111,6 +117,20 @@ class CalibrationSettings:
     def bounds(self, shape: HandShape) -> tuple[np.ndarray, np.ndarray]:
         return search_bounds(shape, self.lengths, self.finger_base_mm, self.thumb_base_mm, self.thumb_rotation,
                              self.palm, self.radius)
+
+
+#: The thumb sweep's half-width (mm) by rig size: the CalibrationSettings.thumb_sweep_mm=None default.
+THUMB_SWEEP_MM = 10.0
+
+
+def default_thumb_sweep(num_views: int) -> float:
+    """The thumb sweep's half-width (mm) for a rig of ``num_views`` cameras when
+    CalibrationSettings.thumb_sweep_mm is None: ``THUMB_SWEEP_MM`` from two cameras up, 0 (off)
+    with one. One Kinect-like RGB-D camera with the forearm in view, six random hands, 360 frames
+    tracked with the result (README, "Hand shape"): 13.03 mm with the sweep, 11.29 without, worse
+    on 5 of the 6; with two and eight colour views it was better on average (6.15 / 2.38 mm
+    against 7.66 / 4.84)."""
+    return THUMB_SWEEP_MM if int(num_views) >= 2 else 0.0
 
 
 class CalibrationResult(NamedTuple):
@@ -319,6 +339,9 @@ class Calibrator:
         self.search = ShapeSearch(self.tracker.model, len(rig), tracker_settings.tile, settings.particles,
                                   tracker_settings, gens, settings.candidates, settings.pso)
         self._bounds = settings.bounds(shape)
+        #: The thumb sweep's half-width in use (mm; settings.thumb_sweep_mm, or the rig's default).
+        self.thumb_sweep_mm = (default_thumb_sweep(len(rig)) if settings.thumb_sweep_mm is None
+                               else float(settings.thumb_sweep_mm))
 
     def group_step(self, shape: HandShape, poses: np.ndarray, group: str, seed: int):
         """The shape step for one group ("palm", a finger, or "all": every free parameter with
@@ -375,7 +398,7 @@ class Calibrator:
         rest[:, ts] = P.clip_to_bounds(np.zeros(NUM_PARAMS))[ts]
         best_p, best_e = self.pose_step(shape, poses, observations)
         best = (shape, best_p, best_e, None)
-        steps = np.linspace(-s.thumb_sweep_mm, s.thumb_sweep_mm, s.thumb_sweep_steps)
+        steps = np.linspace(-self.thumb_sweep_mm, self.thumb_sweep_mm, s.thumb_sweep_steps)
         for o in np.stack(np.meshgrid(steps, steps, steps, indexing="ij"), -1).reshape(-1, 3):
             x = shape.to_vector()
             x[i0:i0 + 3] = np.clip(x[i0:i0 + 3] + o, lo_all[i0:i0 + 3], hi_all[i0:i0 + 3])
@@ -434,7 +457,7 @@ class Calibrator:
         initial = self.search.score(shape)
         say(f"calibration: {len(frames)} frames, summed E {initial:.2f} with the starting shape")
         history = []
-        if s.thumb_sweep_mm > 0:
+        if self.thumb_sweep_mm > 0:
             shape, poses, e = self.thumb_sweep(shape, poses, obs_of, say)
             history.append({"round": -1, "thumb_sweep": True, "E_after_poses": e,
                             "thumb_base_offset_mm": (np.array(shape.bases[0]) - np.array(self.start.bases[0])).tolist()})

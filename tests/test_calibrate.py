@@ -63,6 +63,21 @@ def test_calibration_settings_are_checked():
         CalibrationSettings(thumb_sweep_mm=20.0)  # beyond the search box's thumb_base_mm = 15
     with pytest.raises(ValueError, match="thumb_sweep_steps"):
         CalibrationSettings(thumb_sweep_steps=1)
+    with pytest.raises(ValueError, match="thumb_sweep_mm"):
+        CalibrationSettings(thumb_sweep_mm="10")
+
+
+def test_thumb_sweep_default_follows_the_rig(cpu):
+    """thumb_sweep_mm=None (the default): the sweep runs with two cameras or more and is off
+    with one (measured worse from one RGB-D camera, README "Hand shape"); a number overrides."""
+    from taichand.calibrate import THUMB_SWEEP_MM, Calibrator, default_thumb_sweep
+    from taichand.synth import default_rig
+
+    assert default_thumb_sweep(1) == 0.0 and default_thumb_sweep(2) == default_thumb_sweep(8) == THUMB_SWEEP_MM > 0
+    small = TrackerSettings(particles=8, generations=2, tile=16)
+    assert Calibrator(default_rig(1), small).thumb_sweep_mm == 0.0
+    assert Calibrator(default_rig(2), small).thumb_sweep_mm == THUMB_SWEEP_MM
+    assert Calibrator(default_rig(1), small, CalibrationSettings(thumb_sweep_mm=5.0)).thumb_sweep_mm == 5.0
 
 
 def test_calibration_tile_is_its_own(cpu):
