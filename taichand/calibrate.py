@@ -37,7 +37,7 @@ from .camera import CameraRig
 from .cues import Observation
 from .fk import BatchedKinematics
 from .hand import HandModel
-from .objective import Objective, evaluate_kernel, evaluation_args
+from .objective import Objective, evaluation_args, evaluation_kernel
 from . import pose as P
 from .pose import NUM_PARAMS
 from .pso import PSOSettings, Swarm
@@ -258,8 +258,8 @@ class ShapeSearch:
         """E of every (candidate, shape) pair of frame n, in ``objective.result.E`` (pose k S + s)."""
         r, obj, f = self.renderer, self.objective, self.frames[n]
         _candidate_poses(self._poses, n, r.kin.poses)
-        evaluate_kernel(*evaluation_args(r.kin.tables, r.kin.batch, f.views, r.raster, f.obs, obj.result, obj.params),
-                        *r.resolve(None, None), False)
+        evaluation_kernel(*r.resolve(None, None), False)(
+            *evaluation_args(r.kin.tables, r.kin.batch, f.views, r.raster, f.obs, obj.result, obj.params))
 
     def evaluate(self, shapes) -> None:
         """Summed E over the frames of every particle's shape (``shapes``: a (P, NUM_SHAPE)

@@ -28,6 +28,7 @@ from .buffers import (BIN, F32_1D, F32_2D, F32_3D, F32_4D, I32_1D, I32_2D, I32_4
                       ViewBuffers, pixel)
 from .backend import light_loops_serial, runs_on_cpu
 from .fk import joints_loop
+from .launch import PreparedKernel
 from .pose import index as pose_index
 from .render import TileRenderer, cast_bin, render_loops, setup_loops, shade_bin
 from .shape import WRIST_BELOW_PALM_FRACTION
@@ -613,27 +614,46 @@ def evaluation_args(model, pose, views, raster, obs, scores, params) -> tuple:
     return (*model, *pose, *views, *raster, *obs, *scores, params)
 
 
-@ti.kernel
-def evaluate_kernel(joint_table: I32_2D, joint_fixed: MAT4_2D,
-                    prim_table: I32_2D, prim_shape: MAT4_3D,
-                    poses: F32_2D, joints: MAT4_2D,
-                    view_from_world: MAT4_1D, intrinsics: F32_2D,
-                    quadric: MAT4_3D, zw_rows: VEC8_3D,
-                    rect: IVEC4_3D, bin_count: I32_4D,
-                    bin_list: I32_5D, dims: I32_1D,
-                    depth: F32_1D, normal: VEC3_1D,
-                    prim_id: I32_1D,
-                    skin: F32_1D, dist: F32_1D, obs_depth: F32_1D,
-                    view_stats: F32_2D, rest_views: I32_1D, hand_bins: F32_4D, sums: F32_3D,
-                    part_sums: F32_4D, E: F32_1D,
-                    params: F32_1D, cull: ti.template(), bins: ti.template(),
-                    parts: ti.template()):
-    """Stage kernel: the objective of every pose (arguments as :func:`evaluation_args`)."""
-    evaluation_loops(ti.static(ModelBuffers(joint_table, joint_fixed, prim_table, prim_shape)),
-                     ti.static(PoseBuffers(poses, joints)), ti.static(ViewBuffers(view_from_world, intrinsics)),
-                     ti.static(RasterBuffers(quadric, zw_rows, rect, bin_count, bin_list, dims, depth, normal, prim_id)),
-                     ti.static(ObservationBuffers(skin, dist, obs_depth, view_stats, rest_views, hand_bins)),
-                     ti.static(ScoreBuffers(sums, part_sums, E)), params, cull, bins, parts)
+def _evaluation_body(cull: bool, bins: bool, parts: bool):
+    """The evaluation kernel for one (cull, bins, parts) choice, closed over instead of passed as
+    template arguments, so that :class:`taichand.launch.PreparedKernel` can launch it."""
+
+    @ti.kernel
+    def evaluate_kernel(joint_table: I32_2D, joint_fixed: MAT4_2D,
+                        prim_table: I32_2D, prim_shape: MAT4_3D,
+                        poses: F32_2D, joints: MAT4_2D,
+                        view_from_world: MAT4_1D, intrinsics: F32_2D,
+                        quadric: MAT4_3D, zw_rows: VEC8_3D,
+                        rect: IVEC4_3D, bin_count: I32_4D,
+                        bin_list: I32_5D, dims: I32_1D,
+                        depth: F32_1D, normal: VEC3_1D,
+                        prim_id: I32_1D,
+                        skin: F32_1D, dist: F32_1D, obs_depth: F32_1D,
+                        view_stats: F32_2D, rest_views: I32_1D, hand_bins: F32_4D, sums: F32_3D,
+                        part_sums: F32_4D, E: F32_1D,
+                        params: F32_1D):
+        """Stage kernel: the objective of every pose (arguments as :func:`evaluation_args`)."""
+        evaluation_loops(ti.static(ModelBuffers(joint_table, joint_fixed, prim_table, prim_shape)),
+                         ti.static(PoseBuffers(poses, joints)), ti.static(ViewBuffers(view_from_world, intrinsics)),
+                         ti.static(RasterBuffers(quadric, zw_rows, rect, bin_count, bin_list, dims, depth, normal,
+                                                 prim_id)),
+                         ti.static(ObservationBuffers(skin, dist, obs_depth, view_stats, rest_views, hand_bins)),
+                         ti.static(ScoreBuffers(sums, part_sums, E)), params, ti.static(cull), ti.static(bins),
+                         ti.static(parts))
+
+    return evaluate_kernel
+
+
+_EVALUATION_KERNELS: dict = {}
+
+
+def evaluation_kernel(cull: bool, bins: bool, parts: bool):
+    """The stage kernel of one evaluation (FK, set-up, cast, reduction, E; arguments as
+    :func:`evaluation_args`) for a (cull, bins, parts) choice, made once per process."""
+    key = (bool(cull), bool(bins), bool(parts))
+    if key not in _EVALUATION_KERNELS:
+        _EVALUATION_KERNELS[key] = _evaluation_body(*key)
+    return _EVALUATION_KERNELS[key]
 
 
 @ti.kernel
@@ -671,6 +691,7 @@ class Objective:
         self.obs = ObservationBuffers.allocate(r.V, r.H, r.W)
         self.result = ScoreBuffers.allocate(r.P, r.V)
         self.params = ti.ndarray(ti.f32, (NUM_OBJECTIVE_PARAMS,))
+        self._launches: dict = {}  # (cull, bins, parts) -> PreparedKernel of evaluation_kernel
         self.params.from_numpy(settings.params(r.settings.near))
         self._cull, self._bins = r.resolve(None, None)
 
@@ -731,7 +752,11 @@ class Objective:
         CPU's bins schedule the atlas tiles of depth views without the edge term are left as the
         cast writes them (hits, not shaded; empty bins not cleared): their reduction reads them
         so. :meth:`TileRenderer.render` writes full tiles."""
-        evaluate_kernel(*self.args(), *self.renderer.resolve(cull, schedule), bool(self.settings.part_sums))
+        key = (*self.renderer.resolve(cull, schedule), bool(self.settings.part_sums))
+        if key not in self._launches:
+            # Taichi's per-call path costs about as much as a small batch's pixels (docs/design.md section 7).
+            self._launches[key] = PreparedKernel(evaluation_kernel(*key))
+        self._launches[key](*self.args())
 
     def evaluate_steps(self, cull: bool | None = None, schedule: str | None = None) -> None:
         """:meth:`evaluate` as two launches (FK + set-up + render, then reduce + score), for

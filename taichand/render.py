@@ -399,24 +399,41 @@ def render_loops(model: ti.template(), views: ti.template(), r: ti.template(), n
         shade_loop(views, r)
 
 
-@ti.kernel
-def render_kernel(joint_table: I32_2D, joint_fixed: MAT4_2D,
-                  prim_table: I32_2D, prim_shape: MAT4_3D,
-                  poses: F32_2D, joints: MAT4_2D,
-                  view_from_world: MAT4_1D, intrinsics: F32_2D,
-                  quadric: MAT4_3D, zw_rows: VEC8_3D,
-                  rect: IVEC4_3D, bin_count: I32_4D,
-                  bin_list: I32_5D, dims: I32_1D,
-                  depth: F32_1D, normal: VEC3_1D,
-                  prim_id: I32_1D, near: ti.f32, cull: ti.template(), bins: ti.template()):
-    """Stage kernel: poses -> joint frames -> set-up -> the atlas (ModelBuffers, PoseBuffers,
-    ViewBuffers, RasterBuffers in their field order)."""
-    model = ti.static(ModelBuffers(joint_table, joint_fixed, prim_table, prim_shape))
-    views = ti.static(ViewBuffers(view_from_world, intrinsics))
-    r = ti.static(RasterBuffers(quadric, zw_rows, rect, bin_count, bin_list, dims, depth, normal, prim_id))
-    joints_loop(joint_table, joint_fixed, poses, joints)
-    setup_loops(model, joints, views, r, near)
-    render_loops(model, views, r, near, cull, bins)
+def _render_body(cull: bool, bins: bool):
+    """The render kernel for one (cull, bins) choice, closed over instead of passed as template
+    arguments, so that :class:`taichand.launch.PreparedKernel` can launch it."""
+
+    @ti.kernel
+    def render_kernel(joint_table: I32_2D, joint_fixed: MAT4_2D,
+                      prim_table: I32_2D, prim_shape: MAT4_3D,
+                      poses: F32_2D, joints: MAT4_2D,
+                      view_from_world: MAT4_1D, intrinsics: F32_2D,
+                      quadric: MAT4_3D, zw_rows: VEC8_3D,
+                      rect: IVEC4_3D, bin_count: I32_4D,
+                      bin_list: I32_5D, dims: I32_1D,
+                      depth: F32_1D, normal: VEC3_1D,
+                      prim_id: I32_1D, near: ti.f32):
+        """Stage kernel: poses -> joint frames -> set-up -> the atlas (ModelBuffers, PoseBuffers,
+        ViewBuffers, RasterBuffers in their field order)."""
+        model = ti.static(ModelBuffers(joint_table, joint_fixed, prim_table, prim_shape))
+        views = ti.static(ViewBuffers(view_from_world, intrinsics))
+        r = ti.static(RasterBuffers(quadric, zw_rows, rect, bin_count, bin_list, dims, depth, normal, prim_id))
+        joints_loop(joint_table, joint_fixed, poses, joints)
+        setup_loops(model, joints, views, r, near)
+        render_loops(model, views, r, near, ti.static(cull), ti.static(bins))
+
+    return render_kernel
+
+
+_RENDER_KERNELS: dict = {}
+
+
+def render_kernel(cull: bool, bins: bool):
+    """The render stage kernel for a (cull, bins) choice, made once per process."""
+    key = (bool(cull), bool(bins))
+    if key not in _RENDER_KERNELS:
+        _RENDER_KERNELS[key] = _render_body(*key)
+    return _RENDER_KERNELS[key]
 
 
 @ti.kernel
@@ -473,6 +490,7 @@ class TileRenderer:
         self.views = ViewBuffers.allocate(self.V)
         self.raster = RasterBuffers.allocate(self.P, self.V, self.H, self.W)
         self.cameras: list[Camera] = []
+        self._launches: dict = {}  # (cull, bins) -> PreparedKernel of render_kernel
 
     # ------------------------------------------------------------------ host-side set-up
     def set_views(self, cameras: Sequence[Camera]) -> None:
@@ -517,8 +535,10 @@ class TileRenderer:
 
         ``schedule``: "bins" (one task per 8x8 bin, best on CPUs) or "pixels" (one thread per
         pixel, for GPUs); default by backend. Both give bit-identical images."""
-        render_kernel(*self.kin.tables, *self.kin.batch, *self.views, *self.raster,
-                      float(self.settings.near), *self.resolve(cull, schedule))
+        key = self.resolve(cull, schedule)
+        if key not in self._launches:
+            self._launches[key] = PreparedKernel(render_kernel(*key))
+        self._launches[key](*self.kin.tables, *self.kin.batch, *self.views, *self.raster, float(self.settings.near))
 
     def to_numpy(self) -> RenderOutput:
         shape = (self.P, self.V, self.H, self.W)
