@@ -57,6 +57,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tile", type=int, default=None,
                    help="tile edge in pixels (default: 32 when the rig is one depth camera, else 64; README, "
                         "\"Depth views\")")
+    p.add_argument("--roi-margin", type=float, default=None, metavar="F",
+                   help="padding of each view's region of interest around the hand, as a fraction of its box "
+                        "(default: TrackerSettings.roi_margin)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--init", default=None,
                    help="first-frame pose: a JSON file {'pose': [27]}, 'auto' (find the hand), or 'truth' (synthetic / "
@@ -300,6 +303,10 @@ def run(args) -> int:
     if args.tile is None:
         args.tile = default_tile(len(rig), depth_views(args, source))
     settings = TrackerSettings(particles=args.particles, generations=args.generations, tile=args.tile, seed=args.seed)
+    if args.roi_margin is not None:
+        if not (math.isfinite(args.roi_margin) and 0 <= args.roi_margin <= 2):
+            fail(f"--roi-margin must be a number in [0, 2], got {args.roi_margin}")
+        settings = replace(settings, roi_margin=float(args.roi_margin))
     if args.depth_view_edges is not None:
         if not args.depth_view_edges >= 0:
             fail(f"--depth-view-edges must be >= 0, got {args.depth_view_edges}")
