@@ -64,15 +64,14 @@ def main(argv=None) -> int:
     if args.compare == "launch":
         sides = {"prepared": (TrackerSettings(**base), True), "taichi": (TrackerSettings(**base), False)}
     else:
-        sides = {cut: (TrackerSettings(**base, depth=DepthSettings(forearm_cut=cut)), None)
+        sides = {cut: (TrackerSettings(**base, depth=DepthSettings(forearm_cut=cut)), True)
                  for cut in ("hypothesis", "off")}
     trackers = {m: Tracker(model, rig, s, init_pose=seq.poses[0]) for m, (s, _) in sides.items()}
     times = {m: [] for m in sides}
     poses = {m: [] for m in sides}
     for n in tqdm(range(args.frames + 1), desc="A/B", unit="frame"):
         for m, tr in trackers.items():
-            launch = sides[m][1]
-            with fast_launch(True if launch is None else launch):
+            with fast_launch(sides[m][1]):
                 t = time.perf_counter()
                 e = tr.track(images=data[n][0], depths=data[n][1])
             if n:  # frame 0 warms up (compiles or loads the kernels)

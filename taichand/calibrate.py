@@ -65,10 +65,7 @@ class CalibrationSettings:
     position is tried on a grid of thumb_sweep_steps^3 offsets within +-thumb_sweep_mm of the
     start, every frame's pose re-fitted for each from the pose with the thumb's angles at rest
     (:meth:`Calibrator.thumb_sweep`); 0 = off; None (the default): :func:`default_thumb_sweep`
-    for the rig, 10 mm with two cameras or more, off with one. Measured on five random hands
-    (README "Hand shape"): calibrated tracking 4.84 -> 2.38 mm with 8 views, 7.66 -> 6.15 with 2;
-    from one Kinect-like RGB-D camera with the forearm in view, six hands, 13.03 mm with the
-    sweep against 11.29 without (worse on 5 of 6; the default hand 12.59)."""
+    for the rig (10 mm with two cameras or more, off with one; the measurements are there)."""
 
     rounds: int = 3
     particles: int = 24

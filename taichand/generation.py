@@ -9,6 +9,7 @@ device as one ``ti.graph`` of those launches (:meth:`HandSearch.run_generations`
 arguments every time, costs about as much as a small swarm's generation, so the launches go
 through :class:`taichand.launch.PreparedKernel`. Nothing returns to the host between generations.
 """
+import functools
 import os
 import warnings
 
@@ -66,16 +67,11 @@ def _generation_body(cull, bins, parts):
     return generation_kernel
 
 
-_KERNELS: dict = {}
-
-
+@functools.cache
 def generation_kernel(cull: bool, bins: bool, parts: bool):
     """The generation kernel of a (cull, bins, parts) choice (made once per process; its compiled
     code is the offline cache's like every other kernel's)."""
-    key = (bool(cull), bool(bins), bool(parts))
-    if key not in _KERNELS:
-        _KERNELS[key] = _generation_body(*key)
-    return _KERNELS[key]
+    return _generation_body(bool(cull), bool(bins), bool(parts))
 
 
 def _graph_arg(name, annotation):

@@ -12,6 +12,7 @@ o_d * r_s is a typo), with o_d in tile pixels and clamped to ``dist_clamp``.
 The settings travel as data (:data:`taichand.buffers.O_EPS` ...), so changing them, like
 changing any size, compiles nothing.
 """
+import functools
 import math
 from dataclasses import dataclass
 
@@ -650,16 +651,11 @@ def _evaluation_body(cull: bool, bins: bool, parts: bool):
     return evaluate_kernel
 
 
-_EVALUATION_KERNELS: dict = {}
-
-
+@functools.cache
 def evaluation_kernel(cull: bool, bins: bool, parts: bool):
     """The stage kernel of one evaluation (FK, set-up, cast, reduction, E; arguments as
     :func:`evaluation_args`) for a (cull, bins, parts) choice, made once per process."""
-    key = (bool(cull), bool(bins), bool(parts))
-    if key not in _EVALUATION_KERNELS:
-        _EVALUATION_KERNELS[key] = _evaluation_body(*key)
-    return _EVALUATION_KERNELS[key]
+    return _evaluation_body(bool(cull), bool(bins), bool(parts))
 
 
 @ti.kernel

@@ -22,6 +22,7 @@ arrays), wrapped in module-level kernels: one compile per backend serves every b
 and tile size. Multi-viewport clipping is implicit: each tile is its own slice of the atlas.
 """
 
+import functools
 from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import NamedTuple, Sequence
@@ -425,15 +426,10 @@ def _render_body(cull: bool, bins: bool):
     return render_kernel
 
 
-_RENDER_KERNELS: dict = {}
-
-
+@functools.cache
 def render_kernel(cull: bool, bins: bool):
     """The render stage kernel for a (cull, bins) choice, made once per process."""
-    key = (bool(cull), bool(bins))
-    if key not in _RENDER_KERNELS:
-        _RENDER_KERNELS[key] = _render_body(*key)
-    return _RENDER_KERNELS[key]
+    return _render_body(bool(cull), bool(bins))
 
 
 @ti.kernel
