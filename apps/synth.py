@@ -111,6 +111,14 @@ def main(argv=None) -> int:
             raise ValueError(f"--depth-views needs --depth and indices in 0..{len(rig) - 1}")
         if args.forearm_bend is not None and not args.forearm:
             raise ValueError("--forearm-bend needs --forearm")
+        # Everything the arguments name is read before the writer makes the output folder, so
+        # a bad --hand leaves no half-made dataset behind.
+        if args.hand is None:
+            shape = None
+        elif args.hand == "random":
+            shape = HandShape.random(np.random.default_rng([args.seed, 15]))
+        else:
+            shape = HandShape.load(args.hand)
         forearm = None
         if args.forearm:
             flex, dev = args.forearm_bend or (0.0, 0.0)
@@ -119,12 +127,6 @@ def main(argv=None) -> int:
         depth_views = tuple(range(len(rig)) if args.depth_views is None else args.depth_views) if args.depth else ()
         writer = DatasetWriter(args.out, rig, overwrite=args.overwrite, depth_cameras=[rig[v].name for v in depth_views])
         sensor = DepthSensor(noise_scale=args.depth_noise, wall_mm=args.wall) if args.depth else None
-        if args.hand is None:
-            shape = None
-        elif args.hand == "random":
-            shape = HandShape.random(np.random.default_rng([args.seed, 15]))
-        else:
-            shape = HandShape.load(args.hand)
     except (ValueError, DatasetError, taichand.BackendUnavailable) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

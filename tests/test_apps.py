@@ -330,8 +330,10 @@ def test_track_forearm_cut_choices_are_the_settings():
     (["--rig", "pair", "--depth", "--depth-views", "2"], "indices in 0..1"),
     (["--forearm-bend", "20", "0"], "--forearm-bend needs --forearm"),
     (["--forearm", "--forearm-bend", "95", "0"], "Forearm.flexion_deg must be a finite angle within +-80"),
+    (["--hand", "missing_hand.json"], "missing_hand.json: cannot read"),
 ])
 def test_synth_bad_rig_is_one_line_and_nonzero(tmp_path, capsys, args, match):
     assert synth_app.main([str(tmp_path / "out"), "--frames", "1", "--arch", "cpu"] + args) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: ") and match in err[0], err
+    assert not (tmp_path / "out").exists(), "a rejected command must not leave a half-made dataset"
