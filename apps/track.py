@@ -78,6 +78,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --calibrate: first try the thumb's base on a 3 x 3 x 3 grid within +-MM, each with "
                         "the poses re-fitted from the thumb at rest (default: 10 with two cameras or more, 0 = off with one; "
                         "docs/design.md section 10)")
+    p.add_argument("--calibrate-scale-sweep", type=float, default=0.0, metavar="F",
+                   help="with --calibrate: first try the hand's global scale at 9 factors within 1 +- F (at most 0.4), "
+                        "each with the poses re-fitted, and keep the best (default 0 = off)")
     p.add_argument("--refine", action="store_true",
                    help="keep refining the hand's shape while tracking (taichand.calibrate.OnlineRefiner: a calibration "
                         "round on the last --refine-frames kept frames, every --refine-every-th tracked one, every "
@@ -243,10 +246,11 @@ def calibrate_first(args, rig, frames_in, n_frames, tracker, settings, model, in
                     else tracker.observe(item.images, item.masks, item.edges, depths=item.depths) for item in clip_items]
     try:
         cal_settings = CalibrationSettings(rounds=args.calibrate_rounds, every=args.calibrate_every, seed=args.seed,
+                                           scale_sweep=args.calibrate_scale_sweep,
                                            **({} if args.calibrate_thumb_sweep is None
                                               else {"thumb_sweep_mm": args.calibrate_thumb_sweep}))
     except ValueError as e:  # e.g. a sweep beyond the search box
-        fail(f"--calibrate-thumb-sweep: {e}")
+        fail(f"--calibrate-thumb-sweep / --calibrate-scale-sweep: {e}")
     calibrator = Calibrator(rig, settings, cal_settings, shape=model.shape)
     try:
         result = calibrator.fit(observations, init_pose, progress=tqdm.write)

@@ -3,7 +3,9 @@
 Alternating search over the shape and the poses of N calibration multiframes (docs/design.md,
 "Hand shape"):
 
-1. track the clip with the starting shape (the tracker as it is, any poses); with the thumb
+1. track the clip with the starting shape (the tracker as it is, any poses); with the scale
+   sweep on (``scale_sweep`` > 0, off by default), try the hand's global scale on a grid, each
+   with every frame's pose re-fitted (:meth:`Calibrator.scale_sweep`); with the thumb
    sweep on (``thumb_sweep_mm`` > 0; by default with two cameras or more), try the thumb's base
    on a grid, each offset with every frame's pose re-fitted from the thumb at rest
    (:meth:`Calibrator.thumb_sweep`), and keep the best;
@@ -42,7 +44,7 @@ from . import pose as P
 from .pose import NUM_PARAMS
 from .pso import PSOSettings, Swarm
 from .render import TileRenderer
-from .shape import FINGERS, NUM_SHAPE, SH_BASES, HandShape, group_indices, search_bounds
+from .shape import FINGERS, NUM_SHAPE, SH_BASES, VALID, HandShape, group_indices, search_bounds
 from .tracker import LOST, TRACKING, Tracker, TrackerSettings
 
 SEARCHES = ("groups", "all")
@@ -65,7 +67,13 @@ class CalibrationSettings:
     position is tried on a grid of thumb_sweep_steps^3 offsets within +-thumb_sweep_mm of the
     start, every frame's pose re-fitted for each from the pose with the thumb's angles at rest
     (:meth:`Calibrator.thumb_sweep`); 0 = off; None (the default): :func:`default_thumb_sweep`
-    for the rig (10 mm with two cameras or more, off with one; the measurements are there)."""
+    for the rig (10 mm with two cameras or more, off with one; the measurements are there).
+    scale_sweep: before the thumb sweep and the rounds, the hand's global scale is tried at
+    scale_steps factors within 1 +- scale_sweep, every frame's pose re-fitted twice for each
+    (:meth:`Calibrator.scale_sweep`); 0 (the default) = off. Measured on one Kinect-like RGB-D
+    camera with the arm in view (README, "Hand shape"): a hand at 0.85 of the default's size
+    calibrated to 0.85, where the group steps alone made it worse; off by default until it has
+    been measured on more hands and rigs."""
 
     rounds: int = 3
     particles: int = 24
@@ -86,6 +94,8 @@ class CalibrationSettings:
     tile: int | None = None
     thumb_sweep_mm: float | None = None
     thumb_sweep_steps: int = 3
+    scale_sweep: float = 0.0
+    scale_steps: int = 9
     pso: PSOSettings = PSOSettings()
 
     def __post_init__(self):
@@ -108,6 +118,10 @@ class CalibrationSettings:
                              f"got {self.thumb_sweep_mm!r}")
         if not isinstance(self.thumb_sweep_steps, (int, np.integer)) or self.thumb_sweep_steps < 2:
             raise ValueError(f"CalibrationSettings.thumb_sweep_steps must be an integer >= 2, got {self.thumb_sweep_steps!r}")
+        if not (isinstance(self.scale_sweep, (int, float, np.number)) and 0 <= self.scale_sweep <= 0.4):
+            raise ValueError(f"CalibrationSettings.scale_sweep must be in [0, 0.4], got {self.scale_sweep!r}")
+        if not isinstance(self.scale_steps, (int, np.integer)) or self.scale_steps < 2:
+            raise ValueError(f"CalibrationSettings.scale_steps must be an integer >= 2, got {self.scale_steps!r}")
         if not 0 < self.sigma_fraction <= 1:
             raise ValueError(f"CalibrationSettings.sigma_fraction must be in (0, 1], got {self.sigma_fraction!r}")
 
@@ -372,6 +386,31 @@ class Calibrator:
         self.search.set_poses(poses)
         return poses, e
 
+    def scale_sweep(self, shape: HandShape, poses: np.ndarray, observations,
+                    say: Callable[[str], None] = lambda msg: None) -> tuple[HandShape, np.ndarray, float]:
+        """The hand's global scale on a grid of ``settings.scale_steps`` factors within 1 +-
+        ``settings.scale_sweep`` of ``shape``'s, each scored by two pose steps from ``poses``;
+        returns the lowest summed E's (shape, poses, E), its tiles in ``self.search``.
+
+        Why: the group steps move one part at a time within their boxes, which leaves a hand
+        that is smaller or larger all over almost where it started (or worse: they lengthen
+        one finger to make up for another); the scale moves every part at once."""
+        s = self.settings
+        lo, hi = VALID["scale"]
+        best = None
+        factors = np.linspace(1 - s.scale_sweep, 1 + s.scale_sweep, s.scale_steps)
+        for f in factors:
+            cand = replace(shape, scale=float(np.clip(shape.scale * f, lo, hi)))
+            p, e = self.pose_step(cand, poses, observations)
+            p, e = self.pose_step(cand, p, observations)  # the second from the first's fit: less noise
+            if best is None or e < best[2]:
+                best = (cand, p, e, f)
+        say(f"calibration: scale sweep chose {best[0].scale:.3f} (x{best[3]:.3f}), summed E {best[2]:.2f}")
+        if best[3] != factors[-1]:  # the frames' tiles are the last pose step's: redo the best one's
+            p, e = self.pose_step(best[0], best[1], observations)
+            return best[0], p, e
+        return best[0], best[1], best[2]
+
     def thumb_sweep(self, shape: HandShape, poses: np.ndarray, observations,
                     say: Callable[[str], None] = lambda msg: None) -> tuple[HandShape, np.ndarray, float]:
         """The thumb's base position on a grid (``settings.thumb_sweep_steps`` per axis within
@@ -454,6 +493,9 @@ class Calibrator:
         initial = self.search.score(shape)
         say(f"calibration: {len(frames)} frames, summed E {initial:.2f} with the starting shape")
         history = []
+        if s.scale_sweep > 0:
+            shape, poses, e = self.scale_sweep(shape, poses, obs_of, say)
+            history.append({"round": -2, "scale_sweep": True, "E_after_poses": e, "scale": shape.scale})
         if self.thumb_sweep_mm > 0:
             shape, poses, e = self.thumb_sweep(shape, poses, obs_of, say)
             history.append({"round": -1, "thumb_sweep": True, "E_after_poses": e,

@@ -96,7 +96,9 @@ class TrackerSettings:
     is then tracked from every restart's result and, with init_flip, from each one turned 180
     degrees about the palm's long axis (palm and back of the hand swapped, the thumb on the
     other side: the mirror image a flat hand's silhouette barely tells apart), and the lowest E
-    per seeing view wins (docs/design.md section 4). depth: how depth views cut the hand mask.
+    per seeing view wins (docs/design.md section 4); with init_keep, a re-initialization also
+    tracks the frame from the pose before the loss (one more candidate; a wrong start on the
+    forearm otherwise won). depth: how depth views cut the hand mask.
     """
 
     particles: int = 64
@@ -117,6 +119,7 @@ class TrackerSettings:
     init_restarts: int = 3
     init_position_sigma_mm: float = 40.0
     init_flip: bool = True
+    init_keep: bool = True
     min_blob_pixels: int = 30
     predict: float = 1.0
     refine_share: float = 0.5
@@ -414,8 +417,10 @@ class Tracker:
         edges = stack_maps([o.edges for o in observations], shape)
         depth, with_depth = self._depth_maps(observations, shape)
         timings["roi"] = time.perf_counter() - t0
+        previous = None
         if self.pose is None or self._bad >= self.settings.lost_frames:
             status = INITIALIZED if self.pose is None else REINITIALIZED
+            previous = self.pose if self.settings.init_keep else None
             starts = self._initialize(observations, edges, depth, with_depth, frame, timings)
             if starts is None:
                 return self._estimate(frame, self.pose, None, np.zeros(0), timings, LOST, [None] * len(self.rig), t_start)
@@ -426,7 +431,7 @@ class Tracker:
             status = TRACKING
         run = (observations, shape, edges, depth, with_depth, frame, timings)
         if status != TRACKING:
-            result = self._track_from_starts(starts, run)
+            result = self._track_from_starts(starts, run, keep=previous)
         else:
             result = self._track_from_pose(*run)
         pose, score, history, boxes, weights = result
@@ -439,14 +444,22 @@ class Tracker:
         self.pose = pose
         return self._estimate(frame, pose, score, history, timings, status, boxes, t_start)
 
-    def _track_from_starts(self, starts, run):
+    def _track_from_starts(self, starts, run, keep=None):
         """The (re)initializing frame tracked from each of the wide search's results (best wide E
-        first) and, with ``init_flip``, from each one's mirror image; the lowest E per seeing view
-        wins. The main engine judges: the wide engine's E, on the blob's box at the wide search's
-        budget, picked wrong starts (docs/design.md section 4). The winner runs last (again, if
-        it was not), so the tiles left on the device are its."""
+        first) and, with ``init_flip``, from each one's mirror image, and at a re-initialization
+        from ``keep``, the pose before the loss; the lowest E per seeing view wins. The main
+        engine judges: the wide engine's E, on the blob's box at the wide search's budget, picked
+        wrong starts (docs/design.md section 4). The winner runs last (again, if it was not), so
+        the tiles left on the device are its.
+
+        Why ``keep``: a loss in a grasp re-initialized onto the forearm, the hand turned to point
+        down the arm (its per-hypothesis forearm cut then removes the real hand as arm), at E 10.9
+        per view, and tracking kept it there, 176 mm off, for the remaining 125 frames; tracked
+        from the pose before the loss the same frame scored 8.3 (docs/design.md section 4)."""
         cands = [p for start in starts for p in ((start, flipped_about_long_axis(start)) if self.settings.init_flip
                                                   else (start,))]
+        if keep is not None:
+            cands.append(np.asarray(keep, np.float64))
         scores = []
         for c in cands:
             self.pose = c

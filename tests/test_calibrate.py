@@ -65,6 +65,10 @@ def test_calibration_settings_are_checked():
         CalibrationSettings(thumb_sweep_steps=1)
     with pytest.raises(ValueError, match="thumb_sweep_mm"):
         CalibrationSettings(thumb_sweep_mm="10")
+    with pytest.raises(ValueError, match="scale_sweep"):
+        CalibrationSettings(scale_sweep=0.5)
+    with pytest.raises(ValueError, match="scale_steps"):
+        CalibrationSettings(scale_steps=1)
 
 
 def test_thumb_sweep_default_follows_the_rig(cpu):
@@ -124,6 +128,11 @@ def test_track_with_the_true_hand_and_calibrate(odd_hand, tmp_path, capsys):
         track_app.main([str(odd_hand), "--calibrate", "2", "--calibrate-thumb-sweep", "20", "--headless",
                         "--out", str(tmp_path / "bad.jsonl")] + TRACK)
     assert e.value.code == 2 and "--calibrate-thumb-sweep" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:  # a scale sweep beyond its range
+        track_app.main([str(odd_hand), "--calibrate", "2", "--calibrate-scale-sweep", "0.6", "--headless",
+                        "--out", str(tmp_path / "bad.jsonl")] + TRACK)
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "scale_sweep must be in [0, 0.4]" in err, err
 
 
 def test_track_refine_writes_the_refined_hand(odd_hand, tmp_path, capsys):
@@ -238,6 +247,25 @@ def test_thumb_sweep_finds_a_moved_thumb_base(cpu):
     assert sweep["thumb_sweep"] and sweep["E_after_poses"] < res.initial_E
     found = np.asarray(sweep["thumb_base_offset_mm"])
     assert np.linalg.norm(found - offset) <= 10.0 + 1e-6, found
+
+
+def test_scale_sweep_finds_a_smaller_hand(cpu):
+    """The default hand at 0.88 of its size: the scale sweep (CalibrationSettings.scale_sweep =
+    0.2, 9 factors 0.80, 0.85, ..., 1.20) picks one of the two grid factors next to it (0.85 or
+    0.90; every other one is 0.07 or more away, the start 0.12), and the summed E after it is
+    below the starting shape's. Measured (3 views, 32 x 15, tile 48, frames 0, 3, 6): it chose 0.90, the summed E 41.34 -> 31.43 (29.74 after the round)."""
+    true = HandShape(scale=0.88)
+    rig = default_rig(3)
+    seq = SyntheticSequence(HandModel(shape=true), rig, num_frames=7)
+    clip = [seq.frame(n).observations for n in range(7)]
+    cal = Calibrator(rig, TrackerSettings(particles=32, generations=15, tile=48),
+                     CalibrationSettings(rounds=1, particles=4, generations=1, candidates=2, wide_candidates=0,
+                                         every=3, thumb_sweep_mm=0.0, scale_sweep=0.2))
+    res = cal.fit(clip, seq.poses[0])
+    sweep = res.history[0]
+    assert sweep["scale_sweep"] and sweep["E_after_poses"] < res.initial_E
+    assert sweep["scale"] in (pytest.approx(0.85), pytest.approx(0.90)), sweep
+    assert res.shape.scale == pytest.approx(sweep["scale"])  # the rounds keep the scale
 
 
 @pytest.mark.parametrize("cut", ["hypothesis", "estimate"])

@@ -191,6 +191,38 @@ def test_loss_from_the_score_history(cpu, model):
     assert statuses[0.0] == ["tracking"] * 19
 
 
+def test_reinitialization_also_tracks_from_the_pose_before_the_loss(cpu, model, monkeypatch):
+    """A re-initialization tracks the frame from the wide search's starts and from the pose
+    before the loss, and the lowest E wins: with every start the true hand turned 180 degrees
+    in the palm's plane (fingers pointing where the wrist is, as the forearm re-initialization
+    of docs/design.md section 4; the wide search replaced by one that returns only those), the
+    re-initialized frame lands where the hand was tracked (measured 3.9 mm; 87.5 before the
+    pose before the loss was a start); a first initialization, which has no pose before, lands
+    on the wrong start (87.5 mm)."""
+    rig = default_rig(2)
+    seq = SyntheticSequence(model, rig, num_frames=5)
+    s = TrackerSettings(particles=16, generations=8, tile=32, init_flip=False)
+
+    def wrong_starts(self, *args):
+        off = seq.poses[3].copy()
+        off[3:7] = P.matrix_to_quat(P.quat_to_matrix(off[3:7] / np.linalg.norm(off[3:7])) @ np.diag([-1.0, -1.0, 1.0]))
+        return [off, off.copy()]
+
+    monkeypatch.setattr(Tracker, "_initialize", wrong_starts)
+    tr = Tracker(model, rig, s, init_pose=seq.poses[0])
+    for n in range(3):
+        assert tr.step(seq.frame(n).observations).status == TRACKING
+    tr._bad = s.lost_frames  # as after lost_frames bad frames in a row
+    e = tr.step(seq.frame(3).observations)
+    truth = model.reference_points(seq.poses[3][None])[0]
+    assert e.status == REINITIALIZED
+    assert np.linalg.norm(e.reference_points - truth, axis=-1).mean() < 10.0
+    fresh = Tracker(model, rig, s)  # no pose before: only the wrong starts
+    fresh.frame = 3
+    e = fresh.step(seq.frame(3).observations)
+    assert e.status == "initialized" and np.linalg.norm(e.reference_points - truth, axis=-1).mean() > 50.0
+
+
 def test_curl_jumps_by_swarm_size():
     """jump_particles=None: 10 jumps from 64 particles up, 2 below (default_jumps); an explicit
     count wins. Each jump is the base pose with one finger's three flexions redrawn, inside its
