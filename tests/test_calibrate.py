@@ -110,15 +110,17 @@ def test_synth_hand_random_writes_the_true_hand(odd_hand):
 
 
 def test_track_with_the_true_hand_and_calibrate(odd_hand, tmp_path, capsys):
-    """--hand uses a shape; --calibrate fits one, writes it and logs it to the recording."""
+    """--hand uses a shape; --calibrate fits one (here with the scale sweep), writes it and logs
+    it to the recording."""
     rrd, poses = tmp_path / "run.rrd", tmp_path / "poses.jsonl"
     assert track_app.main([str(odd_hand), "--hand", str(odd_hand / "hand_true.json"), "--save", str(rrd),
                            "--out", str(poses)] + TRACK) == 0
     assert len(poses.read_text().splitlines()) == 4
     rrd2, poses2 = tmp_path / "cal.rrd", tmp_path / "cal.jsonl"
     assert track_app.main([str(odd_hand), "--calibrate", "2", "--calibrate-every", "2", "--calibrate-rounds", "1",
-                           "--save", str(rrd2), "--out", str(poses2)] + TRACK) == 0
-    assert "calibrated the hand on 2 multiframes" in capsys.readouterr().out
+                           "--calibrate-scale-sweep", "0.1", "--save", str(rrd2), "--out", str(poses2)] + TRACK) == 0
+    out = capsys.readouterr().out
+    assert "calibrated the hand on 2 multiframes" in out and "scale sweep chose" in out, out
     fitted = HandShape.load(tmp_path / "cal.hand.json")
     assert fitted != HandShape()
     assert [json.loads(l)["frame"] for l in poses2.read_text().splitlines()] == [0, 1, 2, 3]
