@@ -224,6 +224,18 @@ def _main(args) -> int:
         return 130
 
 
+def calibration_settings(args):
+    """--calibrate-*'s CalibrationSettings, or the one-line error naming the bad option."""
+    from taichand.calibrate import CalibrationSettings
+
+    try:
+        return CalibrationSettings(rounds=args.calibrate_rounds, every=args.calibrate_every, seed=args.seed,
+                                   scale_sweep=args.calibrate_scale_sweep,
+                                   **({} if args.calibrate_thumb_sweep is None else {"thumb_sweep_mm": args.calibrate_thumb_sweep}))
+    except ValueError as e:  # e.g. a sweep beyond the search box
+        fail(f"--calibrate-thumb-sweep / --calibrate-scale-sweep: {e}")
+
+
 def calibrate_first(args, rig, frames_in, n_frames, tracker, settings, model, init_pose, logger, recorder, hand_out):
     """--calibrate: read the first N x K multiframes, fit the hand's shape to every K-th, save it,
     and switch the tracker, logger and recorder to it. Returns (the frames to track: those read
@@ -232,7 +244,7 @@ def calibrate_first(args, rig, frames_in, n_frames, tracker, settings, model, in
 
     from tqdm import tqdm
 
-    from taichand.calibrate import CalibrationSettings, Calibrator
+    from taichand.calibrate import Calibrator
     from taichand.hand import HandModel
     from taichand.synth import SyntheticFrame
 
@@ -244,14 +256,7 @@ def calibrate_first(args, rig, frames_in, n_frames, tracker, settings, model, in
         fail(f"--calibrate: the source has only {len(clip_items)} multiframe(s)")
     observations = [item.observations if isinstance(item, SyntheticFrame)
                     else tracker.observe(item.images, item.masks, item.edges, depths=item.depths) for item in clip_items]
-    try:
-        cal_settings = CalibrationSettings(rounds=args.calibrate_rounds, every=args.calibrate_every, seed=args.seed,
-                                           scale_sweep=args.calibrate_scale_sweep,
-                                           **({} if args.calibrate_thumb_sweep is None
-                                              else {"thumb_sweep_mm": args.calibrate_thumb_sweep}))
-    except ValueError as e:  # e.g. a sweep beyond the search box
-        fail(f"--calibrate-thumb-sweep / --calibrate-scale-sweep: {e}")
-    calibrator = Calibrator(rig, settings, cal_settings, shape=model.shape)
+    calibrator = Calibrator(rig, settings, args.calibration_settings, shape=model.shape)
     try:
         result = calibrator.fit(observations, init_pose, progress=tqdm.write)
     except ValueError as e:
@@ -291,6 +296,8 @@ def run(args) -> int:
         fail(str(e))
     if args.calibrate is not None and not (args.calibrate >= 2 and args.calibrate_every >= 1 and args.calibrate_rounds >= 1):
         fail("--calibrate needs N >= 2 frames, --calibrate-every >= 1 and --calibrate-rounds >= 1")
+    if args.calibrate is not None:  # checked before anything is opened or written
+        args.calibration_settings = calibration_settings(args)
     rig, source, n_frames, truth, default_init, src_fps, name = open_source(args, model)
     init_pose = read_init(args.init, default_init, truth)
     if args.frames is not None:

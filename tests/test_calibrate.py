@@ -130,11 +130,12 @@ def test_track_with_the_true_hand_and_calibrate(odd_hand, tmp_path, capsys):
         track_app.main([str(odd_hand), "--calibrate", "2", "--calibrate-thumb-sweep", "20", "--headless",
                         "--out", str(tmp_path / "bad.jsonl")] + TRACK)
     assert e.value.code == 2 and "--calibrate-thumb-sweep" in capsys.readouterr().err
-    with pytest.raises(SystemExit) as e:  # a scale sweep beyond its range
-        track_app.main([str(odd_hand), "--calibrate", "2", "--calibrate-scale-sweep", "0.6", "--headless",
-                        "--out", str(tmp_path / "bad.jsonl")] + TRACK)
+    with pytest.raises(SystemExit) as e:  # a scale sweep beyond its range: refused before anything is written
+        track_app.main([str(odd_hand), "--calibrate", "2", "--calibrate-scale-sweep", "0.6", "--save",
+                        str(tmp_path / "bad.rrd"), "--out", str(tmp_path / "bad.jsonl")] + TRACK)
     err = capsys.readouterr().err
     assert e.value.code == 2 and "scale_sweep must be in [0, 0.4]" in err, err
+    assert not (tmp_path / "bad.rrd").exists() and not (tmp_path / "bad.jsonl").exists()
 
 
 def test_track_refine_writes_the_refined_hand(odd_hand, tmp_path, capsys):
