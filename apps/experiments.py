@@ -423,7 +423,7 @@ def main(argv=None) -> int:
                    help="Taichi CPU threads per Ray worker (TI_CPU_MAX_NUM_THREADS; default Taichi's: all cores)")
     r.add_argument("--redo", action="store_true", help="run every cell, also those saved in --out/runs by an earlier run")
     args = p.parse_args(argv)
-    frames = args.frames or (40 if args.quick else 360)
+    frames = args.frames if args.frames is not None else (40 if args.quick else 360)
     if frames < 2:
         print("error: --frames must be >= 2", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -437,6 +437,14 @@ def main(argv=None) -> int:
         args.tracker_overrides = parse_overrides(args.overrides)
     except ValueError as e:
         print(f"error: --set: {e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    from taichand.tracker import TrackerSettings
+
+    try:  # every cell's tracker takes these: refused here, before any folder or run exists
+        TrackerSettings(**{k: v for k, v in (("tile", args.tile), ("hold_tolerance", args.hold_tolerance)) if v is not None},
+                        **args.tracker_overrides)
+    except ValueError as e:
+        print(f"error: --tile / --hold-tolerance / --set: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
 
     import rerun as rr

@@ -134,8 +134,9 @@ def test_ray_workers_give_the_in_process_results(ray_local, first, tmp_path):
 
 def test_tracker_overrides_reach_the_cells_and_bad_ones_are_refused(tmp_path, capsys):
     """--set NAME=VALUE and --tile go into every cell's spec and name (the Tracker is built with
-    them); a name that is no numeric TrackerSettings field, or a value of the wrong kind, exits
-    with the bad-input status before anything runs."""
+    them); a name that is no numeric TrackerSettings field, a value of the wrong kind or one the
+    tracker refuses (a tile of 0, say), and --frames 0, exit with the bad-input status before
+    anything runs."""
     ns = type("Args", (), {})()
     ns.only, ns.targets, ns.quick, ns.seed, ns.seeds, ns.tile = ["targets"], ["2"], False, 0, None, 48
     ns.hold_tolerance, ns.depth_set, ns.budget_views = None, "all", [2, 8]
@@ -144,7 +145,10 @@ def test_tracker_overrides_reach_the_cells_and_bad_ones_are_refused(tmp_path, ca
     assert spec["tile"] == 48 and spec["tracker"] == {"jump_particles": 6, "predict": 0.5}
     assert name == "targets-V2-16x20-T48-jump_particles6-predict0.5-s0"
     for bad, says in ((["--set", "jump_particles=1.5"], "whole number"), (["--set", "sigma=3"], "NAME=VALUE"),
-                      (["--set", "predict=fast"], "not a number"), (["--set", "particles=8"], "NAME=VALUE")):
+                      (["--set", "predict=fast"], "not a number"), (["--set", "particles=8"], "NAME=VALUE"),
+                      (["--tile", "0"], "tile must be a positive integer"),
+                      (["--hold-tolerance", "-5"], "hold_tolerance must be"),
+                      (["--set", "predict=-1"], "predict must be"), (["--frames", "0"], "--frames must be >= 2")):
         rc = experiments.main(GRID + bad + ["--out", str(tmp_path / "bad")])
         assert rc == experiments.EXIT_BAD_INPUT and says in capsys.readouterr().err
     assert not (tmp_path / "bad").exists()
