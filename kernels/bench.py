@@ -655,6 +655,11 @@ def main(argv=None) -> int:
         args.track_generations, args.track_frames = [15, 40], 4
     if args.track_rounds < 1 or args.track_frames < 1:
         p.error("--track-rounds and --track-frames must be >= 1")
+    for name in ("particles", "views", "tiles", "track_particles", "track_generations", "track_tiles"):
+        if any(v < 1 for v in getattr(args, name)):
+            p.error(f"--{name.replace('_', '-')} must all be >= 1, got {getattr(args, name)}")
+    if args.repeats < 1 or args.frames < 1:
+        p.error("--repeats and --frames must be >= 1")
     archs = ARCHS if args.arch == "all" else (args.arch,)
     for a in archs:
         if a not in ARCHS:

@@ -103,3 +103,20 @@ def test_fast_launch_block_restores_the_setting(monkeypatch):
     with fast_launch(False):
         assert not fast_launch_enabled()
     assert fast_launch_enabled() and "TAICHAND_FAST_LAUNCH" not in __import__("os").environ
+
+
+@pytest.mark.parametrize("args, says", [
+    (["render", "--tiles", "0"], "--tiles must all be >= 1"),
+    (["objective", "--particles", "16", "0"], "--particles must all be >= 1"),
+    (["track", "--track-particles", "0"], "--track-particles must all be >= 1"),
+    (["track", "--track-rounds", "0"], "--track-rounds and --track-frames must be >= 1"),
+    (["render", "--repeats", "0"], "--repeats and --frames must be >= 1"),
+])
+def test_bench_refuses_bad_sizes_with_one_line(args, says, capsys):
+    """kernels.bench checks its sizes before it starts Taichi: exit status 2 and the option named
+    (before: a traceback from deep inside the benchmark)."""
+    from kernels import bench
+
+    with pytest.raises(SystemExit) as e:
+        bench.main(args + ["--arch", "cpu"])
+    assert e.value.code == 2 and says in capsys.readouterr().err
