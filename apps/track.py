@@ -236,7 +236,8 @@ def calibration_settings(args):
         fail(f"--calibrate-thumb-sweep / --calibrate-scale-sweep: {e}")
 
 
-def calibrate_first(args, rig, frames_in, n_frames, tracker, settings, model, init_pose, logger, recorder, hand_out):
+def calibrate_first(args, cal_settings, rig, frames_in, n_frames, tracker, settings, model, init_pose, logger, recorder,
+                    hand_out):
     """--calibrate: read the first N x K multiframes, fit the hand's shape to every K-th, save it,
     and switch the tracker, logger and recorder to it. Returns (the frames to track: those read
     then the rest, the calibrated model)."""
@@ -256,7 +257,7 @@ def calibrate_first(args, rig, frames_in, n_frames, tracker, settings, model, in
         fail(f"--calibrate: the source has only {len(clip_items)} multiframe(s)")
     observations = [item.observations if isinstance(item, SyntheticFrame)
                     else tracker.observe(item.images, item.masks, item.edges, depths=item.depths) for item in clip_items]
-    calibrator = Calibrator(rig, settings, args.calibration_settings, shape=model.shape)
+    calibrator = Calibrator(rig, settings, cal_settings, shape=model.shape)
     try:
         result = calibrator.fit(observations, init_pose, progress=tqdm.write)
     except ValueError as e:
@@ -296,8 +297,8 @@ def run(args) -> int:
         fail(str(e))
     if args.calibrate is not None and not (args.calibrate >= 2 and args.calibrate_every >= 1 and args.calibrate_rounds >= 1):
         fail("--calibrate needs N >= 2 frames, --calibrate-every >= 1 and --calibrate-rounds >= 1")
-    if args.calibrate is not None:  # checked before anything is opened or written
-        args.calibration_settings = calibration_settings(args)
+    # checked before anything is opened or written
+    cal_settings = calibration_settings(args) if args.calibrate is not None else None
     rig, source, n_frames, truth, default_init, src_fps, name = open_source(args, model)
     init_pose = read_init(args.init, default_init, truth)
     if args.frames is not None:
@@ -343,8 +344,8 @@ def run(args) -> int:
     frames_in = iter(source)
     hand_out = args.hand_out or Path(out).with_suffix(".hand.json")  # --calibrate's and --refine's hand
     if args.calibrate is not None:
-        frames_in, model = calibrate_first(args, rig, frames_in, n_frames, tracker, settings, model, init_pose, logger,
-                                           recorder, hand_out)
+        frames_in, model = calibrate_first(args, cal_settings, rig, frames_in, n_frames, tracker, settings, model,
+                                           init_pose, logger, recorder, hand_out)
 
     refiner = None
     if args.refine:

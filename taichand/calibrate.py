@@ -406,10 +406,15 @@ class Calibrator:
             if best is None or e < best[2]:
                 best = (cand, p, e, f)
         say(f"calibration: scale sweep chose {best[0].scale:.3f} (x{best[3]:.3f}), summed E {best[2]:.2f}")
-        if best[3] != factors[-1]:  # the frames' tiles are the last pose step's: redo the best one's
-            p, e = self.pose_step(best[0], best[1], observations)
-            return best[0], p, e
-        return best[0], best[1], best[2]
+        return self._with_its_tiles(*best[:3], observations, last=best[3] == factors[-1])
+
+    def _with_its_tiles(self, shape, poses, e, observations, last: bool):
+        """A sweep's winner (shape, poses, E), its frames' tiles in ``self.search``: they are the
+        last pose step's, so unless the winner's was the ``last``, its pose step runs again."""
+        if last:
+            return shape, poses, e
+        poses, e = self.pose_step(shape, poses, observations)
+        return shape, poses, e
 
     def thumb_sweep(self, shape: HandShape, poses: np.ndarray, observations,
                     say: Callable[[str], None] = lambda msg: None) -> tuple[HandShape, np.ndarray, float]:
@@ -450,10 +455,7 @@ class Calibrator:
         else:
             what = f"moved the thumb base by {np.round(best[3], 1).tolist()} mm"
         say(f"calibration: thumb sweep {what}, summed E {best[2]:.2f}")
-        if not last:  # the frames' tiles are the last pose step's: redo the best one's
-            p, e = self.pose_step(best[0], best[1], observations)
-            return best[0], p, e
-        return best[0], best[1], best[2]
+        return self._with_its_tiles(*best[:3], observations, last=last)
 
     def first_pass(self, clip: Sequence[Sequence[Observation]], init_pose=None) -> tuple[np.ndarray, np.ndarray]:
         """Track ``clip`` with the starting shape from ``init_pose`` (None: find the hand) and keep

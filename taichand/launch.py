@@ -114,3 +114,18 @@ class PreparedKernel:
         self._key = self.kernel._primal.ensure_compiled(*args)  # the key the call above used: found, not compiled
         self._runtime = weakref.ref(runtime)
         self._arrays = [(i, weakref.ref(a)) for i, a in arrays]
+
+
+class PreparedLaunches:
+    """One :class:`PreparedKernel` per key of a kernel factory (``factory(*key)`` -> kernel),
+    made on first use: a stage object's launches, one per (cull, bins, ...) choice."""
+
+    def __init__(self, factory):
+        self.factory = factory
+        self._launches: dict = {}
+
+    def __call__(self, key: tuple, *args) -> None:
+        launch = self._launches.get(key)
+        if launch is None:
+            launch = self._launches[key] = PreparedKernel(self.factory(*key))
+        launch(*args)

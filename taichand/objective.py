@@ -29,7 +29,7 @@ from .buffers import (BIN, F32_1D, F32_2D, F32_3D, F32_4D, I32_1D, I32_2D, I32_4
                       ViewBuffers, pixel)
 from .backend import light_loops_serial, runs_on_cpu
 from .fk import joints_loop
-from .launch import PreparedKernel
+from .launch import PreparedLaunches
 from .pose import index as pose_index
 from .render import TileRenderer, cast_bin, render_loops, setup_loops, shade_bin
 from .shape import WRIST_BELOW_PALM_FRACTION
@@ -693,7 +693,8 @@ class Objective:
         self.obs = ObservationBuffers.allocate(r.V, r.H, r.W)
         self.result = ScoreBuffers.allocate(r.P, r.V)
         self.params = ti.ndarray(ti.f32, (NUM_OBJECTIVE_PARAMS,))
-        self._launches: dict = {}  # (cull, bins, parts) -> PreparedKernel of evaluation_kernel
+        # Taichi's per-call path costs about as much as a small batch's pixels (docs/design.md section 7).
+        self._launches = PreparedLaunches(evaluation_kernel)  # by (cull, bins, parts)
         self.params.from_numpy(settings.params(r.settings.near))
         self._cull, self._bins = r.resolve(None, None)
 
@@ -754,11 +755,7 @@ class Objective:
         CPU's bins schedule the atlas tiles of depth views without the edge term are left as the
         cast writes them (hits, not shaded; empty bins not cleared): their reduction reads them
         so. :meth:`TileRenderer.render` writes full tiles."""
-        key = (*self.renderer.resolve(cull, schedule), bool(self.settings.part_sums))
-        if key not in self._launches:
-            # Taichi's per-call path costs about as much as a small batch's pixels (docs/design.md section 7).
-            self._launches[key] = PreparedKernel(evaluation_kernel(*key))
-        self._launches[key](*self.args())
+        self._launches((*self.renderer.resolve(cull, schedule), bool(self.settings.part_sums)), *self.args())
 
     def evaluate_steps(self, cull: bool | None = None, schedule: str | None = None) -> None:
         """:meth:`evaluate` as two launches (FK + set-up + render, then reduce + score), for

@@ -37,7 +37,7 @@ from .backend import runs_on_cpu
 from .camera import Camera
 from .fk import BatchedKinematics, joints_loop, rigid_inverse, rigid_product, times_rigid
 from .hand import CYLINDER, NUM_PRIMITIVES, HandModel
-from .launch import PreparedKernel
+from .launch import PreparedKernel, PreparedLaunches
 
 K_PRIM = NUM_PRIMITIVES
 INF = 1e30
@@ -486,7 +486,7 @@ class TileRenderer:
         self.views = ViewBuffers.allocate(self.V)
         self.raster = RasterBuffers.allocate(self.P, self.V, self.H, self.W)
         self.cameras: list[Camera] = []
-        self._launches: dict = {}  # (cull, bins) -> PreparedKernel of render_kernel
+        self._launches = PreparedLaunches(render_kernel)  # by (cull, bins)
 
     # ------------------------------------------------------------------ host-side set-up
     def set_views(self, cameras: Sequence[Camera]) -> None:
@@ -531,10 +531,8 @@ class TileRenderer:
 
         ``schedule``: "bins" (one task per 8x8 bin, best on CPUs) or "pixels" (one thread per
         pixel, for GPUs); default by backend. Both give bit-identical images."""
-        key = self.resolve(cull, schedule)
-        if key not in self._launches:
-            self._launches[key] = PreparedKernel(render_kernel(*key))
-        self._launches[key](*self.kin.tables, *self.kin.batch, *self.views, *self.raster, float(self.settings.near))
+        self._launches(self.resolve(cull, schedule), *self.kin.tables, *self.kin.batch, *self.views, *self.raster,
+                       float(self.settings.near))
 
     def to_numpy(self) -> RenderOutput:
         shape = (self.P, self.V, self.H, self.W)

@@ -52,23 +52,15 @@ def test_calibration_recovers_longer_fingers(cpu):
     assert np.abs(np.asarray(res.shape.lengths[0]) - L[0]).max() < 5.0
 
 
-def test_calibration_settings_are_checked():
-    with pytest.raises(ValueError, match="search"):
-        CalibrationSettings(search="everything")
-    with pytest.raises(ValueError, match="rounds"):
-        CalibrationSettings(rounds=0)
-    with pytest.raises(ValueError, match="tile"):
-        CalibrationSettings(tile=0)
-    with pytest.raises(ValueError, match="thumb_sweep_mm"):
-        CalibrationSettings(thumb_sweep_mm=20.0)  # beyond the search box's thumb_base_mm = 15
-    with pytest.raises(ValueError, match="thumb_sweep_steps"):
-        CalibrationSettings(thumb_sweep_steps=1)
-    with pytest.raises(ValueError, match="thumb_sweep_mm"):
-        CalibrationSettings(thumb_sweep_mm="10")
-    with pytest.raises(ValueError, match="scale_sweep"):
-        CalibrationSettings(scale_sweep=0.5)
-    with pytest.raises(ValueError, match="scale_steps"):
-        CalibrationSettings(scale_steps=1)
+@pytest.mark.parametrize("bad, match", [
+    (dict(search="everything"), "search"), (dict(rounds=0), "rounds"), (dict(tile=0), "tile"),
+    (dict(thumb_sweep_mm=20.0), "thumb_sweep_mm"),  # beyond the search box's thumb_base_mm = 15
+    (dict(thumb_sweep_steps=1), "thumb_sweep_steps"), (dict(thumb_sweep_mm="10"), "thumb_sweep_mm"),
+    (dict(scale_sweep=0.5), "scale_sweep"), (dict(scale_steps=1), "scale_steps"),
+])
+def test_calibration_settings_are_checked(bad, match):
+    with pytest.raises(ValueError, match=match):
+        CalibrationSettings(**bad)
 
 
 def test_thumb_sweep_default_follows_the_rig(cpu):
