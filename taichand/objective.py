@@ -292,64 +292,77 @@ def wrist_plane(model: ti.template(), pose: ti.template(), views: ti.template(),
 
 @ti.func
 def clear_sums_loop(model: ti.template(), pose: ti.template(), views: ti.template(), obs: ti.template(),
-                    r: ti.template(), scores: ti.template(), params: ti.template(), parts: ti.template()):
+                    r: ti.template(), scores: ti.template(), params: ti.template(), parts: ti.template(),
+                    forearm: ti.template()):
     """The sums of the atlas' poses' tiles to their start: the observed sums each pose sees
     (S_OBS, S_OBS_DEPTH, and sum o_s in the XOR slot, see :func:`reduce_bin`), the rest 0. A view
-    that :func:`cuts_forearm` counts its observed hand in front of each pose's wrist plane (one
-    pass over the tile's bins per pose, in a loop of its own: the clearing is too light to run
-    in parallel on CPUs): a bin wholly in front of the plane or wholly behind it by its z range
-    (ObservationBuffers.hand_bins) counts at once, only bins the plane crosses pixel by pixel.
-    Any other view takes its view_stats."""
+    that :func:`cuts_forearm` starts its observed sums at 0 and each 8 x 8 bin adds the observed
+    hand it holds in front of the pose's wrist plane (:func:`add_forearm_bin`): in a loop of its
+    own with ``forearm``, else inside the cast (:func:`cast_reduce_bins_loop`). Any other view
+    takes its view_stats. The clearing is too light to run in parallel on CPUs."""
     P = r.dims[0]
     ti.loop_config(serialize=ti.static(light_loops_serial()))
     for p, v in ti.ndrange(P, scores.sums.shape[1]):
         for k in ti.static(range(NUM_SUMS)):
             scores.sums[p, v, k] = 0.0
-        o_sum = obs.view_stats[v, V_SKIN]
-        scores.sums[p, v, S_XOR] = o_sum
-        scores.sums[p, v, S_OBS] = o_sum
-        scores.sums[p, v, S_OBS_DEPTH] = obs.view_stats[v, V_HAND_DEPTH]
+        if not cuts_forearm(obs, params, v):
+            o_sum = obs.view_stats[v, V_SKIN]
+            scores.sums[p, v, S_XOR] = o_sum
+            scores.sums[p, v, S_OBS] = o_sum
+            scores.sums[p, v, S_OBS_DEPTH] = obs.view_stats[v, V_HAND_DEPTH]
         if ti.static(parts):
             for g, k in ti.ndrange(NUM_PARTS, NUM_SUMS):
                 scores.part_sums[p, v, g, k] = 0.0
+    if ti.static(forearm):
+        for p, v, by, bx in ti.ndrange(P, scores.sums.shape[1], obs.hand_bins.shape[1], obs.hand_bins.shape[2]):
+            if cuts_forearm(obs, params, v):
+                add_forearm_bin(model, pose, views, obs, r, scores, params, p, v, by, bx)
+
+
+@ti.func
+def add_forearm_bin(model: ti.template(), pose: ti.template(), views: ti.template(), obs: ti.template(),
+                    r: ti.template(), scores: ti.template(), params: ti.template(), p, v, by, bx):
+    """Adds to tile (p, v)'s observed sums (S_OBS, S_OBS_DEPTH, S_XOR) the observed hand of bin
+    (by, bx) in front of pose p's wrist plane: pixels without a measurement count for every
+    pose; a bin wholly in front of the plane or wholly behind it by its z range
+    (ObservationBuffers.hand_bins) counts at once, only bins the plane crosses pixel by pixel.
+    The counts are whole numbers, so their atomic sum is exact in any order."""
     H, W = r.dims[2], r.dims[3]
-    for p, v in ti.ndrange(P, scores.sums.shape[1]):
-        if cuts_forearm(obs, params, v):
-            a, c = wrist_plane(model, pose, views, params, p, v)
-            cx, cy = views.intrinsics[v, 2], views.intrinsics[v, 3]
-            ifx, ify = views.intrinsics[v, 4], views.intrinsics[v, 5]
-            o_sum, o_depth = 0.0, 0.0
-            for by, bx in ti.ndrange(obs.hand_bins.shape[1], obs.hand_bins.shape[2]):
-                o_sum += obs.hand_bins[v, by, bx, HB_NO_DEPTH]  # no measurement: hand for every pose
-                n = obs.hand_bins[v, by, bx, HB_DEPTH]
-                if n > 0.0:
-                    i0, j0 = by * BIN, bx * BIN
-                    i1, j1 = ti.min(i0 + BIN, H) - 1, ti.min(j0 + BIN, W) - 1
-                    # a . q = z (a0 dx + a1 dy + a2) over the bin: bilinear in z and the affine
-                    # L(dx, dy), so its range is at the corners of z's and L's ranges.
-                    dxa, dxb = a[0] * (ti.f32(j0) - cx) * ifx, a[0] * (ti.f32(j1) - cx) * ifx
-                    dya, dyb = a[1] * (ti.f32(i0) - cy) * ify, a[1] * (ti.f32(i1) - cy) * ify
-                    l0 = a[2] + ti.min(dxa, dxb) + ti.min(dya, dyb)
-                    l1 = a[2] + ti.max(dxa, dxb) + ti.max(dya, dyb)
-                    z0, z1 = obs.hand_bins[v, by, bx, HB_Z_MIN], obs.hand_bins[v, by, bx, HB_Z_MAX]
-                    lo = ti.min(ti.min(z0 * l0, z0 * l1), ti.min(z1 * l0, z1 * l1))
-                    hi = ti.max(ti.max(z0 * l0, z0 * l1), ti.max(z1 * l0, z1 * l1))
-                    if lo >= c + BOUND_SLACK_MM:  # the whole bin in front of the wrist
-                        o_sum += n
-                        o_depth += n
-                    elif hi >= c - BOUND_SLACK_MM:  # the plane crosses it: pixel by pixel
-                        for i in range(i0, i1 + 1):
-                            dy = (ti.f32(i) - cy) * ify
-                            for j in range(j0, j1 + 1):
-                                o = (v * H + i) * W + j
-                                z = obs.depth[o]
-                                if obs.skin[o] > 0.0 and z > 0.0:
-                                    if not forearm_pixel(a, c, z, (ti.f32(j) - cx) * ifx, dy):
-                                        o_sum += 1.0
-                                        o_depth += 1.0
-            scores.sums[p, v, S_XOR] = o_sum
-            scores.sums[p, v, S_OBS] = o_sum
-            scores.sums[p, v, S_OBS_DEPTH] = o_depth
+    o_sum = obs.hand_bins[v, by, bx, HB_NO_DEPTH]  # no measurement: hand for every pose
+    o_depth = 0.0
+    n = obs.hand_bins[v, by, bx, HB_DEPTH]
+    if n > 0.0:
+        a, c = wrist_plane(model, pose, views, params, p, v)
+        cx, cy = views.intrinsics[v, 2], views.intrinsics[v, 3]
+        ifx, ify = views.intrinsics[v, 4], views.intrinsics[v, 5]
+        i0, j0 = by * BIN, bx * BIN
+        i1, j1 = ti.min(i0 + BIN, H) - 1, ti.min(j0 + BIN, W) - 1
+        # a . q = z (a0 dx + a1 dy + a2) over the bin: bilinear in z and the affine
+        # L(dx, dy), so its range is at the corners of z's and L's ranges.
+        dxa, dxb = a[0] * (ti.f32(j0) - cx) * ifx, a[0] * (ti.f32(j1) - cx) * ifx
+        dya, dyb = a[1] * (ti.f32(i0) - cy) * ify, a[1] * (ti.f32(i1) - cy) * ify
+        l0 = a[2] + ti.min(dxa, dxb) + ti.min(dya, dyb)
+        l1 = a[2] + ti.max(dxa, dxb) + ti.max(dya, dyb)
+        z0, z1 = obs.hand_bins[v, by, bx, HB_Z_MIN], obs.hand_bins[v, by, bx, HB_Z_MAX]
+        lo = ti.min(ti.min(z0 * l0, z0 * l1), ti.min(z1 * l0, z1 * l1))
+        hi = ti.max(ti.max(z0 * l0, z0 * l1), ti.max(z1 * l0, z1 * l1))
+        if lo >= c + BOUND_SLACK_MM:  # the whole bin in front of the wrist
+            o_sum += n
+            o_depth += n
+        elif hi >= c - BOUND_SLACK_MM:  # the plane crosses it: pixel by pixel
+            for i in range(i0, i1 + 1):
+                dy = (ti.f32(i) - cy) * ify
+                for j in range(j0, j1 + 1):
+                    o = (v * H + i) * W + j
+                    z = obs.depth[o]
+                    if obs.skin[o] > 0.0 and z > 0.0:
+                        if not forearm_pixel(a, c, z, (ti.f32(j) - cx) * ifx, dy):
+                            o_sum += 1.0
+                            o_depth += 1.0
+    if o_sum > 0.0:
+        scores.sums[p, v, S_XOR] += o_sum
+        scores.sums[p, v, S_OBS] += o_sum
+        scores.sums[p, v, S_OBS_DEPTH] += o_depth
 
 
 @ti.func
@@ -537,7 +550,7 @@ def reduce_loops(model: ti.template(), pose: ti.template(), views: ti.template()
     sums atomically. The depth sums are the same kind of sum over the silhouette, taken in depth
     views only (the rendered depth along the ray turned into z along the optical axis); the edge
     sums are taken in depth views only when their D keeps the edge term (``depth_view_edges``)."""
-    clear_sums_loop(model, pose, views, obs, r, scores, params, parts)
+    clear_sums_loop(model, pose, views, obs, r, scores, params, parts, True)
     reduce_rest_loop(model, pose, views, obs, r, scores, params, parts, False)
 
 
@@ -563,9 +576,12 @@ def cast_reduce_bins_loop(model: ti.template(), pose: ti.template(), views: ti.t
     :func:`fused_view` views folded in: such a bin is reduced from its unshaded hits while it is
     hot (no normals, no shading pass), and the later reduction pass skips it; its empty bins are
     not cleared either (no neighbour test reads them). Those tiles of the atlas are left as the
-    cast writes them, not as an image. Measured on the one-RGB-D-view tracker: docs/design.md
-    section 7."""
+    cast writes them, not as an image. A view that :func:`cuts_forearm` counts each bin's
+    observed hand here too (:func:`add_forearm_bin`): one parallel task less per evaluation.
+    Measured on the one-RGB-D-view tracker: docs/design.md section 7."""
     for p, v, by, bx in ti.ndrange(r.dims[0], r.dims[1], r.bin_count.shape[2], r.bin_count.shape[3]):
+        if cuts_forearm(obs, params, v):
+            add_forearm_bin(model, pose, views, obs, r, scores, params, p, v, by, bx)
         fused = fused_view(obs, params, v)
         if cast_bin(model, views, r, near, p, v, by, bx, not fused) > 0:
             if fused:
@@ -606,7 +622,7 @@ def evaluation_loops(model: ti.template(), pose: ti.template(), views: ti.templa
     # reduce_bin inlined twice and part sums on ("IR broken: MatrixPtrStmt cannot have operand
     # ConstStmt"); GPUs take the pixel schedule by default anyway.
     if ti.static(cull and bins and runs_on_cpu()):
-        clear_sums_loop(model, pose, views, obs, r, scores, params, parts)
+        clear_sums_loop(model, pose, views, obs, r, scores, params, parts, False)
         cast_reduce_bins_loop(model, pose, views, r, obs, scores, params, parts, near)
         reduce_rest_loop(model, pose, views, obs, r, scores, params, parts, True)
     else:
