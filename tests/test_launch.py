@@ -120,3 +120,32 @@ def test_bench_refuses_bad_sizes_with_one_line(args, says, capsys):
     with pytest.raises(SystemExit) as e:
         bench.main(args + ["--arch", "cpu"])
     assert e.value.code == 2 and says in capsys.readouterr().err
+
+
+def test_ab_commit_extracts_a_loadable_package_and_refuses_bad_revisions(tmp_path, capsys):
+    """kernels.ab_commit's other side: HEAD's taichand/ extracted under another name imports
+    beside this checkout's (its modules are its own, not this package's); an unknown revision
+    or bad sizes exit with status 2 and the reason, before Taichi starts."""
+    import importlib
+    import subprocess
+    import sys
+
+    from kernels import ab_commit
+
+    if subprocess.run(["git", "rev-parse", "HEAD"], cwd=ab_commit.ROOT, capture_output=True).returncode != 0:
+        pytest.skip("not a git checkout")
+    name = ab_commit.extract_package("HEAD", tmp_path)
+    assert name.startswith("taichand_") and (tmp_path / name / "objective.py").is_file()
+    sys.path.insert(0, str(tmp_path))
+    try:
+        other = importlib.import_module(f"{name}.objective")
+        assert other.__name__ == f"{name}.objective" and other.Objective is not importlib.import_module(
+            "taichand.objective").Objective
+    finally:
+        sys.path.remove(str(tmp_path))
+        for mod in [m for m in sys.modules if m == name or m.startswith(name + ".")]:
+            del sys.modules[mod]
+    for argv, says in ((["no-such-revision-xyz"], "cannot read taichand/"), (["HEAD", "--rounds", "0"], "--rounds")):
+        with pytest.raises(SystemExit) as e:
+            ab_commit.main(argv)
+        assert e.value.code == 2 and says in capsys.readouterr().err
