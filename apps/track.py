@@ -107,6 +107,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "estimate's wrist is dropped once per frame; 'off' (docs/design.md section 9)")
     p.add_argument("--forearm-margin", type=float, default=None, metavar="MM",
                    help="how far behind the wrist plane skin still counts as hand (default: DepthSettings')")
+    p.add_argument("--segment", choices=("skin", "depth"), default=None,
+                   help="what depth views find the hand in: 'skin' (default): skin colour (or --mask files) within "
+                   "the depth band; 'depth': the depth alone, no colour (gloves, lighting the skin model misses); "
+                   "the hand must then be the nearest thing in view when it is found")
     p.add_argument("--image-size", type=int, nargs=2, default=(320, 240), metavar=("W", "H"), help="synthetic image size")
     p.add_argument("--realtime", action="store_true", help="pace to the source frame rate; frames that arrive while "
                    "the tracker is busy are dropped (and counted)")
@@ -325,8 +329,8 @@ def run(args) -> int:
         settings = replace(settings, objective=replace(settings.objective, depth_view_edges=args.depth_view_edges))
     if args.forearm_margin is not None and not (math.isfinite(args.forearm_margin) and args.forearm_margin >= 0):
         fail(f"--forearm-margin must be a number >= 0, got {args.forearm_margin}")
-    cut = {k: v for k, v in (("forearm_cut", args.forearm_cut), ("forearm_margin_mm", args.forearm_margin))
-           if v is not None}
+    cut = {k: v for k, v in (("forearm_cut", args.forearm_cut), ("forearm_margin_mm", args.forearm_margin),
+                             ("segment", args.segment)) if v is not None}
     if cut:
         settings = replace(settings, depth=replace(settings.depth, **cut))
     tracker = Tracker(model, rig, settings, init_pose=init_pose)

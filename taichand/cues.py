@@ -153,6 +153,8 @@ def observe(camera: Camera, rgb: np.ndarray | None = None, mask: np.ndarray | No
 # ----------------------------------------------------------------------------- depth views
 #: DepthSettings.forearm_cut's choices.
 FOREARM_CUTS = ("hypothesis", "estimate", "off")
+#: DepthSettings.segment's choices.
+SEGMENTS = ("skin", "depth")
 #: Each cut's default margin, mm (measured: docs/design.md section 9).
 FOREARM_MARGINS = {"hypothesis": 0.0, "estimate": 25.0, "off": 0.0}
 
@@ -172,17 +174,28 @@ class DepthSettings:
     the previous estimate's wrist plane (0 disables it); "off": no cut. ``forearm_margin_mm``
     None (the default) takes each cut's measured default, :data:`FOREARM_MARGINS`
     (docs/design.md section 9). Skin without a measurement stays hand (a hole in the depth is
-    not evidence against it)."""
+    not evidence against it).
+
+    segment: what a depth view's hand is cut from. "skin" (the default, BMVC 2011): its skin
+    map (skin colour, or a given mask). "depth": the depth alone, no colour: every pixel with a
+    measurement counts as "skin", so the hand is what lies in the band (with its one-pixel
+    dropouts, :func:`hand_mask`'s ``close_holes``), and at (re)initialization the blob is the
+    nearest surface (:func:`nearest_surface`, within ``init_band_mm`` of the nearest measured
+    depth). For hands in gloves, lighting or cameras the skin model misses, renderers whose hand
+    is not skin-coloured; it needs the hand to be the nearest thing in view when it is found."""
 
     band_margin_mm: float = 60.0
     init_band_mm: float = 150.0
     forearm_cut: str = "hypothesis"
     forearm_margin_mm: float | None = None
+    segment: str = "skin"
 
     def __post_init__(self):
         if self.forearm_cut not in FOREARM_CUTS:
             raise ValueError(f"DepthSettings.forearm_cut must be one of {', '.join(FOREARM_CUTS)}, "
                              f"got {self.forearm_cut!r}")
+        if self.segment not in SEGMENTS:
+            raise ValueError(f"DepthSettings.segment must be one of {', '.join(SEGMENTS)}, got {self.segment!r}")
         for name in ("band_margin_mm", "init_band_mm", "forearm_margin_mm"):
             v = getattr(self, name)
             if v is None and name == "forearm_margin_mm":
@@ -198,14 +211,22 @@ class DepthSettings:
 
 
 def hand_mask(skin: np.ndarray, depth: np.ndarray, z_range, camera: Camera | None = None, wrist=None,
-              axis=None, forearm_margin_mm: float = 0.0, region=None, out: np.ndarray | None = None) -> np.ndarray:
+              axis=None, forearm_margin_mm: float = 0.0, region=None, out: np.ndarray | None = None,
+              close_holes: bool = False) -> np.ndarray:
     """A depth view's hand mask o_m (H, W) uint8 0/1: skin whose depth is missing or within
     ``z_range`` = (z_min, z_max) mm, less the forearm: skin whose back-projected point lies more than
     ``forearm_margin_mm`` behind the plane through ``wrist`` (3,) world mm with normal ``axis`` (3,)
     (wrist -> fingers), when both are given with the ideal-pinhole ``camera``. ``region`` (x0, y0,
     x1, y1) frame pixels: the mask is computed there only and is 0 elsewhere (for a caller that
     reads nothing outside it: the tracker cuts its tiles from the ROI). ``out``: an (H, W) uint8
-    array of zeros to write the mask into (returned), instead of a new one."""
+    array of zeros to write the mask into (returned), instead of a new one. ``close_holes``: the
+    pixels in the band are closed with OpenCV's 3 x 3 disc (a cross) before the forearm cut, which fills
+    one-pixel dropouts inside the hand and notches of its border, and one-pixel gaps (for a
+    ``skin`` that is the measured pixels themselves, DepthSettings.segment = "depth": such a
+    dropout is no evidence against the hand, as skin without a measurement is not in the skin
+    mode); a dropout away from the hand stays out, and so does a ring of them along its border.
+    Measured against two variants that add only pixels without a measurement (docs/design.md
+    section 9)."""
     H, W = np.shape(skin)
     x0, y0, x1, y1 = (0, 0, W, H) if region is None else (int(c) for c in region)
     if out is None:
@@ -218,6 +239,8 @@ def hand_mask(skin: np.ndarray, depth: np.ndarray, z_range, camera: Camera | Non
     z0, z1 = z_range
     valid = d > 0
     keep = (s > 0) & (~valid | ((d >= z0) & (d <= z1)))
+    if close_holes:
+        keep = cv2.morphologyEx(keep.astype(np.uint8), cv2.MORPH_CLOSE, _ellipse(3)) > 0
     if wrist is not None and axis is not None and camera is not None and forearm_margin_mm > 0:
         # The pixel's point p = z ((x - cx) / fx, (y - cy) / fy, 1) is behind the plane when
         # (p - wrist) . axis = z L(x, y) - wrist . axis < -margin, L affine in the pixel: one
@@ -231,6 +254,27 @@ def hand_mask(skin: np.ndarray, depth: np.ndarray, z_range, camera: Camera | Non
         keep &= ~(valid & behind)
     out[y0:y1, x0:x1] = keep
     return out
+
+
+def measured_pixels(depth: np.ndarray) -> np.ndarray:
+    """The "skin" map of a view segmented by depth alone (DepthSettings.segment = "depth"):
+    (H, W) uint8 1 where the depth map has a measurement."""
+    return (np.asarray(depth) > 0).astype(np.uint8)
+
+
+def nearest_surface(depth: np.ndarray, band_mm: float, min_pixels: int = 30) -> np.ndarray:
+    """(H, W) uint8 0/1: the measured pixels within ``band_mm`` of the nearest measured depth,
+    where "nearest" is the depth that max(min_pixels, 0.1 % of the measured pixels) pixels are
+    nearer than (so a few flying pixels or noise in front do not set it). All 0 when fewer
+    pixels than that are measured. What a depth-only initialization takes the hand's blob from."""
+    z = np.asarray(depth, np.float32)
+    valid = z > 0
+    n = int(valid.sum())
+    k = max(int(min_pixels), n // 1000)
+    if n < max(k, 1):
+        return np.zeros(z.shape, np.uint8)
+    near = float(np.partition(z[valid], k - 1)[k - 1])
+    return (valid & (z <= near + float(band_mm))).astype(np.uint8)
 
 
 def depth_of_blob(depth: np.ndarray, blob: np.ndarray) -> float | None:

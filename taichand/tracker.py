@@ -18,7 +18,7 @@ import numpy as np
 from . import pose as P
 from .camera import Camera, CameraRig
 from .cues import (DepthSettings, EdgeSettings, Observation, SkinSettings, Tiles, Undistorter, box_from_mask, depth_of_blob,
-                   crop_rect, hand_mask, observe, roi_boxes, tile_boxes)
+                   crop_rect, hand_mask, measured_pixels, nearest_surface, observe, roi_boxes, tile_boxes)
 from .hand import HandModel
 from .objective import Objective, ObjectiveSettings
 from .pso import PSOSettings, Swarm
@@ -321,6 +321,7 @@ class Tracker:
 
     def __init__(self, model: HandModel, rig: CameraRig, settings: TrackerSettings = TrackerSettings(), init_pose=None):
         self.model, self.rig, self.settings = model, rig, settings
+        self._by_depth = settings.depth.segment == "depth"
         # Observations are undistorted onto each camera's ideal pinhole, so ROI maths uses those.
         self.ideal = [Camera(c.name, c.width, c.height, c.K, c.R, c.t) for c in rig]
         self._undistort = {c.name: Undistorter(c) for c in rig if c.has_distortion}
@@ -402,6 +403,8 @@ class Tracker:
                 if np.shape(m) != (c.height, c.width):
                     raise ValueError(f"camera {c.name!r}: observation {name} map has shape {np.shape(m)}, "
                                      f"calibration says {c.width}x{c.height} (expected ({c.height}, {c.width}))")
+        if self._by_depth:  # DepthSettings.segment = "depth": a depth view's skin is its measured pixels
+            observations = [o if o.depth is None else o._replace(skin=measured_pixels(o.depth)) for o in observations]
         self.last_observations = list(observations)
         t_start = time.perf_counter()
         timings = {}
@@ -564,7 +567,8 @@ class Tracker:
                 h, w = o.skin.shape
                 box = None if boxes is None else boxes[v]
                 region = None if box is None else crop_rect(box, cam.width, cam.height, 2)
-                hand_mask(o.skin, o.depth, band, cam, wrist, axis, fm, region, out=maps[v, :h, :w])
+                hand_mask(o.skin, o.depth, band, cam, wrist, axis, fm, region, out=maps[v, :h, :w],
+                          close_holes=self._by_depth)
         return maps
 
     def _optimize(self, engine: _Engine, centre, maps, frame, timings, generations, sigma, boxes, salt=0,
@@ -620,7 +624,8 @@ class Tracker:
         s = self.settings
         cams, cents, boxes, bands, located = [], [], [], [], []
         for cam, o in zip(self.ideal, observations):
-            blob = largest_blob(o.skin)
+            by_depth = self._by_depth and o.depth is not None
+            blob = largest_blob(nearest_surface(o.depth, s.depth.init_band_mm, s.min_blob_pixels) if by_depth else o.skin)
             band = None if o.depth is None else (0.0, np.inf)  # narrowed below when the blob has depth
             if blob is None or blob[0] < s.min_blob_pixels:
                 boxes.append(None)

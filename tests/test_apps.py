@@ -243,6 +243,20 @@ def test_synth_depth_and_tracking_a_mixed_rig(depth_dataset, tmp_path):
     assert "/world/cameras/cam0/depth" not in paths and "/tiles/cam0/depth/observed" not in paths
 
 
+def test_segment_by_depth_tracks_a_depth_camera_whose_colour_shows_no_skin(cpu, tmp_path_factory, tmp_path):
+    """One RGB-D camera whose colour frames are grey (no skin anywhere), from the dataset's first
+    pose: by skin (the default) every frame is lost; ``--segment depth`` tracks them."""
+    d = synth_dataset(tmp_path_factory, "rgbd1", "--views", "1", "--depth", "--rgb-only", frames=3)
+    (cam,) = [c for c in d.iterdir() if c.is_dir()]
+    for f in (cam / "rgb").glob("*.png"):
+        cv2.imwrite(str(f), np.full((72, 96, 3), 128, np.uint8))
+    for segment, expected in (("skin", {"lost"}), ("depth", {"tracking"})):
+        poses = tmp_path / f"{segment}.jsonl"
+        argv = [str(d), "--save", str(tmp_path / f"{segment}.rrd"), "--out", str(poses), "--segment", segment]
+        assert track_app.main(argv + TRACK) == 0
+        assert {json.loads(l)["status"] for l in poses.read_text().splitlines()} == expected, segment
+
+
 @pytest.mark.parametrize("case, match", [
     ("eight_bit", "single-channel 16-bit"),
     ("wrong_size", "depth image is 10x10 but calibration says 96x72"),

@@ -1,11 +1,13 @@
 """Depth views (docs/design.md, "Depth views"): tiles, the BMVC 2011 objective and recombination
 against their numpy references, the hand mask, the synthetic sensor, and tracking from RGB-D."""
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
 from taichand.buffers import KIND_DEPTH, KIND_RGB, V_HAND_DEPTH, V_KIND
 from taichand.camera import CameraRig
-from taichand.cues import edge_map, hand_mask, roi_box
+from taichand.cues import DepthSettings, edge_map, hand_mask, measured_pixels, nearest_surface, roi_box
 from taichand.metrics import summarize
 from taichand.objective import Objective, ObjectiveSettings
 from taichand.pso import Swarm
@@ -191,6 +193,61 @@ def test_hand_mask_band_holes_and_forearm():
     assert stacked[0].sum() == 0
     with pytest.raises(ValueError, match="out must be"):
         hand_mask(skin, depth, (500.0, 700.0), out=np.zeros((30, 40), np.float32))
+
+
+def test_segmenting_by_depth_alone():
+    """DepthSettings.segment = "depth": the nearest surface (flying pixels in front do not set
+    it, the wall behind is not in it), and the hand mask from the measured pixels in the band
+    closed by a 3 x 3 cross (a one-pixel dropout inside and a one-pixel gap filled), not a dropout on the
+    wall nor a ring of them along the hand's border."""
+    depth = np.full((30, 40), 900.0, np.float32)  # the wall
+    depth[8:22, 10:30] = 600.0  # the hand
+    depth[0, 0:5] = 200.0  # five flying pixels far in front
+    depth[15, 20] = 0.0  # a dropout inside the hand
+    depth[3, 35] = 0.0  # and one on the wall
+    near = nearest_surface(depth, 150.0, min_pixels=10)
+    assert near[8:22, 10:30].sum() == 14 * 20 - 1 and near.sum() == 14 * 20 - 1 + 5
+    assert nearest_surface(depth, 150.0, min_pixels=2).sum() == 5  # too few pixels asked: the specks win
+    assert nearest_surface(np.zeros((30, 40), np.float32), 150.0).sum() == 0
+    depth[8:22, 15] = 900.0  # the wall seen through a one-pixel gap between two fingers
+    depth[8:22, 30:32] = 0.0  # dropouts along the hand's right border, two pixels wide
+    skin = measured_pixels(depth)
+    m = hand_mask(skin, depth, (550.0, 650.0), close_holes=True)
+    assert m[15, 20] == 1 and m[3, 35] == 0  # the hole in the hand is hand, the one in the wall is not
+    assert m[9:21, 15].all() and m[8:22, 30:32].sum() == 0  # a one-pixel gap closed (but its ends); a ring is not
+    assert m.sum() == 14 * 20 - 2
+    assert hand_mask(skin, depth, (550.0, 650.0))[15, 20] == 0  # without: no measurement, no skin
+    with pytest.raises(ValueError, match="segment"):
+        DepthSettings(segment="colour")
+
+
+def test_tracking_one_rgbd_view_by_depth_alone(cpu, model, rgbd_clip):
+    """The clip of the test above with every skin map empty (a glove, or lighting the skin
+    model misses): tracked by skin, every frame is lost (nothing is hand); by depth alone it
+    tracks. Measured over seeds 0-2 (24 x 12, true first pose): by depth 1.57 / 1.50 / 2.70 mm
+    with or without the skin maps (by skin, with them: 1.50 / 1.95 / 1.49); bound 4.5 mm as
+    above (about 3x seed 0's, the seed run here). From no first pose, by depth alone: position
+    3.8 / 3.2 / 6.8 mm off on frame 0, error on frame 3 5.1 / 6.3 / 14.5 mm; bounds as in the
+    automatic initialization test (30 and 20 mm)."""
+    seq, frames = rgbd_clip
+    blind = [[o._replace(skin=np.zeros_like(o.skin)) for o in f] for f in frames]
+    truth = model.reference_points(seq.poses[:12])
+    by_skin = Tracker(model, seq.rig, TrackerSettings(particles=24, generations=12, seed=0), init_pose=seq.poses[0])
+    assert all(by_skin.step(o).status == "lost" for o in blind[:3])
+    s = TrackerSettings(particles=24, generations=12, seed=0, depth=DepthSettings(segment="depth"))
+    tr = Tracker(model, seq.rig, s, init_pose=seq.poses[0])
+    est = [tr.step(o) for o in blind]
+    err = summarize(np.array([e.reference_points for e in est]), truth)
+    assert all(e.status == "tracking" for e in est)
+    assert err.mean_mm < 4.5, err.per_frame_mm
+    assert tr.last_observations[0].skin.sum() > 0.5 * tr.last_observations[0].skin.size  # the measured pixels
+    s = replace(s, init_particles=48, init_generations=20, init_restarts=2)
+    tr = Tracker(model, seq.rig, s)
+    est = [tr.step(o) for o in blind[:4]]
+    assert est[0].status == "initialized"
+    assert np.linalg.norm(est[0].pose[:3] - seq.poses[0, :3]) < 30.0
+    err = summarize(np.array([e.reference_points for e in est]), truth[:4])
+    assert err.per_frame_mm[-1] < 20.0, err.per_frame_mm
 
 
 def test_depth_sensor_model():
