@@ -107,6 +107,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "estimate's wrist is dropped once per frame; 'off' (docs/design.md section 9)")
     p.add_argument("--forearm-margin", type=float, default=None, metavar="MM",
                    help="how far behind the wrist plane skin still counts as hand (default: DepthSettings')")
+    p.add_argument("--band-margin", type=float, default=None, metavar="MM",
+                   help="while tracking, a depth view's hand is what lies within the estimated hand's depth range "
+                   "grown by this (default: DepthSettings': 60 mm by skin, 20 by depth alone)")
     p.add_argument("--segment", choices=("skin", "depth"), default=None,
                    help="what depth views find the hand in: 'skin' (default): skin colour (or --mask files) within "
                    "the depth band; 'depth': the depth alone, no colour (gloves, lighting the skin model misses); "
@@ -329,8 +332,10 @@ def run(args) -> int:
         settings = replace(settings, objective=replace(settings.objective, depth_view_edges=args.depth_view_edges))
     if args.forearm_margin is not None and not (math.isfinite(args.forearm_margin) and args.forearm_margin >= 0):
         fail(f"--forearm-margin must be a number >= 0, got {args.forearm_margin}")
+    if args.band_margin is not None and not (math.isfinite(args.band_margin) and args.band_margin >= 0):
+        fail(f"--band-margin must be a number >= 0, got {args.band_margin}")
     cut = {k: v for k, v in (("forearm_cut", args.forearm_cut), ("forearm_margin_mm", args.forearm_margin),
-                             ("segment", args.segment)) if v is not None}
+                             ("segment", args.segment), ("band_margin_mm", args.band_margin)) if v is not None}
     if cut:
         settings = replace(settings, depth=replace(settings.depth, **cut))
     tracker = Tracker(model, rig, settings, init_pose=init_pose)

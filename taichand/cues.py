@@ -155,6 +155,8 @@ def observe(camera: Camera, rgb: np.ndarray | None = None, mask: np.ndarray | No
 FOREARM_CUTS = ("hypothesis", "estimate", "off")
 #: DepthSettings.segment's choices.
 SEGMENTS = ("skin", "depth")
+#: Each segmentation's default band margin, mm (measured: docs/design.md section 9).
+BAND_MARGINS = {"skin": 60.0, "depth": 20.0}
 #: Each cut's default margin, mm (measured: docs/design.md section 9).
 FOREARM_MARGINS = {"hypothesis": 0.0, "estimate": 25.0, "off": 0.0}
 
@@ -165,7 +167,9 @@ class DepthSettings:
 
     band_margin_mm: while tracking, skin counts as hand where its depth lies within the estimated
     hand's depth range (its surface points, z in that camera, over the pose and its prediction)
-    grown by this margin. init_band_mm: at (re)initialization, within this of the skin blob's
+    grown by this margin; None (the default) takes the segmentation's measured default,
+    :data:`BAND_MARGINS` (60 mm by skin, 20 by depth alone, where nothing but the band keeps a
+    wall out). init_band_mm: at (re)initialization, within this of the skin blob's
     median depth. The forearm is skin, and as near as the hand; ``forearm_cut`` says how it is kept
     out: "hypothesis" (the default): every hypothesis the swarm scores drops the skin that lies
     more than ``forearm_margin_mm`` behind its own wrist plane (through its wrist keypoint,
@@ -184,7 +188,7 @@ class DepthSettings:
     depth). For hands in gloves, lighting or cameras the skin model misses, renderers whose hand
     is not skin-coloured; it needs the hand to be the nearest thing in view when it is found."""
 
-    band_margin_mm: float = 60.0
+    band_margin_mm: float | None = None
     init_band_mm: float = 150.0
     forearm_cut: str = "hypothesis"
     forearm_margin_mm: float | None = None
@@ -198,10 +202,16 @@ class DepthSettings:
             raise ValueError(f"DepthSettings.segment must be one of {', '.join(SEGMENTS)}, got {self.segment!r}")
         for name in ("band_margin_mm", "init_band_mm", "forearm_margin_mm"):
             v = getattr(self, name)
-            if v is None and name == "forearm_margin_mm":
+            if v is None and name in ("forearm_margin_mm", "band_margin_mm"):
                 continue
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"DepthSettings.{name} must be a finite number >= 0, got {v!r}")
+
+    @property
+    def band_mm(self) -> float:
+        """The band margin in force: ``band_margin_mm``, or the segmentation's default."""
+        m = self.band_margin_mm
+        return BAND_MARGINS[self.segment] if m is None else float(m)
 
     @property
     def margin_mm(self) -> float:

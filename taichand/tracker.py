@@ -17,6 +17,7 @@ import numpy as np
 
 from . import pose as P
 from .camera import Camera, CameraRig
+from .buffers import V_SKIN
 from .cues import (DepthSettings, EdgeSettings, Observation, SkinSettings, Tiles, Undistorter, box_from_mask, depth_of_blob,
                    crop_rect, hand_mask, measured_pixels, nearest_surface, observe, roi_boxes, tile_boxes)
 from .hand import HandModel
@@ -90,7 +91,12 @@ class TrackerSettings:
     too when its E per seeing view exceeds lost_ratio x the median of the last lost_window good
     frames' (once lost_min_history of them exist; 0 disables): a fixed threshold alone misses a
     fit that degrades from a low score, and what E a good fit reaches depends on the rig, the
-    views' kinds and the data. lost_frames: that many bad frames in a row = lost. init_*: the
+    views' kinds and the data. lost_min_hand: a frame is bad too when the tiles of the views that
+    see the estimate hold less observed hand (skin, or a depth view's hand mask) than this share
+    of one tile, summed, or when no view sees it, while some view observes skin: the estimate
+    has left the hand, whatever its E (measured: a pose put 2 m to the side scored E 20 per view,
+    below lost_score, one behind the camera E 0 with no view seeing it, and both reported
+    tracking on every frame). lost_frames: that many bad frames in a row = lost. init_*: the
     wide search (with one depth view its restarts start at the skin blob's centre and at its two
     ends: an arm in the blob drags the centre away from the hand); the frame that (re)initializes
     is then tracked from every restart's result and, with init_flip, from each one turned 180
@@ -114,6 +120,7 @@ class TrackerSettings:
     lost_window: int = 30
     lost_min_history: int = 10
     lost_frames: int = 3
+    lost_min_hand: float = 0.01
     init_particles: int = 128
     init_generations: int = 40
     init_restarts: int = 3
@@ -149,7 +156,8 @@ class TrackerSettings:
                              f"got {self.jump_particles!r}")
         if not 0.0 <= self.refine_share <= 1.0:
             raise ValueError(f"TrackerSettings.refine_share must be in [0, 1], got {self.refine_share!r}")
-        for name in ("predict", "refine_global_scale", "refine_finger_scale", "lost_score", "lost_ratio"):
+        for name in ("predict", "refine_global_scale", "refine_finger_scale", "lost_score", "lost_ratio",
+                     "lost_min_hand"):
             v = getattr(self, name)
             if not np.isfinite(v) or v < 0:
                 raise ValueError(f"TrackerSettings.{name} must be a finite number >= 0, got {v!r}")
@@ -439,7 +447,7 @@ class Tracker:
             result = self._track_from_pose(*run)
         pose, score, history, boxes, weights = result
         per_view = _per_view(result)
-        bad = self._is_bad(per_view, status)
+        bad = self._is_bad(per_view, status) if self._sees_hand() else True
         self._bad = self._bad + 1 if bad else 0
         if status == TRACKING and self._bad >= self.settings.lost_frames:
             status = LOST
@@ -467,7 +475,7 @@ class Tracker:
         for c in cands:
             self.pose = c
             result = self._track_from_pose(*run)
-            scores.append(_per_view(result))
+            scores.append(_per_view(result) if self._sees_hand() else np.inf)  # E 0 where no view sees it
         k = int(np.argmin(scores))
         if k != len(cands) - 1:
             self.pose = cands[k]
@@ -484,6 +492,16 @@ class Tracker:
         timings["roi"] += time.perf_counter() - t0
         return self._optimize(self.engine, self.pose, maps, frame, timings, self.settings.generations,
                               np.asarray(self.settings.sigma), boxes, spread_centre=predicted)
+
+    def _sees_hand(self) -> bool:
+        """Whether the last optimization's tiles, in the views that see its estimate, hold at
+        least ``lost_min_hand`` of one tile's pixels of observed hand (TrackerSettings)."""
+        engine, _, _, in_view = self._last_tiles
+        if not np.any(in_view):
+            return False
+        observed = engine.objective.obs.view_stats.to_numpy()[:, V_SKIN]
+        tile = engine.renderer.H * engine.renderer.W
+        return float(observed[np.asarray(in_view, bool)].sum()) >= self.settings.lost_min_hand * tile
 
     def _is_bad(self, per_view: float, status: str) -> bool:
         """Whether a frame's E per seeing view says the fit failed (TrackerSettings.lost_*); good
@@ -540,7 +558,7 @@ class Tracker:
     def _tracking_bands(self, points):
         """Per view the depth band (z_min, z_max) mm of the hand mask from the model's surface
         points (the pose and its prediction); views without depth ignore theirs."""
-        m = self.settings.depth.band_margin_mm
+        m = self.settings.depth.band_mm
         p = np.asarray(points).reshape(-1, 3)
         out = []
         for c in self.ideal:

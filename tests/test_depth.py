@@ -219,6 +219,10 @@ def test_segmenting_by_depth_alone():
     assert hand_mask(skin, depth, (550.0, 650.0))[15, 20] == 0  # without: no measurement, no skin
     with pytest.raises(ValueError, match="segment"):
         DepthSettings(segment="colour")
+    assert DepthSettings().band_mm == 60.0 and DepthSettings(segment="depth").band_mm == 20.0
+    assert DepthSettings(segment="depth", band_margin_mm=35).band_mm == 35.0
+    with pytest.raises(ValueError, match="band_margin_mm"):
+        DepthSettings(band_margin_mm=-1.0)
 
 
 def test_tracking_one_rgbd_view_by_depth_alone(cpu, model, rgbd_clip):
@@ -304,6 +308,24 @@ def test_automatic_initialization_from_one_rgbd_view(cpu, model, rgbd_clip):
     err = summarize(np.array([e.reference_points for e in est]), model.reference_points(seq.poses[:4]))
     assert np.linalg.norm(est[0].pose[:3] - seq.poses[0, :3]) < 30.0
     assert err.per_frame_mm[-1] < 20.0, err.per_frame_mm
+
+
+@pytest.mark.parametrize("shift", [(3000.0, 0.0, 0.0), (0.0, 0.0, -2000.0)], ids=["beside", "behind_the_camera"])
+def test_an_estimate_that_left_the_hand_is_lost(cpu, model, rgbd_clip, shift):
+    """Started 2 m beside the hand (clipped to the position bounds), or behind the camera, where
+    no view sees it: before TrackerSettings.lost_min_hand it scored E 20 per view (below
+    lost_score) or 0 (no seeing view) and reported tracking on every frame, 2 m off. Now the
+    third frame is lost and the fourth re-initializes onto the hand (its palm centre measured
+    42.6 mm off at this small budget, bound 100 mm)."""
+    seq, frames = rgbd_clip
+    start = seq.poses[0].copy()
+    start[:3] += shift
+    s = TrackerSettings(particles=16, generations=5, seed=0, init_particles=32, init_generations=8, init_restarts=1)
+    tr = Tracker(model, seq.rig, s, init_pose=start)
+    est = [tr.step(o) for o in frames[:4]]
+    assert [e.status for e in est] == ["tracking", "tracking", "lost", "reinitialized"]
+    assert np.linalg.norm(est[1].pose[:3] - seq.poses[1, :3]) > 1000.0
+    assert np.linalg.norm(est[3].pose[:3] - seq.poses[3, :3]) < 100.0
 
 
 def test_mirror_image_is_flipped_and_scores_worse(cpu, model, rgbd_clip):
