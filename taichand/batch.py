@@ -537,7 +537,8 @@ class SequenceSettings:
     objective's default). log: the recording: "full" (images every log_every frames, tiles,
     hand, metrics: what apps.track logs), "scalars" (E, error, fps, timings, status only) or
     "none" (no recording.rrd). hand: a hand.json to track with (None = the average hand; see
-    :mod:`taichand.shape`)."""
+    :mod:`taichand.shape`). segment: what depth views find the hand in, "skin" or "depth"
+    (:class:`taichand.cues.DepthSettings`)."""
 
     particles: int = 32
     generations: int = 20
@@ -549,6 +550,7 @@ class SequenceSettings:
     log: str = "full"
     log_every: int = 1
     hand: str | None = None
+    segment: str = "skin"
 
     def __post_init__(self):
         for name in ("particles", "generations", "tile", "log_every"):
@@ -570,6 +572,10 @@ class SequenceSettings:
             raise ValueError(f"init must be 'auto', 'truth' or a file name, got {self.init!r}")
         if self.hand is not None and not isinstance(self.hand, str):
             raise ValueError(f"hand must be a hand.json file name, got {self.hand!r}")
+        from .cues import SEGMENTS
+
+        if self.segment not in SEGMENTS:
+            raise ValueError(f"segment must be one of {', '.join(SEGMENTS)}, got {self.segment!r}")
 
     def tracker_settings(self, num_views: int = 2, num_depth_views: int = 0):
         """The TrackerSettings of a dataset with that many cameras, that many of them with depth
@@ -580,6 +586,8 @@ class SequenceSettings:
         s = TrackerSettings(particles=self.particles, generations=self.generations, tile=tile, seed=self.seed)
         if self.depth_view_edges is not None:
             s = dataclasses.replace(s, objective=dataclasses.replace(s.objective, depth_view_edges=float(self.depth_view_edges)))
+        if self.segment != "skin":
+            s = dataclasses.replace(s, depth=dataclasses.replace(s.depth, segment=self.segment))
         return s
 
 
@@ -652,7 +660,7 @@ def load_manifest(path: str | os.PathLike) -> list[DatasetEntry]:
 
     JSON: a list, or {"datasets": [...]}; each item a path string or an object {"path": ...,
     "name": ... (optional), and any SequenceSettings field: "particles", "generations", "tile",
-    "seed", "init", "frames", "depth_view_edges", "log", "log_every", "hand"}.
+    "seed", "init", "frames", "depth_view_edges", "log", "log_every", "hand", "segment"}.
     CSV: a header row with a "path" column, optionally "name" and any of those settings; an
     empty cell keeps the command line's value."""
     path = Path(path)

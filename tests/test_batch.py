@@ -143,6 +143,12 @@ def test_manifests(tmp_path, data, capsys):
         batch.find_datasets([tmp_path / "bad.csv"])
     with pytest.raises(batch.BatchInputError, match="particles must be an integer >= 1"):
         batch.plan([batch.DatasetEntry("a", str(data / "a"), {"particles": 0})], tmp_path, batch.SequenceSettings())
+    # A depth-only segmentation reaches the tracker's settings; a misspelt one is refused.
+    (spec,) = batch.plan([batch.DatasetEntry("a", str(data / "a"), {"segment": "depth"})], tmp_path, batch.SequenceSettings())
+    assert spec.settings.tracker_settings(1, 1).depth.segment == "depth"
+    assert batch.SequenceSettings().tracker_settings(1, 1).depth.segment == "skin"
+    with pytest.raises(batch.BatchInputError, match="segment must be one of"):
+        batch.plan([batch.DatasetEntry("a", str(data / "a"), {"segment": "colour"})], tmp_path, batch.SequenceSettings())
     with pytest.raises(SystemExit) as ex:
         batch_app.main([str(tmp_path / "missing"), "--out", str(tmp_path / "o")])
     assert ex.value.code == 2
