@@ -367,7 +367,7 @@ def run(args) -> int:
             fail(f"--refine: {e}")
         refiner = OnlineRefiner(tracker, refine)
     fps_src = args.fps or src_fps or 30.0
-    dropped, errors, done, first = 0, [], 0, None
+    dropped, errors, done, first, no_skin = 0, [], 0, None, 0
     t_run = time.perf_counter()
     bar = tqdm(total=n_frames, unit="frame", disable=args.no_progress, dynamic_ncols=True, desc=f"tracking [{arch}]")
     writer = PoseWriter(out)
@@ -399,6 +399,11 @@ def run(args) -> int:
                 recorder.set_model(model)
                 model.shape.save(hand_out)  # the latest, should the run fail
             dt = time.perf_counter() - t0
+            no_skin = no_skin + 1 if skinless(tracker) else 0
+            if no_skin == NO_SKIN_HINT_FRAMES:
+                tqdm.write(f"note: {no_skin} multiframes in a row without skin in any view while a depth camera "
+                           "sees the scene; for a gloved hand, unusual lighting or a hand that is not skin-coloured, "
+                           "try --segment depth (the hand found by depth alone)", file=sys.stderr)
             truth_kp, err, _ = frame_error(model, est, truth, n)
             if err is not None:
                 errors.append(err)
@@ -431,6 +436,19 @@ def run(args) -> int:
     print(msg)
     print(f"poses: {out}" + (f"; recording: {args.save}" if args.save else ""))
     return 0
+
+
+#: After this many multiframes in a row without skin while a depth camera sees, apps.track
+#: suggests --segment depth once.
+NO_SKIN_HINT_FRAMES = 30
+
+
+def skinless(tracker) -> bool:
+    """Whether the tracker's last multiframe had a depth view, no skin in any view, and skin as
+    its depth views' segmentation (where --segment depth could have found the hand)."""
+    obs = tracker.last_observations or []
+    return (tracker.settings.depth.segment == "skin" and any(o.depth is not None for o in obs)
+            and not any(o.skin.any() for o in obs))
 
 
 if __name__ == "__main__":

@@ -246,9 +246,12 @@ def test_synth_depth_and_tracking_a_mixed_rig(depth_dataset, tmp_path):
     assert "/world/cameras/cam0/depth" not in paths and "/tiles/cam0/depth/observed" not in paths
 
 
-def test_segment_by_depth_tracks_a_depth_camera_whose_colour_shows_no_skin(cpu, tmp_path_factory, tmp_path):
+def test_segment_by_depth_tracks_a_depth_camera_whose_colour_shows_no_skin(cpu, tmp_path_factory, tmp_path, capsys,
+                                                                          monkeypatch):
     """One RGB-D camera whose colour frames are grey (no skin anywhere), from the dataset's first
-    pose: by skin (the default) every frame is lost; ``--segment depth`` tracks them."""
+    pose: by skin (the default) every frame is lost, and apps.track suggests --segment depth
+    (after NO_SKIN_HINT_FRAMES such frames, 2 here); ``--segment depth`` tracks them."""
+    monkeypatch.setattr(track_app, "NO_SKIN_HINT_FRAMES", 2)
     d = synth_dataset(tmp_path_factory, "rgbd1", "--views", "1", "--depth", "--rgb-only", frames=3)
     (cam,) = [c for c in d.iterdir() if c.is_dir()]
     for f in (cam / "rgb").glob("*.png"):
@@ -258,6 +261,7 @@ def test_segment_by_depth_tracks_a_depth_camera_whose_colour_shows_no_skin(cpu, 
         argv = [str(d), "--save", str(tmp_path / f"{segment}.rrd"), "--out", str(poses), "--segment", segment]
         assert track_app.main(argv + TRACK) == 0
         assert {json.loads(l)["status"] for l in poses.read_text().splitlines()} == expected, segment
+        assert ("try --segment depth" in capsys.readouterr().err) == (segment == "skin")
 
 
 @pytest.mark.parametrize("case, match", [
