@@ -334,6 +334,9 @@ def run(args) -> int:
         fail(f"--forearm-margin must be a number >= 0, got {args.forearm_margin}")
     if args.band_margin is not None and not (math.isfinite(args.band_margin) and args.band_margin >= 0):
         fail(f"--band-margin must be a number >= 0, got {args.band_margin}")
+    if args.segment == "depth" and depth_views(args, source) == 0:
+        fail("--segment depth needs a camera with depth (a dataset's <camera>/depth/, --depth for the synthetic "
+             "sequence, or --realsense); this source has none")
     cut = {k: v for k, v in (("forearm_cut", args.forearm_cut), ("forearm_margin_mm", args.forearm_margin),
                              ("segment", args.segment), ("band_margin_mm", args.band_margin)) if v is not None}
     if cut:
