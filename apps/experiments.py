@@ -127,9 +127,8 @@ def run_sequence(cache, model, views: int, particles: int, generations: int, noi
                  tracker: dict | None = None, segment: str = "skin") -> dict:
     from tqdm import tqdm
 
-    from taichand.cues import DepthSettings
-
     from taichand.batch import report_progress
+    from taichand.cues import DepthSettings
     from taichand.metrics import summarize
     from taichand.synth import view_subset
     from taichand.tracker import Tracker, TrackerSettings

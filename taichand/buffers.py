@@ -197,7 +197,7 @@ class ObservationBuffers(NamedTuple):
     hand_bins: (V, BY, BX, 4) f32 per 8 x 8 bin of each tile, its observed hand pixels without
     and with a depth measurement and the least and greatest measured z (mm; 1e30 / 0 when none):
     what the per-hypothesis forearm cut counts whole bins with
-    (:func:`taichand.objective.clear_sums_loop`). Written with the tiles.
+    (:func:`taichand.objective.add_forearm_bin`). Written with the tiles.
     """
 
     skin: ti.Ndarray

@@ -471,7 +471,7 @@ def reduce_depth_bin(model: ti.template(), pose: ti.template(), views: ti.templa
     leaves it, unshaded (hit = 3 k + surface, the ray parameter), for a view without the edge
     test; its depth is turned into z with the same operations as shading and then reducing would
     apply, so the sums are the same bits. In a view that :func:`cuts_forearm`, o_s is 0 at the
-    observed pixels behind pose p's wrist plane (the test :func:`clear_sums_loop` counts with)."""
+    observed pixels behind pose p's wrist plane (the test :func:`add_forearm_bin` counts with)."""
     V, H, W = r.dims[1], r.dims[2], r.dims[3]
     cos_t, depth_t, d_max = params[O_COS_EDGE], params[O_DEPTH_EDGE], params[O_DEPTH_CLAMP]
     with_depth = obs.view_stats[v, V_KIND] == KIND_DEPTH
