@@ -16,11 +16,13 @@ Examples:
   python -m apps.synth out/hand3 --hand random --seed 3   # a hand of other proportions
   python -m apps.synth out/pair --rig pair --depth        # a short-baseline RGB-D pair
   python -m apps.synth out/kinect --rig kinect --depth --hand random --seed 2
+  python -m apps.synth out/ego --rig kinect --camera 650 270 25 --depth --forearm   # from the elbow's side
   python -m apps.synth out/arm --views 4 --forearm --rgb-only   # with an arm, skin detected from RGB
 """
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 
@@ -39,6 +41,11 @@ def build_parser():
     p.add_argument("--rig", default="ring", metavar="ring|pair|kinect|FILE",
                    help="the cameras: " + "; ".join(f"'{k}': {v}" for k, v in RIG_PRESETS.items())
                         + "; or a calibration.json (one image size for all cameras)")
+    p.add_argument("--camera", type=float, nargs=3, default=None, metavar=("DIST", "AZ", "EL"),
+                   help="with --rig kinect: where the camera sits, looking at the hand: DIST mm from the palm "
+                        "centre, AZ degrees about the vertical from the little finger's side (90: the fingertips', "
+                        "180: the thumb's, 270: the elbow's) and EL degrees up (90: above the back of the hand); "
+                        "default 650 0 25 (the ring's camera 0)")
     p.add_argument("--views", type=int, default=None,
                    help="with --rig ring: cameras of the 8-camera ring, chosen complementary (default 8)")
     p.add_argument("--frames", type=int, default=360, help="number of multiframes (default 360)")
@@ -76,6 +83,13 @@ def main(argv=None) -> int:
     if args.image_size is not None and args.rig not in ("ring", "pair"):
         print(f"error: --image-size applies to --rig ring or pair; --rig {args.rig} has its own", file=sys.stderr)
         return 2
+    if args.camera is not None and args.rig != "kinect":
+        print(f"error: --camera places the --rig kinect camera; --rig {args.rig} has its own", file=sys.stderr)
+        return 2
+    if args.camera is not None and not (all(math.isfinite(x) for x in args.camera) and args.camera[0] >= 100
+                                        and abs(args.camera[2]) < 90):
+        print("error: --camera needs DIST >= 100 mm and -90 < EL < 90 degrees", file=sys.stderr)
+        return 2
     views = 8 if args.views is None else args.views
     size = (320, 240) if args.image_size is None else tuple(args.image_size)
     if args.frames < 1 or not 1 <= views <= 8 or not 0 <= args.noise < 1 or min(size) < 16:
@@ -102,7 +116,7 @@ def main(argv=None) -> int:
         elif args.rig == "pair":
             rig = stereo_pair_rig(width=size[0], height=size[1])
         elif args.rig == "kinect":
-            rig = kinect_rig()
+            rig = kinect_rig() if args.camera is None else kinect_rig(*args.camera)
         else:
             rig = CameraRig.load(args.rig)
             if len({c.size for c in rig}) != 1:

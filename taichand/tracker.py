@@ -289,22 +289,39 @@ def triangulate(cameras: Sequence[Camera], points_px: Sequence[np.ndarray]) -> n
     return X[:3] / X[3]
 
 
-def blob_halves(mask: np.ndarray) -> list:
-    """The two halves of a blob (H, W) bool split across its long axis at its centroid: a list of
-    (centroid (u, v), half mask), the non-empty ones."""
-    ys, xs = np.nonzero(mask)
-    if len(xs) < 2:
+def blob_ends(points: np.ndarray, inward_mm: float, tail: float = 0.02) -> list:
+    """Two start points, one at each end of a blob's measured surface ``points`` (N, 3), mm:
+    along the points' principal axis, the mean of the outermost ``tail`` share of the points at
+    each end, moved ``inward_mm`` back along the axis (never past the centroid). With the forearm
+    in view the blob is arm and hand and the hand's centre lies about half a hand length inside
+    one end. Taken in 3-D, not in the image: an arm that points at the camera is short in the
+    image and long in depth, and its image half nearer the hand lies at the arm's depth."""
+    pts = np.asarray(points, np.float64).reshape(-1, 3)
+    if len(pts) < 10:
         return []
-    d = np.stack([xs, ys], 1).astype(np.float64)
-    d -= d.mean(axis=0)
-    t = d @ np.linalg.eigh(d.T @ d)[1][:, -1]  # along the major axis
+    centroid = pts.mean(axis=0)
+    d = pts - centroid
+    axis = np.linalg.eigh(d.T @ d)[1][:, -1]
+    t = d @ axis
+    k = max(1, int(np.ceil(tail * len(t))))
     out = []
-    for side in (t > 0, t < 0):
-        if side.any():
-            half = np.zeros_like(mask, dtype=bool)
-            half[ys[side], xs[side]] = True
-            out.append(((float(xs[side].mean()), float(ys[side].mean())), half))
+    for sign in (1.0, -1.0):
+        far = np.argpartition(-sign * t, k - 1)[:k]
+        reach = float(np.mean(sign * t[far]))
+        out.append(pts[far].mean(axis=0) - sign * axis * min(inward_mm, max(reach, 0.0)))
     return out
+
+
+def blob_points(cam: Camera, depth: np.ndarray, mask: np.ndarray, band, max_points: int = 20000) -> np.ndarray:
+    """World points (N, 3), mm, of the pixels of ``mask`` whose measured depth lies in ``band``
+    (lo, hi), back-projected through ``cam`` (an ideal camera: no distortion); at most about
+    ``max_points`` of them, evenly strided."""
+    vs, us = np.nonzero(mask & (depth > band[0]) & (depth < band[1]))
+    step = max(1, len(us) // max_points)
+    us, vs = us[::step], vs[::step]
+    z = depth[vs, us].astype(np.float64)
+    rays = np.linalg.solve(cam.K, np.stack([us, vs, np.ones_like(us)]).astype(np.float64))
+    return ((rays * z).T - cam.t) @ cam.R  # R^T (p - t), row-wise
 
 
 def largest_blob(skin: np.ndarray):
@@ -640,8 +657,8 @@ class Tracker:
         fingers."""
         t0 = time.perf_counter()
         s = self.settings
-        cams, cents, boxes, bands, located = [], [], [], [], []
-        for cam, o in zip(self.ideal, observations):
+        cams, cents, boxes, bands, located, blob_masks = [], [], [], [], [], {}
+        for v, (cam, o) in enumerate(zip(self.ideal, observations)):
             by_depth = self._by_depth and o.depth is not None
             blob = largest_blob(nearest_surface(o.depth, s.depth.init_band_mm, s.min_blob_pixels) if by_depth else o.skin)
             band = None if o.depth is None else (0.0, np.inf)  # narrowed below when the blob has depth
@@ -650,13 +667,14 @@ class Tracker:
                 bands.append(band)
                 continue
             cams.append(cam)
+            blob_masks[v] = blob[2]
             cents.append(blob[1])
             boxes.append(box_from_mask(blob[2], margin=s.roi_margin))
             z = depth_of_blob(o.depth, blob[2]) if o.depth is not None else None
             if z is not None:
                 band = (z - s.depth.init_band_mm, z + s.depth.init_band_mm)
                 ray = np.linalg.solve(cam.K, [blob[1][0], blob[1][1], 1.0])
-                located.append((cam.R.T @ (ray * z - cam.t), cam, o.depth, blob[2]))
+                located.append((cam.R.T @ (ray * z - cam.t), v))
             bands.append(band)
         if not cams:
             return None
@@ -664,15 +682,17 @@ class Tracker:
         if len(cams) >= 2:
             position = triangulate(cams, cents)
         elif located:  # one view with depth: the blob's centre at its median measured depth
-            position, cam, z_map, mask = located[0]
-            # ... and its two halves' centres: with the forearm in the blob the hand lies at one
-            # end, so the restarts start at the centre and at each end in turn (docs/design.md
-            # section 4).
-            centres = [position]
-            for (u, v), half in blob_halves(mask):
-                zh = depth_of_blob(z_map, half)
-                if zh is not None:
-                    centres.append(cam.R.T @ (np.linalg.solve(cam.K, [u, v, 1.0]) * zh - cam.t))
+            position, v = located[0]
+            cam, z_map, mask = self.ideal[v], observations[v].depth, blob_masks[v]
+            # ... and half a hand length inside each end of the blob's surface: with the forearm
+            # in the blob the hand lies at one end, so the restarts start at the centre and at
+            # each end in turn, each with the depth band around its own start (an arm that points
+            # at the camera puts the blob's median depth on the arm; docs/design.md section 4).
+            kp = self.model.keypoints(P.rest_pose())
+            inward = 0.5 * float(np.linalg.norm(kp[12] - kp[0]))  # wrist to middle fingertip
+            z = z_map[mask & (z_map > 0)]
+            reach = (float(np.percentile(z, 1)), float(np.percentile(z, 99)))  # not a few flying pixels
+            centres = [position] + blob_ends(blob_points(cam, z_map, mask, reach), inward)
         else:  # one view: depth from the blob's size against a typical hand extent
             cam, (u, v) = cams[0], cents[0]
             size = [b for b in boxes if b is not None][0][2]
@@ -681,12 +701,20 @@ class Tracker:
             position = cam.R.T @ (ray * z - cam.t)
         shape = (self.engine.sampler.Hmax, self.engine.sampler.Wmax)
         maps = (self._skin_maps(observations, shape, bands), edges, depth, with_depth)
+        maps_at = {}  # one depth view: each start's maps, its band around the start's own depth
+        if centres is not None:
+            for c in range(1, len(centres)):
+                z_c = float((cam.R @ centres[c] + cam.t)[2])
+                bands_c = list(bands)
+                bands_c[v] = (z_c - s.depth.init_band_mm, z_c + s.depth.init_band_mm)
+                maps_at[c] = (self._skin_maps(observations, shape, bands_c), edges, depth, with_depth)
         if self._wide is None:
             self._wide = _Engine(self.model, self.ideal, s.init_particles, s.tile, s, s.init_generations)
         sigma = np.r_[[s.init_position_sigma_mm] * 3, [1.0] * 4, [0.6] * 20]
         found = []
         for r in range(s.init_restarts):
-            centre = position if centres is None else centres[r % len(centres)]
+            c = 0 if centres is None else r % len(centres)
+            centre = position if centres is None else centres[c]
             # Views that see no blob still constrain the search (absence of skin), via the guess's box.
             guess = P.rest_pose(centre)
             guess[7:] = np.clip([0.3, 0.0, 0.3, 0.2] * 5, P.LOWER[7:], P.UPPER[7:])  # a relaxed hand
@@ -697,8 +725,8 @@ class Tracker:
             lo, hi = P.LOWER.copy(), P.UPPER.copy()
             lo[:3], hi[:3] = centre - 2.5 * s.init_position_sigma_mm, centre + 2.5 * s.init_position_sigma_mm
             self._wide.swarm.set_bounds(lo, hi)
-            pose, score, _, _, _ = self._optimize(self._wide, guess, maps, frame, timings, s.init_generations,
-                                                  sigma, boxes=run_boxes, salt=100 + r)
+            pose, score, _, _, _ = self._optimize(self._wide, guess, maps_at.get(c, maps), frame, timings,
+                                                  s.init_generations, sigma, boxes=run_boxes, salt=100 + r)
             found.append((score, r, pose))
         timings["initialize"] = time.perf_counter() - t0
         return [pose for _, _, pose in sorted(found, key=lambda f: (f[0], f[1]))]

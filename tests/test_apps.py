@@ -332,6 +332,13 @@ def test_synth_rig_presets_and_files(cpu, tmp_path):
     cam, = CameraRig.load(kinect / "calibration.json")
     assert cam.size == (640, 480) and cam.K[0, 0] == cam.K[1, 1] == 525.0
     assert cv2.imread(str(kinect / "cam0" / "rgb" / "000000.png")).shape == (480, 640, 3)
+    # --camera places it: from the elbow's side (-y, the forearm's direction), 1 m away, 30 deg up
+    elbow = tmp_path / "elbow"
+    assert synth_app.main([str(elbow), "--rig", "kinect", "--camera", "1000", "270", "30", "--frames", "1",
+                           "--arch", "cpu", "--no-progress"]) == 0
+    cam, = CameraRig.load(elbow / "calibration.json")
+    assert cam.centre == pytest.approx([0.0, -1000.0 * np.cos(np.radians(30)), 500.0], abs=1e-6)
+    assert cam.R[2] == pytest.approx(-cam.centre / 1000.0, abs=1e-9)  # looking at the palm centre
     # any calibration.json: here the pair's, at its own size
     again = tmp_path / "again"
     assert synth_app.main([str(again), "--rig", str(pair / "calibration.json"), "--frames", "1", "--arch", "cpu",
@@ -351,6 +358,9 @@ def test_track_forearm_cut_choices_are_the_settings():
     (["--rig", "pair", "--views", "2"], "--views chooses cameras of the ring"),
     (["--rig", "kinect", "--image-size", "320", "240"], "--image-size applies"),
     (["--rig", "nowhere.json"], "no such file: nowhere.json"),
+    (["--camera", "650", "0", "25"], "--camera places the --rig kinect camera"),
+    (["--rig", "kinect", "--camera", "650", "0", "90"], "-90 < EL < 90"),
+    (["--rig", "kinect", "--camera", "50", "0", "25"], "DIST >= 100 mm"),
     (["--rig", "pair", "--depth", "--depth-views", "2"], "indices in 0..1"),
     (["--forearm-bend", "20", "0"], "--forearm-bend needs --forearm"),
     (["--forearm", "--forearm-bend", "95", "0"], "Forearm.flexion_deg must be a finite angle within +-80"),

@@ -471,3 +471,25 @@ def test_forearm_in_the_scene_and_cut_from_the_first_frame(cpu, model):
     e_plain, e_hyp, e_off = (float(tracked(n, c, 0.0).score_poses(pose[None])[0])
                              for n, c in (("plain", "hypothesis"), ("armed", "hypothesis"), ("armed", "off")))
     assert e_hyp < e_plain + 0.25 * (e_off - e_plain), (e_plain, e_hyp, e_off)
+
+
+def test_automatic_start_finds_the_hand_behind_an_arm_that_points_at_the_camera(cpu, model):
+    """A Kinect-like camera on the elbow's side (azimuth 270 deg, 25 deg up): the forearm comes
+    towards the camera, in front of the hand, so most of the skin blob is arm and its median
+    depth lies on the arm, 100-150 mm nearer than the hand. Before the restarts took the blob's
+    ends in 3-D, each with its own depth band, the hand was outside every restart's band and the
+    start went onto the arm (measured at the full budget: 233.9 mm off, E 22.9, then 343 frames
+    of 'tracking' 200 mm off). At this small budget, tracker seeds 0-2: palm 17.4 / 19.6 / 9.8 mm
+    off on frame 0 (the old code 77.1 / 227.4 / 234.0); bound 40 mm, twice the worst."""
+    from taichand.synth import Forearm, kinect_rig
+
+    rig = kinect_rig(azimuth_deg=270.0)
+    pose = SyntheticSequence(model, rig, num_frames=1).poses[0]
+    scene = SceneRenderer(model, rig, forearm=Forearm())
+    o = scene.observations(pose)[0]
+    obs = [o._replace(depth=DepthSensor().measure(scene.last_z[0], np.random.default_rng(0)).astype(np.float32))]
+    s = TrackerSettings(particles=16, generations=5, tile=32, init_particles=48, init_generations=20, init_restarts=3,
+                        seed=0)
+    est = Tracker(model, rig, s).step(obs)
+    assert est.status == "initialized"
+    assert np.linalg.norm(est.pose[:3] - pose[:3]) < 40.0, est.pose[:3]

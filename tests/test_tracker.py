@@ -128,23 +128,35 @@ def test_bad_input(seq, model):
         TrackerSettings(particles=0)
 
 
-def test_blob_halves_split_along_the_long_axis():
-    """An arm-and-hand-like blob (a long bar, a wider block at one end): the halves' centroids lie
-    on either side of the centroid along the bar, each half has its pixels, none is lost."""
-    from taichand.tracker import blob_halves
+def test_blob_ends_lie_half_a_hand_inside_each_end_in_3d():
+    """An arm seen end-on: a bar of surface points 300 mm long in depth (its image is short) with a
+    hand-sized block at the far end. The ends are found along the 3-D axis, inward_mm inside the
+    outermost points, never past the centroid; the points come back to the world through the
+    camera (blob_points), those outside the band left out."""
+    from taichand.camera import Camera
+    from taichand.tracker import blob_ends, blob_points
 
-    mask = np.zeros((60, 120), bool)
-    mask[25:35, 10:100] = True  # the arm
-    mask[15:45, 80:110] = True  # the hand
-    halves = blob_halves(mask)
-    assert len(halves) == 2
-    (c0, h0), (c1, h1) = halves
-    ys, xs = np.nonzero(mask)
-    cu = xs.mean()
-    assert sorted([c0[0], c1[0]])[0] < cu - 20 and sorted([c0[0], c1[0]])[1] > cu + 20
-    assert abs(c0[1] - 30) < 2 and abs(c1[1] - 30) < 2
-    assert not (h0 & h1).any() and (h0 | h1).sum() >= mask.sum() - 30  # only pixels on the split line drop
-    assert blob_halves(np.zeros((5, 5), bool)) == []
+    arm = np.stack([np.zeros(300), np.linspace(-300.0, 0.0, 300), np.zeros(300)], 1)
+    hand = np.stack([np.repeat(np.linspace(-40, 40, 9), 9), np.tile(np.linspace(0, 100, 9), 9), np.zeros(81)], 1)
+    a, b = blob_ends(np.r_[arm, hand], inward_mm=80.0)
+    far, near = (a, b) if a[1] > b[1] else (b, a)
+    assert abs(far[1] - (100.0 - 80.0)) < 6 and abs(near[1] - (-300.0 + 80.0)) < 6
+    assert abs(far[0]) < 45 and abs(near[0]) < 1
+    small = np.stack([np.linspace(-20, 20, 50), np.zeros(50), np.zeros(50)], 1)  # shorter than 2 x inward
+    assert all(np.linalg.norm(e) < 1e-6 for e in blob_ends(small, inward_mm=80.0))
+    assert blob_ends(np.zeros((5, 3)), 80.0) == []
+
+    cam = Camera.look_at("c", (0.0, -600.0, 300.0), (0.0, 0.0, 0.0), 64, 48)
+    depth = np.zeros((48, 64), np.float32)
+    depth[10:20, 30:34] = 500.0
+    depth[30, 5] = 4000.0  # outside the band
+    mask = depth > 0
+    pts = blob_points(cam, depth, mask, (100.0, 1000.0))
+    assert pts.shape == (40, 3)
+    in_cam = pts @ cam.R.T + cam.t
+    np.testing.assert_allclose(in_cam[:, 2], 500.0, atol=1e-6)
+    u = cam.K[0, 0] * in_cam[:, 0] / in_cam[:, 2] + cam.K[0, 2]
+    assert u.min() > 29.5 and u.max() < 33.5
 
 
 def test_triangulate(model):
