@@ -703,7 +703,7 @@ class Tracker:
         maps = (self._skin_maps(observations, shape, bands), edges, depth, with_depth)
         maps_at = {}  # one depth view: each start's maps, its band around the start's own depth
         if centres is not None:
-            for c in range(1, len(centres)):
+            for c in range(1, min(len(centres), s.init_restarts)):  # the starts a restart uses
                 z_c = float((cam.R @ centres[c] + cam.t)[2])
                 bands_c = list(bands)
                 bands_c[v] = (z_c - s.depth.init_band_mm, z_c + s.depth.init_band_mm)
