@@ -7,7 +7,7 @@ Inputs (any mix, in order):
                       (or {"datasets": [...]}); paths relative to the manifest's folder
   MANIFEST.csv        a header row with path[,name] and any settings columns; empty cell = default
 A manifest entry may override particles, generations, tile, seed, init, frames,
-depth_view_edges, log, log_every and segment; the command line's options are everyone else's defaults.
+depth_view_edges, log, log_every, segment and side; the command line's options are everyone else's defaults.
 
 Outputs, per sequence, in --out DIR:
   DIR/<name>/poses.jsonl     one JSON object per multiframe (apps.track's pose file)
@@ -66,6 +66,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--segment", choices=("skin", "depth"), default="skin",
                    help="what depth views find the hand in: skin colour within the depth band (default) or the depth "
                    "alone (as apps.track --segment)")
+    t.add_argument("--side", choices=("right", "left"), default="right",
+                   help="the hand tracked (default right; a manifest's 'side' sets it per sequence)")
     t.add_argument("--log", choices=("full", "scalars", "none"), default="full",
                    help="each recording.rrd: full (as apps.track), scalars (E, error, fps, timings, status), none")
     t.add_argument("--log-every", type=int, default=1, help="with --log full: images and tiles every N frames")
@@ -112,7 +114,7 @@ def main(argv=None) -> int:
         settings = batch.SequenceSettings(particles=args.particles, generations=args.generations, tile=args.tile,
                                           seed=args.seed, init=args.init, frames=args.frames,
                                           depth_view_edges=args.depth_view_edges, log=args.log, log_every=args.log_every,
-                                          segment=args.segment,
+                                          segment=args.segment, side=args.side,
                                           hand=None if args.hand is None else str(Path(args.hand).resolve()))
         if settings.hand is not None:
             from taichand.shape import HandShape

@@ -63,6 +63,8 @@ def build_parser():
     p.add_argument("--hand", default=None, metavar="FILE|random",
                    help="the hand's shape: a hand.json, or 'random' (drawn with --seed within the ranges of "
                         "taichand.shape.HandShape.random); written to hand_true.json (default: the average hand)")
+    p.add_argument("--left-hand", action="store_true",
+                   help="render a left hand (the model mirrored; track it with apps.track --left-hand)")
     p.add_argument("--forearm", action="store_true",
                    help="add a skin-coloured forearm from the wrist (taichand.synth.Forearm; the tracker's model has none)")
     p.add_argument("--forearm-bend", type=float, nargs=2, default=None, metavar=("FLEX", "DEV"),
@@ -144,7 +146,8 @@ def main(argv=None) -> int:
     except (ValueError, DatasetError, taichand.BackendUnavailable) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    model = HandModel() if shape is None else HandModel(shape=shape)
+    side = "left" if args.left_hand else "right"
+    model = HandModel(side=side) if shape is None else HandModel(shape=shape, side=side)
     seq = SyntheticSequence(model, rig, num_frames=args.frames, noise=args.noise, seed=args.seed, depth=sensor,
                             depth_views=depth_views or None, forearm=forearm)
     bgs = backgrounds(rig, seed=args.seed)
@@ -157,9 +160,9 @@ def main(argv=None) -> int:
         else:
             writer.write(n, images=rgb, masks=[o.skin for o in f.observations], edges=[o.edges for o in f.observations],
                          depths=depths)
-    if shape is None:
+    if shape is None and side == "right":
         writer.finish(poses=seq.poses, init_pose=seq.poses[0])
-    else:  # the truth in points too: the poses alone mean other points on another model
+    else:  # the truth in points too: the poses alone mean other points on another model (or side)
         kp = model.keypoints(seq.poses)
         writer.finish(poses=seq.poses, init_pose=seq.poses[0], keypoints=kp,
                       reference_points=model.reference_points(seq.poses, kp), hand_shape=shape)

@@ -67,6 +67,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frames", type=int, default=None, help="process at most this many multiframes")
     p.add_argument("--hand", type=Path, default=None, metavar="HAND_JSON",
                    help="track with this hand shape (a hand.json, e.g. from --calibrate; default: the average adult hand)")
+    p.add_argument("--left-hand", action="store_true",
+                   help="the hand is a left hand (the model mirrored; poses keep their meaning, docs/design.md section 3; "
+                        "default: a right hand)")
     p.add_argument("--calibrate", type=int, default=None, metavar="N",
                    help="first fit the hand's shape to N multiframes of the source (every --calibrate-every-th of its "
                         "first frames; any poses), write it to --hand-out, then track the whole source with it")
@@ -264,13 +267,13 @@ def calibrate_first(args, cal_settings, rig, frames_in, n_frames, tracker, setti
         fail(f"--calibrate: the source has only {len(clip_items)} multiframe(s)")
     observations = [item.observations if isinstance(item, SyntheticFrame)
                     else tracker.observe(item.images, item.masks, item.edges, depths=item.depths) for item in clip_items]
-    calibrator = Calibrator(rig, settings, cal_settings, shape=model.shape)
+    calibrator = Calibrator(rig, settings, cal_settings, shape=model.shape, side=model.side)
     try:
         result = calibrator.fit(observations, init_pose, progress=tqdm.write)
     except ValueError as e:
         fail(f"--calibrate: {e}")
     result.shape.save(hand_out)
-    model = HandModel(shape=result.shape)
+    model = HandModel(shape=result.shape, side=model.side)
     tracker.set_model(model)
     tracker.reset(init_pose)
     recorder.set_model(model)
@@ -299,7 +302,8 @@ def run(args) -> int:
     from taichand.shape import HandShape
 
     try:
-        model = HandModel() if args.hand is None else HandModel(shape=HandShape.load(args.hand))
+        side = "left" if args.left_hand else "right"
+        model = HandModel(side=side) if args.hand is None else HandModel(shape=HandShape.load(args.hand), side=side)
     except ValueError as e:
         fail(str(e))
     if args.calibrate is not None and not (args.calibrate >= 2 and args.calibrate_every >= 1 and args.calibrate_rounds >= 1):

@@ -538,7 +538,8 @@ class SequenceSettings:
     hand, metrics: what apps.track logs), "scalars" (E, error, fps, timings, status only) or
     "none" (no recording.rrd). hand: a hand.json to track with (None = the average hand; see
     :mod:`taichand.shape`). segment: what depth views find the hand in, "skin" or "depth"
-    (:class:`taichand.cues.DepthSettings`)."""
+    (:class:`taichand.cues.DepthSettings`). side: the hand tracked, "right" or "left"
+    (:class:`taichand.hand.HandModel`)."""
 
     particles: int = 32
     generations: int = 20
@@ -551,6 +552,7 @@ class SequenceSettings:
     log_every: int = 1
     hand: str | None = None
     segment: str = "skin"
+    side: str = "right"
 
     def __post_init__(self):
         for name in ("particles", "generations", "tile", "log_every"):
@@ -576,6 +578,10 @@ class SequenceSettings:
 
         if self.segment not in SEGMENTS:
             raise ValueError(f"segment must be one of {', '.join(SEGMENTS)}, got {self.segment!r}")
+        from .hand import SIDES
+
+        if self.side not in SIDES:
+            raise ValueError(f"side must be one of {', '.join(SIDES)}, got {self.side!r}")
 
     def tracker_settings(self, num_views: int = 2, num_depth_views: int = 0):
         """The TrackerSettings of a dataset with that many cameras, that many of them with depth
@@ -660,7 +666,7 @@ def load_manifest(path: str | os.PathLike) -> list[DatasetEntry]:
 
     JSON: a list, or {"datasets": [...]}; each item a path string or an object {"path": ...,
     "name": ... (optional), and any SequenceSettings field: "particles", "generations", "tile",
-    "seed", "init", "frames", "depth_view_edges", "log", "log_every", "hand", "segment"}.
+    "seed", "init", "frames", "depth_view_edges", "log", "log_every", "hand", "segment", "side"}.
     CSV: a header row with a "path" column, optionally "name" and any of those settings; an
     empty cell keeps the command line's value."""
     path = Path(path)
@@ -851,11 +857,11 @@ def track_sequence(spec: SequenceSpec) -> dict:
 
         t0 = time.perf_counter()
         if s.hand is None:
-            model = HandModel()
+            model = HandModel(side=s.side)
         else:
             from .shape import HandShape
 
-            model = HandModel(shape=HandShape.load(s.hand))
+            model = HandModel(shape=HandShape.load(s.hand), side=s.side)
         settings = s.tracker_settings(len(ds.rig), len(ds.depth_cameras))
         tracker = Tracker(model, ds.rig, settings, init_pose=init_pose)
         recording = None

@@ -337,15 +337,18 @@ class Calibrator:
             without holding, 2.84 / 3.49 with it).
         settings: :class:`CalibrationSettings`.
         shape: the starting shape (default: the average hand).
+        side: the hand's side, "right" or "left" (:class:`taichand.hand.HandModel`; the shape's
+            numbers are the same for either).
     Needs Taichi initialized (:func:`taichand.init`).
     """
 
     def __init__(self, rig: CameraRig, tracker_settings: TrackerSettings = TrackerSettings(),
-                 settings: CalibrationSettings = CalibrationSettings(), shape: HandShape = HandShape()):
-        self.rig, self.settings, self.start = rig, settings, shape
+                 settings: CalibrationSettings = CalibrationSettings(), shape: HandShape = HandShape(),
+                 side: str = "right"):
+        self.rig, self.settings, self.start, self.side = rig, settings, shape, side
         tracker_settings = replace(tracker_settings, hold_tolerance=-1.0,
                                    tile=tracker_settings.tile if settings.tile is None else int(settings.tile))
-        self.tracker = Tracker(HandModel(shape=shape), rig, tracker_settings)
+        self.tracker = Tracker(HandModel(shape=shape, side=side), rig, tracker_settings)
         gens = settings.generations * (1 if settings.search == "groups" else 1 + len(FINGERS))
         self.search = ShapeSearch(self.tracker.model, len(rig), tracker_settings.tile, settings.particles,
                                   tracker_settings, gens, settings.candidates, settings.pso)
@@ -375,7 +378,7 @@ class Calibrator:
         pose in ``poses``, and its tiles copied to ``self.search`` (frame i = ``observations[i]``).
         Returns (the poses, their summed E)."""
         tr = self.tracker
-        tr.set_model(HandModel(shape=shape))
+        tr.set_model(HandModel(shape=shape, side=self.side))
         poses, e = np.array(poses, np.float64), 0.0
         for i, obs in enumerate(observations):
             tr.reset(poses[i])
@@ -462,7 +465,7 @@ class Calibrator:
         every ``settings.every``-th frame the tracker did not lose, its tiles copied to
         ``self.search``. Returns (frames (N,) their indices in the clip, poses (N, 27))."""
         tr = self.tracker
-        tr.set_model(HandModel(shape=self.start))
+        tr.set_model(HandModel(shape=self.start, side=self.side))
         tr.reset(init_pose)
         self.search.frames.clear()
         frames, poses = [], []
@@ -519,9 +522,9 @@ class Calibrator:
 
 def calibrate(rig: CameraRig, clip: Sequence[Sequence[Observation]], init_pose=None,
               tracker_settings: TrackerSettings = TrackerSettings(), settings: CalibrationSettings = CalibrationSettings(),
-              shape: HandShape = HandShape(), progress=None) -> CalibrationResult:
+              shape: HandShape = HandShape(), progress=None, side: str = "right") -> CalibrationResult:
     """One-call form of :class:`Calibrator` (see there)."""
-    return Calibrator(rig, tracker_settings, settings, shape).fit(clip, init_pose, progress)
+    return Calibrator(rig, tracker_settings, settings, shape, side).fit(clip, init_pose, progress)
 
 
 @dataclass(frozen=True)
@@ -579,7 +582,8 @@ class OnlineRefiner:
     def __init__(self, tracker: Tracker, settings: RefineSettings = RefineSettings()):
         self.tracker, self.settings = tracker, settings
         self.start = self.shape = tracker.model.shape
-        self.calibrator = Calibrator(tracker.rig, tracker.settings, settings.calibration, shape=self.start)
+        self.calibrator = Calibrator(tracker.rig, tracker.settings, settings.calibration, shape=self.start,
+                                     side=tracker.model.side)
         self.ring: list = []  # observations of the kept frames, oldest first
         self.poses: list = []
         self.tracked = 0  # frames seen with status "tracking"
@@ -617,7 +621,7 @@ class OnlineRefiner:
         changed = shape != self.shape
         if changed:
             self.shape = shape
-            self.tracker.set_model(HandModel(shape=shape))
+            self.tracker.set_model(HandModel(shape=shape, side=self.tracker.model.side))
             self.changes += 1
         self.seconds += time.perf_counter() - t0
         return shape if changed else None

@@ -165,19 +165,25 @@ def _rotation_zyx(rz, ry, rx):
 
 
 @ti.kernel
-def shape_tables_kernel(shapes: F32_2D, recipe: I32_2D, radii: F32_2D, joint_fixed: MAT4_2D, prim_shape: MAT4_3D):
+def shape_tables_kernel(shapes: F32_2D, recipe: I32_2D, radii: F32_2D, joint_fixed: MAT4_2D, prim_shape: MAT4_3D,
+                        mirror: ti.f32):
     """Stage kernel: (S, NUM_SHAPE) shape vectors (:meth:`taichand.shape.HandShape.to_vector`) ->
     ModelBuffers' joint_fixed (S, J) and prim_shape (S, K, 2), the same tables
     :class:`taichand.hand.HandModel` builds on the host. ``recipe``: (K, 3) the model's
-    ``primitive_recipe``; ``radii``: (5, 4) the fingers' radii before their radius factors (mm)."""
+    ``primitive_recipe``; ``radii``: (5, 4) the fingers' radii before their radius factors (mm);
+    ``mirror``: :attr:`HandModel.mirror` (-1: a left hand, the finger bases' frames and the
+    palm's primitives mirrored in x)."""
     for s, f in ti.ndrange(shapes.shape[0], 5):
         sc = shapes[s, SH_SCALE]
         if f == 0:
             joint_fixed[s, 0] = ti.Matrix.identity(ti.f32, 4)
         b, r, L = SH_BASES + 3 * f, SH_ROTATIONS + 3 * f, SH_LENGTHS + 3 * f
         j0 = 1 + 3 * f
-        joint_fixed[s, j0] = _translation(shapes[s, b] * sc, shapes[s, b + 1] * sc, shapes[s, b + 2] * sc) @ \
+        F = _translation(shapes[s, b] * sc, shapes[s, b + 1] * sc, shapes[s, b + 2] * sc) @ \
             _rotation_zyx(shapes[s, r], shapes[s, r + 1], shapes[s, r + 2])
+        for c in ti.static(range(4)):
+            F[0, c] = F[0, c] * mirror
+        joint_fixed[s, j0] = F
         joint_fixed[s, j0 + 1] = _translation(0.0, shapes[s, L] * sc, 0.0)
         joint_fixed[s, j0 + 2] = _translation(0.0, shapes[s, L + 1] * sc, 0.0)
     for s, k in ti.ndrange(shapes.shape[0], NUM_PRIMITIVES):
@@ -189,6 +195,8 @@ def shape_tables_kernel(shapes: F32_2D, recipe: I32_2D, radii: F32_2D, joint_fix
             y = 0.5 * length if role == R_CAP_KNUCKLES else -0.5 * length
             sz = length if role == R_PALM else PALM_CAP_FRACTION * length
             C = _translation(0.0, y, 0.0) @ _z_to_y() @ _shape_matrix(hw, ht, sz, 1.0)
+            for c in ti.static(range(4)):
+                C[0, c] = C[0, c] * mirror
         else:
             rs = shapes[s, SH_RADIUS + f] * sc
             L = SH_LENGTHS + 3 * f
@@ -254,7 +262,8 @@ class BatchedKinematics:
                 raise ValueError(f"shapes must be finite ({S}, {NUM_SHAPE}), got {x.shape}")
             dev = ti.ndarray(ti.f32, (S, NUM_SHAPE))
             dev.from_numpy(x)
-        shape_tables_kernel(dev, self._recipe, self._radii, self.tables.joint_fixed, self.tables.prim_shape)
+        shape_tables_kernel(dev, self._recipe, self._radii, self.tables.joint_fixed, self.tables.prim_shape,
+                            self.model.mirror)
 
     def set_primitives(self, kinds, shapes, joints=None, capped=None) -> None:
         """Replace the primitive table (36 kinds, 4x4 shape matrices C, joint indices, whether a

@@ -94,6 +94,9 @@ _Z_TO_Y = rot_x(-np.pi / 2)
 #: device table builder (:func:`taichand.fk.shape_tables_kernel`) makes its C from a shape.
 R_PALM, R_CAP_WRIST, R_CAP_KNUCKLES, R_SPHERE, R_CONE = range(5)
 
+#: The hands a model can be (HandModel.side).
+SIDES = ("right", "left")
+
 
 class Primitive(NamedTuple):
     """One primitive of a posed hand: kind (SPHERE or CYLINDER) and T (4x4, unit primitive -> world)."""
@@ -111,6 +114,12 @@ class HandModel:
             adult right hand); ``HandShape.load("hand.json")`` reads a calibrated one.
         scale: a further global size factor (1 = the shape as given).
         finger_lengths: per-finger length factors (thumb..little), multiplying bone lengths.
+        side: "right" (default) or "left". A left hand is the right hand's mirror image in the
+            hand frame (x -> -x): the shape's numbers stay those of the right hand's frame, the
+            joint angles keep their anatomical meaning (abduction toward the thumb), and the
+            pose places it the same way, p_world = t + R(q) S p_right with S = diag(-1, 1, 1).
+            Built into the tables (the finger bases' fixed frames and the palm's primitives
+            are S times the right hand's), so the kernels are the same.
     The thumb's base joint is the CMC; its first bone (metacarpal) carries no primitive (the
     paper's thumb: 2 cones + 3 spheres); the other fingers' base joint is the MCP.
     """
@@ -118,8 +127,11 @@ class HandModel:
     scale: float = 1.0
     finger_lengths: tuple[float, float, float, float, float] = (1.0, 1.0, 1.0, 1.0, 1.0)
     shape: HandShape = field(default_factory=HandShape)
+    side: str = "right"
 
     def __post_init__(self):
+        if self.side not in SIDES:
+            raise ValueError(f"HandModel.side must be one of {SIDES}, got {self.side!r}")
         s = float(self.scale)
         if not np.isfinite(s) or s <= 0:
             raise ValueError(f"HandModel.scale must be a positive finite number, got {self.scale!r}")
@@ -131,6 +143,11 @@ class HandModel:
         #: The dimensions the tables are built from: ``shape`` with ``scale`` and ``finger_lengths`` folded in.
         self.effective_shape = self.shape.scaled(s, fl) if (s != 1.0 or np.any(fl != 1.0)) else self.shape
         self._build_tables()
+
+    @property
+    def mirror(self) -> float:
+        """-1.0 for a left hand (its tables are mirrored in x), 1.0 for a right one."""
+        return -1.0 if self.side == "left" else 1.0
 
     @property
     def size(self) -> float:
@@ -146,7 +163,11 @@ class HandModel:
         width, length, thickness = sh.palm
         kp_joint, kp_local = [0], [np.array([0.0, -length * (0.5 + WRIST_BELOW_PALM_FRACTION) * s, 0.0])]
 
+        Sx = np.diag([self.mirror, 1.0, 1.0, 1.0])  # the left hand's mirror, applied below the root
+
         def add_prim(name, kind, joint, C, role, finger=-1, index=0):
+            if joint == 0:
+                C = Sx @ C
             prim_names.append(name)
             prim_kind.append(kind)
             prim_joint.append(joint)
@@ -166,7 +187,7 @@ class HandModel:
             r = np.asarray(DEFAULT_RADII[fi]) * sh.radius_scale[fi] * s
             params = P.finger_slice(fname).start  # base flexion, base abduction, middle, distal
             rz, ry, rx = sh.base_rotations[fi]
-            base_fixed = translation(np.asarray(sh.bases[fi]) * s) @ rot_z(rz) @ rot_y(ry) @ rot_x(rx)
+            base_fixed = Sx @ translation(np.asarray(sh.bases[fi]) * s) @ rot_z(rz) @ rot_y(ry) @ rot_x(rx)
             j0 = len(joint_parent)
             joint_parent += [0, j0, j0 + 1]
             joint_fixed += [base_fixed, translation([0, L[0], 0]), translation([0, L[1], 0])]

@@ -281,7 +281,8 @@ class RerunLogger:
             uv, uf = self._meshes[1] if kind == CYLINDER else self._meshes[0]
             h = uv @ T[k].T
             verts.append(h[:, :3] / h[:, 3:])
-            tris.append(uf + off)
+            # A left hand's transforms mirror (det < 0): reversed triangles keep the faces outward.
+            tris.append((uf if np.linalg.det(T[k][:3, :3]) > 0 else uf[:, ::-1]) + off)
             off += len(uv)
             name = self.model.primitive_names[k]
             col = (200, 150, 120) if name.startswith("palm") else ((230, 120, 90) if kind == CYLINDER else (240, 190, 150))

@@ -371,3 +371,19 @@ def test_synth_bad_rig_is_one_line_and_nonzero(tmp_path, capsys, args, match):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: ") and match in err[0], err
     assert not (tmp_path / "out").exists(), "a rejected command must not leave a half-made dataset"
+
+
+def test_left_hand_dataset_is_tracked_with_the_left_model(tmp_path_factory, tmp_path, capsys):
+    """apps.synth --left-hand writes a left hand (its truth as points: the poses alone would mean
+    a right hand's); apps.track --left-hand tracks it with the mirrored model from the true first
+    pose. Measured at this tiny budget (2 views, 96 x 72, 4 frames, 8 x 4): 1.58 mm with the
+    left model, 61.35 with the right one; asserted: under 5 mm, and under a third of the right
+    model's."""
+    data = synth_dataset(tmp_path_factory, "left", "--left-hand")
+    truth = json.loads((data / "groundtruth.json").read_text())
+    assert {"poses", "keypoints", "reference_points"} <= set(truth)
+    errs = {}
+    for name, extra in (("left", ["--left-hand"]), ("right", [])):
+        assert track_app.main([str(data), "--headless", "--out", str(tmp_path / f"{name}.jsonl")] + extra + TRACK) == 0
+        errs[name] = float(re.search(r"mean error ([0-9.]+) mm", capsys.readouterr().out).group(1))
+    assert errs["left"] < 5.0 and errs["left"] < errs["right"] / 3, errs

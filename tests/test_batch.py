@@ -149,6 +149,11 @@ def test_manifests(tmp_path, data, capsys):
     assert batch.SequenceSettings().tracker_settings(1, 1).depth.segment == "skin"
     with pytest.raises(batch.BatchInputError, match="segment must be one of"):
         batch.plan([batch.DatasetEntry("a", str(data / "a"), {"segment": "colour"})], tmp_path, batch.SequenceSettings())
+    # The hand's side per sequence, likewise.
+    (spec,) = batch.plan([batch.DatasetEntry("a", str(data / "a"), {"side": "left"})], tmp_path, batch.SequenceSettings())
+    assert spec.settings.side == "left" and batch.SequenceSettings().side == "right"
+    with pytest.raises(batch.BatchInputError, match="side must be one of"):
+        batch.plan([batch.DatasetEntry("a", str(data / "a"), {"side": "both"})], tmp_path, batch.SequenceSettings())
     with pytest.raises(SystemExit) as ex:
         batch_app.main([str(tmp_path / "missing"), "--out", str(tmp_path / "o")])
     assert ex.value.code == 2

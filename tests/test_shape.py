@@ -132,3 +132,57 @@ def test_set_shapes_rejects_bad_arrays(cpu):
         kin.set_shapes(np.zeros((3, 54)))
     with pytest.raises(ValueError, match="num_shapes"):
         BatchedKinematics(HandModel(), 2, num_shapes=3)
+
+
+def test_left_hand_is_the_right_hands_mirror_image(arch):
+    """HandModel(side="left"): its posed primitives, on the host and from the device tables
+    (also per-particle shapes), are the reference's definition, the right hand built in the hand
+    frame and mirrored there (x -> -x), then placed by the pose; the angles keep their meaning,
+    so the thumb of a left hand at rest lies on the hand frame's +x side."""
+    from taichand import pose as P
+
+    left, right = HandModel(side="left"), HandModel()
+    poses = sample_poses(np.random.default_rng(3), 6, sigma_scale=2.0)
+    for p in poses:
+        np.testing.assert_allclose(left.primitive_transforms(p), shape_ref.primitive_transforms(HandShape(), left, p, "left"),
+                                   atol=1e-9)
+    kp = left.keypoints(P.rest_pose())
+    assert kp[4, 0] > 20.0 and right.keypoints(P.rest_pose())[4, 0] < -20.0  # thumb tips on either side
+    shapes = random_shapes(2, seed=4)
+    kin = BatchedKinematics(left, 6, num_shapes=2)
+    kin.set_shapes(np.stack([s.to_vector() for s in shapes]))
+    kin.set_poses(poses)
+    kin.run()
+    T = kin.primitive_transforms()
+    for i, p in enumerate(poses):
+        np.testing.assert_allclose(T[i], shape_ref.primitive_transforms(shapes[i % 2], left, p, "left"), atol=2e-3)
+    with pytest.raises(ValueError, match="side"):
+        HandModel(side="both")
+
+
+def test_left_hand_renders_as_the_mirror_of_the_right(cpu):
+    """The renderer with a left hand's mirrored tables: the left hand at the mirrored pose, seen
+    by the mirrored camera, is the right hand's image flipped left to right (silhouette and
+    depth): what a mirror shows is what a left hand looks like."""
+    from taichand import pose as P
+    from taichand.camera import Camera, CameraRig
+    from taichand.synth import SceneRenderer, SyntheticSequence, kinect_rig
+
+    S = np.diag([-1.0, 1.0, 1.0])
+    cam = kinect_rig(azimuth_deg=40.0).cameras[0]
+    K = cam.K.copy()
+    K[0, 2] = cam.width - 1 - K[0, 2]
+    mirrored = Camera(cam.name, cam.width, cam.height, K, S @ cam.R @ S, S @ cam.t)
+    for n in (0, 150):
+        pose = SyntheticSequence(HandModel(), CameraRig([cam]), num_frames=n + 1).poses[n]
+        pm = pose.copy()
+        pm[:3] = S @ pose[:3]
+        pm[3:7] = P.matrix_to_quat(S @ P.quat_to_matrix(pose[3:7]) @ S)
+        right, left = SceneRenderer(HandModel(), CameraRig([cam])), SceneRenderer(HandModel(side="left"), CameraRig([mirrored]))
+        a = right.observations(pose)[0].skin > 0
+        b = left.observations(pm)[0].skin > 0
+        assert a.sum() > 2000
+        assert (np.fliplr(a) != b).sum() <= 0.002 * a.sum(), (np.fliplr(a) != b).sum()
+        za, zb = np.fliplr(right.last_z[0]), left.last_z[0]
+        both = np.isfinite(za) & np.isfinite(zb)
+        assert np.abs(za[both] - zb[both]).max() < 0.05

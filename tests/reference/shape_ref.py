@@ -55,10 +55,8 @@ def tables(shape: HandShape):
     return np.array(jf), np.array(C)
 
 
-def primitive_transforms(shape: HandShape, model, pose):
-    """(36, 4, 4) unit primitive -> world for one pose: the joint chain of ``model``'s tree
-    (parents, which parameters turn which joint) with this shape's fixed frames."""
-    jf, C = tables(shape)
+def world_from_hand(pose):
+    """(4, 4) the pose's root: rotation from its quaternion, translation from its position."""
     q = np.asarray(pose[3:7], float) / np.linalg.norm(pose[3:7])
     w, x, y, z = q
     M0 = np.eye(4)
@@ -66,7 +64,20 @@ def primitive_transforms(shape: HandShape, model, pose):
                   [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
                   [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]]
     M0[:3, 3] = pose[:3]
-    M = [M0]
+    return M0
+
+
+def primitive_transforms(shape: HandShape, model, pose, side: str = "right"):
+    """(36, 4, 4) unit primitive -> world for one pose: the joint chain of ``model``'s tree
+    (parents, which parameters turn which joint) with this shape's fixed frames. A left hand
+    is, by definition, the right hand built in the hand frame, mirrored there (x -> -x), then
+    placed by the pose."""
+    pose = np.asarray(pose, float)
+    if side == "left":
+        in_hand = primitive_transforms(shape, model, np.r_[0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, pose[7:]])
+        return world_from_hand(pose) @ np.diag([-1.0, 1.0, 1.0, 1.0]) @ in_hand
+    jf, C = tables(shape)
+    M = [world_from_hand(pose)]
     for j in range(1, 16):
         a = model.joint_abduction_param[j]
         fl = model.joint_flexion_param[j]
