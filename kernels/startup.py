@@ -31,6 +31,7 @@ CHANGES = (
     ("views 4 -> 2", dict(views=2)),
     ("views 4 -> 8", dict(views=8)),
     ("hand dimensions (scale 1.15, finger lengths)", dict(hand=dict(scale=1.15, finger_lengths=(1.1, 0.9, 1.0, 1.05, 0.95)))),
+    ("a left hand", dict(hand=dict(side="left"))),
 )
 
 
