@@ -426,15 +426,13 @@ def reduce_colour_bin(model: ti.template(), obs: ti.template(), r: ti.template()
     y0, x0 = by * BIN, bx * BIN
     tile = pixel(V, H, W, p, v, 0, 0)
     for i in range(y0, ti.min(y0 + BIN, H)):
-        # The row unrolled (a bin's 8 columns, the last bin's guarded): 4.54-4.86 -> 4.30-4.33 ms
-        # at 128 x 4 x 64 (kernel profiler, fastest of 30, alternating); unrolling the rows too
-        # was slower (5.6-5.8).
-        for jj in ti.static(range(BIN)):
-            j = x0 + jj
+        # Not unrolled: the row's 8 columns as straight-line code made the reduction 5 % faster
+        # (4.54-4.86 -> 4.30-4.33 ms at 128 x 4 x 64) but doubled the first start's compile
+        # (tracker + first frame with an empty offline cache 15.7 -> 31.5 s; docs/design.md
+        # section 7).
+        for j in range(x0, ti.min(x0 + BIN, W)):
             q = tile + i * W + j
-            k = -1
-            if j < W:
-                k = r.prim_id[q]
+            k = r.prim_id[q]
             if k >= 0:
                 o = (v * H + i) * W + j
                 x_xor = 1.0 - 2.0 * obs.skin[o]
