@@ -313,8 +313,8 @@ def blob_ends(points: np.ndarray, inward_mm: float, tail: float = 0.02) -> list:
 
 
 def blob_points(cam: Camera, depth: np.ndarray, mask: np.ndarray, band, max_points: int = 20000) -> np.ndarray:
-    """World points (N, 3), mm, of the pixels of ``mask`` whose measured depth lies in ``band``
-    (lo, hi), back-projected through ``cam`` (an ideal camera: no distortion); at most about
+    """World points (N, 3), mm, of the pixels of ``mask`` whose measured depth lies strictly
+    inside ``band`` (lo, hi) (lo >= 0: never an unmeasured pixel), back-projected through ``cam`` (an ideal camera: no distortion); at most about
     ``max_points`` of them, evenly strided."""
     vs, us = np.nonzero(mask & (depth > band[0]) & (depth < band[1]))
     step = max(1, len(us) // max_points)
