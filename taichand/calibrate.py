@@ -348,7 +348,7 @@ class Calibrator:
         self.rig, self.settings, self.start, self.side = rig, settings, shape, side
         tracker_settings = replace(tracker_settings, hold_tolerance=-1.0,
                                    tile=tracker_settings.tile if settings.tile is None else int(settings.tile))
-        self.tracker = Tracker(HandModel(shape=shape, side=side), rig, tracker_settings)
+        self.tracker = Tracker(self._model(shape), rig, tracker_settings)
         gens = settings.generations * (1 if settings.search == "groups" else 1 + len(FINGERS))
         self.search = ShapeSearch(self.tracker.model, len(rig), tracker_settings.tile, settings.particles,
                                   tracker_settings, gens, settings.candidates, settings.pso)
@@ -356,6 +356,10 @@ class Calibrator:
         #: The thumb sweep's half-width in use (mm; settings.thumb_sweep_mm, or the rig's default).
         self.thumb_sweep_mm = (default_thumb_sweep(len(rig)) if settings.thumb_sweep_mm is None
                                else float(settings.thumb_sweep_mm))
+
+    def _model(self, shape: HandShape) -> HandModel:
+        """The hand model of ``shape`` on this calibration's side."""
+        return HandModel(shape=shape, side=self.side)
 
     def group_step(self, shape: HandShape, poses: np.ndarray, group: str, seed: int):
         """The shape step for one group ("palm", a finger, or "all": every free parameter with
@@ -378,7 +382,7 @@ class Calibrator:
         pose in ``poses``, and its tiles copied to ``self.search`` (frame i = ``observations[i]``).
         Returns (the poses, their summed E)."""
         tr = self.tracker
-        tr.set_model(HandModel(shape=shape, side=self.side))
+        tr.set_model(self._model(shape))
         poses, e = np.array(poses, np.float64), 0.0
         for i, obs in enumerate(observations):
             tr.reset(poses[i])
@@ -465,7 +469,7 @@ class Calibrator:
         every ``settings.every``-th frame the tracker did not lose, its tiles copied to
         ``self.search``. Returns (frames (N,) their indices in the clip, poses (N, 27))."""
         tr = self.tracker
-        tr.set_model(HandModel(shape=self.start, side=self.side))
+        tr.set_model(self._model(self.start))
         tr.reset(init_pose)
         self.search.frames.clear()
         frames, poses = [], []
@@ -621,7 +625,7 @@ class OnlineRefiner:
         changed = shape != self.shape
         if changed:
             self.shape = shape
-            self.tracker.set_model(HandModel(shape=shape, side=self.tracker.model.side))
+            self.tracker.set_model(self.calibrator._model(shape))
             self.changes += 1
         self.seconds += time.perf_counter() - t0
         return shape if changed else None

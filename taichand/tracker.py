@@ -314,8 +314,9 @@ def blob_ends(points: np.ndarray, inward_mm: float, tail: float = 0.02) -> list:
 
 def blob_points(cam: Camera, depth: np.ndarray, mask: np.ndarray, band, max_points: int = 20000) -> np.ndarray:
     """World points (N, 3), mm, of the pixels of ``mask`` whose measured depth lies strictly
-    inside ``band`` (lo, hi) (lo >= 0: never an unmeasured pixel), back-projected through ``cam`` (an ideal camera: no distortion); at most about
-    ``max_points`` of them, evenly strided."""
+    inside ``band`` (lo, hi) (lo >= 0: never an unmeasured pixel), back-projected through
+    ``cam`` (an ideal camera: no distortion); at most about ``max_points`` of them, evenly
+    strided."""
     vs, us = np.nonzero(mask & (depth > band[0]) & (depth < band[1]))
     step = max(1, len(us) // max_points)
     us, vs = us[::step], vs[::step]
@@ -682,8 +683,8 @@ class Tracker:
         if len(cams) >= 2:
             position = triangulate(cams, cents)
         elif located:  # one view with depth: the blob's centre at its median measured depth
-            position, v = located[0]
-            cam, z_map, mask = self.ideal[v], observations[v].depth, blob_masks[v]
+            position, dv = located[0]  # the depth view's index
+            cam, z_map, mask = self.ideal[dv], observations[dv].depth, blob_masks[dv]
             # ... and half a hand length inside each end of the blob's surface: with the forearm
             # in the blob the hand lies at one end, so the restarts start at the centre and at
             # each end in turn, each with the depth band around its own start (an arm that points
@@ -706,7 +707,7 @@ class Tracker:
             for c in range(1, min(len(centres), s.init_restarts)):  # the starts a restart uses
                 z_c = float((cam.R @ centres[c] + cam.t)[2])
                 bands_c = list(bands)
-                bands_c[v] = (z_c - s.depth.init_band_mm, z_c + s.depth.init_band_mm)
+                bands_c[dv] = (z_c - s.depth.init_band_mm, z_c + s.depth.init_band_mm)
                 maps_at[c] = (self._skin_maps(observations, shape, bands_c), edges, depth, with_depth)
         if self._wide is None:
             self._wide = _Engine(self.model, self.ideal, s.init_particles, s.tile, s, s.init_generations)

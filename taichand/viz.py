@@ -277,12 +277,12 @@ class RerunLogger:
         T = self.model.primitive_transforms(pose)
         verts, tris, cols = [], [], []
         off = 0
+        flip = self.model.mirror < 0  # a left hand's frames mirror: reversed triangles keep faces outward
         for k, kind in enumerate(self.model.primitive_kind):
             uv, uf = self._meshes[1] if kind == CYLINDER else self._meshes[0]
             h = uv @ T[k].T
             verts.append(h[:, :3] / h[:, 3:])
-            # A left hand's transforms mirror (det < 0): reversed triangles keep the faces outward.
-            tris.append((uf if np.linalg.det(T[k][:3, :3]) > 0 else uf[:, ::-1]) + off)
+            tris.append((uf[:, ::-1] if flip else uf) + off)
             off += len(uv)
             name = self.model.primitive_names[k]
             col = (200, 150, 120) if name.startswith("palm") else ((230, 120, 90) if kind == CYLINDER else (240, 190, 150))
