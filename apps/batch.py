@@ -63,9 +63,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--frames", type=int, default=None, help="track at most this many multiframes per sequence")
     t.add_argument("--depth-view-edges", type=float, default=None, metavar="W",
                    help="weight of Eq. 4's edge term in depth views (default: ObjectiveSettings')")
-    t.add_argument("--segment", choices=("skin", "depth"), default="skin",
-                   help="what depth views find the hand in: skin colour within the depth band (default) or the depth "
-                   "alone (as apps.track --segment)")
+    t.add_argument("--segment", choices=("auto", "skin", "depth"), default="auto",
+                   help="what depth views find the hand in: skin colour within the depth band, the depth alone, or "
+                   "'auto' (default): skin unless the skin map misses the hand (as apps.track --segment)")
     t.add_argument("--side", choices=("right", "left"), default="right",
                    help="the hand tracked (default right; a manifest's 'side' sets it per sequence)")
     t.add_argument("--log", choices=("full", "scalars", "none"), default="full",

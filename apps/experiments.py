@@ -124,7 +124,7 @@ class ObservationCache:
 
 def run_sequence(cache, model, views: int, particles: int, generations: int, noise: float = 0.0, tile: int = 64,
                  seed: int = 0, label: str = "", depth=None, objective=None, init: str = "true",
-                 tracker: dict | None = None, segment: str = "skin") -> dict:
+                 tracker: dict | None = None, segment: str = "auto") -> dict:
     from tqdm import tqdm
 
     from taichand.batch import report_progress
@@ -137,8 +137,7 @@ def run_sequence(cache, model, views: int, particles: int, generations: int, noi
     rig = cache.rig8.subset(idx)
     extra = {} if objective is None else {"objective": objective}
     extra.update(tracker or {})
-    if segment != "skin":
-        extra["depth"] = DepthSettings(segment=segment)
+    extra["depth"] = DepthSettings(segment=segment)
     tr = Tracker(model, rig, TrackerSettings(particles=particles, generations=generations, tile=tile, seed=seed, **extra),
                  init_pose=cache.seq.poses[0] if init == "true" else None)
     est, scores, statuses = [], [], []
@@ -160,7 +159,7 @@ def run_sequence(cache, model, views: int, particles: int, generations: int, noi
             "depth_view_edges": float(tr.settings.objective.depth_view_edges), "init": init,
             "hold_tolerance": float(tr.settings.hold_tolerance),
             "overrides": ";".join([f"{k}={v:g}" for k, v in sorted((tracker or {}).items())]
-                                  + ([f"segment={segment}"] if segment != "skin" else [])),
+                                  + ([f"segment={segment}"] if segment != "auto" else [])),
             "lost_frames": int(sum(st in ("lost",) for st in statuses))}
 
 
@@ -189,12 +188,14 @@ def cell_cache(kind: str, frames: int):
 
 def cell_spec(frames: int, views, particles: int, generations: int, noise: float = 0.0, tile: int = 64, seed: int = 0,
               depth=None, depth_view_edges: float | None = None, init: str = "true", cache: str = "ring",
-              label: str = "", tracker: dict | None = None, segment: str = "skin") -> dict:
+              label: str = "", tracker: dict | None = None, segment: str = "auto") -> dict:
     """One cell's task spec: plain data only (it travels to a Ray worker and into runs/*.json).
     depth: None or a DepthSensor (stored as its fields); depth_view_edges: None = the default
     objective, else ObjectiveSettings(depth_view_edges=...); tracker: TrackerSettings fields to
     override (plain numbers; stored only when given, so older runs/*.json still match); segment:
-    DepthSettings.segment (stored only when not "skin", likewise)."""
+    DepthSettings.segment (stored only when not "auto", the default, likewise: runs saved when
+    "skin" was the default match it, as on this synthetic skin-coloured hand "auto" segments by
+    skin in every run, tests/test_depth.py)."""
     import dataclasses
 
     return {"cache": cache, "frames": int(frames), "views": list(views) if not isinstance(views, int) else int(views),
@@ -202,7 +203,7 @@ def cell_spec(frames: int, views, particles: int, generations: int, noise: float
             "seed": int(seed), "depth": None if depth is None else dataclasses.asdict(depth),
             "depth_view_edges": None if depth_view_edges is None else float(depth_view_edges), "init": str(init),
             "label": str(label), **({"tracker": dict(tracker)} if tracker else {}),
-            **({"segment": str(segment)} if segment != "skin" else {})}
+            **({"segment": str(segment)} if segment != "auto" else {})}
 
 
 def run_cell(spec: dict) -> dict:
@@ -222,7 +223,7 @@ def run_cell(spec: dict) -> dict:
     return run_sequence(cache, model, views, spec["particles"], spec["generations"], spec.get("noise", 0.0),
                         tile=spec.get("tile", 64), seed=spec.get("seed", 0), label=spec.get("label", ""), depth=depth,
                         objective=objective, init=spec.get("init", "true"), tracker=spec.get("tracker"),
-                        segment=spec.get("segment", "skin"))
+                        segment=spec.get("segment", "auto"))
 
 
 def plot(rows, study, x, series, path):
@@ -273,7 +274,7 @@ def cell_name(study: str, spec: dict, depth_name: str | None = None) -> str:
         parts.append(spec["init"])
     for k, v in sorted(spec.get("tracker", {}).items()):
         parts.append(f"{k}{v:g}")
-    if spec.get("segment", "skin") != "skin":
+    if spec.get("segment", "auto") != "auto":
         parts.append(f"seg{spec['segment']}")
     return "-".join(parts + [f"s{spec['seed']}"])
 
@@ -411,9 +412,10 @@ def main(argv=None) -> int:
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="NAME=VALUE",
                    help="every run: a numeric TrackerSettings field (repeatable), e.g. --set jump_particles=6; "
                         "stored in each cell's spec, name and results.csv")
-    p.add_argument("--segment", choices=("skin", "depth"), default="skin",
+    p.add_argument("--segment", choices=("auto", "skin", "depth"), default="auto",
                    help="every run: what depth views find the hand in (DepthSettings.segment): skin colour within "
-                        "the depth band (default) or the depth alone; stored in each cell's spec and name")
+                        "the depth band, the depth alone, or 'auto' (default: skin unless the skin map misses the "
+                        "hand); stored in each cell's spec and name when not auto")
     p.add_argument("--budget-views", type=int, nargs="+", default=[2, 8], choices=range(1, 9), metavar="V",
                    help="budget study: the view counts of its particles x generations grids (default 2 8, the paper's)")
     p.add_argument("--view-counts", type=int, nargs="+", default=None, choices=range(1, 9), metavar="V",

@@ -18,6 +18,7 @@ Examples:
   python -m apps.synth out/kinect --rig kinect --depth --hand random --seed 2
   python -m apps.synth out/ego --rig kinect --camera 650 270 25 --depth --forearm   # from the elbow's side
   python -m apps.synth out/arm --views 4 --forearm --rgb-only   # with an arm, skin detected from RGB
+  python -m apps.synth out/dark --rig kinect --depth --rgb-only --skin-tone monk9   # a darker hand
 """
 from __future__ import annotations
 
@@ -63,6 +64,10 @@ def build_parser():
     p.add_argument("--hand", default=None, metavar="FILE|random",
                    help="the hand's shape: a hand.json, or 'random' (drawn with --seed within the ranges of "
                         "taichand.shape.HandShape.random); written to hand_true.json (default: the average hand)")
+    p.add_argument("--skin-tone", default="default", metavar="NAME|R,G,B",
+                   help="the hand's colour in the RGB frames: default, monk1 (lightest) .. monk10 (darkest) of the "
+                        "Monk Skin Tone Scale, grey (an untextured or gloved hand), or R,G,B; with --rgb-only the "
+                        "tracker must find it by colour (taichand.synth.SKIN_TONES)")
     p.add_argument("--left-hand", action="store_true",
                    help="render a left hand (the model mirrored; track it with apps.track --left-hand)")
     p.add_argument("--forearm", action="store_true",
@@ -110,7 +115,8 @@ def main(argv=None) -> int:
     from taichand.io import DatasetError, DatasetWriter
     from taichand.shape import HandShape
     from taichand.camera import CameraRig
-    from taichand.synth import DepthSensor, Forearm, SyntheticSequence, backgrounds, default_rig, kinect_rig, stereo_pair_rig
+    from taichand.synth import (DepthSensor, Forearm, SyntheticSequence, backgrounds, default_rig, kinect_rig, skin_colour,
+                                stereo_pair_rig)
 
     try:
         if args.rig == "ring":
@@ -135,6 +141,7 @@ def main(argv=None) -> int:
             shape = HandShape.random(np.random.default_rng([args.seed, 15]))
         else:
             shape = HandShape.load(args.hand)
+        colour = skin_colour(args.skin_tone)
         forearm = None
         if args.forearm:
             flex, dev = args.forearm_bend or (0.0, 0.0)
@@ -153,7 +160,7 @@ def main(argv=None) -> int:
     bgs = backgrounds(rig, seed=args.seed)
     for n in tqdm(range(args.frames), unit="frame", disable=args.no_progress, desc="synthesizing"):
         f = seq.frame(n)
-        rgb = seq.scene.rgb(seq.poses[n], bgs)
+        rgb = seq.scene.rgb(seq.poses[n], bgs, colour)
         depths = [None if o.depth is None else o.depth.astype(np.uint16) for o in f.observations] if sensor else None
         if args.rgb_only:
             writer.write(n, images=rgb, depths=depths)

@@ -113,10 +113,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--band-margin", type=float, default=None, metavar="MM",
                    help="while tracking, a depth view's hand is what lies within the estimated hand's depth range "
                    "grown by this (default: DepthSettings': 60 mm by skin, 20 by depth alone)")
-    p.add_argument("--segment", choices=("skin", "depth"), default=None,
-                   help="what depth views find the hand in: 'skin' (default): skin colour (or --mask files) within "
-                   "the depth band; 'depth': the depth alone, no colour (gloves, lighting the skin model misses); "
-                   "the hand must then be the nearest thing in view when it is found")
+    p.add_argument("--segment", choices=("auto", "skin", "depth"), default=None,
+                   help="what depth views find the hand in: 'skin': skin colour (or --mask files) within the depth "
+                   "band; 'depth': the depth alone, no colour (gloves, skin tones or lighting the skin model misses); "
+                   "the hand must then be the nearest thing in view when it is found; 'auto' (default): skin, unless "
+                   "at the first frame or a re-initialization the skin map misses the hand-sized nearest surface "
+                   "(docs/design.md section 9)"),
     p.add_argument("--image-size", type=int, nargs=2, default=(320, 240), metavar=("W", "H"), help="synthetic image size")
     p.add_argument("--realtime", action="store_true", help="pace to the source frame rate; frames that arrive while "
                    "the tracker is busy are dropped (and counted)")
@@ -375,6 +377,7 @@ def run(args) -> int:
         refiner = OnlineRefiner(tracker, refine)
     fps_src = args.fps or src_fps or 30.0
     dropped, errors, done, first, no_skin = 0, [], 0, None, 0
+    by_depth = tracker.by_depth
     t_run = time.perf_counter()
     bar = tqdm(total=n_frames, unit="frame", disable=args.no_progress, dynamic_ncols=True, desc=f"tracking [{arch}]")
     writer = PoseWriter(out)
@@ -406,6 +409,11 @@ def run(args) -> int:
                 recorder.set_model(model)
                 model.shape.save(hand_out)  # the latest, should the run fail
             dt = time.perf_counter() - t0
+            if tracker.by_depth and not by_depth and tracker.settings.depth.segment == "auto":
+                tqdm.write(f"note: frame {n}: the skin map misses the hand that the depth camera sees (a glove, a "
+                           "skin tone or lighting the skin model misses): segmenting by depth alone "
+                           "(--segment skin keeps skin)", file=sys.stderr)
+            by_depth = tracker.by_depth
             no_skin = no_skin + 1 if skinless(tracker) else 0
             if no_skin == NO_SKIN_HINT_FRAMES:
                 tqdm.write(f"note: {no_skin} multiframes in a row without skin in any view while a depth camera "
@@ -454,7 +462,7 @@ def skinless(tracker) -> bool:
     """Whether the tracker's last multiframe had a depth view, no skin in any view, and skin as
     its depth views' segmentation (where --segment depth could have found the hand)."""
     obs = tracker.last_observations or []
-    return (tracker.settings.depth.segment == "skin" and any(o.depth is not None for o in obs)
+    return (not tracker.by_depth and any(o.depth is not None for o in obs)
             and not any(o.skin.any() for o in obs))
 
 

@@ -537,8 +537,8 @@ class SequenceSettings:
     objective's default). log: the recording: "full" (images every log_every frames, tiles,
     hand, metrics: what apps.track logs), "scalars" (E, error, fps, timings, status only) or
     "none" (no recording.rrd). hand: a hand.json to track with (None = the average hand; see
-    :mod:`taichand.shape`). segment: what depth views find the hand in, "skin" or "depth"
-    (:class:`taichand.cues.DepthSettings`). side: the hand tracked, "right" or "left"
+    :mod:`taichand.shape`). segment: what depth views find the hand in, "auto", "skin" or
+    "depth" (:class:`taichand.cues.DepthSettings`). side: the hand tracked, "right" or "left"
     (:class:`taichand.hand.HandModel`)."""
 
     particles: int = 32
@@ -551,7 +551,7 @@ class SequenceSettings:
     log: str = "full"
     log_every: int = 1
     hand: str | None = None
-    segment: str = "skin"
+    segment: str = "auto"
     side: str = "right"
 
     def __post_init__(self):
@@ -592,7 +592,7 @@ class SequenceSettings:
         s = TrackerSettings(particles=self.particles, generations=self.generations, tile=tile, seed=self.seed)
         if self.depth_view_edges is not None:
             s = dataclasses.replace(s, objective=dataclasses.replace(s.objective, depth_view_edges=float(self.depth_view_edges)))
-        if self.segment != "skin":
+        if self.segment != s.depth.segment:
             s = dataclasses.replace(s, depth=dataclasses.replace(s.depth, segment=self.segment))
         return s
 

@@ -154,7 +154,14 @@ def observe(camera: Camera, rgb: np.ndarray | None = None, mask: np.ndarray | No
 #: DepthSettings.forearm_cut's choices.
 FOREARM_CUTS = ("hypothesis", "estimate", "off")
 #: DepthSettings.segment's choices.
-SEGMENTS = ("skin", "depth")
+SEGMENTS = ("auto", "skin", "depth")
+#: segment = "auto" segments by depth alone when skin covers less than this share of the nearest
+#: surface's blob ...
+AUTO_SKIN_SHARE = 0.6
+#: ... and that blob's area (mm^2 at its median depth) lies within these multiples of the hand
+#: model's outline (its length x palm width), so that a wall or a table filling the view, or a
+#: speck, is not taken for a hand that shows no skin (the forearm in view about doubles it).
+AUTO_HAND_AREA = (0.1, 6.0)
 #: Each segmentation's default band margin, mm (measured: docs/design.md section 9).
 BAND_MARGINS = {"skin": 60.0, "depth": 20.0}
 #: Each cut's default margin, mm (measured: docs/design.md section 9).
@@ -186,13 +193,18 @@ class DepthSettings:
     dropouts, :func:`hand_mask`'s ``close_holes``), and at (re)initialization the blob is the
     nearest surface (:func:`nearest_surface`, within ``init_band_mm`` of the nearest measured
     depth). For hands in gloves, lighting or cameras the skin model misses, renderers whose hand
-    is not skin-coloured; it needs the hand to be the nearest thing in view when it is found."""
+    is not skin-coloured; it needs the hand to be the nearest thing in view when it is found.
+    "auto" (the default): "skin", unless at the first frame or a (re)initialization the skin
+    map misses the hand in every depth view that sees something hand-sized
+    (:func:`skin_misses_hand`: skin covers less than :data:`AUTO_SKIN_SHARE` of the nearest
+    surface's blob, whose area lies within :data:`AUTO_HAND_AREA` x the model's outline); then
+    "depth" until the next (re)initialization decides again (docs/design.md section 9)."""
 
     band_margin_mm: float | None = None
     init_band_mm: float = 150.0
     forearm_cut: str = "hypothesis"
     forearm_margin_mm: float | None = None
-    segment: str = "skin"
+    segment: str = "auto"
 
     def __post_init__(self):
         if self.forearm_cut not in FOREARM_CUTS:
@@ -209,9 +221,14 @@ class DepthSettings:
 
     @property
     def band_mm(self) -> float:
-        """The band margin in force: ``band_margin_mm``, or the segmentation's default."""
+        """The band margin in force: ``band_margin_mm``, or the segmentation's default ("auto"
+        while it segments by skin; :meth:`band_for` once it has decided)."""
+        return self.band_for(self.segment == "depth")
+
+    def band_for(self, by_depth: bool) -> float:
+        """The band margin when the hand is segmented by depth alone (``by_depth``) or by skin."""
         m = self.band_margin_mm
-        return BAND_MARGINS[self.segment] if m is None else float(m)
+        return BAND_MARGINS["depth" if by_depth else "skin"] if m is None else float(m)
 
     @property
     def margin_mm(self) -> float:
@@ -285,6 +302,31 @@ def nearest_surface(depth: np.ndarray, band_mm: float, min_pixels: int = 30) -> 
         return np.zeros(z.shape, np.uint8)
     near = float(np.partition(z[valid], k - 1)[k - 1])
     return (valid & (z <= near + float(band_mm))).astype(np.uint8)
+
+
+def skin_misses_hand(skin: np.ndarray, depth: np.ndarray, camera: Camera, hand_area_mm2: float, band_mm: float,
+                     min_pixels: int = 30) -> bool | None:
+    """Whether a depth view's skin map misses a hand that its depth shows (DepthSettings.segment
+    = "auto"): the largest 8-connected blob of the nearest surface (:func:`nearest_surface`
+    within ``band_mm``) has the area of a hand (:data:`AUTO_HAND_AREA` x ``hand_area_mm2``, its
+    pixels' area at the blob's median depth through ``camera``'s focal lengths) and skin covers
+    less than :data:`AUTO_SKIN_SHARE` of it. None when no blob of a hand's area is there to tell
+    (nothing near, a wall filling the view, a speck)."""
+    near = nearest_surface(depth, band_mm, min_pixels)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(near, connectivity=8)
+    if n <= 1:
+        return None
+    k = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+    blob = labels == k
+    count = int(stats[k, cv2.CC_STAT_AREA])
+    if count < min_pixels:
+        return None
+    z = float(np.median(np.asarray(depth)[blob]))
+    area = count * z * z / (float(camera.K[0, 0]) * float(camera.K[1, 1]))
+    lo, hi = AUTO_HAND_AREA
+    if not lo * hand_area_mm2 <= area <= hi * hand_area_mm2:
+        return None
+    return float(np.count_nonzero(np.asarray(skin)[blob])) < AUTO_SKIN_SHARE * count
 
 
 def depth_of_blob(depth: np.ndarray, blob: np.ndarray) -> float | None:

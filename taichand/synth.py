@@ -23,6 +23,29 @@ VIEW_ORDER_8 = (0, 5, 2, 7, 4, 1, 6, 3)
 #: Skin colour for synthetic RGB frames (RGB), inside the default YCrCb skin box when shaded.
 SKIN_RGB = np.array([222.0, 170.0, 138.0])
 
+#: Other hand colours for synthetic RGB frames (:func:`skin_colour`): the ten swatches of the Monk
+#: Skin Tone Scale (E. Monk, 2019; published by Google as skintone.google, "monk1" lightest to
+#: "monk10" darkest), and a grey hand (a renderer's untextured "clay" material, or a glove).
+SKIN_TONES = {"default": "deaa8a", "monk1": "f6ede4", "monk2": "f3e7db", "monk3": "f7ead0", "monk4": "eadaba",
+              "monk5": "d7bd96", "monk6": "a07e56", "monk7": "825c43", "monk8": "604134", "monk9": "3a312a",
+              "monk10": "292420", "grey": "a0a0a0"}
+
+
+def skin_colour(name: str) -> np.ndarray:
+    """(3,) float RGB 0-255 of a hand colour: a name of :data:`SKIN_TONES`, or "R,G,B" (0-255 each)."""
+    if name in SKIN_TONES:
+        h = SKIN_TONES[name]
+        return np.array([int(h[k:k + 2], 16) for k in (0, 2, 4)], np.float64)
+    parts = name.split(",")
+    try:
+        rgb = np.array([float(x) for x in parts], np.float64)
+    except ValueError:
+        rgb = None
+    if rgb is None or rgb.shape != (3,) or not np.all((rgb >= 0) & (rgb <= 255)):
+        raise ValueError(f"hand colour must be one of {', '.join(SKIN_TONES)} or R,G,B with each in 0..255, "
+                         f"got {name!r}")
+    return rgb
+
 
 def view_subset(n_views: int, total: int = 8) -> list[int]:
     """Indices of ``n_views`` cameras of a ``total``-camera ring, chosen as complementary as possible."""
@@ -94,15 +117,17 @@ class SceneRenderer:
         return [Observation(buf.silhouette[0, v].astype(np.uint8), edges[v], distance_transform(edges[v]))
                 for v in range(len(self.rig))]
 
-    def rgb(self, pose, background: Sequence[np.ndarray] | None = None) -> list[np.ndarray]:
-        """Shaded skin-coloured hand over ``background`` images (default: :func:`backgrounds`)."""
+    def rgb(self, pose, background: Sequence[np.ndarray] | None = None, colour=SKIN_RGB) -> list[np.ndarray]:
+        """Shaded hand of ``colour`` ((3,) RGB 0-255; :data:`SKIN_TONES` has others) over
+        ``background`` images (default: :func:`backgrounds`)."""
+        colour = np.asarray(colour, np.float64)
         buf = self.render(pose)
         bgs = background if background is not None else backgrounds(self.rig)
         out = []
         for v, cam in enumerate(self.rig):
             n_cam = buf.normal[0, v] @ cam.R.T  # world -> camera
             shade = np.clip(0.35 + 0.65 * np.clip(-n_cam[..., 2], 0, 1), 0, 1)[..., None]
-            img = np.where(buf.silhouette[0, v][..., None], SKIN_RGB * shade, bgs[v])
+            img = np.where(buf.silhouette[0, v][..., None], colour * shade, bgs[v])
             out.append(np.clip(img, 0, 255).astype(np.uint8))
         return out
 

@@ -19,7 +19,8 @@ from . import pose as P
 from .camera import Camera, CameraRig
 from .buffers import V_SKIN
 from .cues import (DepthSettings, EdgeSettings, Observation, SkinSettings, Tiles, Undistorter, box_from_mask, depth_of_blob,
-                   crop_rect, hand_mask, measured_pixels, nearest_surface, observe, roi_boxes, tile_boxes)
+                   crop_rect, hand_mask, measured_pixels, nearest_surface, observe, roi_boxes, skin_misses_hand,
+                   tile_boxes)
 from .hand import HandModel
 from .objective import Objective, ObjectiveSettings
 from .pso import PSOSettings, Swarm
@@ -347,7 +348,10 @@ class Tracker:
 
     def __init__(self, model: HandModel, rig: CameraRig, settings: TrackerSettings = TrackerSettings(), init_pose=None):
         self.model, self.rig, self.settings = model, rig, settings
+        # DepthSettings.segment: "depth" always, "auto" decides at the first frame and at every
+        # (re)initialization (_decide_segment)
         self._by_depth = settings.depth.segment == "depth"
+        self._auto_segment = settings.depth.segment == "auto"
         # Observations are undistorted onto each camera's ideal pinhole, so ROI maths uses those.
         self.ideal = [Camera(c.name, c.width, c.height, c.K, c.R, c.t) for c in rig]
         self._undistort = {c.name: Undistorter(c) for c in rig if c.has_distortion}
@@ -375,6 +379,28 @@ class Tracker:
         self._keypoints = None if pose is None else self.model.keypoints(self.pose[None])[0]
         self._good_scores: list[float] = []  # E per seeing view of the last good frames
         self._bad = 0
+        self._segment_open = self._auto_segment  # segment = "auto": decide on the next frame
+
+    @property
+    def by_depth(self) -> bool:
+        """Whether depth views find the hand by depth alone now (DepthSettings.segment "depth", or
+        "auto" once it found that the skin map misses the hand)."""
+        return self._by_depth
+
+    def _decide_segment(self, observations) -> None:
+        """DepthSettings.segment = "auto": by depth alone when every depth view that shows
+        something of a hand's area (:func:`taichand.cues.skin_misses_hand`) finds the skin map
+        missing it; with no such view the choice stays as it was."""
+        s = self.settings
+        kp = self.model.keypoints(P.rest_pose())
+        # the model's outline: wrist to middle fingertip x index to little finger base (+ a finger)
+        area = float(np.linalg.norm(kp[12] - kp[0])) * (float(np.linalg.norm(kp[5] - kp[17])) + 20.0)
+        votes = [skin_misses_hand(o.skin, o.depth, cam, area, s.depth.init_band_mm, s.min_blob_pixels)
+                 for o, cam in zip(observations, self.ideal) if o.depth is not None]
+        votes = [v for v in votes if v is not None]
+        if votes:
+            self._by_depth = all(votes)
+        self._segment_open = False
 
     def set_model(self, model: HandModel) -> None:
         """Track on with another hand model (a calibrated shape, say): the tables are uploaded,
@@ -429,7 +455,9 @@ class Tracker:
                 if np.shape(m) != (c.height, c.width):
                     raise ValueError(f"camera {c.name!r}: observation {name} map has shape {np.shape(m)}, "
                                      f"calibration says {c.width}x{c.height} (expected ({c.height}, {c.width}))")
-        if self._by_depth:  # DepthSettings.segment = "depth": a depth view's skin is its measured pixels
+        if self._auto_segment and (self._segment_open or self.pose is None or self._bad >= self.settings.lost_frames):
+            self._decide_segment(observations)
+        if self._by_depth:  # segmented by depth alone: a depth view's skin is its measured pixels
             observations = [o if o.depth is None else o._replace(skin=measured_pixels(o.depth)) for o in observations]
         self.last_observations = list(observations)
         t_start = time.perf_counter()
@@ -576,7 +604,7 @@ class Tracker:
     def _tracking_bands(self, points):
         """Per view the depth band (z_min, z_max) mm of the hand mask from the model's surface
         points (the pose and its prediction); views without depth ignore theirs."""
-        m = self.settings.depth.band_mm
+        m = self.settings.depth.band_for(self._by_depth)
         p = np.asarray(points).reshape(-1, 3)
         out = []
         for c in self.ideal:

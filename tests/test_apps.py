@@ -252,19 +252,22 @@ def test_synth_depth_and_tracking_a_mixed_rig(depth_dataset, tmp_path):
 def test_segment_by_depth_tracks_a_depth_camera_whose_colour_shows_no_skin(cpu, tmp_path_factory, tmp_path, capsys,
                                                                           monkeypatch):
     """One RGB-D camera whose colour frames are grey (no skin anywhere), from the dataset's first
-    pose: by skin (the default) every frame is lost, and apps.track suggests --segment depth
-    (after NO_SKIN_HINT_FRAMES such frames, 2 here); ``--segment depth`` tracks them."""
+    pose: by skin every frame is lost, and apps.track suggests --segment depth (after
+    NO_SKIN_HINT_FRAMES such frames, 2 here); ``--segment depth`` tracks them, and so does the
+    default, ``auto``, saying that it segments by depth alone."""
     monkeypatch.setattr(track_app, "NO_SKIN_HINT_FRAMES", 2)
     d = synth_dataset(tmp_path_factory, "rgbd1", "--views", "1", "--depth", "--rgb-only", frames=3)
     (cam,) = [c for c in d.iterdir() if c.is_dir()]
     for f in (cam / "rgb").glob("*.png"):
         cv2.imwrite(str(f), np.full((72, 96, 3), 128, np.uint8))
-    for segment, expected in (("skin", {"lost"}), ("depth", {"tracking"})):
+    for segment, expected in (("skin", {"lost"}), ("depth", {"tracking"}), (None, {"tracking"})):
         poses = tmp_path / f"{segment}.jsonl"
-        argv = [str(d), "--save", str(tmp_path / f"{segment}.rrd"), "--out", str(poses), "--segment", segment]
-        assert track_app.main(argv + TRACK) == 0
+        argv = [str(d), "--save", str(tmp_path / f"{segment}.rrd"), "--out", str(poses)]
+        assert track_app.main(argv + (["--segment", segment] if segment else []) + TRACK) == 0
         assert {json.loads(l)["status"] for l in poses.read_text().splitlines()} == expected, segment
-        assert ("try --segment depth" in capsys.readouterr().err) == (segment == "skin")
+        err = capsys.readouterr().err
+        assert ("try --segment depth" in err) == (segment == "skin")
+        assert ("segmenting by depth alone" in err) == (segment is None), err
 
 
 @pytest.mark.parametrize("case, match", [
@@ -365,12 +368,36 @@ def test_track_forearm_cut_choices_are_the_settings():
     (["--forearm-bend", "20", "0"], "--forearm-bend needs --forearm"),
     (["--forearm", "--forearm-bend", "95", "0"], "Forearm.flexion_deg must be a finite angle within +-80"),
     (["--hand", "missing_hand.json"], "missing_hand.json: cannot read"),
+    (["--skin-tone", "monk11"], "hand colour must be one of default, monk1"),
+    (["--skin-tone", "200,300,100"], "R,G,B with each in 0..255, got '200,300,100'"),
 ])
 def test_synth_bad_rig_is_one_line_and_nonzero(tmp_path, capsys, args, match):
     assert synth_app.main([str(tmp_path / "out"), "--frames", "1", "--arch", "cpu"] + args) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: ") and match in err[0], err
     assert not (tmp_path / "out").exists(), "a rejected command must not leave a half-made dataset"
+
+
+def test_synth_skin_tone_colours_the_hand_and_nothing_else(tmp_path):
+    """--skin-tone paints the hand (a Monk swatch or R,G,B) over the same background, and the
+    masks stay the silhouette: the darkest swatch's hand pixels are its colour shaded (never
+    brighter than the swatch), the background pixels identical to the default tone's."""
+    from taichand.io import Dataset
+    from taichand.synth import skin_colour
+
+    out = {}
+    for tone in ("default", "monk10", "40,200,90"):
+        d = tmp_path / tone.replace(",", "_")
+        assert synth_app.main([str(d), "--views", "1", "--frames", "1", "--image-size", "96", "72", "--arch", "cpu",
+                               "--no-progress", "--skin-tone", tone]) == 0
+        f = Dataset(d).frame(0)
+        out[tone] = (f.images[0].astype(int), f.masks[0] > 0)
+    (img0, m0), (img10, m10), (img3, m3) = out["default"], out["monk10"], out["40,200,90"]
+    np.testing.assert_array_equal(m0, m10)
+    assert m0.sum() > 100
+    np.testing.assert_array_equal(img0[~m0], img10[~m10])
+    assert (img10[m10] <= skin_colour("monk10") + 0.5).all() and (img0[m0] > img10[m10]).mean() > 0.9
+    assert (img3[m3][:, 1] > img3[m3][:, 0]).all()  # green over red: the R,G,B given
 
 
 def test_left_hand_dataset_is_tracked_with_the_left_model(tmp_path_factory, tmp_path, capsys):

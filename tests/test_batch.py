@@ -146,7 +146,7 @@ def test_manifests(tmp_path, data, capsys):
     # A depth-only segmentation reaches the tracker's settings; a misspelt one is refused.
     (spec,) = batch.plan([batch.DatasetEntry("a", str(data / "a"), {"segment": "depth"})], tmp_path, batch.SequenceSettings())
     assert spec.settings.tracker_settings(1, 1).depth.segment == "depth"
-    assert batch.SequenceSettings().tracker_settings(1, 1).depth.segment == "skin"
+    assert batch.SequenceSettings().tracker_settings(1, 1).depth.segment == "auto"
     with pytest.raises(batch.BatchInputError, match="segment must be one of"):
         batch.plan([batch.DatasetEntry("a", str(data / "a"), {"segment": "colour"})], tmp_path, batch.SequenceSettings())
     # The hand's side per sequence, likewise.

@@ -7,7 +7,8 @@ import pytest
 
 from taichand.buffers import KIND_DEPTH, KIND_RGB, V_HAND_DEPTH, V_KIND
 from taichand.camera import CameraRig
-from taichand.cues import DepthSettings, edge_map, hand_mask, measured_pixels, nearest_surface, roi_box
+from taichand.cues import (AUTO_HAND_AREA, AUTO_SKIN_SHARE, DepthSettings, edge_map, hand_mask, measured_pixels, nearest_surface, roi_box,
+                           skin_misses_hand)
 from taichand.metrics import summarize
 from taichand.objective import Objective, ObjectiveSettings
 from taichand.pso import Swarm
@@ -221,8 +222,35 @@ def test_segmenting_by_depth_alone():
         DepthSettings(segment="colour")
     assert DepthSettings().band_mm == 60.0 and DepthSettings(segment="depth").band_mm == 20.0
     assert DepthSettings(segment="depth", band_margin_mm=35).band_mm == 35.0
+    assert DepthSettings().segment == "auto" and DepthSettings().band_for(True) == 20.0
     with pytest.raises(ValueError, match="band_margin_mm"):
         DepthSettings(band_margin_mm=-1.0)
+
+
+def test_skin_misses_hand_only_where_depth_shows_a_hand_sized_surface():
+    """segment = "auto"'s test (cues.skin_misses_hand): on the nearest surface's largest blob, True
+    when skin covers less than AUTO_SKIN_SHARE of it, False from there up; None (no verdict) when that blob
+    is not of a hand's area: a wall filling the view, a speck, nothing measured. Areas in mm^2
+    at the blob's depth: a 40 x 60 px blob at 600 mm through f = 300 px is 40 * 60 * 4 = 9,600."""
+    from taichand.camera import Camera
+
+    cam = Camera("c", 160, 120, np.array([[300.0, 0, 80], [0, 300.0, 60], [0, 0, 1]]), np.eye(3), np.zeros(3))
+    hand_area = 9600.0
+    depth = np.full((120, 160), 900.0, np.float32)
+    depth[30:90, 60:100] = 600.0
+    skin = np.zeros((120, 160), np.uint8)
+    assert skin_misses_hand(skin, depth, cam, hand_area, 150.0) is True
+    cols = int(np.ceil(AUTO_SKIN_SHARE * 40))  # the blob is 40 columns wide
+    skin[30:90, 60:60 + cols] = 1  # the share's worth of the blob
+    assert skin_misses_hand(skin, depth, cam, hand_area, 150.0) is False
+    skin[30:90, 60 + cols - 1] = 0  # one column less
+    assert skin_misses_hand(skin, depth, cam, hand_area, 150.0) is True
+    lo, hi = AUTO_HAND_AREA
+    assert skin_misses_hand(skin, depth, cam, hand_area / (hi * 1.01), 150.0) is None  # far larger than a hand
+    assert skin_misses_hand(skin, depth, cam, hand_area / (lo * 0.99), 150.0) is None  # a speck for this hand
+    wall = np.full((120, 160), 900.0, np.float32)
+    assert skin_misses_hand(skin, wall, cam, hand_area, 150.0) is None  # 153,600 px at 900 mm: 138x the hand
+    assert skin_misses_hand(skin, np.zeros((120, 160), np.float32), cam, hand_area, 150.0) is None
 
 
 def test_tracking_one_rgbd_view_by_depth_alone(cpu, model, rgbd_clip):
@@ -236,15 +264,23 @@ def test_tracking_one_rgbd_view_by_depth_alone(cpu, model, rgbd_clip):
     seq, frames = rgbd_clip
     blind = [[o._replace(skin=np.zeros_like(o.skin)) for o in f] for f in frames]
     truth = model.reference_points(seq.poses[:12])
-    by_skin = Tracker(model, seq.rig, TrackerSettings(particles=24, generations=12, seed=0), init_pose=seq.poses[0])
+    s = TrackerSettings(particles=24, generations=12, seed=0, depth=DepthSettings(segment="skin"))
+    by_skin = Tracker(model, seq.rig, s, init_pose=seq.poses[0])
     assert all(by_skin.step(o).status == "lost" for o in blind[:3])
-    s = TrackerSettings(particles=24, generations=12, seed=0, depth=DepthSettings(segment="depth"))
+    s = replace(s, depth=DepthSettings(segment="depth"))
     tr = Tracker(model, seq.rig, s, init_pose=seq.poses[0])
     est = [tr.step(o) for o in blind]
     err = summarize(np.array([e.reference_points for e in est]), truth)
     assert all(e.status == "tracking" for e in est)
     assert err.mean_mm < 4.5, err.per_frame_mm
     assert tr.last_observations[0].skin.sum() > 0.5 * tr.last_observations[0].skin.size  # the measured pixels
+    # The default, "auto", finds on the first frame that the skin misses the hand the depth
+    # shows, and from there segments by depth alone: the same run, pose for pose.
+    auto = Tracker(model, seq.rig, replace(s, depth=DepthSettings()), init_pose=seq.poses[0])
+    assert not auto.by_depth
+    for o, e in zip(blind[:4], est):
+        np.testing.assert_array_equal(auto.step(o).pose, e.pose)
+    assert auto.by_depth
     s = replace(s, init_particles=48, init_generations=20, init_restarts=2)
     tr = Tracker(model, seq.rig, s)
     est = [tr.step(o) for o in blind[:4]]
@@ -294,6 +330,12 @@ def test_tracking_one_rgbd_view(cpu, model, rgbd_clip):
     s = summarize(np.array([e.reference_points for e in est]), model.reference_points(seq.poses[:12]))
     assert all(e.status == "tracking" for e in est)
     assert s.mean_mm < 4.5, s.per_frame_mm
+    # The default segmentation ("auto") found the skin-coloured hand by skin: as "skin", pose for pose.
+    assert not tr.by_depth
+    by_skin = Tracker(model, seq.rig, TrackerSettings(particles=24, generations=12, seed=0,
+                                                      depth=DepthSettings(segment="skin")), init_pose=seq.poses[0])
+    for o, e in zip(frames[:3], est):
+        np.testing.assert_array_equal(by_skin.step(o).pose, e.pose)
 
 
 def test_automatic_initialization_from_one_rgbd_view(cpu, model, rgbd_clip):

@@ -144,7 +144,7 @@ def test_tracker_overrides_reach_the_cells_and_bad_ones_are_refused(tmp_path, ca
     (study, name, spec), = experiments.grid_cells(ns, 3)
     assert spec["tile"] == 48 and spec["tracker"] == {"jump_particles": 6, "predict": 0.5} and spec["segment"] == "depth"
     assert name == "targets-V2-16x20-T48-jump_particles6-predict0.5-segdepth-s0"
-    ns.segment = "skin"  # the default: not stored, so cells saved before the option still match
+    ns.segment = "auto"  # the default: not stored, so cells saved before the option still match
     (_, name, spec), = experiments.grid_cells(ns, 3)
     assert "segment" not in spec and name == "targets-V2-16x20-T48-jump_particles6-predict0.5-s0"
     for bad, says in ((["--set", "jump_particles=1.5"], "whole number"), (["--set", "sigma=3"], "NAME=VALUE"),
