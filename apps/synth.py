@@ -61,6 +61,15 @@ def build_parser():
     p.add_argument("--depth-noise", type=float, default=1.0,
                    help="with --depth: scale of the sensor's noise and dropouts (default 1; 0 = exact depth, 1 mm steps)")
     p.add_argument("--wall", type=float, default=250.0, help="with --depth: the background wall's distance behind the hand (mm)")
+    p.add_argument("--depth-fattening", type=int, default=0, metavar="PX",
+                   help="with --depth: the nearer side of each depth jump grows outwards by PX pixels (stereo "
+                        "matching's edge fattening; default 0)")
+    p.add_argument("--depth-flying", type=float, default=0.0, metavar="P",
+                   help="with --depth: probability that a pixel beside a depth jump measures a depth between its two "
+                        "sides (flying pixels; default 0)")
+    p.add_argument("--depth-shift", type=int, nargs=2, default=(0, 0), metavar=("DX", "DY"),
+                   help="with --depth: the depth map lies DX, DY whole pixels off the colour image it is registered "
+                        "to (misregistration; default 0 0)")
     p.add_argument("--hand", default=None, metavar="FILE|random",
                    help="the hand's shape: a hand.json, or 'random' (drawn with --seed within the ranges of "
                         "taichand.shape.HandShape.random); written to hand_true.json (default: the average hand)")
@@ -131,6 +140,8 @@ def main(argv=None) -> int:
                 raise ValueError(f"{args.rig}: the synthetic renderer needs cameras of one image size")
         if args.depth_views is not None and (not args.depth or any(not 0 <= v < len(rig) for v in args.depth_views)):
             raise ValueError(f"--depth-views needs --depth and indices in 0..{len(rig) - 1}")
+        if not args.depth and (args.depth_fattening or args.depth_flying or any(args.depth_shift)):
+            raise ValueError("--depth-fattening, --depth-flying and --depth-shift need --depth")
         if args.forearm_bend is not None and not args.forearm:
             raise ValueError("--forearm-bend needs --forearm")
         # Everything the arguments name is read before the writer makes the output folder, so
@@ -148,8 +159,9 @@ def main(argv=None) -> int:
             forearm = Forearm(flexion_deg=flex, deviation_deg=dev)
         taichand.init(args.arch)
         depth_views = tuple(range(len(rig)) if args.depth_views is None else args.depth_views) if args.depth else ()
+        sensor = DepthSensor(noise_scale=args.depth_noise, wall_mm=args.wall, fattening_px=args.depth_fattening,
+                             flying=args.depth_flying, shift_px=tuple(args.depth_shift)) if args.depth else None
         writer = DatasetWriter(args.out, rig, overwrite=args.overwrite, depth_cameras=[rig[v].name for v in depth_views])
-        sensor = DepthSensor(noise_scale=args.depth_noise, wall_mm=args.wall) if args.depth else None
     except (ValueError, DatasetError, taichand.BackendUnavailable) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

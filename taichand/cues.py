@@ -191,8 +191,8 @@ class DepthSettings:
     map (skin colour, or a given mask). "depth": the depth alone, no colour: every pixel with a
     measurement counts as "skin", so the hand is what lies in the band (with its one-pixel
     dropouts, :func:`hand_mask`'s ``close_holes``), and at (re)initialization the blob is the
-    nearest surface (:func:`nearest_surface`, within ``init_band_mm`` of the nearest measured
-    depth). For hands in gloves, lighting or cameras the skin model misses, renderers whose hand
+    nearest surface's nearest blob (:func:`nearest_blob`, within ``init_band_mm`` of the nearest
+    measured depth). For hands in gloves, lighting or cameras the skin model misses, renderers whose hand
     is not skin-coloured; it needs the hand to be the nearest thing in view when it is found.
     "auto" (the default): "skin", unless at the first frame or a (re)initialization the skin
     map misses the hand in every depth view that sees something hand-sized
@@ -304,22 +304,34 @@ def nearest_surface(depth: np.ndarray, band_mm: float, min_pixels: int = 30) -> 
     return (valid & (z <= near + float(band_mm))).astype(np.uint8)
 
 
+def nearest_blob(depth: np.ndarray, band_mm: float, min_pixels: int = 30) -> np.ndarray:
+    """(H, W) uint8 0/1: of the 8-connected blobs of the nearest surface (:func:`nearest_surface`)
+    with at least ``min_pixels`` pixels, the one of the smallest mean depth; all 0 when there is
+    none. Not the largest: a wall tilting back, or a table, can reach into the band beside the
+    hand in a patch larger than the hand (found on the Kinect-like camera's wall, whose top rows
+    lie within 150 mm of the hand's nearest pixels)."""
+    near = nearest_surface(depth, band_mm, min_pixels)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(near, connectivity=8)
+    count = stats[:, cv2.CC_STAT_AREA].astype(np.float64)
+    ok = np.flatnonzero(count[1:] >= min_pixels) + 1
+    if len(ok) == 0:
+        return np.zeros(near.shape, np.uint8)
+    mean_z = np.bincount(labels.ravel(), weights=np.asarray(depth, np.float64).ravel(), minlength=n) / np.maximum(count, 1)
+    k = ok[int(np.argmin(mean_z[ok]))]
+    return (labels == k).astype(np.uint8)
+
+
 def skin_misses_hand(skin: np.ndarray, depth: np.ndarray, camera: Camera, hand_area_mm2: float, band_mm: float,
                      min_pixels: int = 30) -> bool | None:
     """Whether a depth view's skin map misses a hand that its depth shows (DepthSettings.segment
-    = "auto"): the largest 8-connected blob of the nearest surface (:func:`nearest_surface`
-    within ``band_mm``) has the area of a hand (:data:`AUTO_HAND_AREA` x ``hand_area_mm2``, its
+    = "auto"): the nearest surface's nearest blob (:func:`nearest_blob` within ``band_mm``) has
+    the area of a hand (:data:`AUTO_HAND_AREA` x ``hand_area_mm2``, its
     pixels' area at the blob's median depth through ``camera``'s focal lengths) and skin covers
     less than :data:`AUTO_SKIN_SHARE` of it. None when no blob of a hand's area is there to tell
     (nothing near, a wall filling the view, a speck)."""
-    near = nearest_surface(depth, band_mm, min_pixels)
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(near, connectivity=8)
-    if n <= 1:
-        return None
-    k = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
-    blob = labels == k
-    count = int(stats[k, cv2.CC_STAT_AREA])
-    if count < min_pixels:
+    blob = nearest_blob(depth, band_mm, min_pixels) > 0
+    count = int(np.count_nonzero(blob))
+    if count == 0:
         return None
     z = float(np.median(np.asarray(depth)[blob]))
     area = count * z * z / (float(camera.K[0, 0]) * float(camera.K[1, 1]))

@@ -231,6 +231,15 @@ class DepthSensor:
     ``border_jump_mm`` (the hand's silhouette, fingers over the palm) vanish with probability
     ``border_dropout``; elsewhere small holes cover ``random_dropout`` of the image. Beyond
     ``max_range_mm`` nothing is measured. Dropouts follow ``noise_scale`` (off when it is 0).
+
+    Artefacts of real sensors, all off by default (so the datasets of the README stay as they
+    were), each on whatever ``noise_scale`` is: ``fattening_px``: the nearer side of every depth
+    jump grows outwards by that many pixels (a stereo matcher's window straddling the jump, as a
+    RealSense's depth does); ``flying``: the probability that a pixel beside a jump, not dropped,
+    measures a depth between the two sides instead (uniform between the 3 x 3 neighbourhood's
+    nearest and farthest: a time-of-flight pixel that sees both); ``shift_px`` (dx, dy): the depth
+    map lies that many whole pixels right / down of the colour image it should be registered to
+    (an extrinsic calibration off by a little), the uncovered border unmeasured.
     """
 
     wall_mm: float = 250.0
@@ -243,13 +252,22 @@ class DepthSensor:
     border_dropout: float = 0.6
     random_dropout: float = 0.01
     max_range_mm: float = 4000.0
+    fattening_px: int = 0
+    flying: float = 0.0
+    shift_px: tuple = (0, 0)
 
     def __post_init__(self):
         for name in ("wall_mm", "noise_k", "noise_scale", "quantum_mm", "border_jump_mm", "max_range_mm"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
                 raise ValueError(f"DepthSensor.{name} must be a finite number >= 0, got {v!r}")
-        for name in ("border_dropout", "random_dropout"):
+        if isinstance(self.fattening_px, bool) or not isinstance(self.fattening_px, (int, np.integer)) \
+                or self.fattening_px < 0:
+            raise ValueError(f"DepthSensor.fattening_px must be a whole number >= 0, got {self.fattening_px!r}")
+        if len(self.shift_px) != 2 or any(isinstance(d, bool) or not isinstance(d, (int, np.integer))
+                                          for d in self.shift_px):
+            raise ValueError(f"DepthSensor.shift_px must be two whole numbers (dx, dy), got {self.shift_px!r}")
+        for name in ("border_dropout", "random_dropout", "flying"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ValueError(f"DepthSensor.{name} must be in [0, 1], got {getattr(self, name)!r}")
 
@@ -263,13 +281,16 @@ class DepthSensor:
         base = float(np.median(hand_z[hand])) if hand.any() else 600.0
         wall = base + self.wall_mm + self.wall_slope * (np.arange(H)[:, None] - H / 2.0)
         z = np.where(hand, hand_z, np.broadcast_to(wall, (H, W))).astype(np.float64)
+        if self.fattening_px > 0:  # the nearer side of a jump spreads over the farther
+            k = 2 * int(self.fattening_px) + 1
+            near = cv2.erode(z.astype(np.float32), np.ones((k, k), np.uint8)).astype(np.float64)
+            z = np.where(near < z - self.border_jump_mm, near, z)
         if self.noise_scale > 0:
             z = z + rng.normal(size=z.shape) * (self.noise_scale * self.noise_k) * z * z
         q = max(self.quantum_mm, 1e-6)
         out = np.round(z / q) * q
-        out[(out <= 0) | (out > self.max_range_mm)] = 0
-        if self.noise_scale > 0:
-            jump = np.zeros((H, W), bool)
+        jump = np.zeros((H, W), bool)
+        if self.noise_scale > 0 or self.flying > 0:
             for axis in (0, 1):
                 d = np.abs(np.diff(z, axis=axis)) > self.border_jump_mm
                 if axis == 0:
@@ -280,10 +301,24 @@ class DepthSensor:
                     jump[:, :-1] |= d
             if self.border_px > 1:
                 jump = cv2.dilate(jump.astype(np.uint8), np.ones((2 * self.border_px - 1,) * 2, np.uint8)) > 0
+        if self.flying > 0:  # between the two sides; drawn before the dropouts, which win
+            zf = z.astype(np.float32)
+            lo = cv2.erode(zf, np.ones((3, 3), np.uint8)).astype(np.float64)
+            hi = cv2.dilate(zf, np.ones((3, 3), np.uint8)).astype(np.float64)
+            fly = jump & (rng.uniform(size=(H, W)) < self.flying)
+            out[fly] = np.round((lo + rng.uniform(size=(H, W)) * (hi - lo))[fly] / q) * q
+        out[(out <= 0) | (out > self.max_range_mm)] = 0
+        if self.noise_scale > 0:
             out[jump & (rng.uniform(size=(H, W)) < self.border_dropout)] = 0
             if self.random_dropout > 0:  # holes of a few pixels, not salt: seeds dilated by 3 x 3
                 seeds = rng.uniform(size=(H, W)) < self.random_dropout / 9.0
                 out[cv2.dilate(seeds.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0] = 0
+        dx, dy = (int(d) for d in self.shift_px)
+        if dx or dy:  # misregistered: the map moves, the uncovered border has no measurement
+            moved = np.zeros_like(out)
+            moved[max(dy, 0):H + min(dy, 0), max(dx, 0):W + min(dx, 0)] = \
+                out[max(-dy, 0):H + min(-dy, 0), max(-dx, 0):W + min(-dx, 0)]
+            out = moved
         return np.clip(out, 0, 65535).astype(np.uint16)
 
 

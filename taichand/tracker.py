@@ -19,7 +19,7 @@ from . import pose as P
 from .camera import Camera, CameraRig
 from .buffers import V_SKIN
 from .cues import (DepthSettings, EdgeSettings, Observation, SkinSettings, Tiles, Undistorter, box_from_mask, depth_of_blob,
-                   crop_rect, hand_mask, measured_pixels, nearest_surface, observe, roi_boxes, skin_misses_hand,
+                   crop_rect, hand_mask, measured_pixels, nearest_blob, observe, roi_boxes, skin_misses_hand,
                    tile_boxes)
 from .hand import HandModel
 from .objective import Objective, ObjectiveSettings
@@ -689,7 +689,7 @@ class Tracker:
         cams, cents, boxes, bands, located, blob_masks = [], [], [], [], [], {}
         for v, (cam, o) in enumerate(zip(self.ideal, observations)):
             by_depth = self._by_depth and o.depth is not None
-            blob = largest_blob(nearest_surface(o.depth, s.depth.init_band_mm, s.min_blob_pixels) if by_depth else o.skin)
+            blob = largest_blob(nearest_blob(o.depth, s.depth.init_band_mm, s.min_blob_pixels) if by_depth else o.skin)
             band = None if o.depth is None else (0.0, np.inf)  # narrowed below when the blob has depth
             if blob is None or blob[0] < s.min_blob_pixels:
                 boxes.append(None)

@@ -369,6 +369,9 @@ def test_track_forearm_cut_choices_are_the_settings():
     (["--forearm", "--forearm-bend", "95", "0"], "Forearm.flexion_deg must be a finite angle within +-80"),
     (["--hand", "missing_hand.json"], "missing_hand.json: cannot read"),
     (["--skin-tone", "monk11"], "hand colour must be one of default, monk1"),
+    (["--depth-flying", "0.5"], "--depth-flying and --depth-shift need --depth"),
+    (["--depth", "--depth-flying", "2"], "DepthSensor.flying must be in [0, 1], got 2.0"),
+    (["--depth", "--depth-fattening", "-1"], "DepthSensor.fattening_px must be a whole number >= 0"),
     (["--skin-tone", "200,300,100"], "R,G,B with each in 0..255, got '200,300,100'"),
 ])
 def test_synth_bad_rig_is_one_line_and_nonzero(tmp_path, capsys, args, match):

@@ -7,8 +7,8 @@ import pytest
 
 from taichand.buffers import KIND_DEPTH, KIND_RGB, V_HAND_DEPTH, V_KIND
 from taichand.camera import CameraRig
-from taichand.cues import (AUTO_HAND_AREA, AUTO_SKIN_SHARE, DepthSettings, edge_map, hand_mask, measured_pixels, nearest_surface, roi_box,
-                           skin_misses_hand)
+from taichand.cues import (AUTO_HAND_AREA, AUTO_SKIN_SHARE, DepthSettings, edge_map, hand_mask, measured_pixels,
+                           nearest_blob, nearest_surface, roi_box, skin_misses_hand)
 from taichand.metrics import summarize
 from taichand.objective import Objective, ObjectiveSettings
 from taichand.pso import Swarm
@@ -251,6 +251,13 @@ def test_skin_misses_hand_only_where_depth_shows_a_hand_sized_surface():
     wall = np.full((120, 160), 900.0, np.float32)
     assert skin_misses_hand(skin, wall, cam, hand_area, 150.0) is None  # 153,600 px at 900 mm: 138x the hand
     assert skin_misses_hand(skin, np.zeros((120, 160), np.float32), cam, hand_area, 150.0) is None
+    # A wall leaning back whose top rows reach into the band, in a patch larger than the hand:
+    # the nearest blob is still the hand (the largest was the wall, and skin "missed" it).
+    tilted = depth.copy()
+    tilted[:20] = 700.0  # 3,200 px against the hand's 2,400
+    assert (nearest_blob(tilted, 150.0) > 0).sum() == 60 * 40 and skin_misses_hand(skin, tilted, cam, hand_area, 150.0)
+    skin[30:90, 60:100] = 1
+    assert skin_misses_hand(skin, tilted, cam, hand_area, 150.0) is False
 
 
 def test_tracking_one_rgbd_view_by_depth_alone(cpu, model, rgbd_clip):
@@ -311,6 +318,35 @@ def test_depth_sensor_model():
     assert 0.3 < (out[border] == 0).mean() < 0.9 and (out[25:35, 25:35] > 0).all()
     holes = DepthSensor(random_dropout=0.05, border_dropout=0.0).measure(flat(800.0), rng)
     assert 0.02 < (holes == 0).mean() < 0.08
+
+
+def test_depth_sensor_artefacts():
+    """The real-sensor artefacts, off by default: edge fattening grows the nearer side of a jump
+    by its pixels (the hand's square 2 px wider each way, the wall untouched beyond), flying
+    pixels lie between the two sides and only beside the jump, a shift moves the map by whole
+    pixels and leaves the uncovered border unmeasured; bad values name their field."""
+    rng = np.random.default_rng(1)
+    hand = np.full((60, 60), np.inf)
+    hand[20:40, 20:40] = 600.0
+    clean = dict(noise_scale=0.0, wall_mm=200.0, wall_slope=0.0)
+    base = DepthSensor(**clean).measure(hand, rng)
+    assert (base[20:40, 20:40] == 600).all() and (base[base != 600] == 800).all()
+    fat = DepthSensor(fattening_px=2, **clean).measure(hand, rng)
+    assert (fat[18:42, 18:42] == 600).all() and (fat == 600).sum() == 24 * 24
+    fly = DepthSensor(flying=1.0, **clean).measure(hand, rng)
+    moved = fly != base
+    assert moved.sum() > 0.5 * (22 * 22 - 18 * 18)  # most of the pixels beside the square's edge
+    ring = np.zeros((60, 60), bool)
+    ring[19:41, 19:41] = True
+    ring[21:39, 21:39] = False
+    assert not (moved & ~ring).any() and ((fly[moved] >= 600) & (fly[moved] <= 800)).all()
+    shifted = DepthSensor(shift_px=(3, -2), **clean).measure(hand, rng)
+    np.testing.assert_array_equal(shifted[:-2, 3:], base[2:, :-3])
+    assert (shifted[:, :3] == 0).all() and (shifted[-2:] == 0).all()
+    for bad, name in (({"fattening_px": -1}, "fattening_px"), ({"fattening_px": 1.5}, "fattening_px"),
+                      ({"flying": 1.5}, "flying"), ({"shift_px": (1,)}, "shift_px"), ({"shift_px": (0.5, 0)}, "shift_px")):
+        with pytest.raises(ValueError, match=name):
+            DepthSensor(**bad)
 
 
 @pytest.fixture(scope="module")
