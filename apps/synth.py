@@ -77,6 +77,10 @@ def build_parser():
                    help="the hand's colour in the RGB frames: default, monk1 (lightest) .. monk10 (darkest) of the "
                         "Monk Skin Tone Scale, grey (an untextured or gloved hand), or R,G,B; with --rgb-only the "
                         "tracker must find it by colour (taichand.synth.SKIN_TONES)")
+    p.add_argument("--rgb-noise", type=float, default=0.0, metavar="SIGMA",
+                   help="Gaussian noise on the RGB frames, grey levels per pixel and channel (default 0)")
+    p.add_argument("--rgb-jpeg", type=int, default=None, metavar="Q",
+                   help="JPEG-compress the RGB frames at quality Q (1-100), as a webcam stream would be (default: none)")
     p.add_argument("--left-hand", action="store_true",
                    help="render a left hand (the model mirrored; track it with apps.track --left-hand)")
     p.add_argument("--forearm", action="store_true",
@@ -124,8 +128,8 @@ def main(argv=None) -> int:
     from taichand.io import DatasetError, DatasetWriter
     from taichand.shape import HandShape
     from taichand.camera import CameraRig
-    from taichand.synth import (DepthSensor, Forearm, SyntheticSequence, backgrounds, default_rig, kinect_rig, skin_colour,
-                                stereo_pair_rig)
+    from taichand.synth import (DepthSensor, Forearm, SyntheticSequence, backgrounds, default_rig, degrade_rgb, kinect_rig,
+                                skin_colour, stereo_pair_rig)
 
     try:
         if args.rig == "ring":
@@ -153,6 +157,7 @@ def main(argv=None) -> int:
         else:
             shape = HandShape.load(args.hand)
         colour = skin_colour(args.skin_tone)
+        degrade_rgb(np.zeros((1, 1, 3), np.uint8), np.random.default_rng(0), args.rgb_noise, args.rgb_jpeg)  # checks both
         forearm = None
         if args.forearm:
             flex, dev = args.forearm_bend or (0.0, 0.0)
@@ -173,6 +178,9 @@ def main(argv=None) -> int:
     for n in tqdm(range(args.frames), unit="frame", disable=args.no_progress, desc="synthesizing"):
         f = seq.frame(n)
         rgb = seq.scene.rgb(seq.poses[n], bgs, colour)
+        if args.rgb_noise > 0 or args.rgb_jpeg is not None:
+            rng = np.random.default_rng([args.seed, n, 11])
+            rgb = [degrade_rgb(img, rng, args.rgb_noise, args.rgb_jpeg) for img in rgb]
         depths = [None if o.depth is None else o.depth.astype(np.uint16) for o in f.observations] if sensor else None
         if args.rgb_only:
             writer.write(n, images=rgb, depths=depths)

@@ -322,6 +322,27 @@ class DepthSensor:
         return np.clip(out, 0, 65535).astype(np.uint16)
 
 
+def degrade_rgb(image: np.ndarray, rng: np.random.Generator, noise_sigma: float = 0.0,
+                jpeg_quality: int | None = None) -> np.ndarray:
+    """A colour camera's artefacts on an (H, W, 3) uint8 RGB frame: Gaussian noise of
+    ``noise_sigma`` grey levels per pixel and channel, then JPEG compression at ``jpeg_quality``
+    (1-100; None: none), as a webcam's stream would have. Returns a new uint8 frame."""
+    import cv2
+
+    if not (np.isfinite(noise_sigma) and noise_sigma >= 0):
+        raise ValueError(f"RGB noise sigma must be a finite number >= 0, got {noise_sigma!r}")
+    if jpeg_quality is not None and not 1 <= int(jpeg_quality) <= 100:
+        raise ValueError(f"JPEG quality must be in 1..100, got {jpeg_quality!r}")
+    out = np.asarray(image, np.float64)
+    if noise_sigma > 0:
+        out = out + rng.normal(scale=noise_sigma, size=out.shape)
+    out = np.clip(np.round(out), 0, 255).astype(np.uint8)
+    if jpeg_quality is not None:
+        ok, buf = cv2.imencode(".jpg", cv2.cvtColor(out, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
+        out = cv2.cvtColor(cv2.imdecode(buf, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+    return out
+
+
 def backgrounds(rig: CameraRig, seed: int = 0) -> list[np.ndarray]:
     """Textured, non-skin backgrounds (smooth blue-grey noise), one per camera."""
     import cv2

@@ -372,6 +372,8 @@ def test_track_forearm_cut_choices_are_the_settings():
     (["--depth-flying", "0.5"], "--depth-flying and --depth-shift need --depth"),
     (["--depth", "--depth-flying", "2"], "DepthSensor.flying must be in [0, 1], got 2.0"),
     (["--depth", "--depth-fattening", "-1"], "DepthSensor.fattening_px must be a whole number >= 0"),
+    (["--rgb-noise", "-1"], "RGB noise sigma must be a finite number >= 0"),
+    (["--rgb-jpeg", "0"], "JPEG quality must be in 1..100, got 0"),
     (["--skin-tone", "200,300,100"], "R,G,B with each in 0..255, got '200,300,100'"),
 ])
 def test_synth_bad_rig_is_one_line_and_nonzero(tmp_path, capsys, args, match):
@@ -401,6 +403,26 @@ def test_synth_skin_tone_colours_the_hand_and_nothing_else(tmp_path):
     np.testing.assert_array_equal(img0[~m0], img10[~m10])
     assert (img10[m10] <= skin_colour("monk10") + 0.5).all() and (img0[m0] > img10[m10]).mean() > 0.9
     assert (img3[m3][:, 1] > img3[m3][:, 0]).all()  # green over red: the R,G,B given
+
+
+def test_degrade_rgb_adds_the_noise_and_compression_asked_for():
+    """synth.degrade_rgb: the noise's spread is the sigma asked for (clipped at 0 and 255 only
+    where the frame is near them), the same seed gives the same frame, JPEG at quality 10 moves
+    pixels several times more than at 100 (whose 4:2:0 chroma still moves a few), and with
+    neither the frame comes back unchanged."""
+    from taichand.synth import degrade_rgb
+
+    img = np.full((64, 64, 3), 128, np.uint8)
+    noisy = degrade_rgb(img, np.random.default_rng(0), noise_sigma=6.0)
+    assert 5.7 < (noisy.astype(float) - 128).std() < 6.3
+    np.testing.assert_array_equal(noisy, degrade_rgb(img, np.random.default_rng(0), noise_sigma=6.0))
+    np.testing.assert_array_equal(degrade_rgb(img, np.random.default_rng(0)), img)
+    y, x = np.mgrid[:64, :64]  # a smooth frame with a square in it (measured: 9.5 / 1.5 grey levels)
+    scene = np.stack([2 * x + 40, 3 * y + 20, np.where((abs(x - 32) < 12) & (abs(y - 28) < 12), 220, 60)], -1)
+    scene = scene.astype(np.uint8)
+    low = degrade_rgb(scene, np.random.default_rng(0), jpeg_quality=10).astype(float)
+    high = degrade_rgb(scene, np.random.default_rng(0), jpeg_quality=100).astype(float)
+    assert np.abs(low - scene).mean() > 3 * np.abs(high - scene).mean() and np.abs(high - scene).mean() < 3.0
 
 
 def test_left_hand_dataset_is_tracked_with_the_left_model(tmp_path_factory, tmp_path, capsys):
