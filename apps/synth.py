@@ -50,6 +50,12 @@ def build_parser():
     p.add_argument("--views", type=int, default=None,
                    help="with --rig ring: cameras of the 8-camera ring, chosen complementary (default 8)")
     p.add_argument("--frames", type=int, default=360, help="number of multiframes (default 360)")
+    p.add_argument("--speed", type=int, default=1, metavar="K",
+                   help="every K-th pose of the motion: K times faster per frame (a quicker hand or a slower camera; "
+                        "default 1)")
+    p.add_argument("--sweep", type=float, nargs=2, default=None, metavar=("MM", "PERIOD"),
+                   help="the hand also travels a figure of eight: MM along world x and MM/2 in z, once per PERIOD "
+                        "frames (peak speed about 2 pi MM / PERIOD mm per frame; default: no sweep)")
     p.add_argument("--noise", type=float, default=0.0, help="fraction of skin-mask pixels flipped (edges: a third)")
     p.add_argument("--image-size", type=int, nargs=2, default=None, metavar=("W", "H"),
                    help="with --rig ring or pair (default 320 240; kinect is 640 480, a file gives its own)")
@@ -146,6 +152,10 @@ def main(argv=None) -> int:
             raise ValueError(f"--depth-views needs --depth and indices in 0..{len(rig) - 1}")
         if not args.depth and (args.depth_fattening or args.depth_flying or any(args.depth_shift)):
             raise ValueError("--depth-fattening, --depth-flying and --depth-shift need --depth")
+        if args.sweep is not None and not (args.sweep[0] >= 0 and args.sweep[1] >= 2):
+            raise ValueError(f"--sweep needs MM >= 0 and PERIOD >= 2 frames, got {args.sweep[0]:g} {args.sweep[1]:g}")
+        if args.speed < 1:
+            raise ValueError(f"--speed must be a whole number >= 1, got {args.speed}")
         if args.forearm_bend is not None and not args.forearm:
             raise ValueError("--forearm-bend needs --forearm")
         # Everything the arguments name is read before the writer makes the output folder, so
@@ -173,7 +183,8 @@ def main(argv=None) -> int:
     side = "left" if args.left_hand else "right"
     model = HandModel(side=side) if shape is None else HandModel(shape=shape, side=side)
     seq = SyntheticSequence(model, rig, num_frames=args.frames, noise=args.noise, seed=args.seed, depth=sensor,
-                            depth_views=depth_views or None, forearm=forearm)
+                            depth_views=depth_views or None, forearm=forearm, speed=args.speed,
+                            sweep=None if args.sweep is None else tuple(args.sweep))
     bgs = backgrounds(rig, seed=args.seed)
     for n in tqdm(range(args.frames), unit="frame", disable=args.no_progress, desc="synthesizing"):
         f = seq.frame(n)

@@ -6,6 +6,7 @@ them into skin / edge / distance observations, or shaded RGB frames for the skin
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import NamedTuple, Sequence
 
@@ -464,6 +465,12 @@ class SyntheticSequence:
         depth: the depth sensor of the cameras that have one (None: colour only).
         depth_views: which cameras (indices into the rig) have depth; None = all, when ``depth``.
         forearm: a :class:`Forearm` in every frame (None: the hand alone, as in the paper).
+        speed: every speed-th pose of the motion (2: the same motion in half the frames, each
+            frame's change twice as large; a faster hand or a slower camera).
+        sweep: (amplitude mm, period frames) or None: the hand also travels, along world x by
+            amplitude x sin(2 pi n / period) and along world z by half of it at twice the
+            frequency (a figure of eight, so every camera sees it move across and in depth; the
+            keyframed motion itself moves the palm at most 1.1 mm per frame, a real hand 10-30).
     """
 
     model: HandModel
@@ -474,9 +481,20 @@ class SyntheticSequence:
     depth: DepthSensor | None = None
     depth_views: tuple | None = None
     forearm: Forearm | None = None
+    speed: int = 1
+    sweep: tuple | None = None
 
     def __post_init__(self):
-        self.poses = motion(self.num_frames, self.seed)
+        if isinstance(self.speed, bool) or not isinstance(self.speed, (int, np.integer)) or self.speed < 1:
+            raise ValueError(f"speed must be a whole number >= 1, got {self.speed!r}")
+        self.poses = motion(self.num_frames * int(self.speed), self.seed)[::int(self.speed)]
+        if self.sweep is not None:
+            amplitude, period = (float(x) for x in self.sweep)
+            if not (math.isfinite(amplitude) and amplitude >= 0 and math.isfinite(period) and period >= 2):
+                raise ValueError(f"sweep must be (amplitude mm >= 0, period frames >= 2), got {self.sweep!r}")
+            w = 2.0 * math.pi * np.arange(self.num_frames) / period
+            self.poses[:, 0] += amplitude * np.sin(w)
+            self.poses[:, 2] += 0.5 * amplitude * np.sin(2.0 * w)
         self._scene = None
 
     @property

@@ -373,6 +373,8 @@ def test_track_forearm_cut_choices_are_the_settings():
     (["--depth", "--depth-flying", "2"], "DepthSensor.flying must be in [0, 1], got 2.0"),
     (["--depth", "--depth-fattening", "-1"], "DepthSensor.fattening_px must be a whole number >= 0"),
     (["--rgb-noise", "-1"], "RGB noise sigma must be a finite number >= 0"),
+    (["--speed", "0"], "--speed must be a whole number >= 1, got 0"),
+    (["--sweep", "100", "1"], "--sweep needs MM >= 0 and PERIOD >= 2 frames, got 100 1"),
     (["--rgb-jpeg", "0"], "JPEG quality must be in 1..100, got 0"),
     (["--skin-tone", "200,300,100"], "R,G,B with each in 0..255, got '200,300,100'"),
 ])
