@@ -427,6 +427,26 @@ def test_degrade_rgb_adds_the_noise_and_compression_asked_for():
     assert np.abs(low - scene).mean() > 3 * np.abs(high - scene).mean() and np.abs(high - scene).mean() < 3.0
 
 
+def test_synthetic_speed_and_sweep():
+    """SyntheticSequence.speed plays every K-th pose of the motion; .sweep adds the figure of
+    eight (x: amplitude sin, z: half of it at twice the frequency) and nothing else; bad values
+    are refused with the field named."""
+    from taichand.synth import SyntheticSequence, default_rig, motion
+
+    rig = default_rig(1)
+    np.testing.assert_array_equal(SyntheticSequence(None, rig, num_frames=50, speed=3).poses, motion(150)[::3])
+    plain = SyntheticSequence(None, rig, num_frames=40).poses
+    swept = SyntheticSequence(None, rig, num_frames=40, sweep=(100.0, 20)).poses
+    n = np.arange(40)
+    np.testing.assert_allclose(swept[:, 0] - plain[:, 0], 100.0 * np.sin(2 * np.pi * n / 20), atol=1e-9)
+    np.testing.assert_allclose(swept[:, 2] - plain[:, 2], 50.0 * np.sin(4 * np.pi * n / 20), atol=1e-9)
+    np.testing.assert_array_equal(swept[:, [1] + list(range(3, 27))], plain[:, [1] + list(range(3, 27))])
+    with pytest.raises(ValueError, match="speed"):
+        SyntheticSequence(None, rig, num_frames=5, speed=0)
+    with pytest.raises(ValueError, match="sweep"):
+        SyntheticSequence(None, rig, num_frames=5, sweep=(100.0, 1))
+
+
 def test_left_hand_dataset_is_tracked_with_the_left_model(tmp_path_factory, tmp_path, capsys):
     """apps.synth --left-hand writes a left hand (its truth as points: the poses alone would mean
     a right hand's); apps.track --left-hand tracks it with the mirrored model from the true first
