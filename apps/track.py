@@ -119,6 +119,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "the hand must then be the nearest thing in view when it is found; 'auto' (default): skin, unless "
                    "at the first frame or a re-initialization the skin map misses the hand-sized nearest surface "
                    "(docs/design.md section 9)"),
+    p.add_argument("--depth-erode", type=int, default=None, metavar="PX",
+                   help="while depth views find the hand by depth alone, erode its mask by PX pixels: for a stereo "
+                   "camera whose depth edges spread outwards (default 0; README 'Depth artefacts of real sensors')")
     p.add_argument("--image-size", type=int, nargs=2, default=(320, 240), metavar=("W", "H"), help="synthetic image size")
     p.add_argument("--realtime", action="store_true", help="pace to the source frame rate; frames that arrive while "
                    "the tracker is busy are dropped (and counted)")
@@ -340,11 +343,14 @@ def run(args) -> int:
         fail(f"--forearm-margin must be a number >= 0, got {args.forearm_margin}")
     if args.band_margin is not None and not (math.isfinite(args.band_margin) and args.band_margin >= 0):
         fail(f"--band-margin must be a number >= 0, got {args.band_margin}")
+    if args.depth_erode is not None and args.depth_erode < 0:
+        fail(f"--depth-erode must be a whole number >= 0, got {args.depth_erode}")
     if args.segment == "depth" and depth_views(args, source) == 0:
         fail("--segment depth needs a camera with depth (a dataset's <camera>/depth/, --depth for the synthetic "
              "sequence, or --realsense); this source has none")
     cut = {k: v for k, v in (("forearm_cut", args.forearm_cut), ("forearm_margin_mm", args.forearm_margin),
-                             ("segment", args.segment), ("band_margin_mm", args.band_margin)) if v is not None}
+                             ("segment", args.segment), ("band_margin_mm", args.band_margin),
+                             ("depth_erode_px", args.depth_erode)) if v is not None}
     if cut:
         settings = replace(settings, depth=replace(settings.depth, **cut))
     tracker = Tracker(model, rig, settings, init_pose=init_pose)

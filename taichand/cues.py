@@ -198,13 +198,18 @@ class DepthSettings:
     map misses the hand in every depth view that sees something hand-sized
     (:func:`skin_misses_hand`: skin covers less than :data:`AUTO_SKIN_SHARE` of the nearest
     surface's blob, whose area lies within :data:`AUTO_HAND_AREA` x the model's outline); then
-    "depth" until the next (re)initialization decides again (docs/design.md section 9)."""
+    "depth" until the next (re)initialization decides again (docs/design.md section 9).
+    depth_erode_px: while the hand is segmented by depth alone, its mask is eroded by this many
+    pixels (0, the default; :func:`hand_mask`'s ``erode_px``): a stereo camera's depth edges
+    spread the hand outwards, which colour does not, and by depth alone the model follows them
+    (README, "Depth artefacts of real sensors", has the measurement)."""
 
     band_margin_mm: float | None = None
     init_band_mm: float = 150.0
     forearm_cut: str = "hypothesis"
     forearm_margin_mm: float | None = None
     segment: str = "auto"
+    depth_erode_px: int = 0
 
     def __post_init__(self):
         if self.forearm_cut not in FOREARM_CUTS:
@@ -212,6 +217,9 @@ class DepthSettings:
                              f"got {self.forearm_cut!r}")
         if self.segment not in SEGMENTS:
             raise ValueError(f"DepthSettings.segment must be one of {', '.join(SEGMENTS)}, got {self.segment!r}")
+        e = self.depth_erode_px
+        if isinstance(e, bool) or not isinstance(e, (int, np.integer)) or e < 0:
+            raise ValueError(f"DepthSettings.depth_erode_px must be a whole number >= 0, got {e!r}")
         for name in ("band_margin_mm", "init_band_mm", "forearm_margin_mm"):
             v = getattr(self, name)
             if v is None and name in ("forearm_margin_mm", "band_margin_mm"):
@@ -239,7 +247,7 @@ class DepthSettings:
 
 def hand_mask(skin: np.ndarray, depth: np.ndarray, z_range, camera: Camera | None = None, wrist=None,
               axis=None, forearm_margin_mm: float = 0.0, region=None, out: np.ndarray | None = None,
-              close_holes: bool = False) -> np.ndarray:
+              close_holes: bool = False, erode_px: int = 0) -> np.ndarray:
     """A depth view's hand mask o_m (H, W) uint8 0/1: skin whose depth is missing or within
     ``z_range`` = (z_min, z_max) mm, less the forearm: skin whose back-projected point lies more than
     ``forearm_margin_mm`` behind the plane through ``wrist`` (3,) world mm with normal ``axis`` (3,)
@@ -253,7 +261,9 @@ def hand_mask(skin: np.ndarray, depth: np.ndarray, z_range, camera: Camera | Non
     dropout is no evidence against the hand, as skin without a measurement is not in the skin
     mode); a dropout away from the hand stays out, and so does a ring of them along its border.
     Measured against two variants that add only pixels without a measurement (docs/design.md
-    section 9)."""
+    section 9). ``erode_px``: then the mask is eroded by a disc of that radius (pixels), for a
+    depth-only mask whose sensor spreads the nearer side of its depth edges outwards (a stereo
+    camera's edge fattening, :class:`taichand.synth.DepthSensor`'s ``fattening_px``)."""
     H, W = np.shape(skin)
     x0, y0, x1, y1 = (0, 0, W, H) if region is None else (int(c) for c in region)
     if out is None:
@@ -268,6 +278,8 @@ def hand_mask(skin: np.ndarray, depth: np.ndarray, z_range, camera: Camera | Non
     keep = (s > 0) & (~valid | ((d >= z0) & (d <= z1)))
     if close_holes:
         keep = cv2.morphologyEx(keep.astype(np.uint8), cv2.MORPH_CLOSE, _ellipse(3)) > 0
+    if erode_px > 0:
+        keep = cv2.erode(keep.astype(np.uint8), _ellipse(2 * int(erode_px) + 1)) > 0
     if wrist is not None and axis is not None and camera is not None and forearm_margin_mm > 0:
         # The pixel's point p = z ((x - cx) / fx, (y - cy) / fy, 1) is behind the plane when
         # (p - wrist) . axis = z L(x, y) - wrist . axis < -margin, L affine in the pixel: one

@@ -632,7 +632,7 @@ class Tracker:
                 box = None if boxes is None else boxes[v]
                 region = None if box is None else crop_rect(box, cam.width, cam.height, 2)
                 hand_mask(o.skin, o.depth, band, cam, wrist, axis, fm, region, out=maps[v, :h, :w],
-                          close_holes=self._by_depth)
+                          close_holes=self._by_depth, erode_px=self.settings.depth.depth_erode_px if self._by_depth else 0)
         return maps
 
     def _optimize(self, engine: _Engine, centre, maps, frame, timings, generations, sigma, boxes, salt=0,

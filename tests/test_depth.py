@@ -218,11 +218,16 @@ def test_segmenting_by_depth_alone():
     assert m[9:21, 15].all() and m[8:22, 30:32].sum() == 0  # a one-pixel gap closed (but its ends); a ring is not
     assert m.sum() == 14 * 20 - 2
     assert hand_mask(skin, depth, (550.0, 650.0))[15, 20] == 0  # without: no measurement, no skin
+    eroded = hand_mask(skin, depth, (550.0, 650.0), close_holes=True, erode_px=1)
+    assert eroded.sum() < m.sum() and not (eroded & ~m).any()  # the closed mask less its border
+    assert eroded[9:21, 11:29].sum() == eroded.sum() and eroded[12:18, 16:29].all()
     with pytest.raises(ValueError, match="segment"):
         DepthSettings(segment="colour")
     assert DepthSettings().band_mm == 60.0 and DepthSettings(segment="depth").band_mm == 20.0
     assert DepthSettings(segment="depth", band_margin_mm=35).band_mm == 35.0
     assert DepthSettings().segment == "auto" and DepthSettings().band_for(True) == 20.0
+    with pytest.raises(ValueError, match="depth_erode_px"):
+        DepthSettings(depth_erode_px=-1)
     with pytest.raises(ValueError, match="band_margin_mm"):
         DepthSettings(band_margin_mm=-1.0)
 
