@@ -119,6 +119,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "the hand must then be the nearest thing in view when it is found; 'auto' (default): skin, unless "
                    "at the first frame or a re-initialization the skin map misses the hand-sized nearest surface "
                    "(docs/design.md section 9)"),
+    p.add_argument("--depth-offset", type=int, nargs=2, default=None, metavar=("DX", "DY"),
+                   help="the depth maps lie DX, DY whole pixels right / down of their colour images (a misregistered "
+                   "camera): move them back before tracking; apps.track says when the first frames suggest it")
     p.add_argument("--depth-erode", type=int, default=None, metavar="PX",
                    help="while depth views find the hand by depth alone, erode its mask by PX pixels: for a stereo "
                    "camera whose depth edges spread outwards (default 0; README 'Depth artefacts of real sensors')")
@@ -366,6 +369,8 @@ def run(args) -> int:
            static=True, recording=rec)
 
     frames_in = iter(source)
+    if args.depth_offset is not None:
+        frames_in = registered(frames_in, *args.depth_offset)
     hand_out = args.hand_out or Path(out).with_suffix(".hand.json")  # --calibrate's and --refine's hand
     if args.calibrate is not None:
         frames_in, model = calibrate_first(args, cal_settings, rig, frames_in, n_frames, tracker, settings, model,
@@ -384,6 +389,7 @@ def run(args) -> int:
     fps_src = args.fps or src_fps or 30.0
     dropped, errors, done, first, no_skin = 0, [], 0, None, 0
     by_depth = tracker.by_depth
+    offsets_unchecked = args.depth_offset is None  # look once, on the first frame with skin and depth
     t_run = time.perf_counter()
     bar = tqdm(total=n_frames, unit="frame", disable=args.no_progress, dynamic_ncols=True, desc=f"tracking [{arch}]")
     writer = PoseWriter(out)
@@ -420,6 +426,8 @@ def run(args) -> int:
                            "skin tone or lighting the skin model misses): segmenting by depth alone "
                            "(--segment skin keeps skin)", file=sys.stderr)
             by_depth = tracker.by_depth
+            if offsets_unchecked and not tracker.by_depth:
+                offsets_unchecked = not report_registration(tracker)
             no_skin = no_skin + 1 if skinless(tracker) else 0
             if no_skin == NO_SKIN_HINT_FRAMES:
                 tqdm.write(f"note: {no_skin} multiframes in a row without skin in any view while a depth camera "
@@ -457,6 +465,50 @@ def run(args) -> int:
     print(msg)
     print(f"poses: {out}" + (f"; recording: {args.save}" if args.save else ""))
     return 0
+
+
+def registered(frames, dx: int, dy: int):
+    """The source's multiframes with every depth map moved back by (dx, dy) whole pixels
+    (--depth-offset: the depth lies dx right, dy down of its colour image)."""
+    from taichand.cues import shift_map
+    from taichand.synth import SyntheticFrame
+
+    for item in frames:
+        if isinstance(item, SyntheticFrame):
+            item = item._replace(observations=[o if o.depth is None else o._replace(depth=shift_map(o.depth, -dx, -dy))
+                                               for o in item.observations])
+        elif item.depths is not None:
+            item = item._replace(depths=[None if d is None else shift_map(d, -dx, -dy) for d in item.depths])
+        yield item
+
+
+#: A depth view's skin and depth overlap better by at least this much (intersection over union)
+#: moved by a whole-pixel offset: apps.track says the camera may be misregistered.
+REGISTRATION_GAIN = 0.01
+
+
+def report_registration(tracker) -> bool:
+    """Looks, on the tracker's last multiframe, whether a depth view's depth lies off its colour
+    (taichand.cues.registration_offset) and says so with the --depth-offset that would correct it.
+    Returns whether a depth view with skin was there to look at."""
+    from tqdm import tqdm
+
+    from taichand.cues import registration_offset
+
+    looked = False
+    for cam, o in zip(tracker.rig, tracker.last_observations or []):
+        if o.depth is None:
+            continue
+        r = registration_offset(o.skin, o.depth)
+        if r is None:
+            continue
+        looked = True
+        dx, dy, as_is, best = r
+        if (dx or dy) and best - as_is >= REGISTRATION_GAIN:
+            tqdm.write(f"note: camera {cam.name!r}: its depth looks {dx}, {dy} px off its colour image (skin and depth "
+                       f"overlap {as_is:.2f} as they are, {best:.2f} moved back); if its depth is misregistered, "
+                       f"--depth-offset {dx} {dy} moves it back", file=sys.stderr)
+    return looked
 
 
 #: After this many multiframes in a row without skin while a depth camera sees, apps.track

@@ -353,6 +353,57 @@ def skin_misses_hand(skin: np.ndarray, depth: np.ndarray, camera: Camera, hand_a
     return float(np.count_nonzero(np.asarray(skin)[blob])) < AUTO_SKIN_SHARE * count
 
 
+def shift_map(image: np.ndarray, dx: int, dy: int) -> np.ndarray:
+    """(H, W) map moved by whole pixels: out[y + dy, x + dx] = image[y, x]; what moves in from
+    outside is 0 (for a depth map: no measurement)."""
+    a = np.asarray(image)
+    H, W = a.shape[:2]
+    out = np.zeros_like(a)
+    if abs(dx) < W and abs(dy) < H:
+        out[max(dy, 0):H + min(dy, 0), max(dx, 0):W + min(dx, 0)] = \
+            a[max(-dy, 0):H + min(-dy, 0), max(-dx, 0):W + min(-dx, 0)]
+    return out
+
+
+def registration_offset(skin: np.ndarray, depth: np.ndarray, band_mm: float = 150.0, max_shift: int = 6,
+                        min_pixels: int = 30) -> tuple[int, int, float, float] | None:
+    """How far a depth map lies off the colour image it should be registered to, from one frame:
+    (dx, dy, iou_as_is, iou_best), the whole-pixel shift (right, down) of the depth for which the
+    largest skin blob best overlaps the measured pixels within ``band_mm`` of the blob's median
+    depth (intersection over union, searched within +-``max_shift``), and the overlap as the maps
+    are and at that shift. :func:`shift_map` by (-dx, -dy) registers the depth. None when no skin
+    blob of ``min_pixels`` with depth is there."""
+    skin = np.asarray(skin) > 0
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(skin.astype(np.uint8), connectivity=8)
+    if n <= 1:
+        return None
+    k = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+    if stats[k, cv2.CC_STAT_AREA] < min_pixels:
+        return None
+    blob = labels == k
+    z = np.asarray(depth, np.float32)
+    zb = z[blob & (z > 0)]
+    if len(zb) < min_pixels:
+        return None
+    med = float(np.median(zb))
+    near = (z >= med - band_mm) & (z <= med + band_mm)
+    x, y, w, h = (int(v) for v in stats[k, :4])
+    m = int(max_shift)
+    H, W = skin.shape
+    x0, y0, x1, y1 = max(x - m, 0), max(y - m, 0), min(x + w + m, W), min(y + h + m, H)
+    best = None
+    for dy in range(-m, m + 1):
+        for dx in range(-m, m + 1):
+            d = shift_map(near, -dx, -dy)[y0:y1, x0:x1]  # the depth moved back by the candidate offset
+            s = blob[y0:y1, x0:x1]
+            iou = float(np.count_nonzero(s & d)) / max(float(np.count_nonzero(s | d)), 1.0)
+            if dx == 0 and dy == 0:
+                as_is = iou
+            if best is None or iou > best[2] + 1e-12:
+                best = (dx, dy, iou)
+    return best[0], best[1], as_is, best[2]
+
+
 def depth_of_blob(depth: np.ndarray, blob: np.ndarray) -> float | None:
     """Median measured depth (mm) over a blob's pixels, or None when none has a measurement."""
     z = depth[blob & (depth > 0)]

@@ -252,6 +252,29 @@ def test_synth_depth_and_tracking_a_mixed_rig(depth_dataset, tmp_path):
     assert "/world/cameras/cam0/depth" not in paths and "/tiles/cam0/depth/observed" not in paths
 
 
+def test_a_misregistered_depth_camera_is_reported_and_corrected(tmp_path_factory, tmp_path, capsys):
+    """apps.synth --depth-shift 3 0 writes depth 3 px right of its colour: apps.track says so on
+    the first frame and names the --depth-offset that moves it back; with that option given it
+    moves the maps back (the first frame's cam5 depth then matches the unshifted dataset's, as
+    the recording's tracker sees it) and says nothing."""
+    shifted = synth_dataset(tmp_path_factory, "misreg", "--depth", "--depth-views", "1", "--rgb-only",
+                            "--depth-shift", "3", "0", frames=2)
+    argv = [str(shifted), "--save", str(tmp_path / "a.rrd"), "--out", str(tmp_path / "a.jsonl")] + TRACK
+    assert track_app.main(argv) == 0
+    err = capsys.readouterr().err
+    assert "camera 'cam5': its depth looks 3, 0 px off" in err and "--depth-offset 3 0" in err, err
+    from taichand.io import Dataset
+
+    frames = list(track_app.registered(iter([Dataset(shifted).frame(0)]), 3, 0))
+    z = cv2.imread(str(shifted / "cam5" / "depth" / "000000.png"), cv2.IMREAD_UNCHANGED)
+    np.testing.assert_array_equal(frames[0].depths[1][:, :-3], z[:, 3:])
+    assert (frames[0].depths[1][:, -3:] == 0).all() and frames[0].depths[0] is None
+    argv = [str(shifted), "--save", str(tmp_path / "b.rrd"), "--out", str(tmp_path / "b.jsonl"),
+            "--depth-offset", "3", "0"] + TRACK
+    assert track_app.main(argv) == 0
+    assert "px off its colour" not in capsys.readouterr().err
+
+
 def test_segment_by_depth_tracks_a_depth_camera_whose_colour_shows_no_skin(cpu, tmp_path_factory, tmp_path, capsys,
                                                                           monkeypatch):
     """One RGB-D camera whose colour frames are grey (no skin anywhere), from the dataset's first

@@ -325,6 +325,27 @@ def test_depth_sensor_model():
     assert 0.02 < (holes == 0).mean() < 0.08
 
 
+def test_registration_offset_finds_how_far_the_depth_lies_off():
+    """cues.registration_offset on the sensor model's depth moved by DepthSensor.shift_px: the
+    offset found is the shift (right, down), the overlap moved back better than as is, and
+    moving the depth back by it (cues.shift_map) gives the registered map's overlap; registered
+    depth gives (0, 0) with nothing to gain; no skin blob, None."""
+    from taichand.cues import registration_offset, shift_map
+
+    hand = np.full((80, 100), np.inf)
+    hand[20:60, 30:50] = 600.0
+    hand[35:45, 50:80] = 610.0  # a finger to the right
+    skin = np.isfinite(hand).astype(np.uint8)
+    clean = dict(noise_scale=0.0, wall_mm=250.0)
+    rng = np.random.default_rng(0)
+    assert registration_offset(skin, DepthSensor(**clean).measure(hand, rng))[:3] == (0, 0, 1.0)
+    off = DepthSensor(shift_px=(3, -2), **clean).measure(hand, rng)
+    dx, dy, as_is, best = registration_offset(skin, off)
+    assert (dx, dy) == (3, -2) and best == 1.0 > as_is
+    assert registration_offset(skin, shift_map(off, -dx, -dy))[:2] == (0, 0)
+    assert registration_offset(np.zeros_like(skin), off) is None
+
+
 def test_depth_sensor_artefacts():
     """The real-sensor artefacts, off by default: edge fattening grows the nearer side of a jump
     by its pixels (the hand's square 2 px wider each way, the wall untouched beyond), flying
