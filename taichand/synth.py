@@ -14,7 +14,7 @@ import numpy as np
 
 from . import pose as P
 from .camera import Camera, CameraRig, z_along_axis
-from .cues import Observation, distance_transform, noisy_observation
+from .cues import Observation, distance_transform, noisy_observation, shift_map
 from .hand import HandModel
 
 #: Views in the order the paper would add them (large baselines, complementary directions first):
@@ -316,10 +316,7 @@ class DepthSensor:
                 out[cv2.dilate(seeds.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0] = 0
         dx, dy = (int(d) for d in self.shift_px)
         if dx or dy:  # misregistered: the map moves, the uncovered border has no measurement
-            moved = np.zeros_like(out)
-            moved[max(dy, 0):H + min(dy, 0), max(dx, 0):W + min(dx, 0)] = \
-                out[max(-dy, 0):H + min(-dy, 0), max(-dx, 0):W + min(-dx, 0)]
-            out = moved
+            out = shift_map(out, dx, dy)
         return np.clip(out, 0, 65535).astype(np.uint16)
 
 
