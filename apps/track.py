@@ -430,9 +430,15 @@ def run(args) -> int:
                 offsets_unchecked = not report_registration(tracker)
             no_skin = no_skin + 1 if skinless(tracker) else 0
             if no_skin == NO_SKIN_HINT_FRAMES:
-                tqdm.write(f"note: {no_skin} multiframes in a row without skin in any view while a depth camera "
-                           "sees the scene; for a gloved hand, unusual lighting or a hand that is not skin-coloured, "
-                           "try --segment depth (the hand found by depth alone)", file=sys.stderr)
+                if any(o.depth is not None for o in tracker.last_observations):
+                    tqdm.write(f"note: {no_skin} multiframes in a row without skin in any view while a depth camera "
+                               "sees the scene; for a gloved hand, unusual lighting or a hand that is not "
+                               "skin-coloured, try --segment depth (the hand found by depth alone)", file=sys.stderr)
+                else:
+                    tqdm.write(f"note: {no_skin} multiframes in a row without skin in any view; if the hand is in "
+                               "view, its colour lies outside the skin box (a glove, coloured light, skin much "
+                               "darker or paler than the box takes in shadow): give its masks in the dataset's "
+                               "mask/ folders, or add a depth camera", file=sys.stderr)
             truth_kp, err, _ = frame_error(model, est, truth, n)
             if err is not None:
                 errors.append(err)
@@ -511,17 +517,16 @@ def report_registration(tracker) -> bool:
     return looked
 
 
-#: After this many multiframes in a row without skin while a depth camera sees, apps.track
-#: suggests --segment depth once.
+#: After this many multiframes in a row without skin, apps.track says once what could find the
+#: hand (--segment depth where a depth camera sees, masks where none does).
 NO_SKIN_HINT_FRAMES = 30
 
 
 def skinless(tracker) -> bool:
-    """Whether the tracker's last multiframe had a depth view, no skin in any view, and skin as
-    its depth views' segmentation (where --segment depth could have found the hand)."""
+    """Whether the tracker's last multiframe had no skin in any view while it segments by skin
+    (where --segment depth, or masks, could have found the hand)."""
     obs = tracker.last_observations or []
-    return (not tracker.by_depth and any(o.depth is not None for o in obs)
-            and not any(o.skin.any() for o in obs))
+    return bool(obs) and not tracker.by_depth and not any(o.skin.any() for o in obs)
 
 
 if __name__ == "__main__":

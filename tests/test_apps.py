@@ -252,6 +252,21 @@ def test_synth_depth_and_tracking_a_mixed_rig(depth_dataset, tmp_path):
     assert "/world/cameras/cam0/depth" not in paths and "/tiles/cam0/depth/observed" not in paths
 
 
+def test_colour_frames_without_skin_get_the_masks_hint(tmp_path_factory, tmp_path, capsys, monkeypatch):
+    """Two colour cameras whose frames show no skin (grey): every frame is lost, and after
+    NO_SKIN_HINT_FRAMES (2 here) apps.track says once that the hand's colour may lie outside the
+    skin box and masks would find it (no depth camera to suggest --segment depth for)."""
+    monkeypatch.setattr(track_app, "NO_SKIN_HINT_FRAMES", 2)
+    d = synth_dataset(tmp_path_factory, "grey2", "--rgb-only", frames=3)
+    for f in d.glob("*/rgb/*.png"):
+        cv2.imwrite(str(f), np.full((72, 96, 3), 128, np.uint8))
+    poses = tmp_path / "p.jsonl"
+    assert track_app.main([str(d), "--save", str(tmp_path / "r.rrd"), "--out", str(poses)] + TRACK) == 0
+    assert {json.loads(l)["status"] for l in poses.read_text().splitlines()} == {"lost"}
+    err = capsys.readouterr().err
+    assert err.count("outside the skin box") == 1 and "mask/ folders" in err and "--segment depth" not in err, err
+
+
 def test_a_misregistered_depth_camera_is_reported_and_corrected(tmp_path_factory, tmp_path, capsys):
     """apps.synth --depth-shift 3 0 writes depth 3 px right of its colour: apps.track says so on
     the first frame and names the --depth-offset that moves it back; with that option given it
