@@ -118,7 +118,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "band; 'depth': the depth alone, no colour (gloves, skin tones or lighting the skin model misses); "
                    "the hand must then be the nearest thing in view when it is found; 'auto' (default): skin, unless "
                    "at the first frame or a re-initialization the skin map misses the hand-sized nearest surface "
-                   "(docs/design.md section 9)"),
+                   "(docs/design.md section 9)")
     p.add_argument("--depth-offset", type=int, nargs=2, default=None, metavar=("DX", "DY"),
                    help="the depth maps lie DX, DY whole pixels right / down of their colour images (a misregistered "
                    "camera): move them back before tracking; apps.track says when the first frames suggest it")

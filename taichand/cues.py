@@ -316,6 +316,15 @@ def nearest_surface(depth: np.ndarray, band_mm: float, min_pixels: int = 30) -> 
     return (valid & (z <= near + float(band_mm))).astype(np.uint8)
 
 
+def largest_blob(skin: np.ndarray):
+    """(pixel count, centroid (u, v), mask) of the largest connected skin blob, or None."""
+    n, labels, stats, cents = cv2.connectedComponentsWithStats(skin.astype(np.uint8), connectivity=8)
+    if n <= 1:
+        return None
+    k = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+    return int(stats[k, cv2.CC_STAT_AREA]), cents[k], labels == k
+
+
 def nearest_blob(depth: np.ndarray, band_mm: float, min_pixels: int = 30) -> np.ndarray:
     """(H, W) uint8 0/1: of the 8-connected blobs of the nearest surface (:func:`nearest_surface`)
     with at least ``min_pixels`` pixels, the one of the smallest mean depth; all 0 when there is
@@ -373,29 +382,26 @@ def registration_offset(skin: np.ndarray, depth: np.ndarray, band_mm: float = 15
     depth (intersection over union, searched within +-``max_shift``), and the overlap as the maps
     are and at that shift. :func:`shift_map` by (-dx, -dy) registers the depth. None when no skin
     blob of ``min_pixels`` with depth is there."""
-    skin = np.asarray(skin) > 0
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(skin.astype(np.uint8), connectivity=8)
-    if n <= 1:
+    found = largest_blob(np.asarray(skin) > 0)
+    if found is None or found[0] < min_pixels:
         return None
-    k = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
-    if stats[k, cv2.CC_STAT_AREA] < min_pixels:
-        return None
-    blob = labels == k
+    blob = found[2]
     z = np.asarray(depth, np.float32)
     zb = z[blob & (z > 0)]
     if len(zb) < min_pixels:
         return None
     med = float(np.median(zb))
-    near = (z >= med - band_mm) & (z <= med + band_mm)
-    x, y, w, h = (int(v) for v in stats[k, :4])
     m = int(max_shift)
-    H, W = skin.shape
+    # Padded by m, so that the depth moved back by a candidate offset is a slice (unmeasured outside)
+    near = np.pad((z >= med - band_mm) & (z <= med + band_mm), m)
+    x, y, w, h = cv2.boundingRect(blob.astype(np.uint8))
+    H, W = blob.shape
     x0, y0, x1, y1 = max(x - m, 0), max(y - m, 0), min(x + w + m, W), min(y + h + m, H)
+    s = blob[y0:y1, x0:x1]
     best = None
     for dy in range(-m, m + 1):
         for dx in range(-m, m + 1):
-            d = shift_map(near, -dx, -dy)[y0:y1, x0:x1]  # the depth moved back by the candidate offset
-            s = blob[y0:y1, x0:x1]
+            d = near[y0 + dy + m:y1 + dy + m, x0 + dx + m:x1 + dx + m]
             iou = float(np.count_nonzero(s & d)) / max(float(np.count_nonzero(s | d)), 1.0)
             if dx == 0 and dy == 0:
                 as_is = iou

@@ -21,9 +21,6 @@ from .hand import HandModel
 #: for the default 8-camera ring, 2 views = opposite sides at different heights, 4 = every other.
 VIEW_ORDER_8 = (0, 5, 2, 7, 4, 1, 6, 3)
 
-#: Skin colour for synthetic RGB frames (RGB), inside the default YCrCb skin box when shaded.
-SKIN_RGB = np.array([222.0, 170.0, 138.0])
-
 #: Other hand colours for synthetic RGB frames (:func:`skin_colour`): the ten swatches of the Monk
 #: Skin Tone Scale (E. Monk, 2019; published by Google as skintone.google, "monk1" lightest to
 #: "monk10" darkest), and a grey hand (a renderer's untextured "clay" material, or a glove).
@@ -46,6 +43,10 @@ def skin_colour(name: str) -> np.ndarray:
         raise ValueError(f"hand colour must be one of {', '.join(SKIN_TONES)} or R,G,B with each in 0..255, "
                          f"got {name!r}")
     return rgb
+
+
+#: Skin colour for synthetic RGB frames (RGB; 222, 170, 138), inside the default YCrCb skin box when shaded.
+SKIN_RGB = skin_colour("default")
 
 
 def view_subset(n_views: int, total: int = 8) -> list[int]:

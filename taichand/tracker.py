@@ -12,15 +12,14 @@ import time
 from dataclasses import dataclass, field, replace
 from typing import NamedTuple, Sequence
 
-import cv2
 import numpy as np
 
 from . import pose as P
 from .camera import Camera, CameraRig
 from .buffers import V_SKIN
 from .cues import (DepthSettings, EdgeSettings, Observation, SkinSettings, Tiles, Undistorter, box_from_mask, depth_of_blob,
-                   crop_rect, hand_mask, measured_pixels, nearest_blob, observe, roi_boxes, skin_misses_hand,
-                   tile_boxes)
+                   crop_rect, hand_mask, largest_blob, measured_pixels, nearest_blob, observe, roi_boxes,
+                   skin_misses_hand, tile_boxes)
 from .hand import HandModel
 from .objective import Objective, ObjectiveSettings
 from .pso import PSOSettings, Swarm
@@ -324,15 +323,6 @@ def blob_points(cam: Camera, depth: np.ndarray, mask: np.ndarray, band, max_poin
     z = depth[vs, us].astype(np.float64)
     rays = np.linalg.solve(cam.K, np.stack([us, vs, np.ones_like(us)]).astype(np.float64))
     return ((rays * z).T - cam.t) @ cam.R  # R^T (p - t), row-wise
-
-
-def largest_blob(skin: np.ndarray):
-    """(pixel count, centroid (u, v), mask) of the largest connected skin blob, or None."""
-    n, labels, stats, cents = cv2.connectedComponentsWithStats(skin.astype(np.uint8), connectivity=8)
-    if n <= 1:
-        return None
-    k = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
-    return int(stats[k, cv2.CC_STAT_AREA]), cents[k], labels == k
 
 
 class Tracker:
