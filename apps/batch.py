@@ -7,7 +7,8 @@ Inputs (any mix, in order):
                       (or {"datasets": [...]}); paths relative to the manifest's folder
   MANIFEST.csv        a header row with path[,name] and any settings columns; empty cell = default
 A manifest entry may override particles, generations, tile, seed, init, frames,
-depth_view_edges, log, log_every, segment and side; the command line's options are everyone else's defaults.
+depth_view_edges, log, log_every, segment, side, depth_erode and depth_offset; the command line's options are
+everyone else's defaults.
 
 Outputs, per sequence, in --out DIR:
   DIR/<name>/poses.jsonl     one JSON object per multiframe (apps.track's pose file)
@@ -66,6 +67,12 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--segment", choices=("auto", "skin", "depth"), default="auto",
                    help="what depth views find the hand in: skin colour within the depth band, the depth alone, or "
                    "'auto' (default): skin unless the skin map misses the hand (as apps.track --segment)")
+    t.add_argument("--depth-erode", type=int, default=0, metavar="PX",
+                   help="with --segment depth: erode the depth-only hand mask by PX pixels, for a camera that fattens "
+                        "depth edges (as apps.track --depth-erode; default 0)")
+    t.add_argument("--depth-offset", type=int, nargs=2, default=None, metavar=("DX", "DY"),
+                   help="every depth map lies DX right, DY down of its colour image: move it back (what apps.track "
+                        "reports for a misregistered camera; a manifest's depth_offset sets it per sequence)")
     t.add_argument("--side", choices=("right", "left"), default="right",
                    help="the hand tracked (default right; a manifest's 'side' sets it per sequence)")
     t.add_argument("--log", choices=("full", "scalars", "none"), default="full",
@@ -114,7 +121,8 @@ def main(argv=None) -> int:
         settings = batch.SequenceSettings(particles=args.particles, generations=args.generations, tile=args.tile,
                                           seed=args.seed, init=args.init, frames=args.frames,
                                           depth_view_edges=args.depth_view_edges, log=args.log, log_every=args.log_every,
-                                          segment=args.segment, side=args.side,
+                                          segment=args.segment, side=args.side, depth_erode=args.depth_erode,
+                                          depth_offset=None if args.depth_offset is None else tuple(args.depth_offset),
                                           hand=None if args.hand is None else str(Path(args.hand).resolve()))
         if settings.hand is not None:
             from taichand.shape import HandShape

@@ -62,13 +62,13 @@ class PairCache:
     """The short-baseline pair of the stereo study, with the same interface as ObservationCache
     (rendered per frame: two views are cheap)."""
 
-    def __init__(self, model, frames: int):
+    def __init__(self, model, frames: int, renderer: str = "quadrics"):
         from taichand.camera import Camera, CameraRig
         from taichand.synth import SyntheticSequence
 
         self.rig8 = CameraRig([Camera.look_at("left", (-60.0, -150.0, 620.0), (0.0, 0.0, 0.0), 320, 240),
                                Camera.look_at("right", (60.0, -150.0, 620.0), (0.0, 0.0, 0.0), 320, 240)])
-        self.seq = SyntheticSequence(model, self.rig8, num_frames=frames)
+        self.seq = SyntheticSequence(model, self.rig8, num_frames=frames, renderer=renderer)
         self.frames = frames
 
     def observations(self, n: int, views, noise: float, seed: int = 0, depth=None):
@@ -81,13 +81,14 @@ class PairCache:
 
 
 class ObservationCache:
-    """Clean observations of the synthetic sequence, rendered once and shared by every run."""
+    """Clean observations of the synthetic sequence, rendered once and shared by every run
+    (``renderer``: SyntheticSequence's, "capsules" for a hand the tracker's model did not draw)."""
 
-    def __init__(self, model, frames: int):
+    def __init__(self, model, frames: int, renderer: str = "quadrics"):
         from taichand.synth import SyntheticSequence, default_rig
 
         self.rig8 = default_rig(8)
-        self.seq = SyntheticSequence(model, self.rig8, num_frames=frames)
+        self.seq = SyntheticSequence(model, self.rig8, num_frames=frames, renderer=renderer)
         self.frames = frames
         self._maps = None
         self._z = None  # per frame, the hand's z maps of DEPTH_CAMERAS (mm, inf off the hand)
@@ -164,23 +165,23 @@ def run_sequence(cache, model, views: int, particles: int, generations: int, noi
 
 
 #: Per process (each Ray worker, or this process with --workers 1): (HandModel, cache) by what
-#: defines the cache, ("ring" | "pair", frames). The ring's clean observations are rendered once
-#: per process and shared by all its cells.
+#: defines the cache, ("ring" | "pair", frames, renderer). The ring's clean observations are
+#: rendered once per process and shared by all its cells.
 _CACHES: dict = {}
 
 
-def cell_cache(kind: str, frames: int):
+def cell_cache(kind: str, frames: int, renderer: str = "quadrics"):
     """This process's (model, cache) for ``kind`` "ring" (ObservationCache, the 8-view ring) or
-    "pair" (PairCache, the stereo study's pair), made on first use."""
-    key = (kind, int(frames))
+    "pair" (PairCache, the stereo study's pair), drawn by ``renderer``, made on first use."""
+    key = (kind, int(frames), str(renderer))
     if key not in _CACHES:
         from taichand.hand import HandModel
 
         model = HandModel()
         if kind == "ring":
-            _CACHES[key] = (model, ObservationCache(model, int(frames)))
+            _CACHES[key] = (model, ObservationCache(model, int(frames), renderer))
         elif kind == "pair":
-            _CACHES[key] = (model, PairCache(model, int(frames)))
+            _CACHES[key] = (model, PairCache(model, int(frames), renderer))
         else:
             raise ValueError(f"unknown cache kind {kind!r} (ring or pair)")
     return _CACHES[key]
@@ -188,14 +189,15 @@ def cell_cache(kind: str, frames: int):
 
 def cell_spec(frames: int, views, particles: int, generations: int, noise: float = 0.0, tile: int = 64, seed: int = 0,
               depth=None, depth_view_edges: float | None = None, init: str = "true", cache: str = "ring",
-              label: str = "", tracker: dict | None = None, segment: str = "auto") -> dict:
+              label: str = "", tracker: dict | None = None, segment: str = "auto", renderer: str = "quadrics") -> dict:
     """One cell's task spec: plain data only (it travels to a Ray worker and into runs/*.json).
     depth: None or a DepthSensor (stored as its fields); depth_view_edges: None = the default
     objective, else ObjectiveSettings(depth_view_edges=...); tracker: TrackerSettings fields to
     override (plain numbers; stored only when given, so older runs/*.json still match); segment:
     DepthSettings.segment (stored only when not "auto", the default, likewise: runs saved when
     "skin" was the default match it, as on this synthetic skin-coloured hand "auto" segments by
-    skin in every run, tests/test_depth.py)."""
+    skin in every run, tests/test_depth.py); renderer: what draws the hand (stored only when not
+    "quadrics", likewise)."""
     import dataclasses
 
     return {"cache": cache, "frames": int(frames), "views": list(views) if not isinstance(views, int) else int(views),
@@ -203,13 +205,14 @@ def cell_spec(frames: int, views, particles: int, generations: int, noise: float
             "seed": int(seed), "depth": None if depth is None else dataclasses.asdict(depth),
             "depth_view_edges": None if depth_view_edges is None else float(depth_view_edges), "init": str(init),
             "label": str(label), **({"tracker": dict(tracker)} if tracker else {}),
-            **({"segment": str(segment)} if segment != "auto" else {})}
+            **({"segment": str(segment)} if segment != "auto" else {}),
+            **({"renderer": str(renderer)} if renderer != "quadrics" else {})}
 
 
 def run_cell(spec: dict) -> dict:
     """The Runner's task (``"apps.experiments:run_cell"``): one run of run_sequence from a
     :func:`cell_spec`, on this process's cached observations."""
-    model, cache = cell_cache(spec.get("cache", "ring"), spec["frames"])
+    model, cache = cell_cache(spec.get("cache", "ring"), spec["frames"], spec.get("renderer", "quadrics"))
     depth = objective = None
     if spec.get("depth") is not None:
         from taichand.synth import DepthSensor
@@ -276,6 +279,8 @@ def cell_name(study: str, spec: dict, depth_name: str | None = None) -> str:
         parts.append(f"{k}{v:g}")
     if spec.get("segment", "auto") != "auto":
         parts.append(f"seg{spec['segment']}")
+    if spec.get("renderer", "quadrics") != "quadrics":
+        parts.append(spec["renderer"])
     return "-".join(parts + [f"s{spec['seed']}"])
 
 
@@ -323,7 +328,7 @@ def grid_cells(args, frames: int) -> list[tuple[str, str, dict]]:
     def cell(study, depth_name=None, **kw):
         if args.tile is not None:
             kw["tile"] = args.tile
-        spec = cell_spec(frames, tracker=tracker, segment=args.segment, **kw)
+        spec = cell_spec(frames, tracker=tracker, segment=args.segment, renderer=args.renderer, **kw)
         cells.append((study, cell_name(study, spec, depth_name), spec))
 
     if "targets" in args.only:
@@ -416,6 +421,9 @@ def main(argv=None) -> int:
                    help="every run: what depth views find the hand in (DepthSettings.segment): skin colour within "
                         "the depth band, the depth alone, or 'auto' (default: skin unless the skin map misses the "
                         "hand); stored in each cell's spec and name when not auto")
+    p.add_argument("--renderer", choices=("quadrics", "capsules"), default="quadrics",
+                   help="what draws the synthetic hand: the tracker's own quadrics (default) or taichand.capsules' "
+                        "other geometry on the same skeleton (a hand the model cannot match exactly)")
     p.add_argument("--budget-views", type=int, nargs="+", default=[2, 8], choices=range(1, 9), metavar="V",
                    help="budget study: the view counts of its particles x generations grids (default 2 8, the paper's)")
     p.add_argument("--view-counts", type=int, nargs="+", default=None, choices=range(1, 9), metavar="V",

@@ -19,6 +19,8 @@ Examples:
   python -m apps.synth out/ego --rig kinect --camera 650 270 25 --depth --forearm   # from the elbow's side
   python -m apps.synth out/arm --views 4 --forearm --rgb-only   # with an arm, skin detected from RGB
   python -m apps.synth out/dark --rig kinect --depth --rgb-only --skin-tone monk9   # a darker hand
+  python -m apps.synth out/other --rig kinect --depth --forearm --renderer capsules   # a hand not made of the
+                                                                                      # tracker's quadrics
 """
 from __future__ import annotations
 
@@ -87,6 +89,10 @@ def build_parser():
                    help="Gaussian noise on the RGB frames, grey levels per pixel and channel (default 0)")
     p.add_argument("--rgb-jpeg", type=int, default=None, metavar="Q",
                    help="JPEG-compress the RGB frames at quality Q (1-100), as a webcam stream would be (default: none)")
+    p.add_argument("--renderer", choices=("quadrics", "capsules"), default="quadrics",
+                   help="what draws the hand: 'quadrics', the tracker's own model (default), or 'capsules', another "
+                        "geometry on the same skeleton (taichand.capsules: capsule phalanges, a flatter palm with a "
+                        "thenar bulge), so the tracker's model never matches it exactly")
     p.add_argument("--left-hand", action="store_true",
                    help="render a left hand (the model mirrored; track it with apps.track --left-hand)")
     p.add_argument("--forearm", action="store_true",
@@ -184,7 +190,7 @@ def main(argv=None) -> int:
     model = HandModel(side=side) if shape is None else HandModel(shape=shape, side=side)
     seq = SyntheticSequence(model, rig, num_frames=args.frames, noise=args.noise, seed=args.seed, depth=sensor,
                             depth_views=depth_views or None, forearm=forearm, speed=args.speed,
-                            sweep=None if args.sweep is None else tuple(args.sweep))
+                            sweep=None if args.sweep is None else tuple(args.sweep), renderer=args.renderer)
     bgs = backgrounds(rig, seed=args.seed)
     for n in tqdm(range(args.frames), unit="frame", disable=args.no_progress, desc="synthesizing"):
         f = seq.frame(n)
@@ -198,9 +204,9 @@ def main(argv=None) -> int:
         else:
             writer.write(n, images=rgb, masks=[o.skin for o in f.observations], edges=[o.edges for o in f.observations],
                          depths=depths)
-    if shape is None and side == "right":
+    if shape is None and side == "right" and args.renderer == "quadrics":
         writer.finish(poses=seq.poses, init_pose=seq.poses[0])
-    else:  # the truth in points too: the poses alone mean other points on another model (or side)
+    else:  # the truth in points too: the poses alone mean other points on another model (side, geometry)
         kp = model.keypoints(seq.poses)
         writer.finish(poses=seq.poses, init_pose=seq.poses[0], keypoints=kp,
                       reference_points=model.reference_points(seq.poses, kp), hand_shape=shape)

@@ -476,15 +476,15 @@ def run(args) -> int:
 def registered(frames, dx: int, dy: int):
     """The source's multiframes with every depth map moved back by (dx, dy) whole pixels
     (--depth-offset: the depth lies dx right, dy down of its colour image)."""
-    from taichand.cues import shift_map
+    from taichand.cues import register_depths
     from taichand.synth import SyntheticFrame
 
     for item in frames:
         if isinstance(item, SyntheticFrame):
-            item = item._replace(observations=[o if o.depth is None else o._replace(depth=shift_map(o.depth, -dx, -dy))
-                                               for o in item.observations])
+            moved = register_depths([o.depth for o in item.observations], (dx, dy))
+            item = item._replace(observations=[o._replace(depth=d) for o, d in zip(item.observations, moved)])
         elif item.depths is not None:
-            item = item._replace(depths=[None if d is None else shift_map(d, -dx, -dy) for d in item.depths])
+            item = item._replace(depths=register_depths(item.depths, (dx, dy)))
         yield item
 
 

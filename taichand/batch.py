@@ -539,7 +539,10 @@ class SequenceSettings:
     "none" (no recording.rrd). hand: a hand.json to track with (None = the average hand; see
     :mod:`taichand.shape`). segment: what depth views find the hand in, "auto", "skin" or
     "depth" (:class:`taichand.cues.DepthSettings`). side: the hand tracked, "right" or "left"
-    (:class:`taichand.hand.HandModel`)."""
+    (:class:`taichand.hand.HandModel`). depth_erode: DepthSettings.depth_erode_px (pixels the
+    depth-only mask is eroded by; 0 = none). depth_offset: None, or (dx, dy) whole pixels every
+    depth map lies right / down of its colour image, moved back before tracking (what
+    ``apps.track`` reports for a misregistered camera)."""
 
     particles: int = 32
     generations: int = 20
@@ -553,6 +556,8 @@ class SequenceSettings:
     hand: str | None = None
     segment: str = "auto"
     side: str = "right"
+    depth_erode: int = 0
+    depth_offset: tuple | None = None
 
     def __post_init__(self):
         for name in ("particles", "generations", "tile", "log_every"):
@@ -582,6 +587,14 @@ class SequenceSettings:
 
         if self.side not in SIDES:
             raise ValueError(f"side must be one of {', '.join(SIDES)}, got {self.side!r}")
+        if isinstance(self.depth_erode, bool) or not isinstance(self.depth_erode, int) or self.depth_erode < 0:
+            raise ValueError(f"depth_erode must be an integer >= 0, got {self.depth_erode!r}")
+        if self.depth_offset is not None:
+            off = self.depth_offset
+            if isinstance(off, (str, bytes)) or len(off) != 2 or any(isinstance(d, bool) or not isinstance(d, int)
+                                                                     for d in off):
+                raise ValueError(f"depth_offset must be two integers (dx, dy), got {off!r}")
+            object.__setattr__(self, "depth_offset", (int(off[0]), int(off[1])))
 
     def tracker_settings(self, num_views: int = 2, num_depth_views: int = 0):
         """The TrackerSettings of a dataset with that many cameras, that many of them with depth
@@ -592,13 +605,17 @@ class SequenceSettings:
         s = TrackerSettings(particles=self.particles, generations=self.generations, tile=tile, seed=self.seed)
         if self.depth_view_edges is not None:
             s = dataclasses.replace(s, objective=dataclasses.replace(s.objective, depth_view_edges=float(self.depth_view_edges)))
-        if self.segment != s.depth.segment:
-            s = dataclasses.replace(s, depth=dataclasses.replace(s.depth, segment=self.segment))
+        if self.segment != s.depth.segment or self.depth_erode != s.depth.depth_erode_px:
+            s = dataclasses.replace(s, depth=dataclasses.replace(s.depth, segment=self.segment,
+                                                                 depth_erode_px=self.depth_erode))
         return s
 
 
 SETTING_NAMES = tuple(f.name for f in dataclasses.fields(SequenceSettings))
-_INT_SETTINGS = ("particles", "generations", "tile", "seed", "frames", "log_every")
+_INT_SETTINGS = ("particles", "generations", "tile", "seed", "frames", "log_every", "depth_erode")
+#: Settings a finished summary.json records only when they are not their default, so sequences
+#: tracked before the setting existed are still found finished.
+_KEY_ONLY_IF_SET = {"depth_erode": 0, "depth_offset": None}
 
 
 @dataclass(frozen=True)
@@ -622,7 +639,9 @@ class SequenceSpec:
 
     def key(self) -> dict:
         """What a finished summary.json must record for a rerun to skip this sequence."""
-        return {"dataset": str(Path(self.dataset).resolve()), "arch": self.arch, **dataclasses.asdict(self.settings)}
+        settings = {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(self.settings).items()
+                    if not (k in _KEY_ONLY_IF_SET and v == _KEY_ONLY_IF_SET[k])}
+        return {"dataset": str(Path(self.dataset).resolve()), "arch": self.arch, **settings}
 
 
 class BatchInputError(ValueError):
@@ -658,6 +677,14 @@ def _convert(key: str, value, where: str):
                 return float(value)
             except ValueError:
                 raise BatchInputError(f"{where}: {key} must be a number, got {value!r}") from None
+        if key == "depth_offset":  # "DX DY" or "DX,DY" in a CSV cell
+            parts = value.replace(",", " ").split()
+            try:
+                return tuple(int(x) for x in parts) if len(parts) == 2 else value
+            except ValueError:
+                return value  # SequenceSettings names what is wrong
+    if key == "depth_offset" and isinstance(value, list):
+        return tuple(value)
     return value
 
 
@@ -666,7 +693,8 @@ def load_manifest(path: str | os.PathLike) -> list[DatasetEntry]:
 
     JSON: a list, or {"datasets": [...]}; each item a path string or an object {"path": ...,
     "name": ... (optional), and any SequenceSettings field: "particles", "generations", "tile",
-    "seed", "init", "frames", "depth_view_edges", "log", "log_every", "hand", "segment", "side"}.
+    "seed", "init", "frames", "depth_view_edges", "log", "log_every", "hand", "segment", "side",
+    "depth_erode", "depth_offset" ([dx, dy]; in a CSV cell "DX DY")}.
     CSV: a header row with a "path" column, optionally "name" and any of those settings; an
     empty cell keeps the command line's value."""
     path = Path(path)
@@ -830,6 +858,7 @@ def track_sequence(spec: SequenceSpec) -> dict:
     import numpy as np
 
     from . import backend
+    from .cues import register_depths
     from .hand import HandModel
     from .io import Dataset, PoseWriter
     from .metrics import frame_error
@@ -884,8 +913,9 @@ def track_sequence(spec: SequenceSpec) -> dict:
         with PoseWriter(poses_tmp) as writer:
             for n in range(n_frames):
                 item = ds.frame(n)
+                depths = register_depths(item.depths, s.depth_offset)
                 t0 = time.perf_counter()
-                est = tracker.track(item.images, item.masks, item.edges, item.depths)
+                est = tracker.track(item.images, item.masks, item.edges, depths)
                 dt = time.perf_counter() - t0
                 step_s.append(dt)
                 truth_kp, err, points = frame_error(model, est, truth, n)
@@ -893,7 +923,7 @@ def track_sequence(spec: SequenceSpec) -> dict:
                 writer.write(est)
                 fps = 1.0 / dt if dt > 0 else None
                 if recording is not None:
-                    recording.log_frame(est, item.images if item.images is not None else item.masks, item.depths,
+                    recording.log_frame(est, item.images if item.images is not None else item.masks, depths,
                                         truth_kp, err, fps)
                 errors.append(err)
                 scores.append(est.score)

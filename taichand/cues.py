@@ -374,6 +374,16 @@ def shift_map(image: np.ndarray, dx: int, dy: int) -> np.ndarray:
     return out
 
 
+def register_depths(depths, offset):
+    """A multiframe's depth maps (a list with None for views without depth, or None) moved back
+    by ``offset`` = (dx, dy) whole pixels, for depth that lies dx right and dy down of its colour
+    image (``apps.track`` / ``apps.batch --depth-offset``); None or (0, 0) leaves them as they are."""
+    if depths is None or offset is None or tuple(offset) == (0, 0):
+        return depths
+    dx, dy = (int(d) for d in offset)
+    return [None if d is None else shift_map(d, -dx, -dy) for d in depths]
+
+
 def registration_offset(skin: np.ndarray, depth: np.ndarray, band_mm: float = 150.0, max_shift: int = 6,
                         min_pixels: int = 30) -> tuple[int, int, float, float] | None:
     """How far a depth map lies off the colour image it should be registered to, from one frame:

@@ -445,6 +445,10 @@ def motion(num_frames: int = MOTION_FRAMES, seed: int = 0, centre=(0.0, 0.0, 0.0
     return out
 
 
+#: The hand renderers of :class:`SyntheticSequence` (``apps.synth --renderer``).
+RENDERERS = ("quadrics", "capsules")
+
+
 class SyntheticFrame(NamedTuple):
     index: int
     pose: np.ndarray
@@ -469,6 +473,9 @@ class SyntheticSequence:
             amplitude x sin(2 pi n / period) and along world z by half of it at twice the
             frequency (a figure of eight, so every camera sees it move across and in depth; the
             keyframed motion itself moves the palm at most 1.1 mm per frame, a real hand 10-30).
+        renderer: "quadrics" (the tracker's own model draws the hand) or "capsules" (another
+            hand's geometry on the same keypoints: :mod:`taichand.capsules`).
+        capsule_hand: the capsule geometry (default :class:`taichand.capsules.CapsuleHand`).
     """
 
     model: HandModel
@@ -481,8 +488,12 @@ class SyntheticSequence:
     forearm: Forearm | None = None
     speed: int = 1
     sweep: tuple | None = None
+    renderer: str = "quadrics"
+    capsule_hand: "object | None" = None
 
     def __post_init__(self):
+        if self.renderer not in RENDERERS:
+            raise ValueError(f"renderer must be one of {', '.join(RENDERERS)}, got {self.renderer!r}")
         if isinstance(self.speed, bool) or not isinstance(self.speed, (int, np.integer)) or self.speed < 1:
             raise ValueError(f"speed must be a whole number >= 1, got {self.speed!r}")
         self.poses = motion(self.num_frames * int(self.speed), self.seed)[::int(self.speed)]
@@ -497,7 +508,11 @@ class SyntheticSequence:
 
     @property
     def scene(self) -> SceneRenderer:
-        if self._scene is None:
+        if self._scene is None and self.renderer == "capsules":
+            from .capsules import CapsuleScene
+
+            self._scene = CapsuleScene(self.model, self.rig, self.capsule_hand, forearm=self.forearm)
+        elif self._scene is None:
             self._scene = SceneRenderer(self.model, self.rig, forearm=self.forearm)
         return self._scene
 

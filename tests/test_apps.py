@@ -271,7 +271,8 @@ def test_a_misregistered_depth_camera_is_reported_and_corrected(tmp_path_factory
     """apps.synth --depth-shift 3 0 writes depth 3 px right of its colour: apps.track says so on
     the first frame and names the --depth-offset that moves it back; with that option given it
     moves the maps back (the first frame's cam5 depth then matches the unshifted dataset's, as
-    the recording's tracker sees it) and says nothing."""
+    the recording's tracker sees it) and says nothing; apps.batch --depth-offset tracks it pose
+    for pose as apps.track does."""
     shifted = synth_dataset(tmp_path_factory, "misreg", "--depth", "--depth-views", "1", "--rgb-only",
                             "--depth-shift", "3", "0", frames=2)
     argv = [str(shifted), "--save", str(tmp_path / "a.rrd"), "--out", str(tmp_path / "a.jsonl")] + TRACK
@@ -288,6 +289,15 @@ def test_a_misregistered_depth_camera_is_reported_and_corrected(tmp_path_factory
             "--depth-offset", "3", "0"] + TRACK
     assert track_app.main(argv) == 0
     assert "px off its colour" not in capsys.readouterr().err
+    # apps.batch --depth-offset moves the maps back the same way: the same poses as apps.track's.
+    from apps import batch as batch_app
+
+    assert batch_app.main([str(shifted), "--out", str(tmp_path / "batch"), "--log", "none", "--depth-offset", "3", "0"]
+                          + TRACK) == 0
+    poses = [json.loads(l)["pose"] for l in (tmp_path / "batch" / shifted.name / "poses.jsonl").read_text().splitlines()]
+    assert poses == [json.loads(l)["pose"] for l in (tmp_path / "b.jsonl").read_text().splitlines()]
+    summary = json.loads((tmp_path / "batch" / shifted.name / "summary.json").read_text())
+    assert summary["settings"]["depth_offset"] == [3, 0] and "depth_erode" not in summary["settings"]
 
 
 def test_segment_by_depth_tracks_a_depth_camera_whose_colour_shows_no_skin(cpu, tmp_path_factory, tmp_path, capsys,

@@ -149,6 +149,21 @@ def test_manifests(tmp_path, data, capsys):
     assert batch.SequenceSettings().tracker_settings(1, 1).depth.segment == "auto"
     with pytest.raises(batch.BatchInputError, match="segment must be one of"):
         batch.plan([batch.DatasetEntry("a", str(data / "a"), {"segment": "colour"})], tmp_path, batch.SequenceSettings())
+    # Depth erosion and registration per sequence: a CSV cell "DX DY", a JSON [dx, dy]; bad ones
+    # refused with the setting named; left at their defaults they stay out of the summary's key.
+    (tmp_path / "d.csv").write_text(f"path,depth_erode,depth_offset\n{data / 'a'},2,3 -1\n")
+    (tmp_path / "d.json").write_text(json.dumps([{"path": str(data / "b"), "depth_offset": [1, 0]}]))
+    e = batch.find_datasets([tmp_path / "d.csv", tmp_path / "d.json"])
+    a, b = batch.plan(e, tmp_path, batch.SequenceSettings())
+    assert (a.settings.depth_erode, a.settings.depth_offset, b.settings.depth_offset) == (2, (3, -1), (1, 0))
+    assert a.settings.tracker_settings(1, 1).depth.depth_erode_px == 2 and a.key()["depth_offset"] == [3, -1]
+    plain = batch.plan([batch.DatasetEntry("a", str(data / "a"))], tmp_path, batch.SequenceSettings())[0].key()
+    assert "depth_offset" not in plain and "depth_erode" not in plain
+    for bad, says in (({"depth_offset": "3"}, "depth_offset must be two integers"),
+                      ({"depth_offset": [1.5, 0]}, "depth_offset must be two integers"),
+                      ({"depth_erode": -1}, "depth_erode must be an integer >= 0")):
+        with pytest.raises(batch.BatchInputError, match=says):
+            batch.plan([batch.DatasetEntry("a", str(data / "a"), bad)], tmp_path, batch.SequenceSettings())
     # The hand's side per sequence, likewise.
     (spec,) = batch.plan([batch.DatasetEntry("a", str(data / "a"), {"side": "left"})], tmp_path, batch.SequenceSettings())
     assert spec.settings.side == "left" and batch.SequenceSettings().side == "right"

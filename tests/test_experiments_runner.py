@@ -133,13 +133,14 @@ def test_ray_workers_give_the_in_process_results(ray_local, first, tmp_path):
 
 
 def test_tracker_overrides_reach_the_cells_and_bad_ones_are_refused(tmp_path, capsys):
-    """--set NAME=VALUE, --tile and --segment go into every cell's spec and name (the Tracker is
+    """--set NAME=VALUE, --tile, --segment and --renderer go into every cell's spec and name (the Tracker is
     built with them); a name that is no numeric TrackerSettings field, a value of the wrong kind or one the
     tracker refuses (a tile of 0, say), and --frames 0, exit with the bad-input status before
     anything runs."""
     ns = type("Args", (), {})()
     ns.only, ns.targets, ns.quick, ns.seed, ns.seeds, ns.tile = ["targets"], ["2"], False, 0, None, 48
     ns.hold_tolerance, ns.depth_set, ns.budget_views, ns.segment = None, "all", [2, 8], "depth"
+    ns.renderer = "quadrics"
     ns.tracker_overrides = experiments.parse_overrides(["jump_particles=6", "predict=0.5"])
     (study, name, spec), = experiments.grid_cells(ns, 3)
     assert spec["tile"] == 48 and spec["tracker"] == {"jump_particles": 6, "predict": 0.5} and spec["segment"] == "depth"
@@ -147,6 +148,9 @@ def test_tracker_overrides_reach_the_cells_and_bad_ones_are_refused(tmp_path, ca
     ns.segment = "auto"  # the default: not stored, so cells saved before the option still match
     (_, name, spec), = experiments.grid_cells(ns, 3)
     assert "segment" not in spec and name == "targets-V2-16x20-T48-jump_particles6-predict0.5-s0"
+    ns.renderer = "capsules"
+    (_, name, spec), = experiments.grid_cells(ns, 3)
+    assert spec["renderer"] == "capsules" and name == "targets-V2-16x20-T48-jump_particles6-predict0.5-capsules-s0"
     for bad, says in ((["--set", "jump_particles=1.5"], "whole number"), (["--set", "sigma=3"], "NAME=VALUE"),
                       (["--set", "predict=fast"], "not a number"), (["--set", "particles=8"], "NAME=VALUE"),
                       (["--tile", "0"], "tile must be a positive integer"),
