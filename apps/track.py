@@ -298,7 +298,7 @@ def run(args) -> int:
     import taichand
     from taichand.hand import HandModel
     from taichand.io import PoseWriter
-    from taichand.metrics import frame_error
+    from taichand.metrics import frame_point_errors, points_label
     from taichand.synth import SyntheticFrame
     from taichand.tracker import Tracker, TrackerSettings, default_tile
     from taichand.viz import FrameRecorder, RerunLogger, blueprint, prefer_file_batching
@@ -387,7 +387,7 @@ def run(args) -> int:
             fail(f"--refine: {e}")
         refiner = OnlineRefiner(tracker, refine)
     fps_src = args.fps or src_fps or 30.0
-    dropped, errors, done, first, no_skin = 0, [], 0, None, 0
+    dropped, errors, point_errors, point_names, done, first, no_skin = 0, [], [], None, 0, None, 0
     by_depth = tracker.by_depth
     offsets_unchecked = args.depth_offset is None  # look once, on the first frame with skin and depth
     t_run = time.perf_counter()
@@ -439,9 +439,11 @@ def run(args) -> int:
                                "view, its colour lies outside the skin box (a glove, coloured light, skin much "
                                "darker or paler than the box takes in shadow): give its masks in the dataset's "
                                "mask/ folders, or add a depth camera", file=sys.stderr)
-            truth_kp, err, _ = frame_error(model, est, truth, n)
+            truth_kp, point_err, point_names = frame_point_errors(model, est, truth, n)
+            err = None if point_err is None else float(point_err.mean())
             if err is not None:
                 errors.append(err)
+                point_errors.append(point_err)
             writer.write(est)
             depths = [o.depth for o in item.observations] if isinstance(item, SyntheticFrame) else item.depths
             recorder.log_frame(est, images, depths, truth_kp, err, 1.0 / dt if dt > 0 else None)
@@ -461,7 +463,8 @@ def run(args) -> int:
     wall = time.perf_counter() - t_run
     msg = f"{done} multiframes in {wall:.1f} s ({done / wall:.2f} fps) on {arch}"
     if errors:
-        msg += f"; mean error {np.mean(errors):.2f} mm (fingertips + palm centre)"
+        per_point = ", ".join(f"{name} {e:.1f}" for name, e in zip(point_names, np.mean(point_errors, axis=0)))
+        msg += f"; mean error {np.mean(errors):.2f} mm ({points_label(point_names)}: {per_point})"
     if args.realtime:
         msg += f"; dropped {dropped} frames"
     if refiner is not None:

@@ -861,7 +861,7 @@ def track_sequence(spec: SequenceSpec) -> dict:
     from .cues import register_depths
     from .hand import HandModel
     from .io import Dataset, PoseWriter
-    from .metrics import frame_error
+    from .metrics import frame_point_errors, points_label
     from .tracker import Tracker
 
     ensure_backend(spec.arch)
@@ -908,7 +908,7 @@ def track_sequence(spec: SequenceSpec) -> dict:
         timings["build_s"] = time.perf_counter() - t0
 
         errors, scores, fps_list, statuses, step_s = [], [], [], [], []
-        err_points = None
+        err_points, point_errs, point_names = None, [], None
         t_loop = time.perf_counter()
         with PoseWriter(poses_tmp) as writer:
             for n in range(n_frames):
@@ -918,8 +918,11 @@ def track_sequence(spec: SequenceSpec) -> dict:
                 est = tracker.track(item.images, item.masks, item.edges, depths)
                 dt = time.perf_counter() - t0
                 step_s.append(dt)
-                truth_kp, err, points = frame_error(model, est, truth, n)
-                err_points = points or err_points
+                truth_kp, point_err, names = frame_point_errors(model, est, truth, n)
+                err = None if point_err is None else float(point_err.mean())
+                if point_err is not None:
+                    point_errs.append(point_err)
+                    point_names, err_points = names, points_label(names)
                 writer.write(est)
                 fps = 1.0 / dt if dt > 0 else None
                 if recording is not None:
@@ -957,6 +960,8 @@ def track_sequence(spec: SequenceSpec) -> dict:
             "fps": len(statuses) / loop_s if loop_s > 0 else None,
             "tracker_fps": len(statuses) / timings["track_s"] if timings["track_s"] > 0 else None,
             "mean_error_mm": float(np.mean(errs)) if errs else None, "error_points": err_points if errs else None,
+            "mean_point_error_mm": (dict(zip(point_names, np.mean(point_errs, axis=0).tolist())) if point_errs
+                                    else None),
             "mean_E": float(np.mean(sc)) if sc else None, "statuses": counts,
             "settings": spec.key(), "tile": settings.tile, "arch": backend.current(), "wall_s": timings["task_s"],
             "worker": {**ctx.get("worker", worker_info()), "first_task_in_process": ctx.get("worker", {}).get("tasks_before", 0) == 0},

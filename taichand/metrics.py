@@ -34,21 +34,38 @@ def summarize(estimate, truth) -> ErrorSummary:
 FINGERTIPS = [4, 8, 12, 16, 20]
 
 
-def frame_error(model, estimate, truth: dict | None, n: int):
-    """(true keypoints (21, 3) or None, error mm or None, which points) of multiframe ``n``
-    against a source's ground truth (``poses`` (F, 27), ``keypoints`` (F, 21, 3),
-    ``reference_points`` (F, 6, 3)): the paper's fingertips + palm centre from the true reference
-    points where given (a hand of another shape than ``model``'s), else from the true poses
-    through ``model``; from keypoints alone only the fingertips (the palm centre is not among them)."""
+#: Short names of the reference points (HandModel.reference_points' order), for summaries.
+POINT_NAMES = ("thumb", "index", "middle", "ring", "little", "palm")
+
+
+def frame_point_errors(model, estimate, truth: dict | None, n: int):
+    """(true keypoints (21, 3) or None, per-point errors (N,) mm or None, the points' short names)
+    of multiframe ``n`` against a source's ground truth (``poses`` (F, 27), ``keypoints`` (F, 21,
+    3), ``reference_points`` (F, 6, 3)): the paper's fingertips + palm centre from the true
+    reference points where given (a hand of another shape than ``model``'s), else from the true
+    poses through ``model``; from keypoints alone only the fingertips (the palm centre is not
+    among them)."""
     if truth is None:
         return None, None, None
     if "reference_points" in truth:
         kp = truth["keypoints"][n] if "keypoints" in truth else None
-        err = float(point_errors(estimate.reference_points, truth["reference_points"][n]).mean())
-        return kp, err, "fingertips + palm centre"
+        return kp, point_errors(estimate.reference_points, truth["reference_points"][n]), POINT_NAMES
     if "poses" in truth:
         pose = truth["poses"][n]
-        err = float(point_errors(estimate.reference_points, model.reference_points(pose)).mean())
-        return model.keypoints(pose), err, "fingertips + palm centre"
+        return model.keypoints(pose), point_errors(estimate.reference_points, model.reference_points(pose)), POINT_NAMES
     kp = truth["keypoints"][n]
-    return kp, float(point_errors(estimate.keypoints[FINGERTIPS], kp[FINGERTIPS]).mean()), "fingertips"
+    return kp, point_errors(estimate.keypoints[FINGERTIPS], kp[FINGERTIPS]), POINT_NAMES[:5]
+
+
+def points_label(names) -> str:
+    """What an error over these points is called: the paper's six, or the fingertips alone."""
+    return "fingertips + palm centre" if "palm" in names else "fingertips"
+
+
+def frame_error(model, estimate, truth: dict | None, n: int):
+    """(true keypoints (21, 3) or None, error mm or None, which points) of multiframe ``n``: the
+    mean of :func:`frame_point_errors`."""
+    kp, d, names = frame_point_errors(model, estimate, truth, n)
+    if d is None:
+        return None, None, None
+    return kp, float(d.mean()), points_label(names)

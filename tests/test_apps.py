@@ -510,5 +510,11 @@ def test_left_hand_dataset_is_tracked_with_the_left_model(tmp_path_factory, tmp_
     errs = {}
     for name, extra in (("left", ["--left-hand"]), ("right", [])):
         assert track_app.main([str(data), "--headless", "--out", str(tmp_path / f"{name}.jsonl")] + extra + TRACK) == 0
-        errs[name] = float(re.search(r"mean error ([0-9.]+) mm", capsys.readouterr().out).group(1))
+        out = capsys.readouterr().out
+        errs[name] = float(re.search(r"mean error ([0-9.]+) mm", out).group(1))
+        # each point's own mean follows, and they average to the whole (to the printed digits)
+        per_point = re.search(r"\(fingertips \+ palm centre: thumb ([0-9.]+), index ([0-9.]+), middle ([0-9.]+), "
+                              r"ring ([0-9.]+), little ([0-9.]+), palm ([0-9.]+)\)", out)
+        assert per_point, out
+        assert abs(np.mean([float(x) for x in per_point.groups()]) - errs[name]) < 0.06
     assert errs["left"] < 5.0 and errs["left"] < errs["right"] / 3, errs

@@ -64,6 +64,8 @@ def check_batch_outputs(out, log="full"):
         assert s["result"] == "ok" and s["frames"] == 3 and s["arch"] == "cpu"
         assert sum(s["statuses"].values()) == 3 and s["statuses"]["tracking"] == 3
         assert s["mean_error_mm"] is not None and 0 <= s["mean_error_mm"] < 30  # init from the true first pose
+        assert list(s["mean_point_error_mm"]) == ["thumb", "index", "middle", "ring", "little", "palm"]
+        assert abs(sum(s["mean_point_error_mm"].values()) / 6 - s["mean_error_mm"]) < 1e-6
         assert s["settings"]["particles"] == 8 and s["settings"]["log"] == log
         assert [p[0] for p in poses(d / "poses.jsonl")] == [0, 1, 2]
     # The corrupt one: reported with its one-line error; nothing of it looks complete.
