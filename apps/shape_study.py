@@ -89,6 +89,10 @@ def main(argv=None) -> int:
                    help="which trackings to run: with the default, the calibrated (runs the calibration), the true "
                         "hand, the default refined online (taichand.calibrate.OnlineRefiner, its defaults) and the "
                         "calibrated refined online. Default: default calibrated true")
+    p.add_argument("--renderer", choices=("quadrics", "capsules"), default="quadrics",
+                   help="what draws the hands: the tracker's own quadrics (default) or taichand.capsules' other "
+                        "geometry on the same skeleton (then the 'true' hand is the true skeleton's shape, which "
+                        "the model cannot draw exactly)")
     p.add_argument("--particles", type=int, default=64)
     p.add_argument("--generations", type=int, default=25)
     p.add_argument("--out", type=Path, default=Path("recordings/experiments/shape"))
@@ -116,7 +120,8 @@ def main(argv=None) -> int:
         true_model = HandModel(shape=true)
         for V in args.views:
             rig = default_rig(V)
-            seq = SyntheticSequence(true_model, rig, num_frames=n_render, depth=DepthSensor() if args.depth else None)
+            seq = SyntheticSequence(true_model, rig, num_frames=n_render, depth=DepthSensor() if args.depth else None,
+                                    renderer=args.renderer)
             clip = [seq.frame(n).observations for n in range(n_render)]
             truth_ref = true_model.reference_points(seq.poses[:args.frames])
             cs = CalibrationSettings(rounds=args.rounds, every=args.calib_every, search=args.search)
@@ -128,8 +133,8 @@ def main(argv=None) -> int:
                 cs = replace(cs, thumb_sweep_mm=args.thumb_sweep)
             if args.calib_tile is not None:
                 cs = replace(cs, tile=args.calib_tile)
-            row = {"hand": h, "views": V, "depth": bool(args.depth), "arch": arch, "frames": args.frames,
-                   "hand_length_mm": true.hand_length_mm(), "default": shape_errors(HandShape(), true)}
+            row = {"hand": h, "views": V, "depth": bool(args.depth), "renderer": args.renderer, "arch": arch,
+                   "frames": args.frames, "hand_length_mm": true.hand_length_mm(), "default": shape_errors(HandShape(), true)}
             models = {"default": HandModel(), "true": true_model}
             if "calibrated" in args.tracks or "calibrated_refined" in args.tracks:
                 t0 = time.perf_counter()
