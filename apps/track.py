@@ -288,7 +288,17 @@ def calibrate_first(args, cal_settings, rig, frames_in, n_frames, tracker, setti
     logger.log_calibration(result, model, Path(hand_out).read_text())
     print(f"calibrated the hand on {len(result.frames)} multiframes in {result.seconds:.1f} s "
           f"(summed E {result.initial_E:.1f} -> {result.history[-1]['E_after_poses']:.1f}): {hand_out}")
+    if len(rig) == 1:
+        tqdm.write(ONE_CAMERA_CALIBRATION_NOTE, file=sys.stderr)
     return itertools.chain(clip_items, frames_in), model
+
+
+#: Said after --calibrate with one camera (README, "A hand the tracker's model did not draw").
+ONE_CAMERA_CALIBRATION_NOTE = (
+    "note: calibrated from one camera, which sees little of the thumb and of the hand's far side: on hands "
+    "another renderer drew it tracked better than the average hand in 4 of 6 runs, but worse in 2 of 3 on "
+    "hands of other proportions, once far worse; compare with a run without --calibrate, or calibrate "
+    "from several views")
 
 
 def run(args) -> int:

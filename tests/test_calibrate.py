@@ -111,8 +111,10 @@ def test_track_with_the_true_hand_and_calibrate(odd_hand, tmp_path, capsys):
     rrd2, poses2 = tmp_path / "cal.rrd", tmp_path / "cal.jsonl"
     assert track_app.main([str(odd_hand), "--calibrate", "2", "--calibrate-every", "2", "--calibrate-rounds", "1",
                            "--calibrate-scale-sweep", "0.1", "--save", str(rrd2), "--out", str(poses2)] + TRACK) == 0
-    out = capsys.readouterr().out
+    captured = capsys.readouterr()
+    out = captured.out
     assert "calibrated the hand on 2 multiframes" in out and "scale sweep chose" in out, out
+    assert "calibrated from one camera" not in captured.err  # two views here
     fitted = HandShape.load(tmp_path / "cal.hand.json")
     assert fitted != HandShape()
     assert [json.loads(l)["frame"] for l in poses2.read_text().splitlines()] == [0, 1, 2, 3]
@@ -294,3 +296,15 @@ def test_shape_search_scores_what_the_tracker_scores_with_an_arm(cpu, model, cut
     uncut.set_poses(pose[None])
     if cut == "hypothesis":  # the arm is in the tiles: scoring it without the cut costs the true pose
         assert uncut.score(HandShape()) > e_tracker + 2.0
+
+
+def test_calibrating_from_one_camera_says_how_far_to_trust_it(tmp_path_factory, tmp_path, capsys):
+    """--calibrate on a rig of one camera fits and tracks as with more, then says that from one
+    camera the fitted hand measured worse than the average one about as often as better."""
+    one = synth_dataset(tmp_path_factory, "hand1", "--views", "1", "--depth", "--hand", "random", "--seed", "3", frames=3)
+    assert track_app.main([str(one), "--calibrate", "2", "--calibrate-every", "1", "--calibrate-rounds", "1",
+                           "--headless", "--out", str(tmp_path / "one.jsonl")] + TRACK) == 0
+    captured = capsys.readouterr()
+    assert "calibrated the hand on 2 multiframes" in captured.out
+    assert track_app.ONE_CAMERA_CALIBRATION_NOTE in captured.err
+    assert len((tmp_path / "one.jsonl").read_text().splitlines()) == 3
