@@ -25,6 +25,7 @@ Examples:
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import sys
 from pathlib import Path
@@ -89,6 +90,10 @@ def build_parser():
                    help="Gaussian noise on the RGB frames, grey levels per pixel and channel (default 0)")
     p.add_argument("--rgb-jpeg", type=int, default=None, metavar="Q",
                    help="JPEG-compress the RGB frames at quality Q (1-100), as a webcam stream would be (default: none)")
+    p.add_argument("--lens-distortion", type=float, nargs="+", default=None, metavar="K",
+                   help="K1 K2 [P1 P2 [K3]]: every camera's lens distortion (OpenCV's model), written to "
+                        "calibration.json and applied to every frame, as a real camera records them (default: none; "
+                        "a --rig file's own coefficients are applied likewise)")
     p.add_argument("--renderer", choices=("quadrics", "capsules"), default="quadrics",
                    help="what draws the hand: 'quadrics', the tracker's own model (default), or 'capsules', another "
                         "geometry on the same skeleton (taichand.capsules: capsule phalanges, a flatter palm with a "
@@ -140,8 +145,8 @@ def main(argv=None) -> int:
     from taichand.io import DatasetError, DatasetWriter
     from taichand.shape import HandShape
     from taichand.camera import CameraRig
-    from taichand.synth import (DepthSensor, Forearm, SyntheticSequence, backgrounds, default_rig, degrade_rgb, kinect_rig,
-                                skin_colour, stereo_pair_rig)
+    from taichand.synth import (DepthSensor, Forearm, LensDistortion, SyntheticSequence, backgrounds, default_rig,
+                                degrade_rgb, kinect_rig, skin_colour, stereo_pair_rig)
 
     try:
         if args.rig == "ring":
@@ -164,6 +169,16 @@ def main(argv=None) -> int:
             raise ValueError(f"--speed must be a whole number >= 1, got {args.speed}")
         if args.forearm_bend is not None and not args.forearm:
             raise ValueError("--forearm-bend needs --forearm")
+        if args.lens_distortion is not None:
+            if not 2 <= len(args.lens_distortion) <= 5 or not all(math.isfinite(k) for k in args.lens_distortion):
+                raise ValueError(f"--lens-distortion takes 2 to 5 finite numbers (k1 k2 [p1 p2 [k3]]), got "
+                                 f"{len(args.lens_distortion)}")
+            dist = np.pad(np.asarray(args.lens_distortion, np.float64), (0, 5 - len(args.lens_distortion)))
+            rig = CameraRig([dataclasses.replace(c, dist=dist) for c in rig])
+        # The renderer draws through ideal pinholes; a camera with distortion gets its frames
+        # distorted afterwards (a bad set of coefficients stops here, before anything is written).
+        lenses = [LensDistortion(c) if c.has_distortion else None for c in rig]
+        ideal_rig = CameraRig([dataclasses.replace(c, dist=np.zeros(5)) for c in rig])
         # Everything the arguments name is read before the writer makes the output folder, so
         # a bad --hand leaves no half-made dataset behind.
         if args.hand is None:
@@ -188,7 +203,7 @@ def main(argv=None) -> int:
         return 2
     side = "left" if args.left_hand else "right"
     model = HandModel(side=side) if shape is None else HandModel(shape=shape, side=side)
-    seq = SyntheticSequence(model, rig, num_frames=args.frames, noise=args.noise, seed=args.seed, depth=sensor,
+    seq = SyntheticSequence(model, ideal_rig, num_frames=args.frames, noise=args.noise, seed=args.seed, depth=sensor,
                             depth_views=depth_views or None, forearm=forearm, speed=args.speed,
                             sweep=None if args.sweep is None else tuple(args.sweep), renderer=args.renderer)
     bgs = backgrounds(rig, seed=args.seed)
@@ -199,11 +214,15 @@ def main(argv=None) -> int:
             rng = np.random.default_rng([args.seed, n, 11])
             rgb = [degrade_rgb(img, rng, args.rgb_noise, args.rgb_jpeg) for img in rgb]
         depths = [None if o.depth is None else o.depth.astype(np.uint16) for o in f.observations] if sensor else None
+        masks, edges = [o.skin for o in f.observations], [o.edges for o in f.observations]
+        if any(lenses):
+            rgb = distorted(lenses, rgb)
+            masks, edges = distorted(lenses, masks, nearest=True), distorted(lenses, edges, nearest=True)
+            depths = None if depths is None else distorted(lenses, depths, nearest=True)
         if args.rgb_only:
             writer.write(n, images=rgb, depths=depths)
         else:
-            writer.write(n, images=rgb, masks=[o.skin for o in f.observations], edges=[o.edges for o in f.observations],
-                         depths=depths)
+            writer.write(n, images=rgb, masks=masks, edges=edges, depths=depths)
     if shape is None and side == "right" and args.renderer == "quadrics":
         writer.finish(poses=seq.poses, init_pose=seq.poses[0])
     else:  # the truth in points too: the poses alone mean other points on another model (side, geometry)
@@ -212,6 +231,11 @@ def main(argv=None) -> int:
                       reference_points=model.reference_points(seq.poses, kp), hand_shape=shape)
     print(f"wrote {args.frames} multiframes x {len(rig)} views to {args.out}")
     return 0
+
+
+def distorted(lenses, frames, nearest: bool = False):
+    """Each camera's frame through its LensDistortion (None: the camera has none, the frame as it is)."""
+    return [f if lens is None or f is None else lens(f, nearest) for lens, f in zip(lenses, frames)]
 
 
 if __name__ == "__main__":

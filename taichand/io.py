@@ -248,19 +248,45 @@ class CaptureSource:
             n += 1
 
 
+#: What a dataset folder holds (the format above): its files, and per camera these folders / video.
+DATASET_FILES = ("calibration.json", "init_pose.json", "groundtruth.json", "hand_true.json")
+CAMERA_ENTRIES = ("rgb", "mask", "edges", "depth", "rgb.mp4")
+
+
 class DatasetWriter:
-    """Writes a dataset folder frame by frame (used by ``apps.synth``)."""
+    """Writes a dataset folder frame by frame (used by ``apps.synth``). ``overwrite`` first removes
+    what a dataset left in the folder (its files and its cameras' frame folders, so no mask, depth
+    or frame of the old one mixes into the new one), leaving any other file there alone."""
 
     def __init__(self, root: str | os.PathLike, rig: CameraRig, overwrite: bool = False, depth_cameras=()):
         self.root = Path(root)
-        if self.root.exists() and any(self.root.iterdir()) and not overwrite:
-            raise DatasetError(f"{self.root} exists and is not empty (pass overwrite to replace its frames)")
+        if self.root.exists() and any(self.root.iterdir()):
+            if not overwrite:
+                raise DatasetError(f"{self.root} exists and is not empty (pass overwrite to replace its frames)")
+            self._clear()
         self.root.mkdir(parents=True, exist_ok=True)
         self.rig = rig
         rig.save(self.root / "calibration.json")
         for cam in rig:
             for sub in ("rgb", "mask", "edges") + (("depth",) if cam.name in depth_cameras else ()):
                 (self.root / cam.name / sub).mkdir(parents=True, exist_ok=True)
+
+    def _clear(self) -> None:
+        import shutil
+
+        for name in DATASET_FILES:
+            (self.root / name).unlink(missing_ok=True)
+        for sub in self.root.iterdir():
+            if not sub.is_dir():
+                continue
+            for entry in CAMERA_ENTRIES:
+                path = sub / entry
+                if path.is_dir():
+                    shutil.rmtree(path)
+                elif path.is_file():
+                    path.unlink()
+            if not any(sub.iterdir()):
+                sub.rmdir()
 
     def write(self, n: int, images=None, masks=None, edges=None, depths=None) -> None:
         """One multiframe; ``depths``: per camera (H, W) uint16 mm or None (no depth there)."""

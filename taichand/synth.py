@@ -321,6 +321,59 @@ class DepthSensor:
         return np.clip(out, 0, 65535).astype(np.uint16)
 
 
+class LensDistortion:
+    """What a camera with lens distortion records of frames rendered through its ideal pinhole
+    (same K, R, t; ``camera.dist`` = k1, k2, p1, p2, k3, OpenCV's model): each distorted pixel
+    takes the ideal image at the ideal pixel it shows, found by inverting the distortion (a
+    fixed-point iteration, to 0.01 px). Pixels whose ideal point lies outside the ideal image,
+    or that no ideal point distorts onto (a polynomial folding back beyond its calibrated field),
+    get 0 (for a depth map: no measurement); coefficients that fold more than 5 % of the image
+    raise ValueError. ``apps.synth --lens-distortion`` writes such
+    frames with the coefficients in calibration.json, which the tracker then undistorts
+    (:class:`taichand.cues.Undistorter`)."""
+
+    def __init__(self, camera: Camera, iterations: int = 30):
+        import cv2
+
+        self.camera = camera
+        H, W = camera.height, camera.width
+        K = camera.K
+        u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
+        xd, yd = (u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1]
+        k1, k2, p1, p2, k3 = (float(c) for c in camera.dist)
+        x, y = xd.copy(), yd.copy()
+        for _ in range(int(iterations)):  # x_u = (x_d - tangential(x_u)) / radial(x_u)
+            r2 = x * x + y * y
+            radial = 1 + k1 * r2 + k2 * r2 * r2 + k3 * r2 * r2 * r2
+            dx = 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+            dy = p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+            x, y = (xd - dx) / radial, (yd - dy) / radial
+        r2 = x * x + y * y  # how far distorting the found points lands from the pixels, px
+        radial = 1 + k1 * r2 + k2 * r2 * r2 + k3 * r2 * r2 * r2
+        ex = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x) - xd
+        ey = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y - yd
+        with np.errstate(invalid="ignore", over="ignore"):
+            # Pixels no ideal point distorts onto: a polynomial fitted inside the calibrated field
+            # folds back beyond it (often in the corners); they record nothing.
+            folded = ~(np.hypot(ex * K[0, 0], ey * K[1, 1]) <= 0.01)
+        self.folded = folded  # (H, W) bool
+        self.folded_share = float(folded.mean())
+        if self.folded_share > 0.05:
+            raise ValueError(f"camera {camera.name!r}: the lens distortion {np.round(camera.dist, 4).tolist()} maps no "
+                             f"ideal point onto {100 * self.folded_share:.0f} % of its {W} x {H} image (at most 5 % "
+                             "allowed): its coefficients fold the image")
+        self.map_x = np.where(folded, -1.0, K[0, 0] * x + K[0, 2]).astype(np.float32)
+        self.map_y = np.where(folded, -1.0, K[1, 1] * y + K[1, 2]).astype(np.float32)
+        self._cv2 = cv2
+
+    def __call__(self, image: np.ndarray, nearest: bool = False) -> np.ndarray:
+        """An (H, W[, C]) ideal frame -> the distorted one (linear interpolation, or nearest for
+        masks, edge maps and depth, so that no value mixes a measurement with a hole)."""
+        cv2 = self._cv2
+        return cv2.remap(image, self.map_x, self.map_y, cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+
+
 def degrade_rgb(image: np.ndarray, rng: np.random.Generator, noise_sigma: float = 0.0,
                 jpeg_quality: int | None = None) -> np.ndarray:
     """A colour camera's artefacts on an (H, W, 3) uint8 RGB frame: Gaussian noise of

@@ -39,6 +39,24 @@ def test_synth_writes_the_format(dataset):
     assert len(json.loads((dataset / "init_pose.json").read_text())["pose"]) == 27
 
 
+def test_synth_overwrite_leaves_nothing_of_the_old_dataset(tmp_path):
+    """--overwrite replaces a dataset whole: a 3-frame one with masks, depth and a random hand,
+    overwritten by a 2-frame colour-only one, reads back as the new one (no stale mask/, depth/,
+    frames or hand_true.json, which once made a mixed dataset), and a file of the user's stays."""
+    from taichand.io import Dataset
+
+    d = tmp_path / "d"
+    base = ["--views", "2", "--image-size", "96", "72", "--arch", "cpu", "--no-progress"]
+    assert synth_app.main([str(d), "--frames", "3", "--depth", "--hand", "random"] + base) == 0
+    (d / "notes.txt").write_text("mine")
+    assert synth_app.main([str(d), "--frames", "2", "--rgb-only", "--overwrite"] + base) == 0
+    ds = Dataset(d)
+    assert len(ds) == 2 and ds.frame(0).masks is None and ds.frame(0).depths is None
+    assert not (d / "hand_true.json").exists() and (d / "notes.txt").read_text() == "mine"
+    assert not (d / "cam0" / "depth").exists() and not list((d / "cam0" / "mask").glob("*.png"))
+    assert len(list((d / "cam0" / "rgb").glob("*.png"))) == 2
+
+
 def test_track_dataset_writes_poses_and_a_valid_recording(dataset, tmp_path):
     rrd, poses = tmp_path / "run.rrd", tmp_path / "poses.jsonl"
     assert track_app.main([str(dataset), "--save", str(rrd), "--out", str(poses)] + TRACK) == 0
@@ -518,3 +536,53 @@ def test_left_hand_dataset_is_tracked_with_the_left_model(tmp_path_factory, tmp_
         assert per_point, out
         assert abs(np.mean([float(x) for x in per_point.groups()]) - errs[name]) < 0.06
     assert errs["left"] < 5.0 and errs["left"] < errs["right"] / 3, errs
+
+
+def test_lens_distortion_inverts_opencvs_projection():
+    """synth.LensDistortion: every pixel's ideal point, distorted by cv2.projectPoints, lands back
+    on that pixel (within 0.01 px), for barrel, pincushion and tangential coefficients; a folding
+    lens marks the pixels nothing reaches (and records nothing there)."""
+    from taichand.camera import Camera
+    from taichand.synth import LensDistortion
+
+    K = np.array([[200.0, 0, 79.5], [0, 200.0, 59.5], [0, 0, 1]])
+    for dist in ([-0.25, 0.08, 0, 0, 0], [0.2, -0.1, 0.001, -0.002, 0.01], [0.2, -0.5, 0, 0, 0]):
+        cam = Camera("c", 160, 120, K, np.eye(3), np.zeros(3), dist)
+        lens = LensDistortion(cam)
+        ok = ~lens.folded
+        ideal = np.stack([(lens.map_x[ok] - K[0, 2]) / K[0, 0], (lens.map_y[ok] - K[1, 2]) / K[1, 1],
+                          np.ones(ok.sum())], -1)
+        back, _ = cv2.projectPoints(ideal, np.zeros(3), np.zeros(3), K, np.asarray(dist, np.float64))
+        v, u = np.nonzero(ok)
+        assert np.abs(back[:, 0] - np.stack([u, v], -1)).max() < 0.01
+        assert lens.folded_share == 1 - ok.mean() and lens.folded_share < 0.05
+        assert (lens.map_x[lens.folded] == -1).all()  # outside the ideal image: nothing recorded
+    wide = Camera("c", 640, 480, np.array([[525.0, 0, 319.5], [0, 525.0, 239.5], [0, 0, 1]]), np.eye(3), np.zeros(3),
+                  [0.2, -0.5, 0, 0, 0])
+    assert 0 < LensDistortion(wide).folded_share < 0.01  # this polynomial folds in the corners only
+    with pytest.raises(ValueError, match="fold"):
+        LensDistortion(Camera("c", 160, 120, K, np.eye(3), np.zeros(3), [-3.0, 0, 0, 0, 0]))
+
+
+def test_synth_lens_distortion_is_what_the_tracker_undistorts(tmp_path_factory, tmp_path, capsys):
+    """apps.synth --lens-distortion writes the coefficients and distorted frames; the tracker's
+    Undistorter maps them back onto the ideal dataset's (mask IoU 0.996 measured, bound 0.99,
+    against 0.978 for the frames left distorted); bad coefficients are one-line errors."""
+    from taichand.cues import Undistorter
+    from taichand.io import Dataset
+
+    where = ("--image-size", "160", "120", "--sweep", "120", "4")  # frame 1: the hand 120 mm off the centre
+    ideal = synth_dataset(tmp_path_factory, "ideal", *where)
+    bent = synth_dataset(tmp_path_factory, "bent", *where, "--lens-distortion", "-0.25", "0.08")
+    a, b = Dataset(bent), Dataset(ideal)
+    assert a.rig[0].dist.tolist() == [-0.25, 0.08, 0, 0, 0] and not b.rig[0].has_distortion
+    m_bent = np.stack(a.frame(1).masks) > 0  # both views, one with the hand off its image centre
+    m_ideal = np.stack(b.frame(1).masks) > 0
+    m_back = np.stack([Undistorter(cam)(m, nearest=True) for cam, m in zip(a.rig, a.frame(1).masks)]) > 0
+    iou = lambda x, y: (x & y).sum() / (x | y).sum()  # noqa: E731
+    assert iou(m_back, m_ideal) > 0.99 and iou(m_back, m_ideal) > iou(m_bent, m_ideal) + 0.01, \
+        (iou(m_back, m_ideal), iou(m_bent, m_ideal))
+    for bad, says in ((["--lens-distortion", "0.1"], "2 to 5 finite numbers"),
+                      (["--lens-distortion", "-3", "0"], "fold")):
+        assert synth_app.main([str(tmp_path / "bad"), "--frames", "1", "--arch", "cpu", "--no-progress"] + bad) == 2
+        assert says in capsys.readouterr().err and not (tmp_path / "bad").exists()
