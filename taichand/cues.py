@@ -100,6 +100,11 @@ class Undistorter:
     def __init__(self, camera: Camera):
         self.camera = camera
         self.maps = cv2.initUndistortRectifyMap(camera.K, camera.dist, None, camera.K, camera.size, cv2.CV_32FC1)
+        # Where the ideal image has data (its pixels' distorted points lie in the recorded image),
+        # less a 2-pixel margin: edges found beyond are the border of the empty part, not the scene.
+        seen = cv2.remap(np.ones((camera.height, camera.width), np.uint8), *self.maps, cv2.INTER_NEAREST,
+                         borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        self.valid = cv2.erode(seen, np.ones((5, 5), np.uint8), borderType=cv2.BORDER_CONSTANT, borderValue=1)
 
     def __call__(self, image: np.ndarray, nearest: bool = False) -> np.ndarray:
         return cv2.remap(image, *self.maps, cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR)
@@ -137,16 +142,27 @@ def observe(camera: Camera, rgb: np.ndarray | None = None, mask: np.ndarray | No
         raise ValueError(f"camera {camera.name!r}: need an RGB image unless both a mask and an edge map are given")
     if rgb is not None:
         rgb = _check_image(rgb, camera, f"camera {camera.name!r}: image", 3)
-    s = (_check_image(mask, camera, f"camera {camera.name!r}: mask", 1) > 0).astype(np.uint8) if mask is not None else skin_map(rgb, skin)
+    und = (undistorter or Undistorter(camera)) if camera.has_distortion else None
+    if und is not None and rgb is not None and (mask is None or edges is None):
+        # The image is undistorted before skin and edges are found in it: an edge map undistorted
+        # pixel by pixel breaks its lines where the lens stretches the image and doubles them
+        # where it squeezes (measured: README, "Lens distortion").
+        rgb = und(rgb)
+    if mask is not None:
+        s = (_check_image(mask, camera, f"camera {camera.name!r}: mask", 1) > 0).astype(np.uint8)
+        s = s if und is None else und(s, nearest=True)
+    else:
+        s = skin_map(rgb, skin)
     if edges is not None:
         e = (_check_image(edges, camera, f"camera {camera.name!r}: edge map", 1) > 0).astype(np.uint8)
+        e = e if und is None else und(e, nearest=True)
     else:
         e = edge_map(rgb, edge) if edges_needed else np.zeros(s.shape, np.uint8)
+        if und is not None:
+            e = e & und.valid
     z = None if depth is None else check_depth(depth, camera, f"camera {camera.name!r}: depth map")
-    if camera.has_distortion:
-        und = undistorter or Undistorter(camera)
-        s, e = und(s, nearest=True), und(e, nearest=True)
-        z = None if z is None else und(z, nearest=True)
+    if und is not None and z is not None:
+        z = und(z, nearest=True)
     return Observation(s, e, distance_transform(e) if distance else None, z)
 
 

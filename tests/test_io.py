@@ -231,3 +231,32 @@ def test_tracker_tracks_rgb_frames(rgb_sequence, model):
     # standing still at the end, so a tracker that does not follow the frames fails it.
     assert err.max() < 15.0, err
     assert err[-1] < 0.5 * hold[-1], (err, hold)
+
+
+def test_observe_finds_edges_in_the_undistorted_image():
+    """A distorted camera's RGB frame is undistorted before Canny: the edges of a square drawn
+    through the ideal pinhole and distorted by synth.LensDistortion (pincushion, so every
+    recorded pixel shows the ideal frame) come back as the ideal frame's edges (measured: all of
+    them within 1 px, 0.50 px mean distance back, 900 edge pixels as in the ideal frame), where
+    Canny on the distorted frame, then its map undistorted pixel by pixel, leaves gaps (measured
+    88 % within 1 px, 747 edge pixels); and no edge is found along the border of the ideal
+    image's empty corners (Undistorter.valid). Bounds 98 % and 0.6 px."""
+    from taichand.cues import distance_transform, edge_map
+    from taichand.synth import LensDistortion
+
+    cam = distorted_camera(np.array([0.25, 0.0, 0.0, 0.0, 0.0]))
+    ideal = np.full((cam.height, cam.width, 3), 60, np.uint8)
+    cv2.rectangle(ideal, (30, 25), (290, 215), (230, 180, 150), -1)  # near the corners, where the lens bends most
+    seen = LensDistortion(cam)(ideal)
+    truth = edge_map(ideal) > 0
+    und = Undistorter(cam)
+    assert und.valid.mean() < 0.9  # the corners of the ideal image have no data here
+    got = observe(cam, rgb=seen).edges > 0
+    old = und(edge_map(seen), nearest=True) > 0  # Canny first, then the map undistorted
+
+    def agreement(edges):
+        return (distance_transform(edges)[truth] <= 1.0).mean(), distance_transform(truth)[edges].mean()
+
+    cover, back = agreement(got)
+    assert cover > 0.98 and back < 0.6, (cover, back)
+    assert agreement(old)[0] < cover - 0.05  # what the order changed
