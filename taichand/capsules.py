@@ -105,7 +105,8 @@ class CapsuleHand:
 
 
 def _cast_capsule(origin, dirs, a, b, r):
-    """Ray-capsule intersection (the closed form of I. Quilez's capsule intersector): ``dirs``
+    """Ray-capsule intersection (the finite cylinder's closed form, as in I. Quilez's capsule
+    intersector, and both end spheres): ``dirs``
     (M, 3) unit rays from ``origin`` -> (M,) distance along each ray to the first hit (inf: none)
     and (M, 3) unit outward normals there."""
     ba, oa = b - a, origin - a
@@ -122,13 +123,14 @@ def _cast_capsule(origin, dirs, a, b, r):
         y = baoa + tb * bard
         body = (h >= 0) & (A > 1e-12) & (y > 0) & (y < baba) & (tb > 0)
         t = np.where(body, tb, t)
-        # Caps: the sphere at the end the ray passes beyond.
-        for end, side in ((a, y <= 0), (b, y >= baba)):
+        # The end spheres, nearest first hit of the union wins (a ray along the axis, A = 0, meets
+        # only a sphere; the end discs lie inside the spheres, so no ray enters through them).
+        for end in (a, b):
             oc = origin - end
             bc = dirs @ oc
             hc = bc * bc - (oc @ oc - r * r)
             tc = -bc - np.sqrt(np.maximum(hc, 0.0))
-            cap = ~body & side & (h >= 0) & (hc >= 0) & (tc > 0) & (tc < t)
+            cap = (hc >= 0) & (tc > 0) & (tc < t)
             t = np.where(cap, tc, t)
     hit = np.isfinite(t)
     p = origin + np.where(hit, t, 0.0)[:, None] * dirs

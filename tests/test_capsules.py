@@ -21,9 +21,15 @@ def test_capsule_ray_cast_matches_marching():
         r = rng.uniform(4, 14)
         targets = (a + rng.uniform(-0.3, 1.3, (60, 1)) * (b - a)) + rng.normal(scale=r, size=(60, 3))
         dirs = targets - origin
+        axis = (b - a) / np.linalg.norm(b - a)  # a ray along the axis meets only an end sphere
+        dirs = np.r_[dirs, [axis if axis @ (a - origin) > 0 else -axis]]
         dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
-        t, n = _cast_capsule(origin, dirs, a, b, r)
-        t_ref, n_ref = march_capsule(origin, dirs, a, b, r, t_max=520.0)
+        on_axis = a - 300.0 * dirs[-1]  # its own origin: 300 mm before the capsule, on the axis
+        t, n = _cast_capsule(origin, dirs[:-1], a, b, r)
+        t_ref, n_ref = march_capsule(origin, dirs[:-1], a, b, r, t_max=520.0)
+        t_axis, _ = _cast_capsule(on_axis, dirs[-1:], a, b, r)
+        t_axis_ref, _ = march_capsule(on_axis, dirs[-1:], a, b, r, t_max=400.0)
+        assert np.isfinite(t_axis[0]) and abs(t_axis[0] - t_axis_ref[0]) < 0.0201
         hit, hit_ref = np.isfinite(t), np.isfinite(t_ref)
         assert 10 < hit.sum() < 60  # both hits and misses in every draw
         # a ray grazing the surface within a step may go either way; none does here
