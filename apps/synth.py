@@ -178,7 +178,11 @@ def main(argv=None) -> int:
         # The renderer draws through ideal pinholes; a camera with distortion gets its frames
         # distorted afterwards (a bad set of coefficients stops here, before anything is written).
         lenses = [LensDistortion(c) if c.has_distortion else None for c in rig]
-        ideal_rig = CameraRig([dataclasses.replace(c, dist=np.zeros(5)) for c in rig])
+        if any(lenses):  # render a frame wide enough for what a barrel lens sees beyond the pinhole's
+            pad = np.max([lens.padding() for lens in lenses if lens is not None], axis=0)
+            ideal_rig, lenses = widened_rig(rig, pad)
+        else:
+            ideal_rig = rig
         # Everything the arguments name is read before the writer makes the output folder, so
         # a bad --hand leaves no half-made dataset behind.
         if args.hand is None:
@@ -206,7 +210,7 @@ def main(argv=None) -> int:
     seq = SyntheticSequence(model, ideal_rig, num_frames=args.frames, noise=args.noise, seed=args.seed, depth=sensor,
                             depth_views=depth_views or None, forearm=forearm, speed=args.speed,
                             sweep=None if args.sweep is None else tuple(args.sweep), renderer=args.renderer)
-    bgs = backgrounds(rig, seed=args.seed)
+    bgs = backgrounds(ideal_rig, seed=args.seed)
     for n in tqdm(range(args.frames), unit="frame", disable=args.no_progress, desc="synthesizing"):
         f = seq.frame(n)
         rgb = seq.scene.rgb(seq.poses[n], bgs, colour)
@@ -231,6 +235,24 @@ def main(argv=None) -> int:
                       reference_points=model.reference_points(seq.poses, kp), hand_shape=shape)
     print(f"wrote {args.frames} multiframes x {len(rig)} views to {args.out}")
     return 0
+
+
+def widened_rig(rig, pad):
+    """The rig to render through, every camera grown by ``pad`` = (px, py) pixels on each side
+    (one image size for all, as the renderer needs; principal points moved with it, no
+    distortion), and each camera's lens reading from its grown camera."""
+    from taichand.camera import Camera, CameraRig
+    from taichand.synth import LensDistortion
+
+    px, py = (int(p) for p in pad)
+    wide = []
+    for c in rig:
+        K = c.K.copy()
+        K[0, 2] += px
+        K[1, 2] += py
+        wide.append(Camera(c.name, c.width + 2 * px, c.height + 2 * py, K, c.R, c.t, np.zeros(5)))
+    # Every camera reads its grown frame through a lens, an undistorted one's being a crop.
+    return CameraRig(wide), [LensDistortion(c, source=w) for c, w in zip(rig, wide)]
 
 
 def distorted(lenses, frames, nearest: bool = False):

@@ -322,20 +322,23 @@ class DepthSensor:
 
 
 class LensDistortion:
-    """What a camera with lens distortion records of frames rendered through its ideal pinhole
+    """What a camera with lens distortion records of frames rendered through an ideal pinhole
     (same K, R, t; ``camera.dist`` = k1, k2, p1, p2, k3, OpenCV's model): each distorted pixel
-    takes the ideal image at the ideal pixel it shows, found by inverting the distortion (a
-    fixed-point iteration, to 0.01 px). Pixels whose ideal point lies outside the ideal image,
-    or that no ideal point distorts onto (a polynomial folding back beyond its calibrated field),
-    get 0 (for a depth map: no measurement); coefficients that fold more than 5 % of the image
-    raise ValueError. ``apps.synth --lens-distortion`` writes such
-    frames with the coefficients in calibration.json, which the tracker then undistorts
+    takes the ideal frame at the ideal pixel it shows, found by inverting the distortion (a
+    fixed-point iteration, to 0.01 px). The ideal frame is ``source``'s: by default the camera
+    itself without distortion, or one grown by :meth:`padding` (same focal lengths), so that a
+    barrel lens's wider view is rendered too. Pixels whose ideal point lies outside the ideal
+    frame, or that no ideal point distorts onto (a polynomial folding back beyond its calibrated
+    field), get 0 (for a depth map: no measurement); coefficients that fold more than 5 % of the
+    image raise ValueError. ``apps.synth --lens-distortion`` writes such frames with the
+    coefficients in calibration.json, which the tracker then undistorts
     (:class:`taichand.cues.Undistorter`)."""
 
-    def __init__(self, camera: Camera, iterations: int = 30):
+    def __init__(self, camera: Camera, iterations: int = 30, source: Camera | None = None):
         import cv2
 
         self.camera = camera
+        self.source = source or camera  # the ideal frames' camera: same focal lengths, maybe a wider image
         H, W = camera.height, camera.width
         K = camera.K
         u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
@@ -362,12 +365,22 @@ class LensDistortion:
             raise ValueError(f"camera {camera.name!r}: the lens distortion {np.round(camera.dist, 4).tolist()} maps no "
                              f"ideal point onto {100 * self.folded_share:.0f} % of its {W} x {H} image (at most 5 % "
                              "allowed): its coefficients fold the image")
-        self.map_x = np.where(folded, -1.0, K[0, 0] * x + K[0, 2]).astype(np.float32)
-        self.map_y = np.where(folded, -1.0, K[1, 1] * y + K[1, 2]).astype(np.float32)
+        Ks = self.source.K
+        self.map_x = np.where(folded, -1.0, Ks[0, 0] * x + Ks[0, 2]).astype(np.float32)
+        self.map_y = np.where(folded, -1.0, Ks[1, 1] * y + Ks[1, 2]).astype(np.float32)
         self._cv2 = cv2
 
+    def padding(self) -> tuple[int, int]:
+        """(px, py): how many pixels the ideal image must grow by on each side for every recorded
+        pixel to show it (a barrel lens sees beyond the ideal pinhole's frame)."""
+        ok = ~self.folded
+        W, H = self.source.width, self.source.height
+        px = max(0.0, -float(self.map_x[ok].min()), float(self.map_x[ok].max()) - (W - 1))
+        py = max(0.0, -float(self.map_y[ok].min()), float(self.map_y[ok].max()) - (H - 1))
+        return tuple(int(np.ceil(p)) + 2 if p > 0 else 0 for p in (px, py))  # 2 px to spare when it grows
+
     def __call__(self, image: np.ndarray, nearest: bool = False) -> np.ndarray:
-        """An (H, W[, C]) ideal frame -> the distorted one (linear interpolation, or nearest for
+        """An (H, W[, C]) ideal frame (the source camera's size) -> the distorted one (linear interpolation, or nearest for
         masks, edge maps and depth, so that no value mixes a measurement with a hole)."""
         cv2 = self._cv2
         return cv2.remap(image, self.map_x, self.map_y, cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR,

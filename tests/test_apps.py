@@ -567,7 +567,8 @@ def test_lens_distortion_inverts_opencvs_projection():
 def test_synth_lens_distortion_is_what_the_tracker_undistorts(tmp_path_factory, tmp_path, capsys):
     """apps.synth --lens-distortion writes the coefficients and distorted frames; the tracker's
     Undistorter maps them back onto the ideal dataset's (mask IoU 0.996 measured, bound 0.99,
-    against 0.978 for the frames left distorted); bad coefficients are one-line errors."""
+    against 0.978 for the frames left distorted), and the wider view of the barrel lens is
+    rendered, not left black; bad coefficients are one-line errors."""
     from taichand.cues import Undistorter
     from taichand.io import Dataset
 
@@ -582,6 +583,9 @@ def test_synth_lens_distortion_is_what_the_tracker_undistorts(tmp_path_factory, 
     iou = lambda x, y: (x & y).sum() / (x | y).sum()  # noqa: E731
     assert iou(m_back, m_ideal) > 0.99 and iou(m_back, m_ideal) > iou(m_bent, m_ideal) + 0.01, \
         (iou(m_back, m_ideal), iou(m_bent, m_ideal))
+    # The barrel lens sees beyond the ideal pinhole's frame, and that was rendered too: no pixel
+    # of the recorded frame is left empty (black).
+    assert all((img.sum(axis=-1) > 0).all() for img in a.frame(1).images)
     for bad, says in ((["--lens-distortion", "0.1"], "2 to 5 finite numbers"),
                       (["--lens-distortion", "-3", "0"], "fold")):
         assert synth_app.main([str(tmp_path / "bad"), "--frames", "1", "--arch", "cpu", "--no-progress"] + bad) == 2
