@@ -54,7 +54,8 @@ DEPTH_CAMERAS = (0, 5)
 
 #: The six reference points of the error (HandModel.reference_points): results.csv gives each
 #: one's mean error as <name>_mm (empty for runs saved before these columns), so a run shows
-#: which finger its error comes from.
+#: which finger its error comes from. taichand.metrics.POINT_NAMES' (kept here so --help does not
+#: import Taichi; a test checks they agree).
 POINT_NAMES = ("thumb", "index", "middle", "ring", "little", "palm")
 
 

@@ -214,15 +214,15 @@ def main(argv=None) -> int:
     for n in tqdm(range(args.frames), unit="frame", disable=args.no_progress, desc="synthesizing"):
         f = seq.frame(n)
         rgb = seq.scene.rgb(seq.poses[n], bgs, colour)
-        if args.rgb_noise > 0 or args.rgb_jpeg is not None:
-            rng = np.random.default_rng([args.seed, n, 11])
-            rgb = [degrade_rgb(img, rng, args.rgb_noise, args.rgb_jpeg) for img in rgb]
         depths = [None if o.depth is None else o.depth.astype(np.uint16) for o in f.observations] if sensor else None
         masks, edges = [o.skin for o in f.observations], [o.edges for o in f.observations]
         if any(lenses):
             rgb = distorted(lenses, rgb)
             masks, edges = distorted(lenses, masks, nearest=True), distorted(lenses, edges, nearest=True)
             depths = None if depths is None else distorted(lenses, depths, nearest=True)
+        if args.rgb_noise > 0 or args.rgb_jpeg is not None:  # the sensor and the codec see what the lens made
+            rng = np.random.default_rng([args.seed, n, 11])
+            rgb = [degrade_rgb(img, rng, args.rgb_noise, args.rgb_jpeg) for img in rgb]
         if args.rgb_only:
             writer.write(n, images=rgb, depths=depths)
         else:
@@ -256,8 +256,9 @@ def widened_rig(rig, pad):
 
 
 def distorted(lenses, frames, nearest: bool = False):
-    """Each camera's frame through its LensDistortion (None: the camera has none, the frame as it is)."""
-    return [f if lens is None or f is None else lens(f, nearest) for lens, f in zip(lenses, frames)]
+    """Each camera's frame through its LensDistortion (:func:`widened_rig`'s, one per camera);
+    None (a view without depth) stays None."""
+    return [None if f is None else lens(f, nearest) for lens, f in zip(lenses, frames)]
 
 
 if __name__ == "__main__":

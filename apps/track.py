@@ -397,7 +397,7 @@ def run(args) -> int:
             fail(f"--refine: {e}")
         refiner = OnlineRefiner(tracker, refine)
     fps_src = args.fps or src_fps or 30.0
-    dropped, errors, point_errors, point_names, done, first, no_skin = 0, [], [], None, 0, None, 0
+    dropped, point_errors, point_names, done, first, no_skin = 0, [], None, 0, None, 0
     by_depth = tracker.by_depth
     offsets_unchecked = args.depth_offset is None  # look once, on the first frame with skin and depth
     t_run = time.perf_counter()
@@ -451,8 +451,7 @@ def run(args) -> int:
                                "mask/ folders, or add a depth camera", file=sys.stderr)
             truth_kp, point_err, point_names = frame_point_errors(model, est, truth, n)
             err = None if point_err is None else float(point_err.mean())
-            if err is not None:
-                errors.append(err)
+            if point_err is not None:
                 point_errors.append(point_err)
             writer.write(est)
             depths = [o.depth for o in item.observations] if isinstance(item, SyntheticFrame) else item.depths
@@ -472,9 +471,9 @@ def run(args) -> int:
         rec.disconnect()
     wall = time.perf_counter() - t_run
     msg = f"{done} multiframes in {wall:.1f} s ({done / wall:.2f} fps) on {arch}"
-    if errors:
+    if point_errors:
         per_point = ", ".join(f"{name} {e:.1f}" for name, e in zip(point_names, np.mean(point_errors, axis=0)))
-        msg += f"; mean error {np.mean(errors):.2f} mm ({points_label(point_names)}: {per_point})"
+        msg += f"; mean error {np.mean(point_errors):.2f} mm ({points_label(point_names)}: {per_point})"
     if args.realtime:
         msg += f"; dropped {dropped} frames"
     if refiner is not None:

@@ -40,6 +40,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator, Sequence
 
+from .pose import is_whole
+
 SUMMARY, POSES, RECORDING, ERROR = "summary.json", "poses.jsonl", "recording.rrd", "error.txt"
 PARTIAL = ".partial"  # suffix of an output being written; os.replace drops it when complete
 LOG_MODES = ("full", "scalars", "none")
@@ -587,12 +589,11 @@ class SequenceSettings:
 
         if self.side not in SIDES:
             raise ValueError(f"side must be one of {', '.join(SIDES)}, got {self.side!r}")
-        if isinstance(self.depth_erode, bool) or not isinstance(self.depth_erode, int) or self.depth_erode < 0:
+        if not is_whole(self.depth_erode):
             raise ValueError(f"depth_erode must be an integer >= 0, got {self.depth_erode!r}")
         if self.depth_offset is not None:
             off = self.depth_offset
-            if isinstance(off, (str, bytes)) or len(off) != 2 or any(isinstance(d, bool) or not isinstance(d, int)
-                                                                     for d in off):
+            if isinstance(off, (str, bytes)) or len(off) != 2 or not all(is_whole(d, None) for d in off):
                 raise ValueError(f"depth_offset must be two integers (dx, dy), got {off!r}")
             object.__setattr__(self, "depth_offset", (int(off[0]), int(off[1])))
 

@@ -25,6 +25,7 @@ import numpy as np
 from .camera import CameraRig, z_along_axis
 from .cues import Observation, distance_transform
 from .hand import HandModel
+from .pose import is_whole
 
 #: (thumb..little) radii of the three phalanges, mm: thumb metacarpal-proximal-distal skipped for
 #: the thenar (below), so its rows are proximal, distal and unused. Rounded from finger breadths
@@ -55,7 +56,7 @@ class CapsuleHand:
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
                 raise ValueError(f"CapsuleHand.{name} must be a finite number > 0, got {v!r}")
-        if isinstance(self.palm_fan, bool) or not isinstance(self.palm_fan, (int, np.integer)) or self.palm_fan < 2:
+        if not is_whole(self.palm_fan, 2):
             raise ValueError(f"CapsuleHand.palm_fan must be a whole number >= 2, got {self.palm_fan!r}")
 
     def capsules(self, keypoints: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

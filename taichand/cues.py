@@ -20,6 +20,7 @@ import cv2
 import numpy as np
 
 from .camera import Camera, square_box, square_extent
+from .pose import is_whole
 
 
 @dataclass(frozen=True)
@@ -233,9 +234,8 @@ class DepthSettings:
                              f"got {self.forearm_cut!r}")
         if self.segment not in SEGMENTS:
             raise ValueError(f"DepthSettings.segment must be one of {', '.join(SEGMENTS)}, got {self.segment!r}")
-        e = self.depth_erode_px
-        if isinstance(e, bool) or not isinstance(e, (int, np.integer)) or e < 0:
-            raise ValueError(f"DepthSettings.depth_erode_px must be a whole number >= 0, got {e!r}")
+        if not is_whole(self.depth_erode_px):
+            raise ValueError(f"DepthSettings.depth_erode_px must be a whole number >= 0, got {self.depth_erode_px!r}")
         for name in ("band_margin_mm", "init_band_mm", "forearm_margin_mm"):
             v = getattr(self, name)
             if v is None and name in ("forearm_margin_mm", "band_margin_mm"):

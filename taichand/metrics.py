@@ -60,12 +60,3 @@ def frame_point_errors(model, estimate, truth: dict | None, n: int):
 def points_label(names) -> str:
     """What an error over these points is called: the paper's six, or the fingertips alone."""
     return "fingertips + palm centre" if "palm" in names else "fingertips"
-
-
-def frame_error(model, estimate, truth: dict | None, n: int):
-    """(true keypoints (21, 3) or None, error mm or None, which points) of multiframe ``n``: the
-    mean of :func:`frame_point_errors`."""
-    kp, d, names = frame_point_errors(model, estimate, truth, n)
-    if d is None:
-        return None, None, None
-    return kp, float(d.mean()), points_label(names)

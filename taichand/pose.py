@@ -67,6 +67,13 @@ def rest_pose(translation=(0.0, 0.0, 0.0)) -> np.ndarray:
     return x
 
 
+def is_whole(value, minimum: int | None = 0) -> bool:
+    """Whether ``value`` is a whole number (a Python or numpy integer, not a bool) >= ``minimum``
+    (None: any)."""
+    return (not isinstance(value, bool) and isinstance(value, (int, np.integer))
+            and (minimum is None or value >= minimum))
+
+
 def check_finite(a: np.ndarray, what: str) -> np.ndarray:
     if not np.all(np.isfinite(a)):
         raise ValueError(f"{what} contains NaN or infinite values")

@@ -263,11 +263,9 @@ class DepthSensor:
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
                 raise ValueError(f"DepthSensor.{name} must be a finite number >= 0, got {v!r}")
-        if isinstance(self.fattening_px, bool) or not isinstance(self.fattening_px, (int, np.integer)) \
-                or self.fattening_px < 0:
+        if not P.is_whole(self.fattening_px):
             raise ValueError(f"DepthSensor.fattening_px must be a whole number >= 0, got {self.fattening_px!r}")
-        if len(self.shift_px) != 2 or any(isinstance(d, bool) or not isinstance(d, (int, np.integer))
-                                          for d in self.shift_px):
+        if len(self.shift_px) != 2 or not all(P.is_whole(d, None) for d in self.shift_px):
             raise ValueError(f"DepthSensor.shift_px must be two whole numbers (dx, dy), got {self.shift_px!r}")
         for name in ("border_dropout", "random_dropout", "flying"):
             if not 0 <= getattr(self, name) <= 1:
@@ -560,7 +558,7 @@ class SyntheticSequence:
     def __post_init__(self):
         if self.renderer not in RENDERERS:
             raise ValueError(f"renderer must be one of {', '.join(RENDERERS)}, got {self.renderer!r}")
-        if isinstance(self.speed, bool) or not isinstance(self.speed, (int, np.integer)) or self.speed < 1:
+        if not P.is_whole(self.speed, 1):
             raise ValueError(f"speed must be a whole number >= 1, got {self.speed!r}")
         self.poses = motion(self.num_frames * int(self.speed), self.seed)[::int(self.speed)]
         if self.sweep is not None:

@@ -389,6 +389,10 @@ def test_synth_rig_presets_and_files(cpu, tmp_path):
     from taichand.camera import CameraRig
 
     assert tuple(synth_app.RIG_PRESETS) == synth.RIG_PRESETS
+    from apps import experiments
+    from taichand.metrics import POINT_NAMES
+
+    assert experiments.POINT_NAMES == POINT_NAMES
     pair = tmp_path / "pair"
     assert synth_app.main([str(pair), "--rig", "pair", "--depth", "--frames", "1", "--arch", "cpu", "--no-progress"]) == 0
     rig = CameraRig.load(pair / "calibration.json")
