@@ -57,7 +57,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--particles", type=int, default=32, help="PSO particles per generation (default 32)")
     t.add_argument("--generations", type=int, default=20, help="PSO generations per multiframe (default 20)")
     t.add_argument("--tile", type=int, default=None,
-                   help="tile edge in pixels (default: 32 for a dataset of one depth camera, else 64)")
+                   help="tile edge in pixels (default 64)")
     t.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     t.add_argument("--init", default=None, help="first-frame pose: 'auto', 'truth' or a JSON file {'pose': [27]} "
                    "(default: each dataset's init_pose.json, else auto)")

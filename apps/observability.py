@@ -64,7 +64,7 @@ def main(argv=None) -> int:
     p.add_argument("--frames", type=int, default=360, help="multiframes (default 360)")
     p.add_argument("--particles", type=int, default=64)
     p.add_argument("--generations", type=int, default=25)
-    p.add_argument("--tile", type=int, default=None, help="tile edge (default: tracker.default_tile of the rig)")
+    p.add_argument("--tile", type=int, default=None, help="tile edge (default 64, the tracker's)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="NAME=VALUE",
                    help="a numeric TrackerSettings field, as in apps.experiments")
@@ -90,15 +90,14 @@ def main(argv=None) -> int:
     from taichand.hand import HandModel
     from taichand.metrics import point_errors
     from taichand.synth import DepthSensor, SceneRenderer, view_subset
-    from taichand.tracker import Tracker, TrackerSettings, default_tile
+    from taichand.tracker import Tracker, TrackerSettings
 
     model = HandModel()
     cache = ObservationCache(model, args.frames)
     idx = view_subset(args.views)
     rig = cache.rig8.subset(idx)
     sensor = DepthSensor() if args.depth else None
-    n_depth = sum(v in DEPTH_CAMERAS for v in idx) if args.depth else 0
-    tile = args.tile or default_tile(len(idx), n_depth)
+    tile = args.tile or TrackerSettings.tile
     settings = TrackerSettings(particles=args.particles, generations=args.generations, tile=tile, seed=args.seed,
                                **overrides)
     tracker = Tracker(model, rig, settings, init_pose=cache.seq.poses[0])

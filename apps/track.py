@@ -55,8 +55,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--particles", type=int, default=32, help="PSO particles per generation (default 32)")
     p.add_argument("--generations", type=int, default=20, help="PSO generations per multiframe (default 20)")
     p.add_argument("--tile", type=int, default=None,
-                   help="tile edge in pixels (default: 32 when the rig is one depth camera, else 64; README, "
-                        "\"Depth views\")")
+                   help="tile edge in pixels (default 64; 32 is about 1.5x faster with one depth camera and "
+                        "less accurate on hands the model did not draw: README, \"Tile size for one depth camera\")")
     p.add_argument("--roi-margin", type=float, default=None, metavar="F",
                    help="padding of each view's region of interest around the hand, as a fraction of its box "
                         "(default: TrackerSettings.roi_margin)")
@@ -310,7 +310,7 @@ def run(args) -> int:
     from taichand.io import PoseWriter
     from taichand.metrics import frame_point_errors, points_label
     from taichand.synth import SyntheticFrame
-    from taichand.tracker import Tracker, TrackerSettings, default_tile
+    from taichand.tracker import Tracker, TrackerSettings
     from taichand.viz import FrameRecorder, RerunLogger, blueprint, prefer_file_batching
 
     try:
@@ -342,7 +342,7 @@ def run(args) -> int:
     from dataclasses import replace
 
     if args.tile is None:
-        args.tile = default_tile(len(rig), depth_views(args, source))
+        args.tile = TrackerSettings.tile
     settings = TrackerSettings(particles=args.particles, generations=args.generations, tile=args.tile, seed=args.seed)
     if args.roi_margin is not None:
         if not (math.isfinite(args.roi_margin) and 0 <= args.roi_margin <= 2):

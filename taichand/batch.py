@@ -597,12 +597,11 @@ class SequenceSettings:
                 raise ValueError(f"depth_offset must be two integers (dx, dy), got {off!r}")
             object.__setattr__(self, "depth_offset", (int(off[0]), int(off[1])))
 
-    def tracker_settings(self, num_views: int = 2, num_depth_views: int = 0):
-        """The TrackerSettings of a dataset with that many cameras, that many of them with depth
-        (they pick the tile when ``tile`` is None: :func:`taichand.tracker.default_tile`)."""
-        from .tracker import TrackerSettings, default_tile
+    def tracker_settings(self):
+        """These settings as the tracker's TrackerSettings (``tile`` None: the tracker's default)."""
+        from .tracker import TrackerSettings
 
-        tile = self.tile if self.tile is not None else default_tile(num_views, num_depth_views)
+        tile = self.tile if self.tile is not None else TrackerSettings.tile
         s = TrackerSettings(particles=self.particles, generations=self.generations, tile=tile, seed=self.seed)
         if self.depth_view_edges is not None:
             s = dataclasses.replace(s, objective=dataclasses.replace(s.objective, depth_view_edges=float(self.depth_view_edges)))
@@ -892,7 +891,7 @@ def track_sequence(spec: SequenceSpec) -> dict:
             from .shape import HandShape
 
             model = HandModel(shape=HandShape.load(s.hand), side=s.side)
-        settings = s.tracker_settings(len(ds.rig), len(ds.depth_cameras))
+        settings = s.tracker_settings()
         tracker = Tracker(model, ds.rig, settings, init_pose=init_pose)
         recording = None
         if s.log != "none":

@@ -30,21 +30,12 @@ from .tiles import TileSampler, stack_maps
 TRACKING, INITIALIZED, REINITIALIZED, LOST = "tracking", "initialized", "reinitialized", "lost"
 
 
-#: The tile edge (pixels) of a rig of colour views, or of several views, and of a rig that is one
-#: depth camera (what :func:`default_tile` picks; ``TrackerSettings.tile`` is always explicit).
-TILE, ONE_DEPTH_VIEW_TILE = 64, 32
-
-
-def default_tile(num_views: int, num_depth_views: int) -> int:
-    """The tile apps pick when the user names none: 32 for one depth camera alone, else 64.
-
-    Measured on the 360-frame sequence from one RGB-D view at 64 x 25, 6 seeds each (README,
-    "Depth views"): mean error 6.82 mm at tile 32 against 7.10 at 64 from the true first pose,
-    7.48 against 7.65 from automatic initialization: the same within the seeds' spread, at half
-    the time per multiframe. With two RGB-D views tile 64 was better (1.79 / 1.63 mm against
-    2.35 / 2.04 noise-free / with sensor noise, 3 seeds), and colour views keep the paper's
-    setting, whose edges need the resolution."""
-    return ONE_DEPTH_VIEW_TILE if int(num_views) == 1 and int(num_depth_views) == 1 else TILE
+#: The tile edge (pixels), every rig (``TrackerSettings.tile``). One depth camera was tracked at
+#: 32 by default until 2026-12-20: as accurate as 64 on the tracker's own quadric hand at about
+#: 1.5x the speed, but on hands another renderer drew (``taichand.capsules``) 64 measured better
+#: at every camera placement tried, by about a third on the Kinect-like camera with an arm
+#: (README, "Tile size for one depth camera", which also has where 32 did better).
+TILE = 64
 
 
 def default_jumps(particles: int) -> int:

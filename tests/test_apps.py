@@ -362,15 +362,15 @@ def test_bad_depth_is_one_line_and_nonzero(depth_dataset, tmp_path, capsys, case
     assert len(err) == 1 and err[0].startswith("error: ") and re.search(match, err[0]), err
 
 
-def test_default_tile_follows_the_rig(depth_dataset):
-    """No --tile: 32 for one depth camera alone (as accurate there and twice as fast, README), 64
-    for colour rigs and for several views, whatever their kinds; the count of depth cameras comes
-    from the source (dataset folders, the synthetic sequence's --depth, a RealSense)."""
+def test_depth_views_counts_the_sources_depth_cameras(depth_dataset):
+    """No --tile means the tracker's 64 for every rig (README, "Tile size for one depth camera");
+    the count of depth cameras (what --segment depth needs) comes from the source: dataset
+    folders, the synthetic sequence's --depth, a RealSense."""
     from taichand.io import Dataset
     from taichand.synth import DepthSensor, SyntheticSequence, default_rig
-    from taichand.tracker import default_tile
+    from taichand.tracker import TrackerSettings
 
-    assert (default_tile(1, 1), default_tile(1, 0), default_tile(2, 2), default_tile(8, 1)) == (32, 64, 64, 64)
+    assert TrackerSettings().tile == 64
     args = track_app.build_parser().parse_args([])
     assert args.tile is None
     ds = Dataset(depth_dataset)

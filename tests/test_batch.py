@@ -147,8 +147,8 @@ def test_manifests(tmp_path, data, capsys):
         batch.plan([batch.DatasetEntry("a", str(data / "a"), {"particles": 0})], tmp_path, batch.SequenceSettings())
     # A depth-only segmentation reaches the tracker's settings; a misspelt one is refused.
     (spec,) = batch.plan([batch.DatasetEntry("a", str(data / "a"), {"segment": "depth"})], tmp_path, batch.SequenceSettings())
-    assert spec.settings.tracker_settings(1, 1).depth.segment == "depth"
-    assert batch.SequenceSettings().tracker_settings(1, 1).depth.segment == "auto"
+    assert spec.settings.tracker_settings().depth.segment == "depth"
+    assert batch.SequenceSettings().tracker_settings().depth.segment == "auto"
     with pytest.raises(batch.BatchInputError, match="segment must be one of"):
         batch.plan([batch.DatasetEntry("a", str(data / "a"), {"segment": "colour"})], tmp_path, batch.SequenceSettings())
     # Depth erosion and registration per sequence: a CSV cell "DX DY", a JSON [dx, dy]; bad ones
@@ -158,7 +158,7 @@ def test_manifests(tmp_path, data, capsys):
     e = batch.find_datasets([tmp_path / "d.csv", tmp_path / "d.json"])
     a, b = batch.plan(e, tmp_path, batch.SequenceSettings())
     assert (a.settings.depth_erode, a.settings.depth_offset, b.settings.depth_offset) == (2, (3, -1), (1, 0))
-    assert a.settings.tracker_settings(1, 1).depth.depth_erode_px == 2 and a.key()["depth_offset"] == [3, -1]
+    assert a.settings.tracker_settings().depth.depth_erode_px == 2 and a.key()["depth_offset"] == [3, -1]
     plain = batch.plan([batch.DatasetEntry("a", str(data / "a"))], tmp_path, batch.SequenceSettings())[0].key()
     assert "depth_offset" not in plain and "depth_erode" not in plain
     for bad, says in (({"depth_offset": "3"}, "depth_offset must be two integers"),
