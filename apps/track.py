@@ -293,12 +293,11 @@ def calibrate_first(args, cal_settings, rig, frames_in, n_frames, tracker, setti
     return itertools.chain(clip_items, frames_in), model
 
 
-#: Said after --calibrate with one camera (README, "A hand the tracker's model did not draw").
+#: Said after --calibrate with one camera (README, "Tile size for one depth camera").
 ONE_CAMERA_CALIBRATION_NOTE = (
-    "note: calibrated from one camera, which sees little of the thumb and of the hand's far side: on hands "
-    "another renderer drew it tracked better than the average hand in 4 of 6 runs, but worse in 2 of 3 on "
-    "hands of other proportions, once far worse; compare with a run without --calibrate, or calibrate "
-    "from several views")
+    "note: calibrated from one camera, which sees little of the thumb and of the hand's far side: on the "
+    "Kinect-like camera at the default tile it tracked better than the average hand in 4 of 9 runs and worse "
+    "in 5, by up to 8 mm; compare with a run without --calibrate, or calibrate from several views")
 
 
 def run(args) -> int:
