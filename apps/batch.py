@@ -140,7 +140,7 @@ def main(argv=None) -> int:
         for s in specs:
             done = None if args.redo else batch.finished_summary(s)
             print(f"{s.name}\t{s.dataset}\t{'skip (finished)' if done else 'track'}\t"
-                  f"{s.settings.particles}x{s.settings.generations} tile {s.settings.tile or 'auto'} seed {s.settings.seed}")
+                  f"{s.settings.particles}x{s.settings.generations} tile {s.settings.tile or 'default'} seed {s.settings.seed}")
         return 0
     workers = args.workers if args.workers is not None else (None if args.address else 1)
     try:

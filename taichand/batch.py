@@ -564,7 +564,7 @@ class SequenceSettings:
     def __post_init__(self):
         for name in ("particles", "generations", "tile", "log_every"):
             v = getattr(self, name)
-            if v is None and name == "tile":  # the tracker's default for the dataset's cameras
+            if v is None and name == "tile":  # the tracker's default (TrackerSettings.tile)
                 continue
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
