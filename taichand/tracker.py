@@ -95,7 +95,12 @@ class TrackerSettings:
     other side: the mirror image a flat hand's silhouette barely tells apart), and the lowest E
     per seeing view wins (docs/design.md section 4); with init_keep, a re-initialization also
     tracks the frame from the pose before the loss (one more candidate; a wrong start on the
-    forearm otherwise won). depth: how depth views cut the hand mask.
+    forearm otherwise won). init_retry_ratio, init_retry_mm: when the two best of those candidates
+    put the palm centre more than init_retry_mm apart and the second's E is within
+    init_retry_ratio of the best's, the wide search runs once more with other seeds and its
+    results are judged with the rest (0: never; measured: a start on the forearm, the model's hand
+    pointing at the elbow, won by 2 % over a hand 21 mm off, docs/design.md section 4). depth: how
+    depth views cut the hand mask.
     """
 
     particles: int = 64
@@ -118,6 +123,8 @@ class TrackerSettings:
     init_position_sigma_mm: float = 40.0
     init_flip: bool = True
     init_keep: bool = True
+    init_retry_ratio: float = 1.1
+    init_retry_mm: float = 50.0
     min_blob_pixels: int = 30
     predict: float = 1.0
     refine_share: float = 0.5
@@ -148,7 +155,7 @@ class TrackerSettings:
         if not 0.0 <= self.refine_share <= 1.0:
             raise ValueError(f"TrackerSettings.refine_share must be in [0, 1], got {self.refine_share!r}")
         for name in ("predict", "refine_global_scale", "refine_finger_scale", "lost_score", "lost_ratio",
-                     "lost_min_hand"):
+                     "lost_min_hand", "init_retry_ratio", "init_retry_mm"):
             v = getattr(self, name)
             if not np.isfinite(v) or v < 0:
                 raise ValueError(f"TrackerSettings.{name} must be a finite number >= 0, got {v!r}")
@@ -469,7 +476,10 @@ class Tracker:
             status = TRACKING
         run = (observations, shape, edges, depth, with_depth, frame, timings)
         if status != TRACKING:
-            result = self._track_from_starts(starts, run, keep=previous)
+            def more():  # the wide search again, other seeds
+                return self._initialize(observations, edges, depth, with_depth, frame, timings, salt=200)
+
+            result = self._track_from_starts(starts, run, keep=previous, more=more)
         else:
             result = self._track_from_pose(*run)
         pose, score, history, boxes, weights = result
@@ -482,7 +492,7 @@ class Tracker:
         self.pose = pose
         return self._estimate(frame, pose, score, history, timings, status, boxes, t_start)
 
-    def _track_from_starts(self, starts, run, keep=None):
+    def _track_from_starts(self, starts, run, keep=None, more=None):
         """The (re)initializing frame tracked from each of the wide search's results (best wide E
         first) and, with ``init_flip``, from each one's mirror image, and at a re-initialization
         from ``keep``, the pose before the loss; the lowest E per seeing view wins. The main
@@ -494,20 +504,36 @@ class Tracker:
         down the arm (its per-hypothesis forearm cut then removes the real hand as arm), at E 10.9
         per view, and tracking kept it there, 176 mm off, for the remaining 125 frames; tracked
         from the pose before the loss the same frame scored 8.3 (docs/design.md section 4)."""
-        cands = [p for start in starts for p in ((start, flipped_about_long_axis(start)) if self.settings.init_flip
-                                                  else (start,))]
+        def with_mirrors(poses):
+            return [p for start in poses for p in ((start, flipped_about_long_axis(start)) if self.settings.init_flip
+                                                   else (start,))]
+
+        cands, scores, palms, last = with_mirrors(starts), [], [], [None, None]
         if keep is not None:
             cands.append(np.asarray(keep, np.float64))
-        scores = []
-        for c in cands:
-            self.pose = c
-            result = self._track_from_pose(*run)
-            scores.append(_per_view(result) if self._sees_hand() else np.inf)  # E 0 where no view sees it
+
+        def judge(poses):
+            for c in poses:
+                self.pose = c
+                last[:] = [len(scores), self._track_from_pose(*run)]
+                scores.append(_per_view(last[1]) if self._sees_hand() else np.inf)  # E 0 where no view sees it
+                palms.append(self.model.reference_points(last[1][0][None])[0][5])
+
+        judge(cands)
+        order = np.argsort(scores)
+        s = self.settings
+        if (more is not None and s.init_retry_ratio > 0 and len(order) > 1 and np.isfinite(scores[order[1]])
+                and scores[order[1]] <= s.init_retry_ratio * scores[order[0]]
+                and np.linalg.norm(palms[order[0]] - palms[order[1]]) > s.init_retry_mm):
+            # Two far-apart hands score alike: search again (other seeds) before choosing.
+            extra = with_mirrors(more())
+            cands += extra
+            judge(extra)
         k = int(np.argmin(scores))
-        if k != len(cands) - 1:
+        if k != last[0]:
             self.pose = cands[k]
-            result = self._track_from_pose(*run)
-        return result
+            last[1] = self._track_from_pose(*run)
+        return last[1]
 
     def _track_from_pose(self, observations, shape, edges, depth, with_depth, frame, timings):
         """One tracking run of this multiframe from ``self.pose``: the ROI, the hand masks and the
@@ -661,7 +687,7 @@ class Tracker:
             jumps = (np.arange(split - k, split), values)
         return (split if sigma_alt is not None else None), sigma_alt, jumps
 
-    def _initialize(self, observations, edges, depth, with_depth, frame, timings):
+    def _initialize(self, observations, edges, depth, with_depth, frame, timings, salt: int = 100):
         """Find the hand: the skin blobs' centre (triangulated across views, or back-projected at
         the blob's measured depth in a single depth view), then a wide PSO over orientation and
         fingers."""
@@ -736,9 +762,9 @@ class Tracker:
             lo[:3], hi[:3] = centre - 2.5 * s.init_position_sigma_mm, centre + 2.5 * s.init_position_sigma_mm
             self._wide.swarm.set_bounds(lo, hi)
             pose, score, _, _, _ = self._optimize(self._wide, guess, maps_at.get(c, maps), frame, timings,
-                                                  s.init_generations, sigma, boxes=run_boxes, salt=100 + r)
+                                                  s.init_generations, sigma, boxes=run_boxes, salt=salt + r)
             found.append((score, r, pose))
-        timings["initialize"] = time.perf_counter() - t0
+        timings["initialize"] = timings.get("initialize", 0.0) + time.perf_counter() - t0
         return [pose for _, _, pose in sorted(found, key=lambda f: (f[0], f[1]))]
 
     def _estimate(self, frame, pose, score, history, timings, status, boxes, t_start) -> Estimate:

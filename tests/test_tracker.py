@@ -1,4 +1,6 @@
 """The tracker end to end on short synthetic excerpts (small budgets; full runs live in apps/)."""
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -263,3 +265,42 @@ def test_curl_jumps_by_swarm_size():
     assert default_jumps(64) == 10 and default_jumps(16) == 2
     with pytest.raises(ValueError, match="jump_particles"):
         TrackerSettings(jump_particles=-1)
+
+
+def test_a_close_call_between_far_apart_starts_searches_again(cpu, model, monkeypatch):
+    """init_retry_ratio / init_retry_mm: when the two best re-initialization candidates put the
+    palm far apart at nearly the same E, the wide search runs once more before one is chosen.
+    The search is replaced: its first call returns the hand moved 25 mm to either side (two
+    misses that track to E 4.97 and 4.96, palms 45 mm apart), its second the truth. With the
+    retry the frame lands on the hand (measured 6.3 mm) and the search ran twice; without (ratio
+    0) it lands on a miss (20.9 mm) after one search; a first search whose two best agree is not
+    repeated (6.3 mm)."""
+    rig = default_rig(2)
+    seq = SyntheticSequence(model, rig, num_frames=2)
+    truth = seq.poses[1]
+    calls = []
+
+    def search(self, observations, edges, depth, with_depth, frame, timings, salt=100):
+        calls.append(salt)
+        if first[0] and len(calls) == 1:
+            return [truth + np.r_[25.0, np.zeros(26)], truth - np.r_[25.0, np.zeros(26)]]
+        return [truth.copy(), truth + np.r_[3.0, np.zeros(26)]]
+
+    monkeypatch.setattr(Tracker, "_initialize", search)
+    ref = model.reference_points(truth[None])[0]
+    # 20 mm instead of the default 50: at this small budget each miss is pulled half-way back
+    s = TrackerSettings(particles=16, generations=8, tile=32, init_flip=False, init_retry_mm=20.0)
+    out = {}
+    for name, settings, misses in (("retry", s, True), ("off", replace(s, init_retry_ratio=0.0), True),
+                                   ("agree", s, False)):
+        calls.clear()
+        first = [misses]
+        tr = Tracker(model, rig, settings)
+        tr.frame = 1
+        e = tr.step(seq.frame(1).observations)
+        out[name] = (list(calls), float(np.linalg.norm(e.reference_points - ref, axis=-1).mean()))
+    assert out["retry"][0] == [100, 200] and out["retry"][1] < 10.0, out
+    assert out["off"][0] == [100] and out["off"][1] > 15.0, out
+    assert out["agree"][0] == [100] and out["agree"][1] < 10.0, out
+    with pytest.raises(ValueError, match="init_retry_ratio"):
+        TrackerSettings(init_retry_ratio=-1.0)
