@@ -497,8 +497,10 @@ class Tracker:
         first) and, with ``init_flip``, from each one's mirror image, and at a re-initialization
         from ``keep``, the pose before the loss; the lowest E per seeing view wins. The main
         engine judges: the wide engine's E, on the blob's box at the wide search's budget, picked
-        wrong starts (docs/design.md section 4). The winner runs last (again, if it was not), so
-        the tiles left on the device are its.
+        wrong starts (docs/design.md section 4). ``more`` (a callable: the wide search again,
+        other seeds) is called when the best two put the palm far apart at nearly the same E
+        (``init_retry_*``), and its results are judged too. The winner runs last (again, if it
+        was not), so the tiles left on the device are its.
 
         Why ``keep``: a loss in a grasp re-initialized onto the forearm, the hand turned to point
         down the arm (its per-hypothesis forearm cut then removes the real hand as arm), at E 10.9
