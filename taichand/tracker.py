@@ -510,18 +510,20 @@ class Tracker:
             return [p for start in poses for p in ((start, flipped_about_long_axis(start)) if self.settings.init_flip
                                                    else (start,))]
 
-        cands, scores, palms, last = with_mirrors(starts), [], [], [None, None]
+        cands, scores, palms = with_mirrors(starts), [], []
         if keep is not None:
             cands.append(np.asarray(keep, np.float64))
 
         def judge(poses):
+            """Track from each pose in turn; the result of the last (its tiles are on the device)."""
             for c in poses:
                 self.pose = c
-                last[:] = [len(scores), self._track_from_pose(*run)]
-                scores.append(_per_view(last[1]) if self._sees_hand() else np.inf)  # E 0 where no view sees it
-                palms.append(self.model.reference_points(last[1][0][None])[0][5])
+                result = self._track_from_pose(*run)
+                scores.append(_per_view(result) if self._sees_hand() else np.inf)  # E 0 where no view sees it
+                palms.append(self.model.reference_points(result[0][None])[0][5])
+            return result
 
-        judge(cands)
+        result = judge(cands)
         order = np.argsort(scores)
         s = self.settings
         if (more is not None and s.init_retry_ratio > 0 and len(order) > 1 and np.isfinite(scores[order[1]])
@@ -530,12 +532,12 @@ class Tracker:
             # Two far-apart hands score alike: search again (other seeds) before choosing.
             extra = with_mirrors(more())
             cands += extra
-            judge(extra)
+            result = judge(extra)
         k = int(np.argmin(scores))
-        if k != last[0]:
+        if k != len(cands) - 1:  # the last candidate is the one just run
             self.pose = cands[k]
-            last[1] = self._track_from_pose(*run)
-        return last[1]
+            result = self._track_from_pose(*run)
+        return result
 
     def _track_from_pose(self, observations, shape, edges, depth, with_depth, frame, timings):
         """One tracking run of this multiframe from ``self.pose``: the ROI, the hand masks and the
