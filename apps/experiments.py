@@ -47,6 +47,8 @@ from pathlib import Path
 
 import numpy as np
 
+from apps.synth import RENDERERS
+
 STUDIES = ("targets", "budget", "views", "noise", "table1", "depth", "stereo")
 EXIT_FAILED, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 1, 2, 130
 #: Cameras of the 8-ring that carry a depth sensor in the depth study (view_subset(1) and (2)).
@@ -422,7 +424,7 @@ def main(argv=None) -> int:
                    help="every run: what depth views find the hand in (DepthSettings.segment): skin colour within "
                         "the depth band, the depth alone, or 'auto' (default: skin unless the skin map misses the "
                         "hand); stored in each cell's spec and name when not auto")
-    p.add_argument("--renderer", choices=("quadrics", "capsules"), default="quadrics",
+    p.add_argument("--renderer", choices=RENDERERS, default=RENDERERS[0],
                    help="what draws the synthetic hand: the tracker's own quadrics (default) or taichand.capsules' "
                         "other geometry on the same skeleton (a hand the model cannot match exactly)")
     p.add_argument("--budget-views", type=int, nargs="+", default=[2, 8], choices=range(1, 9), metavar="V",

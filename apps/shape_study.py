@@ -25,6 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
+from apps.synth import RENDERERS
+
 
 TRACKS = ("default", "calibrated", "true", "refined", "calibrated_refined")
 
@@ -89,7 +91,7 @@ def main(argv=None) -> int:
                    help="which trackings to run: with the default, the calibrated (runs the calibration), the true "
                         "hand, the default refined online (taichand.calibrate.OnlineRefiner, its defaults) and the "
                         "calibrated refined online. Default: default calibrated true")
-    p.add_argument("--renderer", choices=("quadrics", "capsules"), default="quadrics",
+    p.add_argument("--renderer", choices=RENDERERS, default=RENDERERS[0],
                    help="what draws the hands: the tracker's own quadrics (default) or taichand.capsules' other "
                         "geometry on the same skeleton (then the 'true' hand is the true skeleton's shape, which "
                         "the model cannot draw exactly)")

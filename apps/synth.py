@@ -32,6 +32,10 @@ from pathlib import Path
 
 import numpy as np
 
+#: taichand.synth.RENDERERS (kept here so --help does not import Taichi; a test checks they agree),
+#: for every app's --renderer.
+RENDERERS = ("quadrics", "capsules")
+
 #: taichand.synth.RIG_PRESETS' names (kept here so --help does not import Taichi; a test checks they agree)
 RIG_PRESETS = {"ring": "the paper-like 8-camera ring (default; --views picks complementary ones)",
                "pair": "two cameras 120 mm apart, 600 mm above the back of the hand, parallel axes",
@@ -94,7 +98,7 @@ def build_parser():
                    help="K1 K2 [P1 P2 [K3]]: every camera's lens distortion (OpenCV's model), written to "
                         "calibration.json and applied to every frame, as a real camera records them (default: none; "
                         "a --rig file's own coefficients are applied likewise)")
-    p.add_argument("--renderer", choices=("quadrics", "capsules"), default="quadrics",
+    p.add_argument("--renderer", choices=RENDERERS, default=RENDERERS[0],
                    help="what draws the hand: 'quadrics', the tracker's own model (default), or 'capsules', another "
                         "geometry on the same skeleton (taichand.capsules: capsule phalanges, a flatter palm with a "
                         "thenar bulge), so the tracker's model never matches it exactly")

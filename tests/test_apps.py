@@ -389,6 +389,7 @@ def test_synth_rig_presets_and_files(cpu, tmp_path):
     from taichand.camera import CameraRig
 
     assert tuple(synth_app.RIG_PRESETS) == synth.RIG_PRESETS
+    assert synth_app.RENDERERS == synth.RENDERERS
     from apps import experiments
     from taichand.metrics import POINT_NAMES
 
