@@ -60,6 +60,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--roi-margin", type=float, default=None, metavar="F",
                    help="padding of each view's region of interest around the hand, as a fraction of its box "
                         "(default: TrackerSettings.roi_margin)")
+    p.add_argument("--finger-prior", type=float, default=None, metavar="W",
+                   help="weight of the pull toward the last frame's finger angles, per seeing view and rad^2: "
+                        "what keeps a finger no camera sees where it was last seen (default: "
+                        "TrackerSettings.finger_prior; 0 = off, the paper's objective)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--init", default=None,
                    help="first-frame pose: a JSON file {'pose': [27]}, 'auto' (find the hand), or 'truth' (synthetic / "
@@ -347,6 +351,10 @@ def run(args) -> int:
         if not (math.isfinite(args.roi_margin) and 0 <= args.roi_margin <= 2):
             fail(f"--roi-margin must be a number in [0, 2], got {args.roi_margin}")
         settings = replace(settings, roi_margin=float(args.roi_margin))
+    if args.finger_prior is not None:
+        if not (math.isfinite(args.finger_prior) and args.finger_prior >= 0):
+            fail(f"--finger-prior must be a finite number >= 0, got {args.finger_prior}")
+        settings = replace(settings, finger_prior=float(args.finger_prior))
     if args.depth_view_edges is not None:
         if not args.depth_view_edges >= 0:
             fail(f"--depth-view-edges must be >= 0, got {args.depth_view_edges}")

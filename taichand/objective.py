@@ -22,7 +22,8 @@ import taichi as ti
 from .buffers import (BIN, F32_1D, F32_2D, F32_3D, F32_4D, I32_1D, I32_2D, I32_4D, I32_5D, IVEC4_3D, K_PART,
                       KIND_DEPTH, KIND_RGB, MAT4_1D, MAT4_2D, MAT4_3D, ModelBuffers, NUM_OBJECTIVE_PARAMS, NUM_PARTS,
                       NUM_RENDER_SUMS, NUM_SUMS, O_CLAMP, O_COS_EDGE, O_DEPTH_CLAMP, O_DEPTH_EDGE, O_DEPTH_VIEW_EDGES,
-                      O_EPS, O_FOREARM_CUT, O_FOREARM_MARGIN, O_LAM, O_LAM_D, O_LAM_K, O_NEAR, ObservationBuffers,
+                      O_EPS, O_FOREARM_CUT, O_FOREARM_MARGIN, O_LAM, O_LAM_D, O_LAM_K, O_LAM_PRIOR, O_NEAR, O_PRIOR,
+                      ObservationBuffers,
                       HB_DEPTH, HB_NO_DEPTH, HB_Z_MAX, HB_Z_MIN, PoseBuffers, RasterBuffers, S_CH, S_DBOTH, S_DSUM,
                       S_DVALID, S_OBS, S_OBS_DEPTH, S_RE, S_RS,
                       S_XOR, ScoreBuffers, U8_4D, V_HAND_DEPTH, V_KIND, V_SKIN, V_WEIGHT, VEC3_1D, VEC8_3D,
@@ -597,13 +598,18 @@ def sums_of(sums: ti.template(), p, v):
 @ti.func
 def score_loop(poses: ti.template(), obs: ti.template(), scores: ti.template(), params: ti.template(), P):
     """E[p] (Eq. 3) of the first ``P`` poses from the sums and the poses' abductions (Eq. 5)."""
-    lam_k = params[O_LAM_K]
+    lam_k, lam_p = params[O_LAM_K], params[O_LAM_PRIOR]
     ti.loop_config(serialize=ti.static(light_loops_serial()))
     for p in range(P):
         e = 0.0
         for v in range(scores.sums.shape[1]):
             e += obs.view_stats[v, V_WEIGHT] * view_score(obs, params, v, sums_of(scores.sums, p, v))
-        scores.E[p] = e + lam_k * kc_of(poses, p)
+        prior = 0.0
+        if lam_p > 0.0:
+            for i in range(20):
+                d = poses[p, 7 + i] - params[O_PRIOR + i]
+                prior += d * d
+        scores.E[p] = e + lam_k * kc_of(poses, p) + lam_p * prior
 
 
 @ti.func
@@ -709,8 +715,25 @@ class Objective:
         self.params = ti.ndarray(ti.f32, (NUM_OBJECTIVE_PARAMS,))
         # Taichi's per-call path costs about as much as a small batch's pixels (docs/design.md section 7).
         self._launches = PreparedLaunches(evaluation_kernel)  # by (cull, bins, parts)
-        self.params.from_numpy(settings.params(r.settings.near))
+        self._params = settings.params(r.settings.near)
+        self.params.from_numpy(self._params)
         self._cull, self._bins = r.resolve(None, None)
+
+    def set_prior(self, finger_angles=None, weight: float = 0.0) -> None:
+        """The prior term ``weight * sum((theta - finger_angles)^2)`` over the 20 finger angles
+        (rad; E units per rad^2) added to every pose's E, or none (``finger_angles`` None or
+        ``weight`` 0, the default)."""
+        p = self._params.copy()
+        if finger_angles is None or weight <= 0:
+            p[O_LAM_PRIOR] = 0.0
+        else:
+            a = np.asarray(finger_angles, np.float32).reshape(-1)
+            if a.shape != (20,) or not np.isfinite(a).all() or not math.isfinite(weight):
+                raise ValueError(f"set_prior needs 20 finite finger angles and a finite weight, got {a.shape}, {weight!r}")
+            p[O_LAM_PRIOR], p[O_PRIOR:O_PRIOR + 20] = weight, a
+        if not np.array_equal(p, self._params):
+            self._params = p
+            self.params.from_numpy(p)
 
     @property
     def E(self):

@@ -78,6 +78,11 @@ class TrackerSettings:
     so the swarm lets it drift with whatever particle improved the rest (measured: a thumb
     hidden from the one depth camera wandered 50-90 mm in 20 frames, then took 5-10 frames to be
     found again); held, it waits where it was last seen (docs/design.md, section 4).
+    finger_prior: W >= 0; the main search's E gains W x (seeing views) x the squared distance of
+    the 20 finger angles from the previous estimate's (rad^2), so of poses the data score alike
+    the one that moved a hidden finger least wins. 0 (the default, the paper's E): measured
+    better at 0.1 on the one-view protocol, worse on a Kinect-like camera with an arm (README,
+    "A prior for what the camera cannot see").
     lost_score: E per seeing view above which a frame counts as bad; lost_ratio: a frame is bad
     too when its E per seeing view exceeds lost_ratio x the median of the last lost_window good
     frames' (once lost_min_history of them exist; 0 disables): a fixed threshold alone misses a
@@ -133,6 +138,7 @@ class TrackerSettings:
     recombine: bool = True
     jump_particles: int | None = None
     hold_tolerance: float = 0.0
+    finger_prior: float = 0.0
     depth: DepthSettings = field(default_factory=DepthSettings)
 
     def objective_settings(self, part_sums: bool) -> ObjectiveSettings:
@@ -155,7 +161,7 @@ class TrackerSettings:
         if not 0.0 <= self.refine_share <= 1.0:
             raise ValueError(f"TrackerSettings.refine_share must be in [0, 1], got {self.refine_share!r}")
         for name in ("predict", "refine_global_scale", "refine_finger_scale", "lost_score", "lost_ratio",
-                     "lost_min_hand", "init_retry_ratio", "init_retry_mm"):
+                     "lost_min_hand", "init_retry_ratio", "init_retry_mm", "finger_prior"):
             v = getattr(self, name)
             if not np.isfinite(v) or v < 0:
                 raise ValueError(f"TrackerSettings.{name} must be a finite number >= 0, got {v!r}")
@@ -656,6 +662,9 @@ class Tracker:
         if spread_centre is not None and np.array_equal(spread_centre, centre):
             spread_centre = None  # no prediction: particle 1 is a perturbation, not a copy of particle 0
         split, sigma_alt, jumps = None, None, None
+        # The finger prior pulls toward x_t's angles, in the main engine only (the wide search is free).
+        engine.objective.set_prior(np.asarray(centre)[7:] if engine is self.engine else None,
+                                   self.settings.finger_prior * float(weights.sum()))
         if engine is self.engine:  # the wide initial search keeps the paper's plain sampling
             base = centre if spread_centre is None else spread_centre
             split, sigma_alt, jumps = self._search_additions(engine.swarm.P, base, sigma, frame, salt)

@@ -85,6 +85,7 @@ def test_track_dataset_writes_poses_and_a_valid_recording(dataset, tmp_path):
     ("bad_band_margin", "--band-margin must be a number >= 0"),
     ("segment_depth_without_depth", "--segment depth needs a camera with depth"),
     ("bad_roi_margin", "--roi-margin must be a number in"),
+    ("bad_finger_prior", "--finger-prior must be a finite number >= 0, got -0.5"),
     ("bad_depth_erode", "--depth-erode must be a whole number >= 0, got -1"),
 ])
 def test_bad_input_is_one_line_and_nonzero(dataset, tmp_path, capsys, case, match):
@@ -114,6 +115,8 @@ def test_bad_input_is_one_line_and_nonzero(dataset, tmp_path, capsys, case, matc
         extra = ["--segment", "depth"]
     elif case == "bad_roi_margin":
         extra = ["--roi-margin", "nan"]
+    elif case == "bad_finger_prior":
+        extra = ["--finger-prior", "-0.5"]
     elif case == "bad_depth_erode":
         extra = ["--depth-erode", "-1"]
     with pytest.raises(SystemExit) as e:

@@ -49,6 +49,33 @@ def test_objective_matches_reference(arch, model):
     assert sums_ref[..., 2].min() > 0  # edges were rendered, so the chamfer term was exercised
 
 
+def test_finger_prior_matches_reference(arch, model):
+    # The prior term of Objective.set_prior against the reference's, then switched off again.
+    rng = np.random.default_rng(5)
+    true = sample_poses(rng, 1)[0]
+    rig = CameraRig.ring(2, width=160, height=120)
+    obj, tiles = build(model, rig, true, 5, 24)
+    poses = sample_poses(rng, 5, centre=true, sigma_scale=1.5)
+    obj.renderer.set_poses(poses)
+    obj.evaluate()
+    E_free = obj.scores()
+    angles = true[7:] + rng.normal(0, 0.2, 20)
+    obj.set_prior(angles, 0.7)
+    obj.evaluate()
+    E = obj.scores()
+    buf = obj.renderer.to_numpy()
+    E_ref, _ = objective_ref(buf.primitive, buf.normal, buf.depth, tiles.skin, tiles.dist, poses, obj.settings,
+                             prior=(angles, 0.7))
+    assert np.allclose(E, E_ref, rtol=1e-4)
+    gap = 0.7 * ((poses[:, 7:] - angles) ** 2).sum(axis=1)
+    assert gap.min() > 0.01 and np.allclose(E - E_free, gap, rtol=1e-3, atol=1e-4)
+    obj.set_prior(None)
+    obj.evaluate()
+    assert np.allclose(obj.scores(), E_free, rtol=1e-6)
+    with pytest.raises(ValueError, match="20 finite finger angles"):
+        obj.set_prior(np.zeros(19), 1.0)
+
+
 def test_kernel_edges_match_reference(arch, model):
     rng = np.random.default_rng(2)
     rig = CameraRig.ring(2, width=64, height=48)

@@ -150,12 +150,14 @@ def _observed(os_, obs_depth, v, cameras, planes, p):
 
 
 def objective(prim, normal, depth, obs_skin, obs_dist, poses, settings, view_weight=None, obs_depth=None, cameras=None,
-              planes=None):
+              planes=None, prior=None):
     """Atlas (P, V, H, W ...) + observation tiles (V, H, W) -> E (P,), sums (P, V, 9).
 
     obs_depth: None (colour only) or (V, H, W) mm, 0 = no measurement, NaN everywhere in a view
     without depth; ``cameras`` the V tile cameras (for z along the optical axis). ``planes``:
-    :func:`wrist_planes` to cut each pose's observed hand in the depth views (forearm_cut)."""
+    :func:`wrist_planes` to cut each pose's observed hand in the depth views (forearm_cut).
+    ``prior``: (finger angles (20,), weight): E gains weight x the squared distance of each
+    pose's 20 finger angles from them (Objective.set_prior)."""
     P, V = prim.shape[:2]
     w = np.ones(V) if view_weight is None else np.asarray(view_weight, np.float64)
     os_ = (obs_skin > 0.5).astype(np.float64)
@@ -178,6 +180,9 @@ def objective(prim, normal, depth, obs_skin, obs_dist, poses, settings, view_wei
                 E[p] += w[v] * depth_view_distance(o > 0, oz, rs, rendered_z(depth[p, v], cameras[v]),
                                                    sums[p, v, 2], sums[p, v, 3], settings)
         E[p] += settings.lam_k * kc(poses[p])
+        if prior is not None:
+            angles, weight = prior
+            E[p] += weight * float(np.sum((np.asarray(poses[p], np.float64)[7:] - np.asarray(angles, np.float64)) ** 2))
     return E, sums
 
 
