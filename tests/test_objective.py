@@ -33,15 +33,20 @@ def build(model, rig, true_pose, P_, tile, settings=ObjectiveSettings()):
     return obj, tiles
 
 
-def test_objective_matches_reference(arch, model):
-    rng = np.random.default_rng(11)
+def scored_batch(model, seed):
+    """(objective, tiles, true pose, poses, E): five poses around a random true pose, scored on
+    two ring views' 24 px tiles of it."""
+    rng = np.random.default_rng(seed)
     true = sample_poses(rng, 1)[0]
-    rig = CameraRig.ring(2, width=160, height=120)
-    obj, tiles = build(model, rig, true, 5, 24)
+    obj, tiles = build(model, CameraRig.ring(2, width=160, height=120), true, 5, 24)
     poses = sample_poses(rng, 5, centre=true, sigma_scale=1.5)
     obj.renderer.set_poses(poses)
     obj.evaluate()
-    E = obj.scores()
+    return obj, tiles, true, poses, obj.scores()
+
+
+def test_objective_matches_reference(arch, model):
+    obj, tiles, _, poses, E = scored_batch(model, 11)
     buf = obj.renderer.to_numpy()
     E_ref, sums_ref = objective_ref(buf.primitive, buf.normal, buf.depth, tiles.skin, tiles.dist, poses, obj.settings)
     assert np.allclose(obj.result.sums.to_numpy(), sums_ref, rtol=1e-4, atol=1e-3)
@@ -51,15 +56,8 @@ def test_objective_matches_reference(arch, model):
 
 def test_finger_prior_matches_reference(arch, model):
     # The prior term of Objective.set_prior against the reference's, then switched off again.
-    rng = np.random.default_rng(5)
-    true = sample_poses(rng, 1)[0]
-    rig = CameraRig.ring(2, width=160, height=120)
-    obj, tiles = build(model, rig, true, 5, 24)
-    poses = sample_poses(rng, 5, centre=true, sigma_scale=1.5)
-    obj.renderer.set_poses(poses)
-    obj.evaluate()
-    E_free = obj.scores()
-    angles = true[7:] + rng.normal(0, 0.2, 20)
+    obj, tiles, true, poses, E_free = scored_batch(model, 5)
+    angles = true[7:] + np.random.default_rng(6).normal(0, 0.2, 20)
     obj.set_prior(angles, 0.7)
     obj.evaluate()
     E = obj.scores()
