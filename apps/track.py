@@ -63,7 +63,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--finger-prior", type=float, default=None, metavar="W",
                    help="weight of the pull toward the last frame's finger angles, per seeing view and rad^2: "
                         "what keeps a finger no camera sees where it was last seen (default: "
-                        "TrackerSettings.finger_prior; 0 = off, the paper's objective)")
+                        "TrackerSettings.finger_prior; 0 = off, the paper's objective; 0.1 helped one ring camera "
+                        "and hurt a Kinect-like camera with an arm and two colour views: README)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--init", default=None,
                    help="first-frame pose: a JSON file {'pose': [27]}, 'auto' (find the hand), or 'truth' (synthetic / "

@@ -81,8 +81,8 @@ class TrackerSettings:
     finger_prior: W >= 0; the main search's E gains W x (seeing views) x the squared distance of
     the 20 finger angles from the previous estimate's (rad^2), so of poses the data score alike
     the one that moved a hidden finger least wins. 0 (the default, the paper's E): measured
-    better at 0.1 on the one-view protocol, worse on a Kinect-like camera with an arm (README,
-    "A prior for what the camera cannot see").
+    better at 0.1 on the one-view protocol, worse on a Kinect-like camera with an arm and on two
+    colour views (README, "A prior for what the camera cannot see").
     lost_score: E per seeing view above which a frame counts as bad; lost_ratio: a frame is bad
     too when its E per seeing view exceeds lost_ratio x the median of the last lost_window good
     frames' (once lost_min_history of them exist; 0 disables): a fixed threshold alone misses a
