@@ -597,7 +597,8 @@ def sums_of(sums: ti.template(), p, v):
 
 @ti.func
 def score_loop(poses: ti.template(), obs: ti.template(), scores: ti.template(), params: ti.template(), P):
-    """E[p] (Eq. 3) of the first ``P`` poses from the sums and the poses' abductions (Eq. 5)."""
+    """E[p] (Eq. 3) of the first ``P`` poses from the sums and the poses' abductions (Eq. 5),
+    plus the finger prior when its weight is set (:meth:`Objective.set_prior`)."""
     lam_k, lam_p = params[O_LAM_K], params[O_LAM_PRIOR]
     ti.loop_config(serialize=ti.static(light_loops_serial()))
     for p in range(P):
@@ -723,13 +724,15 @@ class Objective:
         """The prior term ``weight * sum((theta - finger_angles)^2)`` over the 20 finger angles
         (rad; E units per rad^2) added to every pose's E, or none (``finger_angles`` None or
         ``weight`` 0, the default)."""
+        if not (math.isfinite(weight) and weight >= 0):
+            raise ValueError(f"set_prior needs a finite weight >= 0, got {weight!r}")
         p = self._params.copy()
-        if finger_angles is None or weight <= 0:
+        if finger_angles is None or weight == 0:
             p[O_LAM_PRIOR] = 0.0
         else:
             a = np.asarray(finger_angles, np.float32).reshape(-1)
-            if a.shape != (20,) or not np.isfinite(a).all() or not math.isfinite(weight):
-                raise ValueError(f"set_prior needs 20 finite finger angles and a finite weight, got {a.shape}, {weight!r}")
+            if a.shape != (20,) or not np.isfinite(a).all():
+                raise ValueError(f"set_prior needs 20 finite finger angles, got shape {a.shape}")
             p[O_LAM_PRIOR], p[O_PRIOR:O_PRIOR + 20] = weight, a
         if not np.array_equal(p, self._params):
             self._params = p

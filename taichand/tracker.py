@@ -662,10 +662,9 @@ class Tracker:
         if spread_centre is not None and np.array_equal(spread_centre, centre):
             spread_centre = None  # no prediction: particle 1 is a perturbation, not a copy of particle 0
         split, sigma_alt, jumps = None, None, None
-        # The finger prior pulls toward x_t's angles, in the main engine only (the wide search is free).
-        engine.objective.set_prior(np.asarray(centre)[7:] if engine is self.engine else None,
-                                   self.settings.finger_prior * float(weights.sum()))
-        if engine is self.engine:  # the wide initial search keeps the paper's plain sampling
+        if engine is self.engine:  # the wide initial search keeps the paper's plain sampling (and no prior)
+            # The finger prior pulls toward x_t's angles (one upload per frame while it is on).
+            engine.objective.set_prior(np.asarray(centre)[7:], self.settings.finger_prior * float(weights.sum()))
             base = centre if spread_centre is None else spread_centre
             split, sigma_alt, jumps = self._search_additions(engine.swarm.P, base, sigma, frame, salt)
         res = engine.run(centre, sigma, _frame_seed(self.settings.seed, frame, salt), generations, spread_centre,
