@@ -106,6 +106,9 @@ def build_parser():
                    help="render a left hand (the model mirrored; track it with apps.track --left-hand)")
     p.add_argument("--forearm", action="store_true",
                    help="add a skin-coloured forearm from the wrist (taichand.synth.Forearm; the tracker's model has none)")
+    p.add_argument("--forearm-length", type=float, default=None, metavar="MM",
+                   help="with --forearm: the arm's length from the wrist (default 250 mm, which ends inside a "
+                        "Kinect-like frame; 600 runs out of it, as an arm joined to a body does)")
     p.add_argument("--forearm-bend", type=float, nargs=2, default=None, metavar=("FLEX", "DEV"),
                    help="with --forearm: the wrist bent FLEX degrees towards the palm and DEV degrees towards the "
                         "little finger (negative: the other way; default 0 0, the arm in line with the palm)")
@@ -173,6 +176,8 @@ def main(argv=None) -> int:
             raise ValueError(f"--speed must be a whole number >= 1, got {args.speed}")
         if args.forearm_bend is not None and not args.forearm:
             raise ValueError("--forearm-bend needs --forearm")
+        if args.forearm_length is not None and not args.forearm:
+            raise ValueError("--forearm-length needs --forearm")
         if args.lens_distortion is not None:
             if not 2 <= len(args.lens_distortion) <= 5 or not all(math.isfinite(k) for k in args.lens_distortion):
                 raise ValueError(f"--lens-distortion takes 2 to 5 finite numbers (k1 k2 [p1 p2 [k3]]), got "
@@ -200,7 +205,8 @@ def main(argv=None) -> int:
         forearm = None
         if args.forearm:
             flex, dev = args.forearm_bend or (0.0, 0.0)
-            forearm = Forearm(flexion_deg=flex, deviation_deg=dev)
+            length = {} if args.forearm_length is None else {"length_mm": args.forearm_length}
+            forearm = Forearm(flexion_deg=flex, deviation_deg=dev, **length)
         taichand.init(args.arch)
         depth_views = tuple(range(len(rig)) if args.depth_views is None else args.depth_views) if args.depth else ()
         sensor = DepthSensor(noise_scale=args.depth_noise, wall_mm=args.wall, fattening_px=args.depth_fattening,

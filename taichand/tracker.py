@@ -104,8 +104,12 @@ class TrackerSettings:
     put the palm centre more than init_retry_mm apart and the second's E is within
     init_retry_ratio of the best's, the wide search runs once more with other seeds and its
     results are judged with the rest (0: never; measured: a start on the forearm, the model's hand
-    pointing at the elbow, won by 2 % over a hand 21 mm off, docs/design.md section 4). depth: how
-    depth views cut the hand mask.
+    pointing at the elbow, won by 2 % over a hand 21 mm off, docs/design.md section 4).
+    init_judge_passes: each of those candidates is tracked on the frame that many times, each
+    pass from the one before's result, and judged by the last pass's E: each pass scores
+    against tiles cut around its own start, so a first pass's E flatters a start whose tiles
+    miss part of the hand (measured: a start 74 mm off won at E 8.8 per view, 16.1 when tracked
+    again; README, "The judge's second pass"). depth: how depth views cut the hand mask.
     """
 
     particles: int = 64
@@ -130,6 +134,7 @@ class TrackerSettings:
     init_keep: bool = True
     init_retry_ratio: float = 1.1
     init_retry_mm: float = 50.0
+    init_judge_passes: int = 2
     min_blob_pixels: int = 30
     predict: float = 1.0
     refine_share: float = 0.5
@@ -150,6 +155,7 @@ class TrackerSettings:
 
     def __post_init__(self):
         for name in ("particles", "generations", "tile", "init_particles", "init_generations", "init_restarts", "lost_frames",
+                     "init_judge_passes",
                      "lost_window", "lost_min_history"):
             v = getattr(self, name)
             if not isinstance(v, (int, np.integer)) or v < 1:
@@ -520,11 +526,19 @@ class Tracker:
         if keep is not None:
             cands.append(np.asarray(keep, np.float64))
 
+        passes = self.settings.init_judge_passes
+        last_start = []  # per candidate, the start of its last pass (the winner's is run again)
+
         def judge(poses):
-            """Track from each pose in turn; the result of the last (its tiles are on the device)."""
+            """Track from each pose in turn, ``passes`` times (each pass from the one before's
+            result); the result of the last (its tiles are on the device)."""
             for c in poses:
                 self.pose = c
-                result = self._track_from_pose(*run)
+                for _ in range(passes):
+                    start = self.pose
+                    result = self._track_from_pose(*run)
+                    self.pose = result[0]
+                last_start.append(start)
                 scores.append(_per_view(result) if self._sees_hand() else np.inf)  # E 0 where no view sees it
                 palms.append(self.model.reference_points(result[0][None])[0][5])
             return result
@@ -541,7 +555,7 @@ class Tracker:
             result = judge(extra)
         k = int(np.argmin(scores))
         if k != len(cands) - 1:  # the last candidate is the one just run
-            self.pose = cands[k]
+            self.pose = last_start[k]
             result = self._track_from_pose(*run)
         return result
 

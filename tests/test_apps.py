@@ -444,6 +444,8 @@ def test_track_forearm_cut_choices_are_the_settings():
     (["--rig", "pair", "--depth", "--depth-views", "2"], "indices in 0..1"),
     (["--forearm-bend", "20", "0"], "--forearm-bend needs --forearm"),
     (["--forearm", "--forearm-bend", "95", "0"], "Forearm.flexion_deg must be a finite angle within +-80"),
+    (["--forearm-length", "600"], "--forearm-length needs --forearm"),
+    (["--forearm", "--forearm-length", "-5"], "Forearm.length_mm must be a finite number > 0"),
     (["--hand", "missing_hand.json"], "missing_hand.json: cannot read"),
     (["--skin-tone", "monk11"], "hand colour must be one of default, monk1"),
     (["--depth-flying", "0.5"], "--depth-flying and --depth-shift need --depth"),

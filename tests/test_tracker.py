@@ -267,6 +267,40 @@ def test_curl_jumps_by_swarm_size():
         TrackerSettings(jump_particles=-1)
 
 
+def test_the_judge_scores_each_start_after_its_second_pass(cpu, model, monkeypatch):
+    """init_judge_passes: each (re)initialization candidate is tracked that many times on the
+    frame, each pass from the last one's result, and judged by the last pass's E, because each
+    pass scores against tiles cut around its own start (a start on the arm scored E 8.8 per view
+    on its first pass, 16.1 on its second, while a start 10 mm off went 10.7 -> 8.0). Tracking
+    is replaced by a table: start a scores 1.0 and moves to a2, which scores 9.0; start b
+    scores 2.0, then 1.5 from b2. One pass picks a, two pick b, and the winner's last pass runs
+    again from its own start (b2), so its tiles are the ones left on the device."""
+    a, b = (P.rest_pose(np.r_[x, 0.0, 500.0]) for x in (0.0, 40.0))
+    a2, b2, b3 = (P.rest_pose(np.r_[x, 0.0, 500.0]) for x in (5.0, 45.0, 46.0))
+    table = [(a, a2, 1.0), (a2, a2, 9.0), (b, b2, 2.0), (b2, b3, 1.5)]
+    starts = []
+
+    def track_from_pose(self, *run):
+        starts.append(self.pose[0])
+        for start, result, e in table:
+            if np.array_equal(self.pose, start):
+                return result, e, np.zeros(1), [None], np.ones(1)
+        raise AssertionError(f"unexpected start {self.pose[:3]}")
+
+    monkeypatch.setattr(Tracker, "_track_from_pose", track_from_pose)
+    monkeypatch.setattr(Tracker, "_sees_hand", lambda self: True)
+    rig = default_rig(1)
+    for passes, winner, runs in ((1, a2, [0.0, 40.0, 0.0]), (2, b3, [0.0, 5.0, 40.0, 45.0])):
+        starts.clear()
+        tr = Tracker(model, rig, TrackerSettings(particles=8, generations=2, tile=16, init_flip=False,
+                                                 init_retry_ratio=0.0, init_judge_passes=passes))
+        result = tr._track_from_starts([a, b], run=())
+        assert np.array_equal(result[0], winner), passes
+        assert starts == runs, (passes, starts)
+    with pytest.raises(ValueError, match="init_judge_passes"):
+        TrackerSettings(init_judge_passes=0)
+
+
 def test_a_close_call_between_far_apart_starts_searches_again(cpu, model, monkeypatch):
     """init_retry_ratio / init_retry_mm: when the two best re-initialization candidates put the
     palm far apart at nearly the same E, the wide search runs once more before one is chosen.
@@ -288,8 +322,10 @@ def test_a_close_call_between_far_apart_starts_searches_again(cpu, model, monkey
 
     monkeypatch.setattr(Tracker, "_initialize", search)
     ref = model.reference_points(truth[None])[0]
-    # 20 mm instead of the default 50: at this small budget each miss is pulled half-way back
-    s = TrackerSettings(particles=16, generations=8, tile=32, init_flip=False, init_retry_mm=20.0)
+    # 20 mm instead of the default 50: at this small budget each miss is pulled half-way back;
+    # one judging pass, since a second pulls the misses closer still (off: 14.6 mm with two)
+    s = TrackerSettings(particles=16, generations=8, tile=32, init_flip=False, init_retry_mm=20.0,
+                        init_judge_passes=1)
     out = {}
     for name, settings, misses in (("retry", s, True), ("off", replace(s, init_retry_ratio=0.0), True),
                                    ("agree", s, False)):
