@@ -376,5 +376,7 @@ def resolve_init(init: str | None, default=None, truth: dict | None = None, base
 
 
 def read_poses(path: str | os.PathLike) -> list[dict]:
+    """The records of a pose file that :class:`PoseWriter` wrote (``apps.track --out``), one dict
+    per multiframe (frame, pose, score, keypoints, reference_points, status), in order."""
     with open(path) as f:
         return [json.loads(line) for line in f if line.strip()]

@@ -162,14 +162,3 @@ def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
         w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
         w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
     ])
-
-
-def abduction_crossing(poses: np.ndarray) -> np.ndarray:
-    """phi of Eq. 5 for the pairs index-middle, middle-ring, ring-little: (..., 3).
-
-    Abduction is positive toward the thumb for every finger, so a pair (a, b) with a nearer the
-    thumb crosses when a is turned toward b more than b is turned away: phi = abd_a - abd_b < 0.
-    """
-    poses = np.asarray(poses, dtype=np.float64)
-    abd = poses[..., [index(f"{f}_base_abduction") for f in FINGERS[1:]]]
-    return abd[..., :-1] - abd[..., 1:]

@@ -12,6 +12,7 @@ import pytest
 
 from apps import synth as synth_app
 from apps import track as track_app
+from taichand.io import read_poses
 
 from .conftest import synth_dataset
 
@@ -60,7 +61,7 @@ def test_synth_overwrite_leaves_nothing_of_the_old_dataset(tmp_path):
 def test_track_dataset_writes_poses_and_a_valid_recording(dataset, tmp_path):
     rrd, poses = tmp_path / "run.rrd", tmp_path / "poses.jsonl"
     assert track_app.main([str(dataset), "--save", str(rrd), "--out", str(poses)] + TRACK) == 0
-    lines = [json.loads(l) for l in poses.read_text().splitlines()]
+    lines = read_poses(poses)
     assert [l["frame"] for l in lines] == [0, 1, 2, 3]
     for l in lines:
         assert set(l) == {"frame", "pose", "score", "keypoints", "reference_points", "status"}
@@ -142,7 +143,7 @@ def test_synthetic_default_source_and_auto_init(cpu, tmp_path):
     rrd = tmp_path / "s.rrd"
     assert track_app.main(["--frames", "2", "--views", "2", "--image-size", "96", "72", "--init", "auto", "--save", str(rrd)]
                           + TRACK) == 0
-    lines = [json.loads(l) for l in rrd.with_suffix(".jsonl").read_text().splitlines()]
+    lines = read_poses(rrd.with_suffix(".jsonl"))
     assert lines[0]["status"] == "initialized" and len(lines) == 2
 
 
@@ -194,7 +195,7 @@ def test_track_live_over_a_stand_in_capture(dataset, tmp_path, monkeypatch):
                            "--init", str(dataset / "init_pose.json"), "--save", str(tmp_path / "live.rrd"),
                            "--out", str(poses)] + TRACK) == 0
     assert opened == [0, 1]
-    lines = [json.loads(l) for l in poses.read_text().splitlines()]
+    lines = read_poses(poses)
     assert [l["frame"] for l in lines] == list(range(live))
     assert all(l["status"] == "tracking" and l["score"] is not None for l in lines), [l["status"] for l in lines]
     assert subprocess.run([RERUN, "rrd", "verify", str(tmp_path / "live.rrd")], capture_output=True).returncode == 0
