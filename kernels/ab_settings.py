@@ -74,8 +74,8 @@ def main(argv=None) -> int:
     truth = ds.groundtruth
     if truth is None or "poses" not in truth:
         p.exit(2, f"{p.prog}: {args.dataset} has no ground-truth poses (groundtruth.json)\n")
-    if min(args.frames, args.particles, args.generations) < 1 or args.frames > len(ds):
-        p.exit(2, f"{p.prog}: --frames must be in 1..{len(ds)}, --particles and --generations >= 1\n")
+    if min(args.frames, args.particles, args.generations, 1 if args.tile is None else args.tile) < 1 or args.frames > len(ds):
+        p.exit(2, f"{p.prog}: --frames must be in 1..{len(ds)}, --particles, --generations and --tile >= 1\n")
 
     import taichand
     from taichand.hand import HandModel

@@ -35,6 +35,7 @@ def test_same_settings_give_the_same_run_and_a_change_is_seen(cpu, tmp_path_fact
     (["--set", "no_such_field=1"], "expected NAME=VALUE"),
     (["--set", "init_judge_passes=0"], "init_judge_passes must be a positive integer"),
     (["--frames", "99"], "--frames must be in 1..3"),  # the last --frames wins
+    (["--tile", "0"], "--tile >= 1"),
 ])
 def test_bad_input_exits_2_with_the_reason(cpu, tmp_path_factory, capsys, args, says):
     data = synth_dataset(tmp_path_factory, "ab_settings_bad", frames=3)
