@@ -78,11 +78,15 @@ class TrackerSettings:
     so the swarm lets it drift with whatever particle improved the rest (measured: a thumb
     hidden from the one depth camera wandered 50-90 mm in 20 frames, then took 5-10 frames to be
     found again); held, it waits where it was last seen (docs/design.md, section 4).
-    finger_prior: W >= 0; the main search's E gains W x (seeing views) x the squared distance of
-    the 20 finger angles from the previous estimate's (rad^2), so of poses the data score alike
-    the one that moved a hidden finger least wins. 0 (the default, the paper's E): measured
-    better at 0.1 on the one-view protocol, worse on a Kinect-like camera with an arm and on two
-    colour views (README, "A prior for what the camera cannot see").
+    finger_prior: W >= 0; the main search's E gains W x (seeing depth views) x the squared
+    distance of the 20 finger angles from the previous estimate's (rad^2), so of poses the data
+    score alike the one that moved a hidden finger least wins; not while a (re)initializing
+    frame's candidates are judged. Colour views do not count: there a finger in front of the
+    palm moves only edges, and the prior held it wrong (two colour views 6.69 -> 8.67 mm). 0
+    (the default, the paper's E): 0.1 measured better on the ring protocol's one RGB-D camera
+    (6.59 -> 5.40 mm from the true first pose, 5.91 -> 5.72 from automatic starts) and from
+    automatic starts on a Kinect-like camera with an arm (12.84 -> 11.49), worse from its true
+    first pose and on short clips at 24 x 12 (README, "A prior for what the camera cannot see").
     lost_score: E per seeing view above which a frame counts as bad; lost_ratio: a frame is bad
     too when its E per seeing view exceeds lost_ratio x the median of the last lost_window good
     frames' (once lost_min_history of them exist; 0 disables): a fixed threshold alone misses a
@@ -360,6 +364,7 @@ class Tracker:
         self._wide: _Engine | None = None
         self.frame = 0
         self._bad = 0
+        self._judging = False  # tracking (re)initialization candidates: no finger prior
         self._last_tiles = None  # (engine, zoomed cameras, boxes, in_view) of the last optimization
         self.last_observations: list[Observation] | None = None
         self._roi_joints = None  # (poses (2, 27), their joint frames) for the next ROI
@@ -522,6 +527,13 @@ class Tracker:
             return [p for start in poses for p in ((start, flipped_about_long_axis(start)) if self.settings.init_flip
                                                    else (start,))]
 
+        self._judging = True
+        try:
+            return self._judge_starts(with_mirrors, starts, run, keep, more)
+        finally:
+            self._judging = False
+
+    def _judge_starts(self, with_mirrors, starts, run, keep, more):
         cands, scores, palms = with_mirrors(starts), [], []
         if keep is not None:
             cands.append(np.asarray(keep, np.float64))
@@ -678,7 +690,12 @@ class Tracker:
         split, sigma_alt, jumps = None, None, None
         if engine is self.engine:  # the wide initial search keeps the paper's plain sampling (and no prior)
             # The finger prior pulls toward x_t's angles (one upload per frame while it is on).
-            engine.objective.set_prior(np.asarray(centre)[7:], self.settings.finger_prior * float(weights.sum()))
+            # Per seeing depth view; none while (re)initialization candidates are judged: their
+            # start is no estimate.
+            with_depth = maps[3]
+            views = 0.0 if with_depth is None else float(weights[np.asarray(with_depth, bool)].sum())
+            weight = 0.0 if self._judging else self.settings.finger_prior
+            engine.objective.set_prior(np.asarray(centre)[7:], weight * views)
             base = centre if spread_centre is None else spread_centre
             split, sigma_alt, jumps = self._search_additions(engine.swarm.P, base, sigma, frame, salt)
         res = engine.run(centre, sigma, _frame_seed(self.settings.seed, frame, salt), generations, spread_centre,

@@ -381,6 +381,22 @@ def rgbd_clip(cpu, model):
     return seq, [seq.frame(n).observations for n in range(12)]
 
 
+def test_no_finger_prior_while_the_starts_are_judged(model, rgbd_clip, monkeypatch):
+    """The prior pulls toward the last estimate, per seeing depth view; a (re)initializing
+    frame's candidates have none (measured: pulled toward each candidate's own start, the judge
+    chose a hand turned over, 81.7 mm over the run against 6.95 without)."""
+    seq, frames = rgbd_clip
+    t = Tracker(model, seq.rig, TrackerSettings(particles=24, generations=12, tile=40, init_particles=64,
+                                                init_generations=25, init_restarts=2, finger_prior=0.1))
+    weights = []
+    monkeypatch.setattr(t.engine.objective, "set_prior", lambda a, w: weights.append(w))
+    t.step(frames[0])
+    n_first = len(weights)
+    t.step(frames[1])
+    assert n_first >= 2 and set(weights[:n_first]) == {0.0}
+    assert weights[n_first:] == [pytest.approx(0.1)]  # one depth view
+
+
 def test_tracking_one_rgbd_view(cpu, model, rgbd_clip):
     """One RGB-D camera, true first pose, a short excerpt at a small budget: measured 1.50 /
     3.29 / 2.20 mm over seeds 0-2 (commit 926f0c6; with hold_tolerance=-1, no fingers held,

@@ -87,6 +87,17 @@ def test_hold_fingers(seq, model, particles):
     assert s == pytest.approx(e_worse, rel=1e-5)
 
 
+def test_no_finger_prior_in_colour_views(seq, model, monkeypatch):
+    """The finger prior counts seeing depth views only (in colour views it held fingers wrong):
+    on this colour rig its weight stays 0, at the start and after it."""
+    t = Tracker(model, seq.rig, TrackerSettings(**SMALL, finger_prior=0.1))
+    weights = []
+    monkeypatch.setattr(t.engine.objective, "set_prior", lambda a, w: weights.append(w))
+    for n in range(2):
+        t.step(seq.frame(n).observations)
+    assert len(weights) >= 3 and set(weights) == {0.0}
+
+
 def test_reproducible_for_a_seed(seq, model):
     runs = []
     for _ in range(2):
