@@ -61,10 +61,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="padding of each view's region of interest around the hand, as a fraction of its box "
                         "(default: TrackerSettings.roi_margin)")
     p.add_argument("--finger-prior", type=float, default=None, metavar="W",
-                   help="weight of the pull toward the last frame's finger angles, per seeing view and rad^2: "
-                        "what keeps a finger no camera sees where it was last seen (default: "
-                        "TrackerSettings.finger_prior; 0 = off, the paper's objective; 0.1 helped one ring camera "
-                        "and hurt a Kinect-like camera with an arm and two colour views: README)")
+                   help="weight of the pull toward the last frame's finger angles, per seeing depth view and "
+                        "rad^2 (colour views do not count): what keeps a finger no camera sees where it was last "
+                        "seen (default: TrackerSettings.finger_prior; 0 = off, the paper's objective; 0.1 helped "
+                        "the ring's depth camera and a Kinect-like camera's automatic starts, and hurt that camera "
+                        "from its true first pose and short clips: README)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--init", default=None,
                    help="first-frame pose: a JSON file {'pose': [27]}, 'auto' (find the hand), or 'truth' (synthetic / "
