@@ -364,7 +364,6 @@ class Tracker:
         self._wide: _Engine | None = None
         self.frame = 0
         self._bad = 0
-        self._judging = False  # tracking (re)initialization candidates: no finger prior
         self._last_tiles = None  # (engine, zoomed cameras, boxes, in_view) of the last optimization
         self.last_observations: list[Observation] | None = None
         self._roi_joints = None  # (poses (2, 27), their joint frames) for the next ROI
@@ -527,13 +526,6 @@ class Tracker:
             return [p for start in poses for p in ((start, flipped_about_long_axis(start)) if self.settings.init_flip
                                                    else (start,))]
 
-        self._judging = True
-        try:
-            return self._judge_starts(with_mirrors, starts, run, keep, more)
-        finally:
-            self._judging = False
-
-    def _judge_starts(self, with_mirrors, starts, run, keep, more):
         cands, scores, palms = with_mirrors(starts), [], []
         if keep is not None:
             cands.append(np.asarray(keep, np.float64))
@@ -548,7 +540,7 @@ class Tracker:
                 self.pose = c
                 for _ in range(passes):
                     start = self.pose
-                    result = self._track_from_pose(*run)
+                    result = self._track_from_pose(*run, prior=False)
                     self.pose = result[0]
                 last_start.append(start)
                 scores.append(_per_view(result) if self._sees_hand() else np.inf)  # E 0 where no view sees it
@@ -568,19 +560,22 @@ class Tracker:
         k = int(np.argmin(scores))
         if k != len(cands) - 1:  # the last candidate is the one just run
             self.pose = last_start[k]
-            result = self._track_from_pose(*run)
+            result = self._track_from_pose(*run, prior=False)
         return result
 
-    def _track_from_pose(self, observations, shape, edges, depth, with_depth, frame, timings):
+    def _track_from_pose(self, observations, shape, edges, depth, with_depth, frame, timings, prior=True):
         """One tracking run of this multiframe from ``self.pose``: the ROI, the hand masks and the
-        optimization; returns :meth:`_optimize`'s (pose, score, history, boxes, weights)."""
+        optimization; returns :meth:`_optimize`'s (pose, score, history, boxes, weights).
+        ``prior``: with the finger prior (off for the candidates a (re)initialization judges:
+        their start is no estimate; measured, pulled toward their own starts the judge chose a
+        hand turned over)."""
         t0 = time.perf_counter()
         predicted, boxes, points = self._tracking_roi()
         maps = (self._skin_maps(observations, shape, self._tracking_bands(points), self._keypoints, boxes), edges,
                 depth, with_depth)
         timings["roi"] += time.perf_counter() - t0
         return self._optimize(self.engine, self.pose, maps, frame, timings, self.settings.generations,
-                              np.asarray(self.settings.sigma), boxes, spread_centre=predicted)
+                              np.asarray(self.settings.sigma), boxes, spread_centre=predicted, prior=prior)
 
     def _sees_hand(self) -> bool:
         """Whether the last optimization's tiles, in the views that see its estimate, hold at
@@ -679,7 +674,7 @@ class Tracker:
         return maps
 
     def _optimize(self, engine: _Engine, centre, maps, frame, timings, generations, sigma, boxes, salt=0,
-                  spread_centre=None):
+                  spread_centre=None, prior=True):
         t0 = time.perf_counter()
         boxes, in_view = tile_boxes(self.ideal, boxes)
         weights = in_view.astype(np.float32)
@@ -689,13 +684,11 @@ class Tracker:
             spread_centre = None  # no prediction: particle 1 is a perturbation, not a copy of particle 0
         split, sigma_alt, jumps = None, None, None
         if engine is self.engine:  # the wide initial search keeps the paper's plain sampling (and no prior)
-            # The finger prior pulls toward x_t's angles (one upload per frame while it is on).
-            # Per seeing depth view; none while (re)initialization candidates are judged: their
-            # start is no estimate.
+            # The finger prior pulls toward x_t's angles, per seeing depth view (one upload per
+            # frame while it is on).
             with_depth = maps[3]
-            views = 0.0 if with_depth is None else float(weights[np.asarray(with_depth, bool)].sum())
-            weight = 0.0 if self._judging else self.settings.finger_prior
-            engine.objective.set_prior(np.asarray(centre)[7:], weight * views)
+            views = 0.0 if with_depth is None else float(weights[with_depth].sum())
+            engine.objective.set_prior(np.asarray(centre)[7:], self.settings.finger_prior * views if prior else 0.0)
             base = centre if spread_centre is None else spread_centre
             split, sigma_alt, jumps = self._search_additions(engine.swarm.P, base, sigma, frame, salt)
         res = engine.run(centre, sigma, _frame_seed(self.settings.seed, frame, salt), generations, spread_centre,

@@ -291,7 +291,7 @@ def test_the_judge_scores_each_start_after_its_second_pass(cpu, model, monkeypat
     table = [(a, a2, 1.0), (a2, a2, 9.0), (b, b2, 2.0), (b2, b3, 1.5)]
     starts = []
 
-    def track_from_pose(self, *run):
+    def track_from_pose(self, *run, prior=True):
         starts.append(self.pose[0])
         for start, result, e in table:
             if np.array_equal(self.pose, start):
