@@ -7,7 +7,7 @@ Inputs (any mix, in order):
                       (or {"datasets": [...]}); paths relative to the manifest's folder
   MANIFEST.csv        a header row with path[,name] and any settings columns; empty cell = default
 A manifest entry may override particles, generations, tile, seed, init, frames,
-depth_view_edges, log, log_every, segment, side, depth_erode and depth_offset; the command line's options are
+depth_view_edges, log, log_every, segment, side, depth_erode, depth_offset and depth_scale; the command line's options are
 everyone else's defaults.
 
 Outputs, per sequence, in --out DIR:
@@ -73,6 +73,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--depth-offset", type=int, nargs=2, default=None, metavar=("DX", "DY"),
                    help="every depth map lies DX right, DY down of its colour image: move it back (what apps.track "
                         "reports for a misregistered camera; a manifest's depth_offset sets it per sequence)")
+    t.add_argument("--depth-scale", type=float, default=1.0, metavar="S",
+                   help="every depth map times S, for depth in another unit than mm (0.1 for tenths of a millimetre; "
+                        "as apps.track --depth-scale; a manifest's depth_scale sets it per sequence)")
     t.add_argument("--side", choices=("right", "left"), default="right",
                    help="the hand tracked (default right; a manifest's 'side' sets it per sequence)")
     t.add_argument("--log", choices=("full", "scalars", "none"), default="full",
@@ -123,6 +126,7 @@ def main(argv=None) -> int:
                                           depth_view_edges=args.depth_view_edges, log=args.log, log_every=args.log_every,
                                           segment=args.segment, side=args.side, depth_erode=args.depth_erode,
                                           depth_offset=None if args.depth_offset is None else tuple(args.depth_offset),
+                                          depth_scale=args.depth_scale,
                                           hand=None if args.hand is None else str(Path(args.hand).resolve()))
         if settings.hand is not None:
             from taichand.shape import HandShape

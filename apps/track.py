@@ -128,6 +128,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--depth-offset", type=int, nargs=2, default=None, metavar=("DX", "DY"),
                    help="the depth maps lie DX, DY whole pixels right / down of their colour images (a misregistered "
                    "camera): move them back before tracking; apps.track says when the first frames suggest it")
+    p.add_argument("--depth-scale", type=float, default=None, metavar="S",
+                   help="multiply every depth map by S before tracking, for depth stored in another unit than "
+                   "millimetres (0.1 for tenths of a millimetre, as a RealSense D405 counts); apps.track says when the "
+                   "first frame's hand looks the wrong size at its depth")
     p.add_argument("--depth-erode", type=int, default=None, metavar="PX",
                    help="while depth views find the hand by depth alone, erode its mask by PX pixels: for a stereo "
                    "camera whose depth edges spread outwards (default 0; README 'Depth artefacts of real sensors')")
@@ -365,6 +369,8 @@ def run(args) -> int:
         fail(f"--forearm-margin must be a number >= 0, got {args.forearm_margin}")
     if args.band_margin is not None and not (math.isfinite(args.band_margin) and args.band_margin >= 0):
         fail(f"--band-margin must be a number >= 0, got {args.band_margin}")
+    if args.depth_scale is not None and not (math.isfinite(args.depth_scale) and args.depth_scale > 0):
+        fail(f"--depth-scale must be a number > 0, got {args.depth_scale}")
     if args.depth_erode is not None and args.depth_erode < 0:
         fail(f"--depth-erode must be a whole number >= 0, got {args.depth_erode}")
     if args.segment == "depth" and depth_views(args, source) == 0:
@@ -388,6 +394,8 @@ def run(args) -> int:
            static=True, recording=rec)
 
     frames_in = iter(source)
+    if args.depth_scale is not None:
+        frames_in = rescaled(frames_in, args.depth_scale)
     if args.depth_offset is not None:
         frames_in = registered(frames_in, *args.depth_offset)
     hand_out = args.hand_out or Path(out).with_suffix(".hand.json")  # --calibrate's and --refine's hand
@@ -409,6 +417,7 @@ def run(args) -> int:
     dropped, point_errors, point_names, done, first, no_skin = 0, [], None, 0, None, 0
     by_depth = tracker.by_depth
     offsets_unchecked = args.depth_offset is None  # look once, on the first frame with skin and depth
+    scale_unchecked = args.depth_scale is None  # the same for the depth's unit
     t_run = time.perf_counter()
     bar = tqdm(total=n_frames, unit="frame", disable=args.no_progress, dynamic_ncols=True, desc=f"tracking [{arch}]")
     writer = PoseWriter(out)
@@ -447,6 +456,8 @@ def run(args) -> int:
             by_depth = tracker.by_depth
             if offsets_unchecked and not tracker.by_depth:
                 offsets_unchecked = not report_registration(tracker)
+            if scale_unchecked and not tracker.by_depth:
+                scale_unchecked = not report_depth_scale(tracker)
             no_skin = no_skin + 1 if skinless(tracker) else 0
             if no_skin == NO_SKIN_HINT_FRAMES:
                 if any(o.depth is not None for o in tracker.last_observations):
@@ -507,6 +518,52 @@ def registered(frames, dx: int, dy: int):
         elif item.depths is not None:
             item = item._replace(depths=register_depths(item.depths, (dx, dy)))
         yield item
+
+
+def rescaled(frames, scale: float):
+    """The source's multiframes with every depth map times ``scale`` (--depth-scale)."""
+    from taichand.cues import scale_depths
+    from taichand.synth import SyntheticFrame
+
+    for item in frames:
+        if isinstance(item, SyntheticFrame):
+            scaled = scale_depths([o.depth for o in item.observations], scale)
+            item = item._replace(observations=[o._replace(depth=d) for o, d in zip(item.observations, scaled)])
+        elif item.depths is not None:
+            item = item._replace(depths=scale_depths(item.depths, scale))
+        yield item
+
+
+#: The first frame's skin blob measuring more than this many times the hand's size at its depth
+#: (or less than its inverse), apps.track says the depth may be in another unit. A hand with
+#: the forearm in view measures 0.9-1.5 on the synthetic Kinect-like camera at 0.4-1.5 m.
+DEPTH_SIZE_RATIO = 3.0
+
+
+def report_depth_scale(tracker) -> bool:
+    """Looks, on the tracker's last multiframe, whether a depth view's skin blob has a hand's size
+    at its measured depth (taichand.cues.depth_size_ratio); when it is DEPTH_SIZE_RATIO or more
+    times off, says so with the --depth-scale that would bring it to size. Returns whether a
+    depth view with skin was there to look at."""
+    from tqdm import tqdm
+
+    from taichand.cues import depth_size_ratio
+
+    looked = False
+    area = tracker.model.outline_area_mm2()
+    for cam, o in zip(tracker.rig, tracker.last_observations or []):
+        if o.depth is None:
+            continue
+        r = depth_size_ratio(o.skin, o.depth, cam, area)
+        if r is None:
+            continue
+        looked = True
+        if not 1.0 / DEPTH_SIZE_RATIO < r < DEPTH_SIZE_RATIO:
+            scale = 10.0 ** -round(float(np.log10(r)))
+            tqdm.write(f"note: camera {cam.name!r}: the skin blob measures {r:.1f} times a hand's size at the depth "
+                       f"its depth map gives (read as millimetres); if that depth is in another unit, --depth-scale "
+                       f"{scale:g} converts it", file=sys.stderr)
+    return looked
 
 
 #: A depth view's skin and depth overlap better by at least this much (intersection over union)

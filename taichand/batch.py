@@ -25,6 +25,7 @@ Nothing here initializes Taichi at import; tasks do, through :func:`ensure_backe
 from __future__ import annotations
 
 import collections
+import contextlib
 import csv
 import dataclasses
 import importlib
@@ -544,7 +545,8 @@ class SequenceSettings:
     (:class:`taichand.hand.HandModel`). depth_erode: DepthSettings.depth_erode_px (pixels the
     depth-only mask is eroded by; 0 = none). depth_offset: None, or (dx, dy) whole pixels every
     depth map lies right / down of its colour image, moved back before tracking (what
-    ``apps.track`` reports for a misregistered camera)."""
+    ``apps.track`` reports for a misregistered camera). depth_scale: every depth map times this
+    before tracking, for depth in another unit than mm (0.1 for tenths of a millimetre)."""
 
     particles: int = 32
     generations: int = 20
@@ -560,6 +562,7 @@ class SequenceSettings:
     side: str = "right"
     depth_erode: int = 0
     depth_offset: tuple | None = None
+    depth_scale: float = 1.0
 
     def __post_init__(self):
         for name in ("particles", "generations", "tile", "log_every"):
@@ -596,6 +599,10 @@ class SequenceSettings:
             if isinstance(off, (str, bytes)) or len(off) != 2 or not all(is_whole(d, None) for d in off):
                 raise ValueError(f"depth_offset must be two integers (dx, dy), got {off!r}")
             object.__setattr__(self, "depth_offset", (int(off[0]), int(off[1])))
+        if isinstance(self.depth_scale, bool) or not (isinstance(self.depth_scale, (int, float))
+                                                      and math.isfinite(self.depth_scale) and self.depth_scale > 0):
+            raise ValueError(f"depth_scale must be a number > 0, got {self.depth_scale!r}")
+        object.__setattr__(self, "depth_scale", float(self.depth_scale))
 
     def tracker_settings(self):
         """These settings as the tracker's TrackerSettings (``tile`` None: the tracker's default)."""
@@ -615,7 +622,7 @@ SETTING_NAMES = tuple(f.name for f in dataclasses.fields(SequenceSettings))
 _INT_SETTINGS = ("particles", "generations", "tile", "seed", "frames", "log_every", "depth_erode")
 #: Settings a finished summary.json records only when they are not their default, so sequences
 #: tracked before the setting existed are still found finished.
-_KEY_ONLY_IF_SET = {"depth_erode": 0, "depth_offset": None}
+_KEY_ONLY_IF_SET = {"depth_erode": 0, "depth_offset": None, "depth_scale": 1.0}
 
 
 @dataclass(frozen=True)
@@ -672,7 +679,7 @@ def _convert(key: str, value, where: str):
                 return int(value)
             except ValueError:
                 raise BatchInputError(f"{where}: {key} must be an integer, got {value!r}") from None
-        if key == "depth_view_edges":
+        if key in ("depth_view_edges", "depth_scale"):
             try:
                 return float(value)
             except ValueError:
@@ -694,7 +701,7 @@ def load_manifest(path: str | os.PathLike) -> list[DatasetEntry]:
     JSON: a list, or {"datasets": [...]}; each item a path string or an object {"path": ...,
     "name": ... (optional), and any SequenceSettings field: "particles", "generations", "tile",
     "seed", "init", "frames", "depth_view_edges", "log", "log_every", "hand", "segment", "side",
-    "depth_erode", "depth_offset" ([dx, dy]; in a CSV cell "DX DY")}.
+    "depth_erode", "depth_offset" ([dx, dy]; in a CSV cell "DX DY"), "depth_scale"}.
     CSV: a header row with a "path" column, optionally "name" and any of those settings; an
     empty cell keeps the command line's value."""
     path = Path(path)
@@ -858,7 +865,7 @@ def track_sequence(spec: SequenceSpec) -> dict:
     import numpy as np
 
     from . import backend
-    from .cues import register_depths
+    from .cues import register_depths, scale_depths
     from .hand import HandModel
     from .io import Dataset, PoseWriter
     from .metrics import frame_point_errors, points_label
@@ -910,10 +917,9 @@ def track_sequence(spec: SequenceSpec) -> dict:
         errors, scores, fps_list, statuses, step_s = [], [], [], [], []
         err_points, point_errs, point_names = None, [], None
         t_loop = time.perf_counter()
-        with PoseWriter(poses_tmp) as writer:
-            for n in range(n_frames):
-                item = ds.frame(n)
-                depths = register_depths(item.depths, s.depth_offset)
+        with PoseWriter(poses_tmp) as writer, contextlib.closing(ds.frames()) as frames:
+            for n, item in zip(range(n_frames), frames):  # read one ahead while tracking
+                depths = register_depths(scale_depths(item.depths, s.depth_scale), s.depth_offset)
                 t0 = time.perf_counter()
                 est = tracker.track(item.images, item.masks, item.edges, depths)
                 dt = time.perf_counter() - t0

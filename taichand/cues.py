@@ -378,6 +378,33 @@ def skin_misses_hand(skin: np.ndarray, depth: np.ndarray, camera: Camera, hand_a
     return float(np.count_nonzero(np.asarray(skin)[blob])) < AUTO_SKIN_SHARE * count
 
 
+def depth_size_ratio(skin: np.ndarray, depth: np.ndarray, camera: Camera, hand_area_mm2: float,
+                     min_pixels: int = 30) -> float | None:
+    """How many times the hand's size the largest skin blob measures at its median depth: the
+    square root of its pixels' area (pixels x z^2 / (fx fy)) over ``hand_area_mm2``. About 0.5-2
+    for a hand (seen edge-on, part hidden, the forearm with it); about 10 when the depth is in
+    tenths of millimetres, 0.1 in centimetres (``apps.track`` says so, naming ``--depth-scale``).
+    None when no skin blob of ``min_pixels`` with a measurement is there."""
+    found = largest_blob(np.asarray(skin) > 0)
+    if found is None or found[0] < min_pixels:
+        return None
+    z = depth_of_blob(np.asarray(depth, np.float32), found[2])
+    if z is None:
+        return None
+    area = found[0] * z * z / (float(camera.K[0, 0]) * float(camera.K[1, 1]))
+    return float(np.sqrt(area / hand_area_mm2))
+
+
+def scale_depths(depths, scale: float):
+    """A multiframe's depth maps (a list with None for views without depth, or None) times
+    ``scale``, as uint16 mm (rounded, clipped to 65535; 0 stays 0): depth stored in another unit
+    (``apps.track --depth-scale``: 0.1 for tenths of a millimetre). None or 1 leaves them."""
+    if depths is None or scale is None or scale == 1:
+        return depths
+    return [None if d is None else np.clip(np.rint(np.asarray(d, np.float64) * scale), 0, 65535).astype(np.uint16)
+            for d in depths]
+
+
 def shift_map(image: np.ndarray, dx: int, dy: int) -> np.ndarray:
     """(H, W) map moved by whole pixels: out[y + dy, x + dx] = image[y, x]; what moves in from
     outside is 0 (for a depth map: no measurement)."""

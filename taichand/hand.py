@@ -287,6 +287,15 @@ class HandModel:
         palm = np.asarray(poses, dtype=np.float64)[..., None, :3]
         return np.concatenate([tips, palm], axis=-2)
 
+    def outline_area_mm2(self) -> float:
+        """The hand's outline at rest, mm^2: wrist to middle fingertip x index to little finger
+        base (+ a finger's width); about 14,600 for the default hand. What a camera's hand-sized
+        blob covers, to tell a hand from a wall or a speck (and depth in the wrong unit)."""
+        from .pose import rest_pose
+
+        kp = self.keypoints(rest_pose())
+        return float(np.linalg.norm(kp[12] - kp[0])) * (float(np.linalg.norm(kp[5] - kp[17])) + 20.0)
+
     def bounding_spheres(self, poses, joints=None) -> tuple[np.ndarray, np.ndarray]:
         """World centres (..., 36, 3) and radii (36,) of spheres enclosing each primitive
         (``joints`` as in :meth:`keypoints`)."""

@@ -20,6 +20,8 @@ from __future__ import annotations
 
 import json
 import os
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Iterator, NamedTuple, Sequence
 
@@ -88,6 +90,35 @@ class _VideoReader:
             raise DatasetError(f"cannot read frame {n} of {self.path}")
         self.next = n + 1
         return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+_END = object()
+
+
+def read_ahead(items: Iterator, depth: int = 1) -> Iterator:
+    """``items`` in order, with the next ``depth`` of them drawn on one worker thread while the
+    caller works on the current one: OpenCV's PNG and video decoders release the GIL, so reading
+    overlaps tracking (README, "Speed at tile 64"). An error drawing item n is raised where item
+    n would be yielded, after items 0..n-1; a caller that stops early leaves nothing queued.
+    ``depth=0``: ``items`` itself, drawn on the caller's thread."""
+    if depth < 0:
+        raise ValueError(f"read-ahead depth must be >= 0, got {depth}")
+    if depth == 0:
+        yield from items
+        return
+    items = iter(items)
+    with ThreadPoolExecutor(1, thread_name_prefix="taichand-read") as pool:  # one worker: in order
+        pending = deque(pool.submit(next, items, _END) for _ in range(depth))
+        try:
+            while True:
+                item = pending.popleft().result()
+                if item is _END:
+                    return
+                pending.append(pool.submit(next, items, _END))
+                yield item
+        finally:
+            for f in pending:
+                f.cancel()
 
 
 class Dataset:
@@ -205,8 +236,15 @@ class Dataset:
         return Multiframe(n, images, masks, edges, depths)
 
     def __iter__(self) -> Iterator[Multiframe]:
-        for n in range(self.num_frames):
-            yield self.frame(n)
+        return self.frames()
+
+    def frames(self, start: int = 0, ahead: int = 1) -> Iterator[Multiframe]:
+        """The multiframes from ``start`` on, in order, the next ``ahead`` of them read on a
+        worker thread while the caller works on the current one (:func:`read_ahead`; ``ahead=0``
+        reads each on the caller's thread)."""
+        if not 0 <= start <= self.num_frames:
+            raise IndexError(f"start {start} out of range 0..{self.num_frames}")
+        return read_ahead((self.frame(n) for n in range(start, self.num_frames)), ahead)
 
 
 class CaptureSource:
@@ -233,6 +271,11 @@ class CaptureSource:
         return self.num_frames or 0
 
     def __iter__(self) -> Iterator[Multiframe]:
+        # Files are read one multiframe ahead (:func:`read_ahead`); a live camera is not, so that
+        # each frame tracked is the newest the camera had.
+        return read_ahead(self._read(), 0 if self.live else 1)
+
+    def _read(self) -> Iterator[Multiframe]:
         n = 0
         while self.num_frames is None or n < self.num_frames:
             imgs = []

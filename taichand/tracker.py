@@ -396,9 +396,7 @@ class Tracker:
         something of a hand's area (:func:`taichand.cues.skin_misses_hand`) finds the skin map
         missing it; with no such view the choice stays as it was."""
         s = self.settings
-        kp = self.model.keypoints(P.rest_pose())
-        # the model's outline: wrist to middle fingertip x index to little finger base (+ a finger)
-        area = float(np.linalg.norm(kp[12] - kp[0])) * (float(np.linalg.norm(kp[5] - kp[17])) + 20.0)
+        area = self.model.outline_area_mm2()
         votes = [skin_misses_hand(o.skin, o.depth, cam, area, s.depth.init_band_mm, s.min_blob_pixels)
                  for o, cam in zip(observations, self.ideal) if o.depth is not None]
         votes = [v for v in votes if v is not None]

@@ -322,6 +322,44 @@ def test_a_misregistered_depth_camera_is_reported_and_corrected(tmp_path_factory
     assert summary["settings"]["depth_offset"] == [3, 0] and "depth_erode" not in summary["settings"]
 
 
+def test_depth_in_another_unit_is_reported_and_converted(tmp_path_factory, tmp_path, capsys):
+    """Depth stored in tenths of a millimetre (every map x 10): apps.track says on the first frame
+    that the hand measures about ten times its size at that depth and names --depth-scale 0.1;
+    with that option it tracks pose for pose as on the millimetre maps and says nothing;
+    apps.batch --depth-scale does the same; a scale <= 0 is refused."""
+    mm = synth_dataset(tmp_path_factory, "units", "--depth", "--depth-views", "1", "--rgb-only", frames=2)
+    tenths = tmp_path / "tenths"
+    shutil.copytree(mm, tenths)
+    for f in tenths.glob("*/depth/*.png"):
+        z = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
+        assert z.dtype == np.uint16 and z.max() * 10 < 65536
+        cv2.imwrite(str(f), z * np.uint16(10))
+
+    def track(data, name, *extra):
+        out = tmp_path / f"{name}.jsonl"
+        assert track_app.main([str(data), "--save", str(tmp_path / f"{name}.rrd"), "--out", str(out), *extra] + TRACK) == 0
+        return [json.loads(l)["pose"] for l in out.read_text().splitlines()], capsys.readouterr().err
+
+    want, err = track(mm, "mm")
+    assert "a hand's size" not in err, err
+    _, err = track(tenths, "tenths")
+    ratio = float(re.search(r"measures ([0-9.]+) times a hand's size", err).group(1))
+    assert 5 < ratio < 20 and "camera 'cam5'" in err and "--depth-scale 0.1 converts it" in err, err
+    got, err = track(tenths, "converted", "--depth-scale", "0.1")
+    assert got == want and "a hand's size" not in err, err
+    from apps import batch as batch_app
+
+    assert batch_app.main([str(tenths), "--out", str(tmp_path / "batch"), "--log", "none", "--depth-scale", "0.1"]
+                          + TRACK) == 0
+    poses = [json.loads(l)["pose"] for l in (tmp_path / "batch" / "tenths" / "poses.jsonl").read_text().splitlines()]
+    assert poses == want
+    summary = json.loads((tmp_path / "batch" / "tenths" / "summary.json").read_text())
+    assert summary["settings"]["depth_scale"] == 0.1
+    with pytest.raises(SystemExit):
+        track_app.main([str(tenths), "--depth-scale", "0", "--headless"] + TRACK)
+    assert "--depth-scale must be a number > 0, got 0.0" in capsys.readouterr().err
+
+
 def test_segment_by_depth_tracks_a_depth_camera_whose_colour_shows_no_skin(cpu, tmp_path_factory, tmp_path, capsys,
                                                                           monkeypatch):
     """One RGB-D camera whose colour frames are grey (no skin anywhere), from the dataset's first

@@ -84,6 +84,38 @@ def test_dataset_reads_rgb_mp4_with_random_access(tmp_path):
         ds.frame(FRAMES)
 
 
+def write_png_dataset(root, rig, frames=FRAMES):
+    rig.save(root / "calibration.json")
+    for v, cam in enumerate(rig):
+        (root / cam.name / "rgb").mkdir(parents=True)
+        for n in range(frames):
+            cv2.imwrite(str(root / cam.name / "rgb" / f"{n:06d}.png"), cv2.cvtColor(frame_rgb(v, n), cv2.COLOR_RGB2BGR))
+
+
+def test_dataset_reads_ahead_in_order_and_fails_at_the_bad_frame(tmp_path):
+    rig = small_rig(2)
+    write_png_dataset(tmp_path, rig)
+    ds = Dataset(tmp_path)
+    for ahead in (0, 1, 3):
+        frames = list(ds.frames(ahead=ahead))
+        assert [f.index for f in frames] == list(range(FRAMES))
+        for f in frames:  # PNG is lossless: the very pixels written
+            assert all(np.array_equal(img, frame_rgb(v, f.index)) for v, img in enumerate(f.images))
+    assert [f.index for f in ds.frames(start=2, ahead=2)] == list(range(2, FRAMES))
+    it = iter(ds)  # stopping early leaves nothing running or queued behind
+    assert next(it).index == 0
+    it.close()
+    # A frame that cannot be read fails where it would be yielded, after every frame before it.
+    (tmp_path / "cam1" / "rgb" / "000003.png").write_bytes(b"not a png")
+    got = []
+    with pytest.raises(DatasetError, match="000003"):
+        for f in ds:
+            got.append(f.index)
+    assert got == [0, 1, 2]
+    with pytest.raises(ValueError, match="read-ahead"):
+        next(ds.frames(ahead=-1))
+
+
 def test_capture_source_bad_input(tmp_path):
     rig = small_rig(2)
     good = write_video(tmp_path / "a.mp4", [frame_rgb(0, n) for n in range(FRAMES)])
