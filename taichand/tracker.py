@@ -16,7 +16,7 @@ import numpy as np
 
 from . import pose as P
 from .camera import Camera, CameraRig
-from .buffers import V_SKIN
+from .buffers import S_OBS, S_RS, S_XOR, V_SKIN
 from .cues import (DepthSettings, EdgeSettings, Observation, SkinSettings, Tiles, Undistorter, box_from_mask, depth_of_blob,
                    crop_rect, hand_mask, largest_blob, measured_pixels, nearest_blob, observe, roi_boxes,
                    skin_misses_hand, tile_boxes)
@@ -96,7 +96,15 @@ class TrackerSettings:
     of one tile, summed, or when no view sees it, while some view observes skin: the estimate
     has left the hand, whatever its E (measured: a pose put 2 m to the side scored E 20 per view,
     below lost_score, one behind the camera E 0 with no view seeing it, and both reported
-    tracking on every frame). lost_frames: that many bad frames in a row = lost. init_*: the
+    tracking on every frame). lost_min_overlap: a frame is bad too when less than this share of
+    the estimate's rendered hand pixels, summed over the views that see it, lies on observed
+    hand, while those views' tiles hold some (lost_min_hand): the model is drawn beside the hand
+    it should explain (measured: a hand re-entering a Kinect-like camera's view was re-found from
+    a blob at the image border, drawn half off the image over pixels without skin or depth, E 20
+    per view, and reported tracking for 16 frames 200-275 mm off; tracked frames put 0.92-0.98 of
+    their pixels on the hand, the capsule hand with its forearm included). A (re)initialization
+    whose result no view sees, or that fails this test, is reported lost and searches again on
+    the next frame. lost_frames: that many bad frames in a row = lost. init_*: the
     wide search (with one depth view its restarts start at the skin blob's centre and at its two
     ends: an arm in the blob drags the centre away from the hand); the frame that (re)initializes
     is then tracked from every restart's result and, with init_flip, from each one turned 180
@@ -109,7 +117,13 @@ class TrackerSettings:
     init_retry_ratio of the best's, the wide search runs once more with other seeds and its
     results are judged with the rest (0: never; measured: a start on the forearm, the model's hand
     pointing at the elbow, won by 2 % over a hand 21 mm off, docs/design.md section 4).
-    init_judge_passes: each of those candidates is tracked on the frame that many times, each
+    init_min_hand: a depth view's blob starts the search only when it covers this share of the
+    model's outline (:meth:`HandModel.outline_area_mm2`) at its median depth; a sliver of a hand
+    entering the view waits for more of it (measured: started from 90-650 pixels at the border,
+    0.01-0.07 of the outline, the search put the hand 200-700 mm off; a whole hand seen edge-on
+    from the ring's camera 0 covers 0.33-0.89), or when its blob touches the image's border,
+    init_edge_hand of it (part of a hand coming into view: started from 0.2-0.3, the search put
+    it 70-300 mm off; with the forearm in view a hand's blob covers 0.76 or more). init_judge_passes: each of those candidates is tracked on the frame that many times, each
     pass from the one before's result, and judged by the last pass's E: each pass scores
     against tiles cut around its own start, so a first pass's E flatters a start whose tiles
     miss part of the hand (measured: a start 74 mm off won at E 8.8 per view, 16.1 when tracked
@@ -130,6 +144,7 @@ class TrackerSettings:
     lost_min_history: int = 10
     lost_frames: int = 3
     lost_min_hand: float = 0.01
+    lost_min_overlap: float = 0.25
     init_particles: int = 128
     init_generations: int = 40
     init_restarts: int = 3
@@ -140,6 +155,8 @@ class TrackerSettings:
     init_retry_mm: float = 50.0
     init_judge_passes: int = 2
     min_blob_pixels: int = 30
+    init_min_hand: float = 0.15
+    init_edge_hand: float = 0.6
     predict: float = 1.0
     refine_share: float = 0.5
     refine_global_scale: float = 0.25
@@ -168,8 +185,9 @@ class TrackerSettings:
                                                 or self.jump_particles < 0):
             raise ValueError(f"TrackerSettings.jump_particles must be an integer >= 0 or None (by swarm size), "
                              f"got {self.jump_particles!r}")
-        if not 0.0 <= self.refine_share <= 1.0:
-            raise ValueError(f"TrackerSettings.refine_share must be in [0, 1], got {self.refine_share!r}")
+        for name in ("refine_share", "lost_min_overlap", "init_min_hand", "init_edge_hand"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"TrackerSettings.{name} must be in [0, 1], got {getattr(self, name)!r}")
         for name in ("predict", "refine_global_scale", "refine_finger_scale", "lost_score", "lost_ratio",
                      "lost_min_hand", "init_retry_ratio", "init_retry_mm", "finger_prior"):
             v = getattr(self, name)
@@ -279,6 +297,19 @@ _HOLD_SETS = sorted((tuple(f for f in range(5) if m >> f & 1) for m in range(1, 
 _HOLD_SETS_SMALL = [tuple(range(5))] + [(f,) for f in range(5)]
 
 
+#: DepthSettings.segment = "auto": once the choice (skin or depth alone) has tracked this many
+#: good frames, (re)initializations keep it until :meth:`Tracker.reset`. Measured: a hand leaving
+#: a Kinect-like camera's view left a sliver at the border whose nearest blob, reaching into the
+#: wall, was hand-sized with 5 % skin; the re-initialization switched to depth alone and tracked
+#: the wall as the hand (E 12-17 per view, over a metre off) while the hand was out of view.
+SEGMENT_SETTLED_FRAMES = 30
+
+
+def touches_border(mask: np.ndarray) -> bool:
+    """Whether a (H, W) blob mask reaches the image's outermost rows or columns."""
+    return bool(mask[0].any() or mask[-1].any() or mask[:, 0].any() or mask[:, -1].any())
+
+
 def _frame_seed(seed: int, frame: int, salt: int = 0) -> int:
     return int(np.random.SeedSequence([seed, frame, salt]).generate_state(1)[0])
 
@@ -384,6 +415,7 @@ class Tracker:
         self._good_scores: list[float] = []  # E per seeing view of the last good frames
         self._bad = 0
         self._segment_open = self._auto_segment  # segment = "auto": decide on the next frame
+        self._segment_good = 0  # good frames tracked with the current choice (SEGMENT_SETTLED_FRAMES)
 
     @property
     def by_depth(self) -> bool:
@@ -400,8 +432,9 @@ class Tracker:
         votes = [skin_misses_hand(o.skin, o.depth, cam, area, s.depth.init_band_mm, s.min_blob_pixels)
                  for o, cam in zip(observations, self.ideal) if o.depth is not None]
         votes = [v for v in votes if v is not None]
-        if votes:
+        if votes and all(votes) != self._by_depth:
             self._by_depth = all(votes)
+            self._segment_good = 0
         self._segment_open = False
 
     def set_model(self, model: HandModel) -> None:
@@ -457,7 +490,8 @@ class Tracker:
                 if np.shape(m) != (c.height, c.width):
                     raise ValueError(f"camera {c.name!r}: observation {name} map has shape {np.shape(m)}, "
                                      f"calibration says {c.width}x{c.height} (expected ({c.height}, {c.width}))")
-        if self._auto_segment and (self._segment_open or self.pose is None or self._bad >= self.settings.lost_frames):
+        if (self._auto_segment and self._segment_good < SEGMENT_SETTLED_FRAMES
+                and (self._segment_open or self.pose is None or self._bad >= self.settings.lost_frames)):
             self._decide_segment(observations)
         if self._by_depth:  # segmented by depth alone: a depth view's skin is its measured pixels
             observations = [o if o.depth is None else o._replace(skin=measured_pixels(o.depth)) for o in observations]
@@ -498,8 +532,16 @@ class Tracker:
             result = self._track_from_pose(*run)
         pose, score, history, boxes, weights = result
         per_view = _per_view(result)
-        bad = self._is_bad(per_view, status) if self._sees_hand() else True
-        self._bad = self._bad + 1 if bad else 0
+        astray = not self._sees_hand() or self._overlap(pose) < self.settings.lost_min_overlap
+        bad = True if astray else self._is_bad(per_view, status)
+        if astray and status != TRACKING:
+            # The search found nothing the views show: say so and search again next frame.
+            status = LOST
+            self._bad = self.settings.lost_frames
+        else:
+            self._bad = self._bad + 1 if bad else 0
+        if status == TRACKING and not bad:
+            self._segment_good += 1
         if status == TRACKING and self._bad >= self.settings.lost_frames:
             status = LOST
         self._previous = self.pose if status == TRACKING else None
@@ -584,6 +626,20 @@ class Tracker:
         observed = engine.objective.obs.view_stats.to_numpy()[:, V_SKIN]
         tile = engine.renderer.H * engine.renderer.W
         return float(observed[np.asarray(in_view, bool)].sum()) >= self.settings.lost_min_hand * tile
+
+    def _overlap(self, pose) -> float:
+        """The share of ``pose``'s rendered hand pixels, summed over the views that see it, that
+        lie on observed hand (skin, or a depth view's hand mask in front of the pose's own wrist),
+        on the last optimization's tiles: one more one-pose evaluation. 1 when nothing is
+        rendered there (the view test of :meth:`_sees_hand` covers that case)."""
+        engine, _, _, in_view = self._last_tiles
+        engine.score_poses(np.asarray(pose)[None])
+        sums = engine.objective.result.sums.to_numpy()[0][np.asarray(in_view, bool)]
+        rendered = float(sums[:, S_RS].sum())
+        if rendered <= 0.0:
+            return 1.0
+        on_hand = 0.5 * float((sums[:, S_OBS] + sums[:, S_RS] - sums[:, S_XOR]).sum())  # sum(o AND r)
+        return on_hand / rendered
 
     def _is_bad(self, per_view: float, status: str) -> bool:
         """Whether a frame's E per seeing view says the fit failed (TrackerSettings.lost_*); good
@@ -727,12 +783,18 @@ class Tracker:
         fingers."""
         t0 = time.perf_counter()
         s = self.settings
+        outline = self.model.outline_area_mm2()
         cams, cents, boxes, bands, located, blob_masks = [], [], [], [], [], {}
         for v, (cam, o) in enumerate(zip(self.ideal, observations)):
             by_depth = self._by_depth and o.depth is not None
             blob = largest_blob(nearest_blob(o.depth, s.depth.init_band_mm, s.min_blob_pixels) if by_depth else o.skin)
             band = None if o.depth is None else (0.0, np.inf)  # narrowed below when the blob has depth
-            if blob is None or blob[0] < s.min_blob_pixels:
+            z = None if blob is None or o.depth is None else depth_of_blob(o.depth, blob[2])
+            share = None if z is None else blob[0] * z * z / (outline * float(cam.K[0, 0] * cam.K[1, 1]))
+            if (blob is None or blob[0] < s.min_blob_pixels or share is not None and (
+                    share < s.init_min_hand or share < s.init_edge_hand and touches_border(blob[2]))):
+                # nothing, a sliver, or less than a hand cut by the image's border (a hand coming
+                # into view, say) at its depth: wait for more of it
                 boxes.append(None)
                 bands.append(band)
                 continue
@@ -740,7 +802,6 @@ class Tracker:
             blob_masks[v] = blob[2]
             cents.append(blob[1])
             boxes.append(box_from_mask(blob[2], margin=s.roi_margin))
-            z = depth_of_blob(o.depth, blob[2]) if o.depth is not None else None
             if z is not None:
                 band = (z - s.depth.init_band_mm, z + s.depth.init_band_mm)
                 ray = np.linalg.solve(cam.K, [blob[1][0], blob[1][1], 1.0])

@@ -448,6 +448,107 @@ def test_an_estimate_that_left_the_hand_is_lost(cpu, model, rgbd_clip, shift):
     assert np.linalg.norm(est[3].pose[:3] - seq.poses[3, :3]) < 100.0
 
 
+def test_overlap_is_the_share_of_the_rendered_hand_on_observed_hand(cpu, model, rgbd_clip):
+    """Tracker._overlap, on the tiles of a frame tracked from the truth: the truth puts nearly all
+    its rendered pixels on the observed hand (measured 0.92-0.98 on tracked frames, the capsule
+    hand included); the same pose moved 90 mm along the image's y axis, across the hand seen
+    edge-on, almost none (measured 0.00). A frame whose estimate puts under lost_min_overlap of its pixels on the
+    hand is bad (three in a row: lost), and a (re)initialization that does is lost at once and
+    searches again on the next frame."""
+    seq, frames = rgbd_clip
+    s = TrackerSettings(particles=16, generations=5, seed=0, init_particles=32, init_generations=8, init_restarts=1)
+    tr = Tracker(model, seq.rig, s, init_pose=seq.poses[0])
+    tr.step(frames[0])
+    assert tr._overlap(seq.poses[0]) > 0.9
+    beside = seq.poses[0].copy()
+    beside[:3] += 90.0 * seq.rig[0].R[1]  # along the image's y axis
+    assert tr._overlap(beside) < 0.1
+    # Wired into the loss test: with every estimate judged astray, the third frame is lost and the
+    # re-initialization that follows is lost at once; without the test (0) all are tracking.
+    statuses = {}
+    for min_overlap in (0.25, 0.0):
+        t = Tracker(model, seq.rig, replace(s, lost_min_overlap=min_overlap), init_pose=seq.poses[0])
+        t._overlap = lambda pose: 0.0
+        statuses[min_overlap] = [t.step(o).status for o in frames[:5]]
+    assert statuses[0.25] == ["tracking", "tracking", "lost", "lost", "lost"], statuses
+    assert statuses[0.0] == ["tracking"] * 5, statuses
+
+
+def outline_share(model, cam, obs) -> float:
+    """The share of the model's outline that the observation's largest skin blob covers at its
+    median depth (what init_min_hand bounds)."""
+    from taichand.cues import depth_of_blob, largest_blob
+
+    n, _, blob = largest_blob(obs.skin > 0)
+    z = depth_of_blob(obs.depth, blob)
+    return n * z * z / (cam.K[0, 0] * cam.K[1, 1] * model.outline_area_mm2())
+
+
+def test_a_sliver_of_hand_does_not_start_the_search(cpu, model, rgbd_clip):
+    """A depth view's blob covering under init_min_hand of the model's outline at its depth, or
+    under init_edge_hand where it touches the image's border (a hand coming into view; measured:
+    started from 90-650 pixels at the border the search put the hand 200-700 mm off, from 0.2-0.3
+    of the outline 70-300 mm), starts nothing: the frame is lost until more of the hand shows.
+    With those set to 0 the same blobs start the search."""
+    seq, frames = rgbd_clip
+    obs = frames[0][0]
+    rows = np.nonzero(obs.skin.any(axis=1))[0]
+    sliver = obs.skin.copy()
+    sliver[rows[0] + max(2, len(rows) // 8):] = 0  # the top eighth of the hand's rows
+    assert 30 < sliver.sum() < 0.3 * obs.skin.sum()
+    s = TrackerSettings(particles=16, generations=5, seed=0, init_particles=32, init_generations=8, init_restarts=1)
+    default = TrackerSettings()
+    assert outline_share(model, seq.rig[0], obs._replace(skin=sliver)) < default.init_min_hand
+    runs = {}
+    for min_hand, min_overlap in ((default.init_min_hand, default.lost_min_overlap), (0.0, default.lost_min_overlap),
+                                  (0.0, 0.0)):
+        tr = Tracker(model, seq.rig, replace(s, init_min_hand=min_hand, lost_min_overlap=min_overlap,
+                                             depth=DepthSettings(segment="skin")))
+        est = tr.step([obs._replace(skin=sliver)])
+        runs[min_hand, min_overlap] = (est.status, "initialize" in est.timings)
+    # No search; searched, but the hand found explains too little of itself (lost_min_overlap);
+    # with neither test, the sliver is taken for the hand.
+    assert list(runs.values()) == [("lost", False), ("lost", True), ("initialized", True)], runs
+    tr = Tracker(model, seq.rig, replace(s, depth=DepthSettings(segment="skin")))
+    assert tr.step(frames[0]).status == "initialized"  # the whole hand starts it
+    # Moved left until the image's border cuts off part of it, the hand starts nothing either
+    # while the part left covers under init_edge_hand; with init_edge_hand = 0 it starts the search.
+    from taichand.cues import shift_map
+
+    cols = np.nonzero(obs.skin.any(axis=0))[0]
+    dx = -(cols[0] + (cols[-1] - cols[0]) // 3)
+    cut = obs._replace(skin=shift_map(obs.skin, dx, 0), depth=shift_map(obs.depth, dx, 0))
+    assert cut.skin[:, 0].any() and default.init_min_hand < outline_share(model, seq.rig[0], cut) < default.init_edge_hand
+    for edge_hand, searched in ((default.init_edge_hand, False), (0.0, True)):
+        tr = Tracker(model, seq.rig, replace(s, init_edge_hand=edge_hand, depth=DepthSettings(segment="skin")))
+        assert ("initialize" in tr.step([cut]).timings) == searched, edge_hand
+    for name in ("lost_min_overlap", "init_min_hand", "init_edge_hand"):
+        with pytest.raises(ValueError, match=name):
+            TrackerSettings(**{name: 1.5})
+
+
+def test_a_settled_segmentation_is_kept_at_reinitializations(cpu, model, rgbd_clip):
+    """DepthSettings.segment = "auto" decides at the first frame and, until the choice has
+    tracked SEGMENT_SETTLED_FRAMES good frames, at each re-initialization; after that it keeps it
+    (measured: a hand leaving the view left a sliver whose nearest blob, reaching into the wall,
+    was hand-sized with 5 % skin, and a re-initialization switched to depth alone and tracked the
+    wall, over a metre off). A frame whose skin shows nothing of the hand its depth shows (a
+    glove, say) at a re-initialization switches an unsettled tracker to depth alone, not a
+    settled one."""
+    from taichand.tracker import SEGMENT_SETTLED_FRAMES
+
+    seq, frames = rgbd_clip
+    glove = [frames[1][0]._replace(skin=np.zeros_like(frames[1][0].skin))]
+    s = TrackerSettings(particles=8, generations=2, seed=0, init_particles=16, init_generations=4, init_restarts=1)
+    for good, want in ((0, True), (SEGMENT_SETTLED_FRAMES, False)):
+        tr = Tracker(model, seq.rig, s, init_pose=seq.poses[0])
+        tr.step(frames[0])
+        assert not tr.by_depth
+        tr._segment_good, tr._bad = good, s.lost_frames  # lost: the next frame re-initializes
+        tr.step(glove)
+        assert tr.by_depth == want, good
+
+
 def test_mirror_image_is_flipped_and_scores_worse(cpu, model, rgbd_clip):
     """TrackerSettings.init_flip's candidate: the pose turned 180 degrees about the palm's long
     axis keeps the wrist and the long axis, reverses the palm's normal and undoes itself; from
