@@ -123,7 +123,8 @@ class TrackerSettings:
     0.01-0.07 of the outline, the search put the hand 200-700 mm off; a whole hand seen edge-on
     from the ring's camera 0 covers 0.33-0.89), or when its blob touches the image's border,
     init_edge_hand of it (part of a hand coming into view: started from 0.2-0.3, the search put
-    it 70-300 mm off; with the forearm in view a hand's blob covers 0.76 or more). init_judge_passes: each of those candidates is tracked on the frame that many times, each
+    it 70-300 mm off; with the forearm in view a hand's blob covers 0.76 or more).
+    init_judge_passes: each of those candidates is tracked on the frame that many times, each
     pass from the one before's result, and judged by the last pass's E: each pass scores
     against tiles cut around its own start, so a first pass's E flatters a start whose tiles
     miss part of the hand (measured: a start 74 mm off won at E 8.8 per view, 16.1 when tracked
