@@ -124,6 +124,15 @@ class TrackerSettings:
     from the ring's camera 0 covers 0.33-0.89), or when its blob touches the image's border,
     init_edge_hand of it (part of a hand coming into view: started from 0.2-0.3, the search put
     it 70-300 mm off; with the forearm in view a hand's blob covers 0.76 or more).
+    flip_recheck: with init_flip, the multiframes after a search found the hand (the first frame
+    or a re-initialization) on which the estimate is judged against its mirror image again
+    (:meth:`Tracker._track_or_mirror`: the mirror tracked on the frame beside the frame's usual
+    run): a hand found curled or edge-on, where palm and back look alike, is looked at again as
+    it turns or opens (measured: a hand re-found as a fist turned over stayed turned over, 90-106
+    mm off, at E 13-21 per view for the remaining 55 frames; README, "A hand that leaves the view
+    and comes back"). () = never. flip_margin: the mirror image wins a recheck only with an E per
+    seeing view under this share of the estimate's (a hand half in view, where both fit as
+    badly, was turned over by a recheck without it).
     init_judge_passes: each of those candidates is tracked on the frame that many times, each
     pass from the one before's result, and judged by the last pass's E: each pass scores
     against tiles cut around its own start, so a first pass's E flatters a start whose tiles
@@ -151,6 +160,8 @@ class TrackerSettings:
     init_restarts: int = 3
     init_position_sigma_mm: float = 40.0
     init_flip: bool = True
+    flip_recheck: tuple = (5, 15, 30, 60)
+    flip_margin: float = 0.7
     init_keep: bool = True
     init_retry_ratio: float = 1.1
     init_retry_mm: float = 50.0
@@ -186,7 +197,7 @@ class TrackerSettings:
                                                 or self.jump_particles < 0):
             raise ValueError(f"TrackerSettings.jump_particles must be an integer >= 0 or None (by swarm size), "
                              f"got {self.jump_particles!r}")
-        for name in ("refine_share", "lost_min_overlap", "init_min_hand", "init_edge_hand"):
+        for name in ("refine_share", "lost_min_overlap", "init_min_hand", "init_edge_hand", "flip_margin"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"TrackerSettings.{name} must be in [0, 1], got {getattr(self, name)!r}")
         for name in ("predict", "refine_global_scale", "refine_finger_scale", "lost_score", "lost_ratio",
@@ -199,6 +210,9 @@ class TrackerSettings:
                              f"{self.hold_tolerance!r}")
         if len(self.sigma) != P.NUM_PARAMS or not np.all(np.isfinite(self.sigma)) or np.any(np.asarray(self.sigma) < 0):
             raise ValueError("TrackerSettings.sigma must be 27 finite non-negative numbers")
+        if not all(isinstance(k, (int, np.integer)) and not isinstance(k, bool) and k >= 1 for k in self.flip_recheck):
+            raise ValueError(f"TrackerSettings.flip_recheck must be whole numbers >= 1 (multiframes after a search), "
+                             f"got {self.flip_recheck!r}")
 
 
 class Estimate(NamedTuple):
@@ -417,6 +431,7 @@ class Tracker:
         self._bad = 0
         self._segment_open = self._auto_segment  # segment = "auto": decide on the next frame
         self._segment_good = 0  # good frames tracked with the current choice (SEGMENT_SETTLED_FRAMES)
+        self._since_search = None  # multiframes tracked since a search found the hand (flip_recheck)
 
     @property
     def by_depth(self) -> bool:
@@ -524,13 +539,19 @@ class Tracker:
         else:
             status = TRACKING
         run = (observations, shape, edges, depth, with_depth, frame, timings)
+        rechecked = False
         if status != TRACKING:
             def more():  # the wide search again, other seeds
                 return self._initialize(observations, edges, depth, with_depth, frame, timings, salt=200)
 
             result = self._track_from_starts(starts, run, keep=previous, more=more)
+            self._since_search = 0
+        elif self._since_search is not None and self._since_search in self.settings.flip_recheck and self.settings.init_flip:
+            result, rechecked = self._track_or_mirror(run)
         else:
             result = self._track_from_pose(*run)
+        if status == TRACKING and self._since_search is not None:
+            self._since_search += 1
         pose, score, history, boxes, weights = result
         per_view = _per_view(result)
         astray = not self._sees_hand() or self._overlap(pose) < self.settings.lost_min_overlap
@@ -545,9 +566,29 @@ class Tracker:
             self._segment_good += 1
         if status == TRACKING and self._bad >= self.settings.lost_frames:
             status = LOST
-        self._previous = self.pose if status == TRACKING else None
+        self._previous = self.pose if status == TRACKING and not rechecked else None
         self.pose = pose
         return self._estimate(frame, pose, score, history, timings, status, boxes, t_start)
+
+    def _track_or_mirror(self, run):
+        """A flip_recheck frame: the estimate's mirror image is tracked on the frame (as a
+        search's candidates are, ``init_judge_passes`` times), then the frame as on any other
+        (last, so its tiles stay on the device, and the very run a frame without a recheck
+        makes); the mirror wins, tracked again, only with an E per seeing view under
+        ``flip_margin`` of that run's. Returns (result, whether the mirror won)."""
+        start = self.pose
+        self.pose = flipped_about_long_axis(start)
+        for _ in range(self.settings.init_judge_passes):
+            mirror_start = self.pose
+            mirror = self._track_from_pose(*run, prior=False)
+            self.pose = mirror[0]
+        mirror_score = _per_view(mirror) if self._sees_hand() else np.inf
+        self.pose = start
+        result = self._track_from_pose(*run)
+        if self._sees_hand() and mirror_score < self.settings.flip_margin * _per_view(result):
+            self.pose = mirror_start
+            return self._track_from_pose(*run, prior=False), True
+        return result, False
 
     def _track_from_starts(self, starts, run, keep=None, more=None):
         """The (re)initializing frame tracked from each of the wide search's results (best wide E

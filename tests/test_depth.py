@@ -570,6 +570,44 @@ def test_mirror_image_is_flipped_and_scores_worse(cpu, model, rgbd_clip):
     assert e_mirror > e_true + 10.0, (e_true, e_mirror)
 
 
+def test_flip_recheck_turns_a_turned_over_hand_back(cpu, model, rgbd_clip):
+    """TrackerSettings.flip_recheck: on those multiframes after a search found the hand, the
+    estimate is judged against its mirror image again. Started turned over (the truth's mirror,
+    as if a search had just chosen it): with a recheck on the first multiframe after it, the
+    estimate turns back (the palm's normal within 45 degrees of the truth's; measured about 2-10);
+    without rechecks it stays turned over (more than 135 degrees off). The recheck comes on the
+    multiframe numbered in flip_recheck after the search's, and where the mirror does not win
+    the frame's pose is the one it would have been without the recheck."""
+    from taichand.tracker import flipped_about_long_axis
+
+    seq, frames = rgbd_clip
+    s = TrackerSettings(particles=16, generations=6, seed=0)
+
+    def back_axis_error(pose, truth):
+        (a, b) = model.joint_transforms(np.stack([pose, truth]))[:, 0, :3, 2]
+        return float(np.degrees(np.arccos(np.clip(a @ b, -1.0, 1.0))))
+
+    errors = {}
+    for recheck in ((1,), ()):
+        tr = Tracker(model, seq.rig, replace(s, flip_recheck=recheck), init_pose=flipped_about_long_axis(seq.poses[0]))
+        tr._since_search = 0  # as if the search of frame 0 had chosen this start
+        est = [tr.step(o) for o in frames[:3]]
+        errors[recheck] = back_axis_error(est[-1].pose, seq.poses[2])
+    assert errors[(1,)] < 45.0 and errors[()] > 135.0, errors
+    calls = []
+    tr = Tracker(model, seq.rig, replace(s, flip_recheck=(2,), init_particles=32, init_generations=8, init_restarts=1))
+    original = tr._track_or_mirror
+    tr._track_or_mirror = lambda run: (calls.append(tr.frame - 1), original(run))[1]
+    est = [tr.step(o) for o in frames[:5]]
+    assert est[0].status == "initialized" and calls == [3], calls  # frame 0 searched; frame 3 rechecked
+    # Where the mirror does not win, the frame is tracked as without the recheck, pose for pose.
+    plain = Tracker(model, seq.rig, replace(s, flip_recheck=(), init_particles=32, init_generations=8, init_restarts=1))
+    for o, e in zip(frames[:5], est):
+        np.testing.assert_array_equal(plain.step(o).pose, e.pose)
+    with pytest.raises(ValueError, match="flip_recheck"):
+        TrackerSettings(flip_recheck=(0,))
+
+
 def test_depth_views_skip_canny_unless_their_D_reads_edges(cpu, model, rgbd_clip):
     """Tracker.observe computes no edge map for a depth view whose D leaves the edge term out
     (its distance tiles are never read: the default), and Canny's for a view without depth or
