@@ -505,33 +505,33 @@ def run(args) -> int:
     return 0
 
 
-def registered(frames, dx: int, dy: int):
-    """The source's multiframes with every depth map moved back by (dx, dy) whole pixels
-    (--depth-offset: the depth lies dx right, dy down of its colour image)."""
-    from taichand.cues import register_depths
+def with_depths(frames, transform):
+    """The source's multiframes with ``transform`` (a multiframe's list of depth maps, None for a
+    view without depth -> the same list changed) applied to each one's depth maps."""
     from taichand.synth import SyntheticFrame
 
     for item in frames:
         if isinstance(item, SyntheticFrame):
-            moved = register_depths([o.depth for o in item.observations], (dx, dy))
-            item = item._replace(observations=[o._replace(depth=d) for o, d in zip(item.observations, moved)])
+            changed = transform([o.depth for o in item.observations])
+            item = item._replace(observations=[o._replace(depth=d) for o, d in zip(item.observations, changed)])
         elif item.depths is not None:
-            item = item._replace(depths=register_depths(item.depths, (dx, dy)))
+            item = item._replace(depths=transform(item.depths))
         yield item
+
+
+def registered(frames, dx: int, dy: int):
+    """The source's multiframes with every depth map moved back by (dx, dy) whole pixels
+    (--depth-offset: the depth lies dx right, dy down of its colour image)."""
+    from taichand.cues import register_depths
+
+    return with_depths(frames, lambda depths: register_depths(depths, (dx, dy)))
 
 
 def rescaled(frames, scale: float):
     """The source's multiframes with every depth map times ``scale`` (--depth-scale)."""
     from taichand.cues import scale_depths
-    from taichand.synth import SyntheticFrame
 
-    for item in frames:
-        if isinstance(item, SyntheticFrame):
-            scaled = scale_depths([o.depth for o in item.observations], scale)
-            item = item._replace(observations=[o._replace(depth=d) for o, d in zip(item.observations, scaled)])
-        elif item.depths is not None:
-            item = item._replace(depths=scale_depths(item.depths, scale))
-        yield item
+    return with_depths(frames, lambda depths: scale_depths(depths, scale))
 
 
 #: The first frame's skin blob measuring more than this many times the hand's size at its depth

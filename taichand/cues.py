@@ -358,6 +358,12 @@ def nearest_blob(depth: np.ndarray, band_mm: float, min_pixels: int = 30) -> np.
     return (labels == k).astype(np.uint8)
 
 
+def area_at_depth_mm2(pixels: float, z_mm: float, camera: Camera) -> float:
+    """The area, mm^2, that ``pixels`` pixels of ``camera`` cover on a plane facing it at depth
+    ``z_mm``: pixels x z^2 / (fx fy)."""
+    return pixels * z_mm * z_mm / (float(camera.K[0, 0]) * float(camera.K[1, 1]))
+
+
 def skin_misses_hand(skin: np.ndarray, depth: np.ndarray, camera: Camera, hand_area_mm2: float, band_mm: float,
                      min_pixels: int = 30) -> bool | None:
     """Whether a depth view's skin map misses a hand that its depth shows (DepthSettings.segment
@@ -371,7 +377,7 @@ def skin_misses_hand(skin: np.ndarray, depth: np.ndarray, camera: Camera, hand_a
     if count == 0:
         return None
     z = float(np.median(np.asarray(depth)[blob]))
-    area = count * z * z / (float(camera.K[0, 0]) * float(camera.K[1, 1]))
+    area = area_at_depth_mm2(count, z, camera)
     lo, hi = AUTO_HAND_AREA
     if not lo * hand_area_mm2 <= area <= hi * hand_area_mm2:
         return None
@@ -391,8 +397,7 @@ def depth_size_ratio(skin: np.ndarray, depth: np.ndarray, camera: Camera, hand_a
     z = depth_of_blob(np.asarray(depth, np.float32), found[2])
     if z is None:
         return None
-    area = found[0] * z * z / (float(camera.K[0, 0]) * float(camera.K[1, 1]))
-    return float(np.sqrt(area / hand_area_mm2))
+    return float(np.sqrt(area_at_depth_mm2(found[0], z, camera) / hand_area_mm2))
 
 
 def scale_depths(depths, scale: float):

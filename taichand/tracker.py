@@ -17,7 +17,8 @@ import numpy as np
 from . import pose as P
 from .camera import Camera, CameraRig
 from .buffers import S_OBS, S_RS, S_XOR, V_SKIN
-from .cues import (DepthSettings, EdgeSettings, Observation, SkinSettings, Tiles, Undistorter, box_from_mask, depth_of_blob,
+from .cues import (DepthSettings, EdgeSettings, Observation, SkinSettings, Tiles, Undistorter, area_at_depth_mm2,
+                   box_from_mask, depth_of_blob,
                    crop_rect, hand_mask, largest_blob, measured_pixels, nearest_blob, observe, roi_boxes,
                    skin_misses_hand, tile_boxes)
 from .hand import HandModel
@@ -577,12 +578,7 @@ class Tracker:
         makes); the mirror wins, tracked again, only with an E per seeing view under
         ``flip_margin`` of that run's. Returns (result, whether the mirror won)."""
         start = self.pose
-        self.pose = flipped_about_long_axis(start)
-        for _ in range(self.settings.init_judge_passes):
-            mirror_start = self.pose
-            mirror = self._track_from_pose(*run, prior=False)
-            self.pose = mirror[0]
-        mirror_score = _per_view(mirror) if self._sees_hand() else np.inf
+        _, mirror_start, mirror_score = self._judged_run(flipped_about_long_axis(start), run)
         self.pose = start
         result = self._track_from_pose(*run)
         if self._sees_hand() and mirror_score < self.settings.flip_margin * _per_view(result):
@@ -612,20 +608,15 @@ class Tracker:
         if keep is not None:
             cands.append(np.asarray(keep, np.float64))
 
-        passes = self.settings.init_judge_passes
         last_start = []  # per candidate, the start of its last pass (the winner's is run again)
 
         def judge(poses):
-            """Track from each pose in turn, ``passes`` times (each pass from the one before's
-            result); the result of the last (its tiles are on the device)."""
+            """Each pose judged in turn (:meth:`_judged_run`); the result of the last (its tiles
+            are on the device)."""
             for c in poses:
-                self.pose = c
-                for _ in range(passes):
-                    start = self.pose
-                    result = self._track_from_pose(*run, prior=False)
-                    self.pose = result[0]
+                result, start, score = self._judged_run(c, run)
                 last_start.append(start)
-                scores.append(_per_view(result) if self._sees_hand() else np.inf)  # E 0 where no view sees it
+                scores.append(score)
                 palms.append(self.model.reference_points(result[0][None])[0][5])
             return result
 
@@ -644,6 +635,18 @@ class Tracker:
             self.pose = last_start[k]
             result = self._track_from_pose(*run, prior=False)
         return result
+
+    def _judged_run(self, pose, run):
+        """``pose`` tracked on the frame ``init_judge_passes`` times, each pass from the one
+        before's result, without the finger prior, as a search's candidates are judged: (the last
+        pass's result, that pass's start, its E per seeing view: inf where no view sees it, whose
+        E of 0 would win)."""
+        self.pose = pose
+        for _ in range(self.settings.init_judge_passes):
+            start = self.pose
+            result = self._track_from_pose(*run, prior=False)
+            self.pose = result[0]
+        return result, start, (_per_view(result) if self._sees_hand() else np.inf)
 
     def _track_from_pose(self, observations, shape, edges, depth, with_depth, frame, timings, prior=True):
         """One tracking run of this multiframe from ``self.pose``: the ROI, the hand masks and the
@@ -832,7 +835,7 @@ class Tracker:
             blob = largest_blob(nearest_blob(o.depth, s.depth.init_band_mm, s.min_blob_pixels) if by_depth else o.skin)
             band = None if o.depth is None else (0.0, np.inf)  # narrowed below when the blob has depth
             z = None if blob is None or o.depth is None else depth_of_blob(o.depth, blob[2])
-            share = None if z is None else blob[0] * z * z / (outline * float(cam.K[0, 0] * cam.K[1, 1]))
+            share = None if z is None else area_at_depth_mm2(blob[0], z, cam) / outline
             if (blob is None or blob[0] < s.min_blob_pixels or share is not None and (
                     share < s.init_min_hand or share < s.init_edge_hand and touches_border(blob[2]))):
                 # nothing, a sliver, or less than a hand cut by the image's border (a hand coming

@@ -477,11 +477,10 @@ def test_overlap_is_the_share_of_the_rendered_hand_on_observed_hand(cpu, model, 
 def outline_share(model, cam, obs) -> float:
     """The share of the model's outline that the observation's largest skin blob covers at its
     median depth (what init_min_hand bounds)."""
-    from taichand.cues import depth_of_blob, largest_blob
+    from taichand.cues import area_at_depth_mm2, depth_of_blob, largest_blob
 
     n, _, blob = largest_blob(obs.skin > 0)
-    z = depth_of_blob(obs.depth, blob)
-    return n * z * z / (cam.K[0, 0] * cam.K[1, 1] * model.outline_area_mm2())
+    return area_at_depth_mm2(n, depth_of_blob(obs.depth, blob), cam) / model.outline_area_mm2()
 
 
 def test_a_sliver_of_hand_does_not_start_the_search(cpu, model, rgbd_clip):
