@@ -13,6 +13,17 @@ goes through Taichi's path again and prepares anew, so the checks still see ever
 combination. It holds no Taichi object beyond weak references: an object of a finalized program
 destroyed later, under the next one, would be a use after free. ``TAICHAND_FAST_LAUNCH=0`` turns
 it off (every call through Taichi's path).
+
+On the CPU backend the launch context itself is kept and launched again, with only the scalars
+set anew: setting an ndarray argument is a pybind call of about 1 us, 27-39 of them per
+evaluation or generation. Taichi's CPU launcher rewrites an ndarray argument in the context it
+launches (its device allocation becomes a raw pointer and the argument is marked a host array),
+so a context made with ndarray setters cannot be launched twice; the kept one passes each
+ndarray as the raw host pointer of its memory (``Program.get_ndarray_data_ptr_as_int``), which
+the launcher takes as it is on every launch. That memory stays where it is while the ndarray
+lives, and the weak references above say when it may not. The context is a plain C++ object
+holding buffers of its own; it is dropped with the arrays' preparation. Other backends copy host
+arrays per launch (Vulkan) or were not measured (CUDA), so they set every argument per call.
 """
 from __future__ import annotations
 
@@ -81,6 +92,9 @@ class PreparedKernel:
         self._arrays = None  # (position, weak reference) of the prepared call's arrays: they stay the caller's
         self._runtime = None  # weak reference to the Taichi runtime the call ran in (a new one after each reset)
         self._key = None  # the compiled kernel's key in the Kernel's own cache (Taichi empties it on reset)
+        self._ctx = None  # CPU: the launch context kept for the prepared arrays (module docstring)
+        self._keep_context = False
+        self._scalar_plan = None
 
     def __call__(self, *args) -> None:
         if len(args) != len(self._kinds):
@@ -96,22 +110,41 @@ class PreparedKernel:
             if fast_launch_enabled():
                 self._prepare(runtime, args)
             return
-        ctx = t_kernel.make_launch_context()
-        if self._plan is None:
-            cls = type(ctx)
-            self._plan = [(getattr(cls, name), (i,), convert) for i, (name, convert) in enumerate(self._kinds)]
-        for (setter, index, convert), v in zip(self._plan, args):
-            setter(ctx, index, convert(v))
         prog = runtime.prog
+        ctx = self._ctx
+        if ctx is None:
+            ctx = t_kernel.make_launch_context()
+            if self._plan is None:
+                cls = type(ctx)
+                self._plan = [(getattr(cls, name), (i,), convert) for i, (name, convert) in enumerate(self._kinds)]
+                self._scalar_plan = [(setter, index, convert, i) for i, (setter, index, convert) in
+                                     enumerate(self._plan) if convert is not _ARRAY]
+            if self._keep_context:
+                for (setter, index, convert), v in zip(self._plan, args):
+                    if convert is _ARRAY:
+                        arr = v.arr
+                        ctx.set_arg_external_array_with_shape(index, prog.get_ndarray_data_ptr_as_int(arr),
+                                                              arr.element_size() * arr.nelement(), list(v.shape), 0)
+                    else:
+                        setter(ctx, index, convert(v))
+                self._ctx = ctx
+            else:
+                for (setter, index, convert), v in zip(self._plan, args):
+                    setter(ctx, index, convert(v))
+        else:
+            for setter, index, convert, i in self._scalar_plan:
+                setter(ctx, index, convert(args[i]))
         prog.launch_kernel(prog.compile_kernel(prog.config(), prog.get_device_caps(), t_kernel), ctx)
 
     def _prepare(self, runtime, args) -> None:
+        self._ctx = None
         arrays = [(i, a) for i, ((_, convert), a) in enumerate(zip(self._kinds, args)) if convert is _ARRAY]
         # Arrays with gradients take another setter; external (numpy) arrays are copied per call: Taichi's path.
         if not all(isinstance(a, ti.lang._ndarray.Ndarray) and a.grad is None for _, a in arrays):
             self._arrays = None
             return
         self._key = self.kernel._primal.ensure_compiled(*args)  # the key the call above used: found, not compiled
+        self._keep_context = impl.current_cfg().arch in (ti.x64, ti.arm64)
         self._runtime = weakref.ref(runtime)
         self._arrays = [(i, weakref.ref(a)) for i, a in arrays]
 

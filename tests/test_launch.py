@@ -29,9 +29,20 @@ def test_prepared_kernel_launches_like_taichi_and_rechecks_new_arrays(arch, monk
     k(x, y, 0.5, 6, 3)  # the prepared launch: scalars of each kind set from the annotations
     want = 2.0 * np.arange(8) + 1 + np.where(np.arange(8) < 6, 0.5 * np.arange(8) + 3, 0)
     np.testing.assert_allclose(y.to_numpy(), want)
+    # On cpu the launch context is kept and launched again with new scalars, on arrays whose
+    # contents changed in between (the pointers it holds are the arrays' own memory).
+    assert (k._ctx is not None) == (fast == "1" and arch == "cpu")
+    x.from_numpy(np.full(8, 2.0, np.float32))
+    y.from_numpy(want.astype(np.float32))
+    k(x, y, -1.0, 8, 2)
+    k(x, y, 0.25, 3, 0)
+    want = want + 0.0 + np.where(np.arange(8) < 3, 0.5, 0)
+    np.testing.assert_allclose(y.to_numpy(), want)
     y2 = _arr(np.ones(8))
     k(x, y2, 1.0, 8, 0)  # another array: Taichi's path again
-    np.testing.assert_allclose(y2.to_numpy(), 1 + np.arange(8))
+    np.testing.assert_allclose(y2.to_numpy(), 3)
+    k(x, y2, 1.0, 8, 0)  # ... then prepared on it, with a context of its own
+    np.testing.assert_allclose(y2.to_numpy(), 5)
     np.testing.assert_allclose(y.to_numpy(), want)  # the first array untouched
     with pytest.raises(Exception, match="(?i)dtype|type"):
         k(x, _arr(np.zeros(8), ti.i32), 1.0, 8, 0)  # a wrong array is refused by Taichi's checks
