@@ -66,6 +66,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "seen (default: TrackerSettings.finger_prior; 0 = off, the paper's objective; 0.1 helped "
                         "the ring's depth camera and a Kinect-like camera's automatic starts, and hurt that camera "
                         "from its true first pose and short clips: README)")
+    p.add_argument("--thumb-recheck", type=int, default=None, metavar="N",
+                   help="per tracked multiframe a depth view sees, N estimates with the thumb redrawn at random are "
+                        "scored and the best replaces the estimate where it fits clearly better: what brings back a "
+                        "thumb lost behind the palm (default: TrackerSettings.thumb_recheck, capped at --particles; "
+                        "0 = off)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--init", default=None,
                    help="first-frame pose: a JSON file {'pose': [27]}, 'auto' (find the hand), or 'truth' (synthetic / "
@@ -361,6 +366,10 @@ def run(args) -> int:
         if not (math.isfinite(args.finger_prior) and args.finger_prior >= 0):
             fail(f"--finger-prior must be a finite number >= 0, got {args.finger_prior}")
         settings = replace(settings, finger_prior=float(args.finger_prior))
+    if args.thumb_recheck is not None:
+        if args.thumb_recheck < 0:
+            fail(f"--thumb-recheck must be a whole number >= 0, got {args.thumb_recheck}")
+        settings = replace(settings, thumb_recheck=int(args.thumb_recheck))
     if args.depth_view_edges is not None:
         if not args.depth_view_edges >= 0:
             fail(f"--depth-view-edges must be >= 0, got {args.depth_view_edges}")

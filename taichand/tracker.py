@@ -134,6 +134,15 @@ class TrackerSettings:
     and comes back"). () = never. flip_margin: the mirror image wins a recheck only with an E per
     seeing view under this share of the estimate's (a hand half in view, where both fit as
     badly, was turned over by a recheck without it).
+    thumb_recheck: on each tracked multiframe a depth view sees, that many estimates with the
+    thumb redrawn at random (at most the swarm's size; 0 = off) are scored on the frame's tiles,
+    and the best, tracked on the frame, replaces the estimate when it scored under thumb_margin
+    of its E (:meth:`Tracker._thumb_recheck`). Why: from one depth camera the thumb, once lost
+    behind the palm, stayed lost after it came back into view (one-off diagnosis of a 360-frame
+    run: on 116 of the 181 frames with its tip over 20 mm off, the true pose scored lower than
+    the estimate, so the search, not the objective, failed there; README, "A second look at the
+    thumb"). Colour-only frames are left out: on two colour views it never won in six runs, and
+    cost a sixth of their frame rate.
     init_judge_passes: each of those candidates is tracked on the frame that many times, each
     pass from the one before's result, and judged by the last pass's E: each pass scores
     against tiles cut around its own start, so a first pass's E flatters a start whose tiles
@@ -178,6 +187,8 @@ class TrackerSettings:
     jump_particles: int | None = None
     hold_tolerance: float = 0.0
     finger_prior: float = 0.0
+    thumb_recheck: int = 64
+    thumb_margin: float = 0.8
     depth: DepthSettings = field(default_factory=DepthSettings)
 
     def objective_settings(self, part_sums: bool) -> ObjectiveSettings:
@@ -198,7 +209,12 @@ class TrackerSettings:
                                                 or self.jump_particles < 0):
             raise ValueError(f"TrackerSettings.jump_particles must be an integer >= 0 or None (by swarm size), "
                              f"got {self.jump_particles!r}")
-        for name in ("refine_share", "lost_min_overlap", "init_min_hand", "init_edge_hand", "flip_margin"):
+        if not isinstance(self.thumb_recheck, (int, np.integer)) or isinstance(self.thumb_recheck, bool) \
+                or self.thumb_recheck < 0:
+            raise ValueError(f"TrackerSettings.thumb_recheck must be a whole number >= 0 (candidates per multiframe, "
+                             f"0 = off), got {self.thumb_recheck!r}")
+        for name in ("refine_share", "lost_min_overlap", "init_min_hand", "init_edge_hand", "flip_margin",
+                     "thumb_margin"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"TrackerSettings.{name} must be in [0, 1], got {getattr(self, name)!r}")
         for name in ("predict", "refine_global_scale", "refine_finger_scale", "lost_score", "lost_ratio",
@@ -551,6 +567,8 @@ class Tracker:
             result, rechecked = self._track_or_mirror(run)
         else:
             result = self._track_from_pose(*run)
+            if self.settings.thumb_recheck > 0:
+                result, rechecked = self._thumb_recheck(result, run, frame)
         if status == TRACKING and self._since_search is not None:
             self._since_search += 1
         pose, score, history, boxes, weights = result
@@ -585,6 +603,30 @@ class Tracker:
             self.pose = mirror_start
             return self._track_from_pose(*run, prior=False), True
         return result, False
+
+    def _thumb_recheck(self, result, run, frame):
+        """A tracked frame that a depth view sees: the estimate with its thumb's four angles
+        drawn uniformly within their bounds (``thumb_recheck`` candidates, as many as the swarm
+        holds at most) is scored on the frame's tiles, one evaluation; the best, tracked on the
+        frame from that start, wins only where it scored under ``thumb_margin`` of the estimate's
+        E. Otherwise the frame's result is the one without the recheck (the candidates only
+        overwrite swarm rows the next frame draws again). Returns (result, whether it won)."""
+        pose, score, weights = result[0], result[1], result[4]
+        with_depth = run[4]
+        if (with_depth is None or not (np.asarray(weights)[with_depth] > 0).any() or not np.isfinite(score)
+                or score <= 0):
+            return result, False
+        k = min(self.settings.thumb_recheck, self.engine.swarm.P)
+        fs = P.finger_slice("thumb")
+        rng = np.random.default_rng(_frame_seed(self.settings.seed, frame, 300))
+        cands = np.repeat(np.asarray(pose, np.float64)[None], k, axis=0)
+        cands[:, fs] = rng.uniform(P.LOWER[fs], P.UPPER[fs], size=(k, fs.stop - fs.start))
+        E = self.engine.score_poses(cands)
+        j = int(np.argmin(E))
+        if not E[j] < self.settings.thumb_margin * score:
+            return result, False
+        self.pose, self._previous = cands[j], None
+        return self._track_from_pose(*run, prior=False), True
 
     def _track_from_starts(self, starts, run, keep=None, more=None):
         """The (re)initializing frame tracked from each of the wide search's results (best wide E

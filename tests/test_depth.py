@@ -607,6 +607,40 @@ def test_flip_recheck_turns_a_turned_over_hand_back(cpu, model, rgbd_clip):
         TrackerSettings(flip_recheck=(0,))
 
 
+def test_thumb_recheck_brings_a_wrong_thumb_back(cpu, model, rgbd_clip):
+    """TrackerSettings.thumb_recheck: after a frame's run, the estimate with its thumb redrawn at
+    random is scored on the frame's tiles and the best, tracked on the frame, wins under
+    thumb_margin of the estimate's E. Started with the thumb curled to its bounds (the truth's
+    other 23 parameters): with 16 candidates the thumb tip is back on the first multiframe
+    (measured 5.3 mm), without them it stays off (108 mm, 59 mm after four multiframes); bound
+    15 mm against 40. Where no candidate wins, the frame's pose is the one it would have been."""
+    from taichand import pose as P
+
+    seq, frames = rgbd_clip
+    fs = P.finger_slice("thumb")
+    start = seq.poses[0].copy()
+    start[fs] = P.UPPER[fs]
+    s = TrackerSettings(particles=16, generations=6, seed=0)
+    errors, wins = {}, []
+    for k in (16, 0):
+        tr = Tracker(model, seq.rig, replace(s, thumb_recheck=k), init_pose=start)
+        if k:
+            original = tr._thumb_recheck
+            tr._thumb_recheck = lambda *a: (lambda r: (wins.append(r[1]), r)[1])(original(*a))
+        est = [tr.step(o) for o in frames[:4]]
+        errors[k] = [float(np.linalg.norm(model.reference_points(e.pose)[0] - model.reference_points(seq.poses[n])[0]))
+                     for n, e in enumerate(est)]
+    assert max(errors[16]) < 15.0 and min(errors[0]) > 40.0, errors
+    assert wins[0] and len(wins) == 4  # every tracked frame rechecked; the first one won
+    # A recheck that does not win leaves the frame as it was, pose for pose.
+    plain = Tracker(model, seq.rig, replace(s, thumb_recheck=0), init_pose=seq.poses[0])
+    checked = Tracker(model, seq.rig, replace(s, thumb_recheck=16, thumb_margin=0.0), init_pose=seq.poses[0])
+    for o in frames[:3]:
+        np.testing.assert_array_equal(plain.step(o).pose, checked.step(o).pose)
+    with pytest.raises(ValueError, match="thumb_recheck"):
+        TrackerSettings(thumb_recheck=-1)
+
+
 def test_depth_views_skip_canny_unless_their_D_reads_edges(cpu, model, rgbd_clip):
     """Tracker.observe computes no edge map for a depth view whose D leaves the edge term out
     (its distance tiles are never read: the default), and Canny's for a view without depth or
