@@ -119,18 +119,15 @@ class PreparedKernel:
                 self._plan = [(getattr(cls, name), (i,), convert) for i, (name, convert) in enumerate(self._kinds)]
                 self._scalar_plan = [(setter, index, convert, i) for i, (setter, index, convert) in
                                      enumerate(self._plan) if convert is not _ARRAY]
-            if self._keep_context:
-                for (setter, index, convert), v in zip(self._plan, args):
-                    if convert is _ARRAY:
-                        arr = v.arr
-                        ctx.set_arg_external_array_with_shape(index, prog.get_ndarray_data_ptr_as_int(arr),
-                                                              arr.element_size() * arr.nelement(), list(v.shape), 0)
-                    else:
-                        setter(ctx, index, convert(v))
-                self._ctx = ctx
-            else:
-                for (setter, index, convert), v in zip(self._plan, args):
+            for (setter, index, convert), v in zip(self._plan, args):
+                if convert is _ARRAY and self._keep_context:  # the raw pointer: see the module docstring
+                    arr = v.arr
+                    ctx.set_arg_external_array_with_shape(index, prog.get_ndarray_data_ptr_as_int(arr),
+                                                          arr.element_size() * arr.nelement(), list(v.shape), 0)
+                else:
                     setter(ctx, index, convert(v))
+            if self._keep_context:
+                self._ctx = ctx
         else:
             for setter, index, convert, i in self._scalar_plan:
                 setter(ctx, index, convert(args[i]))
