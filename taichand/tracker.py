@@ -594,13 +594,16 @@ class Tracker:
         search's candidates are, ``init_judge_passes`` times), then the frame as on any other
         (last, so its tiles stay on the device, and the very run a frame without a recheck
         makes); the mirror wins, tracked again, only with an E per seeing view under
-        ``flip_margin`` of that run's. Returns (result, whether the mirror won)."""
-        start = self.pose
+        ``flip_margin`` of that run's. The mirror's runs predict no motion: the last frame's was
+        the un-mirrored hand's (measured: README, "A hand that leaves the view and comes back").
+        Returns (result, whether the mirror won)."""
+        start, previous = self.pose, self._previous
+        self._previous = None  # the last frame's motion predicts nothing for the mirror image
         _, mirror_start, mirror_score = self._judged_run(flipped_about_long_axis(start), run)
-        self.pose = start
+        self.pose, self._previous = start, previous
         result = self._track_from_pose(*run)
         if self._sees_hand() and mirror_score < self.settings.flip_margin * _per_view(result):
-            self.pose = mirror_start
+            self.pose, self._previous = mirror_start, None
             return self._track_from_pose(*run, prior=False), True
         return result, False
 

@@ -586,13 +586,20 @@ def test_flip_recheck_turns_a_turned_over_hand_back(cpu, model, rgbd_clip):
         (a, b) = model.joint_transforms(np.stack([pose, truth]))[:, 0, :3, 2]
         return float(np.degrees(np.arccos(np.clip(a @ b, -1.0, 1.0))))
 
-    errors = {}
+    errors, unpredicted = {}, []  # (frame, whether the run predicted no motion) of the recheck's tracker
     for recheck in ((1,), ()):
         tr = Tracker(model, seq.rig, replace(s, flip_recheck=recheck), init_pose=flipped_about_long_axis(seq.poses[0]))
         tr._since_search = 0  # as if the search of frame 0 had chosen this start
+        run = tr._track_from_pose
+        if recheck:
+            tr._track_from_pose = lambda *a, **k: (unpredicted.append((tr.frame - 1, tr._previous is None)), run(*a, **k))[1]
         est = [tr.step(o) for o in frames[:3]]
         errors[recheck] = back_axis_error(est[-1].pose, seq.poses[2])
     assert errors[(1,)] < 45.0 and errors[()] > 135.0, errors
+    # On the rechecked multiframe (the second) the mirror's runs predict no motion (the last
+    # frame's was the un-mirrored hand's) and the usual run predicts as on any frame; the mirror won.
+    passes = s.init_judge_passes
+    assert [u for f, u in unpredicted if f == 1] == [True] * passes + [False, True], unpredicted
     calls = []
     tr = Tracker(model, seq.rig, replace(s, flip_recheck=(2,), init_particles=32, init_generations=8, init_restarts=1))
     original = tr._track_or_mirror
