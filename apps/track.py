@@ -95,6 +95,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--calibrate-scale-sweep", type=float, default=0.0, metavar="F",
                    help="with --calibrate: first try the hand's global scale at 9 factors within 1 +- F (at most 0.4), "
                         "each with the poses re-fitted, and keep the best (default 0 = off)")
+    p.add_argument("--calibrate-groups", nargs="+", default=None, metavar="PART",
+                   choices=["palm", "thumb", "index", "middle", "ring", "little"],
+                   help="with --calibrate / --refine: the parts whose dimensions are fitted, out of palm thumb index "
+                        "middle ring little (default: all six with two cameras or more, all but the thumb with one; "
+                        "docs/design.md section 10)")
     p.add_argument("--refine", action="store_true",
                    help="keep refining the hand's shape while tracking (taichand.calibrate.OnlineRefiner: a calibration "
                         "round on the last --refine-frames kept frames, every --refine-every-th tracked one, every "
@@ -264,9 +269,10 @@ def calibration_settings(args):
     try:
         return CalibrationSettings(rounds=args.calibrate_rounds, every=args.calibrate_every, seed=args.seed,
                                    scale_sweep=args.calibrate_scale_sweep,
+                                   **({} if args.calibrate_groups is None else {"groups": tuple(args.calibrate_groups)}),
                                    **({} if args.calibrate_thumb_sweep is None else {"thumb_sweep_mm": args.calibrate_thumb_sweep}))
     except ValueError as e:  # e.g. a sweep beyond the search box
-        fail(f"--calibrate-thumb-sweep / --calibrate-scale-sweep: {e}")
+        fail(f"--calibrate-thumb-sweep / --calibrate-scale-sweep / --calibrate-groups: {e}")
 
 
 def calibrate_first(args, cal_settings, rig, frames_in, n_frames, tracker, settings, model, init_pose, logger, recorder,
@@ -418,7 +424,9 @@ def run(args) -> int:
 
         try:
             refine = RefineSettings(every=args.refine_every, frames=args.refine_frames, interval=args.refine_interval,
-                                    calibration=CalibrationSettings(rounds=1, seed=args.seed))
+                                    calibration=CalibrationSettings(
+                                        rounds=1, seed=args.seed,
+                                        **({} if args.calibrate_groups is None else {"groups": tuple(args.calibrate_groups)})))
         except ValueError as e:
             fail(f"--refine: {e}")
         refiner = OnlineRefiner(tracker, refine)

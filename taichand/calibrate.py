@@ -48,6 +48,8 @@ from .shape import FINGERS, NUM_SHAPE, SH_BASES, VALID, HandShape, group_indices
 from .tracker import LOST, TRACKING, Tracker, TrackerSettings
 
 SEARCHES = ("groups", "all")
+#: The parts calibration fits, in the order of a round's group steps.
+PARTS = ("palm",) + FINGERS
 
 
 @dataclass(frozen=True)
@@ -73,7 +75,11 @@ class CalibrationSettings:
     (:meth:`Calibrator.scale_sweep`); 0 (the default) = off. Measured on one Kinect-like RGB-D
     camera with the arm in view (README, "Hand shape"): a hand at 0.85 of the default's size
     calibrated to 0.85, where the group steps alone made it worse; off by default until it has
-    been measured on more hands and rigs."""
+    been measured on more hands and rigs. groups: the parts whose dimensions are fitted, out of
+    "palm" and the five fingers (the others keep the starting shape's); None (the default):
+    :func:`default_groups`: every part with two cameras or more; with one, the thumb only where
+    the first pass saw it, its median share of the estimate's rendered pixels over the kept
+    frames at least thumb_seen_share (the measurements are there)."""
 
     rounds: int = 3
     particles: int = 24
@@ -96,6 +102,8 @@ class CalibrationSettings:
     thumb_sweep_steps: int = 3
     scale_sweep: float = 0.0
     scale_steps: int = 9
+    groups: tuple | None = None
+    thumb_seen_share: float = 0.07
     pso: PSOSettings = PSOSettings()
 
     def __post_init__(self):
@@ -122,6 +130,16 @@ class CalibrationSettings:
             raise ValueError(f"CalibrationSettings.scale_sweep must be in [0, 0.4], got {self.scale_sweep!r}")
         if not isinstance(self.scale_steps, (int, np.integer)) or self.scale_steps < 2:
             raise ValueError(f"CalibrationSettings.scale_steps must be an integer >= 2, got {self.scale_steps!r}")
+        if self.groups is not None and (not isinstance(self.groups, tuple) or not self.groups
+                                        or any(g not in PARTS for g in self.groups)
+                                        or len(set(self.groups)) != len(self.groups)):
+            raise ValueError(f"CalibrationSettings.groups must be None or a non-empty tuple of distinct parts out of "
+                             f"{PARTS}, got {self.groups!r}")
+        if self.groups is not None and "thumb" not in self.groups and (self.thumb_sweep_mm or 0) > 0:
+            raise ValueError(f"CalibrationSettings.thumb_sweep_mm = {self.thumb_sweep_mm:g} moves the thumb's base, but "
+                             f"the thumb is not in groups {self.groups}")
+        if not (isinstance(self.thumb_seen_share, (int, float, np.number)) and 0 <= self.thumb_seen_share <= 1):
+            raise ValueError(f"CalibrationSettings.thumb_seen_share must be in [0, 1], got {self.thumb_seen_share!r}")
         if not 0 < self.sigma_fraction <= 1:
             raise ValueError(f"CalibrationSettings.sigma_fraction must be in (0, 1], got {self.sigma_fraction!r}")
 
@@ -142,6 +160,25 @@ def default_thumb_sweep(num_views: int) -> float:
     on 5 of the 6; with two and eight colour views it was better on average (6.15 / 2.38 mm
     against 7.66 / 4.84)."""
     return THUMB_SWEEP_MM if int(num_views) >= 2 else 0.0
+
+
+def default_groups(num_views: int, thumb_share: float | None = None, seen_share: float = 0.07) -> tuple:
+    """The parts fitted when CalibrationSettings.groups is None: all of :data:`PARTS` from two
+    cameras up; with one camera, the thumb only when ``thumb_share`` (the median over the
+    calibration frames of its share of the estimate's rendered pixels, from the first pass) is at
+    least ``seen_share``; otherwise its shape stays the starting hand's.
+
+    Why: one camera may see the thumb for stretches only (from the little finger's side it hides
+    behind the palm), and a thumb fitted to frames that barely show it comes out wrong. Measured
+    on one Kinect-like RGB-D camera with the forearm in view, 360 frames tracked with the result
+    (README, "Hand shape", "Calibrating only what the camera sees"): six random hands seen from
+    the little finger's side, where the thumb's median share was 0.000-0.055, 8.78 mm without
+    the thumb's fit against 11.62 with it (default hand 12.86, true hand 5.28); three seen from
+    the fingertips' side, share 0.09-0.11, 6.08 with it against 6.82 without. The threshold lies
+    midway between the two groups' shares: it was chosen on these nine runs."""
+    if int(num_views) >= 2 or (thumb_share is not None and thumb_share >= seen_share):
+        return PARTS
+    return tuple(g for g in PARTS if g != "thumb")
 
 
 class CalibrationResult(NamedTuple):
@@ -353,9 +390,20 @@ class Calibrator:
         self.search = ShapeSearch(self.tracker.model, len(rig), tracker_settings.tile, settings.particles,
                                   tracker_settings, gens, settings.candidates, settings.pso)
         self._bounds = settings.bounds(shape)
-        #: The thumb sweep's half-width in use (mm; settings.thumb_sweep_mm, or the rig's default).
-        self.thumb_sweep_mm = (default_thumb_sweep(len(rig)) if settings.thumb_sweep_mm is None
-                               else float(settings.thumb_sweep_mm))
+        #: The parts fitted (settings.groups, or the rig's default), in :data:`PARTS`' order.
+        #: The parts fitted (settings.groups, or the rig's default), in :data:`PARTS`' order; with
+        #: one camera and groups None, decided after the first pass by what it saw of the thumb
+        #: (a thumb sweep asked for fits the thumb anyway).
+        asked_sweep = settings.thumb_sweep_mm is not None and settings.thumb_sweep_mm > 0
+        self._decide_thumb = settings.groups is None and len(rig) == 1 and not asked_sweep
+        self.groups = PARTS if settings.groups is None else tuple(g for g in PARTS if g in settings.groups)
+        #: The thumb's median share of the estimate's rendered pixels over the first pass's kept
+        #: frames (measured only where it decides the groups).
+        self.thumb_share = None
+        #: The thumb sweep's half-width in use (mm; settings.thumb_sweep_mm, or the rig's default;
+        #: 0 when the thumb is not fitted).
+        self.thumb_sweep_mm = (0.0 if "thumb" not in self.groups else default_thumb_sweep(len(rig))
+                               if settings.thumb_sweep_mm is None else float(settings.thumb_sweep_mm))
 
     def _model(self, shape: HandShape) -> HandModel:
         """The hand model of ``shape`` on this calibration's side."""
@@ -367,7 +415,8 @@ class Calibrator:
         Returns (shape, poses: each frame's candidate that fits the new shape best, summed E)."""
         s = self.settings
         lo_all, hi_all = self._bounds
-        idx = group_indices(group)
+        idx = (np.concatenate([group_indices(g) for g in self.groups]) if group == "all"
+               else group_indices(group))
         lo, hi = shape.to_vector(), shape.to_vector()
         lo[idx], hi[idx] = lo_all[idx], hi_all[idx]
         cand = self.search.candidates(poses, group, s.candidate_sigma, seed, s.wide_candidates)
@@ -472,7 +521,7 @@ class Calibrator:
         tr.set_model(self._model(self.start))
         tr.reset(init_pose)
         self.search.frames.clear()
-        frames, poses = [], []
+        frames, poses, shares = [], [], []
         for n, obs in enumerate(clip):
             est = tr.step(obs)
             if n % self.settings.every == 0 and est.status != LOST and est.score is not None:
@@ -480,6 +529,12 @@ class Calibrator:
                 self.search.set_frame(len(frames), _tile_buffers(tr))
                 frames.append(n)
                 poses.append(est.pose)
+                if self._decide_thumb:
+                    px = tr.part_pixels(est.pose).sum(axis=0)
+                    shares.append(float(px[1] / max(px.sum(), 1.0)))
+        if self._decide_thumb and shares:
+            self.thumb_share = float(np.median(shares))
+            self.groups = default_groups(1, self.thumb_share, self.settings.thumb_seen_share)
         poses = np.array(poses).reshape(-1, NUM_PARAMS)
         if len(frames):
             self.search.set_poses(poses)
@@ -502,6 +557,11 @@ class Calibrator:
         initial = self.search.score(shape)
         say(f"calibration: {len(frames)} frames, summed E {initial:.2f} with the starting shape")
         history = []
+        if self.thumb_share is not None:
+            fitted = "thumb" in self.groups
+            say(f"calibration: the thumb is {100 * self.thumb_share:.1f} % of the hand the camera shows (median over the "
+                f"frames): {'fitted' if fitted else 'kept as the starting hand' + chr(39) + 's, too little seen to fit'}")
+            history.append({"round": -3, "thumb_share": self.thumb_share, "thumb_fitted": fitted})
         if s.scale_sweep > 0:
             shape, poses, e = self.scale_sweep(shape, poses, obs_of, say)
             history.append({"round": -2, "scale_sweep": True, "E_after_poses": e, "scale": shape.scale})
@@ -514,7 +574,9 @@ class Calibrator:
             if s.search == "all":
                 shape, poses, e_shape = self.group_step(shape, poses, "all", seed)
             else:
-                for k, group in enumerate(("palm",) + FINGERS):
+                for k, group in enumerate(PARTS):
+                    if group not in self.groups:
+                        continue  # the seeds of the others stay those of a round over every part
                     shape, poses, e_shape = self.group_step(shape, poses, group, seed + k)
                     say(f"calibration round {r + 1}/{s.rounds}: {group} fitted, summed E {e_shape:.2f}")
             poses, e_pose = self.pose_step(shape, poses, obs_of)
@@ -538,7 +600,8 @@ class RefineSettings:
     every: keep every k-th frame the tracker reports as tracking (consecutive frames see nearly
     the same pose). frames: the ring of kept frames the shape is fitted on (the newest replace
     the oldest). interval: every that many tracked frames, once the ring is full, one
-    refinement runs. groups: shape steps per refinement, over palm, thumb, ..., little in turn
+    refinement runs. groups: shape steps per refinement, over the calibrator's parts in turn
+    (``Calibrator.groups``: palm, thumb, ..., little, without the thumb from one camera)
     (6 = a whole calibration round; measured on tests/test_calibrate.py's clip, index to little
     12 % longer, ring of 4: one group per refinement left the bone error at 3.61 mm after 7
     refinements (default hand 3.38), a whole round per refinement 2.77 after 4).
@@ -612,7 +675,7 @@ class OnlineRefiner:
     def _refine(self) -> HandShape | None:
         t0 = time.perf_counter()
         c, cal = self.settings.calibration, self.calibrator
-        groups = ("palm",) + FINGERS
+        groups = cal.groups
         seed = int(np.random.SeedSequence([c.seed, self.steps]).generate_state(1)[0])
         poses, _ = cal.pose_step(self.shape, np.array(self.poses), self.ring)
         shape = self.shape

@@ -978,6 +978,13 @@ class Tracker:
         engine = self._last_tiles[0]
         return engine.renderer.views, engine.objective.obs
 
+    def part_pixels(self, pose) -> np.ndarray:
+        """(V, 6) the pixels of ``pose`` (27,) rendered on the last step's tiles per view and hand
+        part (palm, thumb, index, middle, ring, little: the part whose primitive is nearest at the
+        pixel), one more evaluation (as :meth:`score_poses`; the last estimate is unchanged)."""
+        self.score_poses(np.asarray(pose, np.float64)[None])
+        return self._last_tiles[0].objective.result.part_sums.to_numpy()[0, :, :, S_RS]
+
     def score_poses(self, poses) -> np.ndarray:
         """E (k,) of ``poses`` (k, 27), k <= particles, on the tiles the last step's final
         optimization compared against (to ask whether the objective prefers the truth to the

@@ -57,6 +57,9 @@ def test_calibration_recovers_longer_fingers(cpu):
     (dict(thumb_sweep_mm=20.0), "thumb_sweep_mm"),  # beyond the search box's thumb_base_mm = 15
     (dict(thumb_sweep_steps=1), "thumb_sweep_steps"), (dict(thumb_sweep_mm="10"), "thumb_sweep_mm"),
     (dict(scale_sweep=0.5), "scale_sweep"), (dict(scale_steps=1), "scale_steps"),
+    (dict(groups=("wrist",)), "groups"), (dict(groups=()), "groups"), (dict(groups=["palm"]), "groups"),
+    (dict(groups=("palm", "palm")), "groups"), (dict(groups=("palm",), thumb_sweep_mm=5.0), "thumb_sweep_mm"),
+    (dict(thumb_seen_share=1.5), "thumb_seen_share"),
 ])
 def test_calibration_settings_are_checked(bad, match):
     with pytest.raises(ValueError, match=match):
@@ -74,6 +77,43 @@ def test_thumb_sweep_default_follows_the_rig(cpu):
     assert Calibrator(default_rig(1), small).thumb_sweep_mm == 0.0
     assert Calibrator(default_rig(2), small).thumb_sweep_mm == THUMB_SWEEP_MM
     assert Calibrator(default_rig(1), small, CalibrationSettings(thumb_sweep_mm=5.0)).thumb_sweep_mm == 5.0
+
+
+def test_parts_fitted_follow_the_rig_and_what_one_camera_sees_of_the_thumb(cpu):
+    """groups=None (the default): every part from two cameras up; with one, the thumb only where
+    the first pass saw it (its median share of the rendered hand at least thumb_seen_share;
+    measured worse where it hides, README "Hand shape"); an asked-for thumb sweep fits the thumb
+    too. The ring's camera 0 sees the hand from the little finger's side, where the thumb hides
+    (share measured 0.000 on this clip): a fit of a hand with longer fingers leaves every thumb
+    dimension the starting hand's (to float32 precision) and moves the others; with the share
+    threshold at 0 the same fit fits the thumb."""
+    from taichand.calibrate import PARTS, default_groups
+    from taichand.shape import group_indices
+
+    no_thumb = tuple(g for g in PARTS if g != "thumb")
+    assert default_groups(2) == default_groups(8) == default_groups(1, 0.1) == PARTS
+    assert default_groups(1) == default_groups(1, 0.01) == no_thumb
+    small = TrackerSettings(particles=8, generations=2, tile=16)
+    assert Calibrator(default_rig(2), small, CalibrationSettings(groups=("ring", "palm"))).groups == ("palm", "ring")
+    assert "thumb" in Calibrator(default_rig(1), small, CalibrationSettings(thumb_sweep_mm=5.0)).groups
+
+    d, _, true = _longer_fingers()
+    rig = default_rig(1)
+    seq = SyntheticSequence(HandModel(shape=true), rig, num_frames=6)
+    clip = [seq.frame(n).observations for n in range(6)]
+    budget = dict(rounds=1, particles=8, generations=4, candidates=2, wide_candidates=0, every=2)
+    cal = Calibrator(rig, TrackerSettings(particles=16, generations=6, tile=32), CalibrationSettings(**budget))
+    res = cal.fit(clip, seq.poses[0])
+    assert cal.groups == no_thumb and cal.thumb_share < 0.07, cal.thumb_share
+    assert res.history[0] == {"round": -3, "thumb_share": cal.thumb_share, "thumb_fitted": False}
+    x0, x = d.to_vector(), res.shape.to_vector()
+    thumb = group_indices("thumb")
+    np.testing.assert_allclose(x[thumb], x0[thumb], rtol=1e-6)  # to float32 precision: the search runs in f32
+    assert np.abs(np.delete(x, thumb) - np.delete(x0, thumb)).max() > 0.1
+    cal = Calibrator(rig, TrackerSettings(particles=16, generations=6, tile=32),
+                     CalibrationSettings(thumb_seen_share=0.0, **budget))
+    cal.fit(clip, seq.poses[0])
+    assert cal.groups == PARTS
 
 
 def test_calibration_tile_is_its_own(cpu):
