@@ -185,7 +185,9 @@ class CalibrationResult(NamedTuple):
     """shape: the fitted hand. poses: (N, 27) the calibration frames' poses with it. frames: (N,)
     their indices in the clip. history: per round, the summed E of the N frames after the shape
     step (on the previous poses' tiles) and after the pose step. initial_E: the sum with the
-    starting shape. seconds: wall time."""
+    starting shape. seconds: wall time. groups: the parts fitted (:attr:`Calibrator.groups`).
+    thumb_share: the thumb's median share of the first pass's rendered hand where it decided
+    whether the thumb is fitted (one camera, groups None), else None."""
 
     shape: HandShape
     poses: np.ndarray
@@ -193,6 +195,8 @@ class CalibrationResult(NamedTuple):
     history: list
     initial_E: float
     seconds: float
+    groups: tuple = PARTS
+    thumb_share: float | None = None
 
 
 @ti.kernel
@@ -558,10 +562,9 @@ class Calibrator:
         say(f"calibration: {len(frames)} frames, summed E {initial:.2f} with the starting shape")
         history = []
         if self.thumb_share is not None:
-            fitted = "thumb" in self.groups
+            verdict = "fitted" if "thumb" in self.groups else "too little seen to fit: kept as the starting hand's"
             say(f"calibration: the thumb is {100 * self.thumb_share:.1f} % of the hand the camera shows (median over the "
-                f"frames): {'fitted' if fitted else 'kept as the starting hand' + chr(39) + 's, too little seen to fit'}")
-            history.append({"round": -3, "thumb_share": self.thumb_share, "thumb_fitted": fitted})
+                f"frames): {verdict}")
         if s.scale_sweep > 0:
             shape, poses, e = self.scale_sweep(shape, poses, obs_of, say)
             history.append({"round": -2, "scale_sweep": True, "E_after_poses": e, "scale": shape.scale})
@@ -583,7 +586,8 @@ class Calibrator:
             history.append({"round": r, "E_after_shape": float(e_shape), "E_after_poses": e_pose})
             say(f"calibration round {r + 1}/{s.rounds}: summed E {e_shape:.2f} after the shape step, "
                 f"{e_pose:.2f} after the pose step")
-        return CalibrationResult(shape, poses, np.array(frames), history, initial, time.perf_counter() - t0)
+        return CalibrationResult(shape, poses, np.array(frames), history, initial, time.perf_counter() - t0,
+                                 self.groups, self.thumb_share)
 
 
 def calibrate(rig: CameraRig, clip: Sequence[Sequence[Observation]], init_pose=None,
@@ -601,7 +605,8 @@ class RefineSettings:
     the same pose). frames: the ring of kept frames the shape is fitted on (the newest replace
     the oldest). interval: every that many tracked frames, once the ring is full, one
     refinement runs. groups: shape steps per refinement, over the calibrator's parts in turn
-    (``Calibrator.groups``: palm, thumb, ..., little, without the thumb from one camera)
+    (``Calibrator.groups``: palm, thumb, ..., little, or calibration.groups where given; no
+    first pass decides the thumb here)
     (6 = a whole calibration round; measured on tests/test_calibrate.py's clip, index to little
     12 % longer, ring of 4: one group per refinement left the bone error at 3.61 mm after 7
     refinements (default hand 3.38), a whole round per refinement 2.77 after 4).

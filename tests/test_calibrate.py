@@ -105,7 +105,7 @@ def test_parts_fitted_follow_the_rig_and_what_one_camera_sees_of_the_thumb(cpu):
     cal = Calibrator(rig, TrackerSettings(particles=16, generations=6, tile=32), CalibrationSettings(**budget))
     res = cal.fit(clip, seq.poses[0])
     assert cal.groups == no_thumb and cal.thumb_share < 0.07, cal.thumb_share
-    assert res.history[0] == {"round": -3, "thumb_share": cal.thumb_share, "thumb_fitted": False}
+    assert res.groups == no_thumb and res.thumb_share == cal.thumb_share and "thumb_share" not in res.history[0]
     x0, x = d.to_vector(), res.shape.to_vector()
     thumb = group_indices("thumb")
     np.testing.assert_allclose(x[thumb], x0[thumb], rtol=1e-6)  # to float32 precision: the search runs in f32
