@@ -314,11 +314,11 @@ def calibrate_first(args, cal_settings, rig, frames_in, n_frames, tracker, setti
     return itertools.chain(clip_items, frames_in), model
 
 
-#: Said after --calibrate with one camera (README, "Tile size for one depth camera").
+#: Said after --calibrate with one camera (README, "Hand shape", "Calibrating only what the camera sees").
 ONE_CAMERA_CALIBRATION_NOTE = (
-    "note: calibrated from one camera, which sees little of the thumb and of the hand's far side: on the "
-    "Kinect-like camera at the default tile it tracked better than the average hand in 4 of 9 runs and worse "
-    "in 5, by up to 8 mm; compare with a run without --calibrate, or calibrate from several views")
+    "note: calibrated from one camera, which sees little of the hand's far side (and leaves a thumb it barely "
+    "sees at the starting hand's dimensions): on twelve Kinect-like hands it tracked 1.7-8.3 mm better than the "
+    "average hand, yet 1.3-2.4x worse than with the true one; calibrate from several views where you can")
 
 
 def run(args) -> int:

@@ -339,12 +339,13 @@ def test_shape_search_scores_what_the_tracker_scores_with_an_arm(cpu, model, cut
 
 
 def test_calibrating_from_one_camera_says_how_far_to_trust_it(tmp_path_factory, tmp_path, capsys):
-    """--calibrate on a rig of one camera fits and tracks as with more, then says that from one
-    camera the fitted hand measured worse than the average one about as often as better."""
+    """--calibrate on a rig of one camera fits and tracks as with more, says how much of the hand
+    the thumb was and whether it was fitted, then how far a one-camera fit is to be trusted."""
     one = synth_dataset(tmp_path_factory, "hand1", "--views", "1", "--depth", "--hand", "random", "--seed", "3", frames=3)
     assert track_app.main([str(one), "--calibrate", "2", "--calibrate-every", "1", "--calibrate-rounds", "1",
                            "--headless", "--out", str(tmp_path / "one.jsonl")] + TRACK) == 0
     captured = capsys.readouterr()
     assert "calibrated the hand on 2 multiframes" in captured.out
+    assert re.search(r"the thumb is \d+\.\d % of the hand the camera shows", captured.out), captured.out
     assert track_app.ONE_CAMERA_CALIBRATION_NOTE in captured.err
     assert len((tmp_path / "one.jsonl").read_text().splitlines()) == 3
