@@ -317,8 +317,9 @@ def calibrate_first(args, cal_settings, rig, frames_in, n_frames, tracker, setti
 #: Said after --calibrate with one camera (README, "Hand shape", "Calibrating only what the camera sees").
 ONE_CAMERA_CALIBRATION_NOTE = (
     "note: calibrated from one camera, which sees little of the hand's far side (and leaves a thumb it barely "
-    "sees at the starting hand's dimensions): on twelve Kinect-like hands it tracked 1.7-8.3 mm better than the "
-    "average hand, yet 1.3-2.4x worse than with the true one; calibrate from several views where you can")
+    "sees at the starting hand's dimensions): on twelve Kinect-like hands of other proportions it tracked "
+    "1.7-8.3 mm better than the average hand, yet 1.3-2.4x worse than with the true one, and on an average-sized "
+    "hand up to 1.7 mm worse than without it; compare with a run without --calibrate, or calibrate from several views")
 
 
 def run(args) -> int:
