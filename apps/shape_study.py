@@ -85,6 +85,10 @@ def main(argv=None) -> int:
     p.add_argument("--thumb-sweep", type=float, default=None, metavar="MM",
                    help="calibration: try the thumb's base on a 3 x 3 x 3 grid within +-MM first "
                         "(CalibrationSettings.thumb_sweep_mm; default: the library's)")
+    p.add_argument("--calibrate-groups", nargs="+", default=None, metavar="PART",
+                   choices=["palm", "thumb", "index", "middle", "ring", "little"],
+                   help="calibration: the parts fitted (CalibrationSettings.groups; default: the library's, by rig and "
+                        "by how much of the thumb one camera sees)")
     p.add_argument("--depth", action="store_true", help="every camera RGB-D (the synthetic sensor model, "
                    "taichand.synth.DepthSensor): calibration and tracking use the depth views' objective")
     p.add_argument("--tracks", nargs="+", choices=TRACKS, default=list(TRACKS[:3]),
@@ -135,6 +139,8 @@ def main(argv=None) -> int:
                 cs = replace(cs, thumb_sweep_mm=args.thumb_sweep)
             if args.calib_tile is not None:
                 cs = replace(cs, tile=args.calib_tile)
+            if args.calibrate_groups is not None:
+                cs = replace(cs, groups=tuple(args.calibrate_groups))
             row = {"hand": h, "views": V, "depth": bool(args.depth), "renderer": args.renderer, "arch": arch,
                    "frames": args.frames, "hand_length_mm": true.hand_length_mm(), "default": shape_errors(HandShape(), true)}
             models = {"default": HandModel(), "true": true_model}
