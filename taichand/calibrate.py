@@ -175,9 +175,11 @@ def default_groups(num_views: int, thumb_share: float | None = None, seen_share:
     the little finger's side, where the thumb's median share was 0.000-0.055, 8.78 mm without
     the thumb's fit against 11.62 with it (default hand 12.86, true hand 5.28); three seen from
     the fingertips' side, share 0.09-0.11, 6.08 with it against 6.82 without; three capsule hands
-    14.04 against 18.16. Against it: the ring's camera 0 without an arm (60-frame shape study,
-    five hands), 5.67 without the thumb's fit against 4.87 with it. The threshold lies midway
-    between the two groups' shares: it was chosen on these nine runs."""
+    14.04 against 18.16. Against it: the ring's camera 0 without an arm (shape study, five
+    hands), 8.28 against 8.05 over 360 frames, and the automatic start on the six hands, 9.25
+    against 8.54. Over twenty paired runs it is neutral except where a fitted thumb went badly
+    wrong (23.32 -> 9.05, 20.50 -> 10.00 mm): it is the default for the worst case. The threshold
+    lies midway between the two groups' shares: it was chosen on these nine runs."""
     if int(num_views) >= 2 or (thumb_share is not None and thumb_share >= seen_share):
         return PARTS
     return tuple(g for g in PARTS if g != "thumb")
