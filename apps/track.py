@@ -98,8 +98,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--calibrate-groups", nargs="+", default=None, metavar="PART",
                    choices=["palm", "thumb", "index", "middle", "ring", "little"],
                    help="with --calibrate / --refine: the parts whose dimensions are fitted, out of palm thumb index "
-                        "middle ring little (default: all six with two cameras or more, all but the thumb with one; "
-                        "docs/design.md section 10)")
+                        "middle ring little (default: all six; see --calibrate-thumb-seen)")
+    p.add_argument("--calibrate-thumb-seen", type=float, default=0.0, metavar="SHARE",
+                   help="with --calibrate and one camera: fit the thumb only if it makes at least this share of the "
+                        "hand the camera shows (median over the calibration frames; 0.07 was tried, docs/design.md "
+                        "section 10); default 0 = always fit it")
     p.add_argument("--refine", action="store_true",
                    help="keep refining the hand's shape while tracking (taichand.calibrate.OnlineRefiner: a calibration "
                         "round on the last --refine-frames kept frames, every --refine-every-th tracked one, every "
@@ -269,10 +272,11 @@ def calibration_settings(args):
     try:
         return CalibrationSettings(rounds=args.calibrate_rounds, every=args.calibrate_every, seed=args.seed,
                                    scale_sweep=args.calibrate_scale_sweep,
+                                   thumb_seen_share=args.calibrate_thumb_seen,
                                    **({} if args.calibrate_groups is None else {"groups": tuple(args.calibrate_groups)}),
                                    **({} if args.calibrate_thumb_sweep is None else {"thumb_sweep_mm": args.calibrate_thumb_sweep}))
     except ValueError as e:  # e.g. a sweep beyond the search box
-        fail(f"--calibrate-thumb-sweep / --calibrate-scale-sweep / --calibrate-groups: {e}")
+        fail(f"--calibrate-thumb-sweep / --calibrate-scale-sweep / --calibrate-groups / --calibrate-thumb-seen: {e}")
 
 
 def calibrate_first(args, cal_settings, rig, frames_in, n_frames, tracker, settings, model, init_pose, logger, recorder,
@@ -316,10 +320,10 @@ def calibrate_first(args, cal_settings, rig, frames_in, n_frames, tracker, setti
 
 #: Said after --calibrate with one camera (README, "Hand shape", "Calibrating only what the camera sees").
 ONE_CAMERA_CALIBRATION_NOTE = (
-    "note: calibrated from one camera, which sees little of the hand's far side (and leaves a thumb it barely "
-    "sees at the starting hand's dimensions): on twelve Kinect-like hands of other proportions it tracked "
-    "1.7-8.3 mm better than the average hand, yet 1.3-2.4x worse than with the true one, and on an average-sized "
-    "hand up to 1.7 mm worse than without it; compare with a run without --calibrate, or calibrate from several views")
+    "note: calibrated from one camera, which sees little of the thumb and of the hand's far side: on twelve "
+    "Kinect-like hands of other proportions it tracked better than the average hand on ten and worse on two, by up "
+    "to 9 mm, and on an average-sized hand it can cost a little; compare with a run without --calibrate, or "
+    "calibrate from several views")
 
 
 def run(args) -> int:

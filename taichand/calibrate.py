@@ -77,9 +77,11 @@ class CalibrationSettings:
     calibrated to 0.85, where the group steps alone made it worse; off by default until it has
     been measured on more hands and rigs. groups: the parts whose dimensions are fitted, out of
     "palm" and the five fingers (the others keep the starting shape's); None (the default):
-    :func:`default_groups`: every part with two cameras or more; with one, the thumb only where
-    the first pass saw it, its median share of the estimate's rendered pixels over the kept
-    frames at least thumb_seen_share (the measurements are there)."""
+    :func:`default_groups`: every part, except that with one camera and thumb_seen_share > 0
+    the thumb is fitted only where the first pass saw it, its median share of the estimate's
+    rendered pixels over the kept frames at least thumb_seen_share. 0 (the default) = off: over
+    26 paired one-camera runs it measured no better than fitting every part beyond one seed's
+    spread (the measurements are at :func:`default_groups`)."""
 
     rounds: int = 3
     particles: int = 24
@@ -103,7 +105,7 @@ class CalibrationSettings:
     scale_sweep: float = 0.0
     scale_steps: int = 9
     groups: tuple | None = None
-    thumb_seen_share: float = 0.07
+    thumb_seen_share: float = 0.0
     pso: PSOSettings = PSOSettings()
 
     def __post_init__(self):
@@ -162,25 +164,24 @@ def default_thumb_sweep(num_views: int) -> float:
     return THUMB_SWEEP_MM if int(num_views) >= 2 else 0.0
 
 
-def default_groups(num_views: int, thumb_share: float | None = None, seen_share: float = 0.07) -> tuple:
-    """The parts fitted when CalibrationSettings.groups is None: all of :data:`PARTS` from two
-    cameras up; with one camera, the thumb only when ``thumb_share`` (the median over the
-    calibration frames of its share of the estimate's rendered pixels, from the first pass) is at
-    least ``seen_share``; otherwise its shape stays the starting hand's.
+def default_groups(num_views: int, thumb_share: float | None = None, seen_share: float = 0.0) -> tuple:
+    """The parts fitted when CalibrationSettings.groups is None: all of :data:`PARTS`, except
+    that with one camera and ``seen_share`` > 0 the thumb is left out unless ``thumb_share``
+    (the median over the calibration frames of its share of the estimate's rendered pixels, from
+    the first pass) reaches ``seen_share``; a left-out thumb keeps the starting hand's shape.
 
-    Why: one camera may see the thumb for stretches only (from the little finger's side it hides
-    behind the palm), and a thumb fitted to frames that barely show it comes out wrong. Measured
-    on one Kinect-like RGB-D camera with the forearm in view, 360 frames tracked with the result
-    (README, "Hand shape", "Calibrating only what the camera sees"): six random hands seen from
-    the little finger's side, where the thumb's median share was 0.000-0.055, 8.78 mm without
-    the thumb's fit against 11.62 with it (default hand 12.86, true hand 5.28); three seen from
-    the fingertips' side, share 0.09-0.11, 6.08 with it against 6.82 without; three capsule hands
-    14.04 against 18.16. Against it: the ring's camera 0 without an arm (shape study, five
-    hands), 8.28 against 8.05 over 360 frames, and the automatic start on the six hands, 9.25
-    against 8.54. Over twenty paired runs it is neutral except where a fitted thumb went badly
-    wrong (23.32 -> 9.05, 20.50 -> 10.00 mm): it is the default for the worst case. The threshold
-    lies midway between the two groups' shares: it was chosen on these nine runs."""
-    if int(num_views) >= 2 or (thumb_share is not None and thumb_share >= seen_share):
+    Why it exists, and why it is off by default: from one camera on the little finger's side the
+    thumb hides behind the palm, and a thumb fitted to frames that barely show it can come out
+    wrong. Measured on one Kinect-like RGB-D camera with the forearm in view, 360 frames tracked
+    with the result (README, "Hand shape", "Calibrating only what the camera sees"), with
+    ``seen_share`` 0.07 against 0: six random hands from the little finger's side (thumb share
+    0.000-0.055), tracker seed 0, 8.78 against 11.62 mm; the same with seed 1, 10.16 against
+    8.86; from the automatic start 9.25 against 8.54; three from the fingertips' side (share
+    0.09-0.11: fitted either way) 6.08; three capsule hands 14.04 against 18.16; the ring's
+    camera 0 without an arm over 360 frames 8.28 against 8.05. Over those 26 paired runs: better
+    on 14, worse on 12, 0.6 mm better on average, and each side has a run where the hand went
+    18-23 mm off: no difference beyond one seed's spread, so the default stays every part."""
+    if int(num_views) >= 2 or seen_share <= 0 or (thumb_share is not None and thumb_share >= seen_share):
         return PARTS
     return tuple(g for g in PARTS if g != "thumb")
 
@@ -403,7 +404,8 @@ class Calibrator:
         #: one camera and groups None, decided after the first pass by what it saw of the thumb
         #: (a thumb sweep asked for fits the thumb anyway).
         asked_sweep = settings.thumb_sweep_mm is not None and settings.thumb_sweep_mm > 0
-        self._decide_thumb = settings.groups is None and len(rig) == 1 and not asked_sweep
+        self._decide_thumb = (settings.groups is None and len(rig) == 1 and not asked_sweep
+                              and settings.thumb_seen_share > 0)
         self.groups = PARTS if settings.groups is None else tuple(g for g in PARTS if g in settings.groups)
         #: The thumb's median share of the estimate's rendered pixels over the first pass's kept
         #: frames (measured only where it decides the groups).

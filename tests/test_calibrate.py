@@ -79,30 +79,31 @@ def test_thumb_sweep_default_follows_the_rig(cpu):
     assert Calibrator(default_rig(1), small, CalibrationSettings(thumb_sweep_mm=5.0)).thumb_sweep_mm == 5.0
 
 
-def test_parts_fitted_follow_the_rig_and_what_one_camera_sees_of_the_thumb(cpu):
-    """groups=None (the default): every part from two cameras up; with one, the thumb only where
-    the first pass saw it (its median share of the rendered hand at least thumb_seen_share;
-    measured worse where it hides, README "Hand shape"); an asked-for thumb sweep fits the thumb
-    too. The ring's camera 0 sees the hand from the little finger's side, where the thumb hides
-    (share measured 0.000 on this clip): a fit of a hand with longer fingers leaves every thumb
-    dimension the starting hand's (to float32 precision) and moves the others; with the share
-    threshold at 0 the same fit fits the thumb."""
+def test_parts_fitted_and_what_one_camera_sees_of_the_thumb(cpu):
+    """groups=None (the default): every part; with one camera and thumb_seen_share > 0, the
+    thumb only where the first pass saw it (its median share of the rendered hand at least the
+    threshold); an asked-for thumb sweep fits the thumb anyway. The ring's camera 0 sees the hand
+    from the little finger's side, where the thumb hides (share measured 0.000 on this clip):
+    with the threshold at 0.07 a fit of a hand with longer fingers leaves every thumb dimension
+    the starting hand's (to float32 precision) and moves the others; by default the same fit
+    fits the thumb and measures no share."""
     from taichand.calibrate import PARTS, default_groups
     from taichand.shape import group_indices
 
     no_thumb = tuple(g for g in PARTS if g != "thumb")
-    assert default_groups(2) == default_groups(8) == default_groups(1, 0.1) == PARTS
-    assert default_groups(1) == default_groups(1, 0.01) == no_thumb
+    assert default_groups(1) == default_groups(2, 0.0, 0.07) == default_groups(1, 0.1, 0.07) == PARTS
+    assert default_groups(1, None, 0.07) == default_groups(1, 0.01, 0.07) == no_thumb
     small = TrackerSettings(particles=8, generations=2, tile=16)
     assert Calibrator(default_rig(2), small, CalibrationSettings(groups=("ring", "palm"))).groups == ("palm", "ring")
-    assert "thumb" in Calibrator(default_rig(1), small, CalibrationSettings(thumb_sweep_mm=5.0)).groups
+    assert "thumb" in Calibrator(default_rig(1), small, CalibrationSettings(thumb_sweep_mm=5.0, thumb_seen_share=0.07)).groups
 
     d, _, true = _longer_fingers()
     rig = default_rig(1)
     seq = SyntheticSequence(HandModel(shape=true), rig, num_frames=6)
     clip = [seq.frame(n).observations for n in range(6)]
     budget = dict(rounds=1, particles=8, generations=4, candidates=2, wide_candidates=0, every=2)
-    cal = Calibrator(rig, TrackerSettings(particles=16, generations=6, tile=32), CalibrationSettings(**budget))
+    cal = Calibrator(rig, TrackerSettings(particles=16, generations=6, tile=32),
+                     CalibrationSettings(thumb_seen_share=0.07, **budget))
     res = cal.fit(clip, seq.poses[0])
     assert cal.groups == no_thumb and cal.thumb_share < 0.07, cal.thumb_share
     assert res.groups == no_thumb and res.thumb_share == cal.thumb_share and "thumb_share" not in res.history[0]
@@ -110,10 +111,9 @@ def test_parts_fitted_follow_the_rig_and_what_one_camera_sees_of_the_thumb(cpu):
     thumb = group_indices("thumb")
     np.testing.assert_allclose(x[thumb], x0[thumb], rtol=1e-6)  # to float32 precision: the search runs in f32
     assert np.abs(np.delete(x, thumb) - np.delete(x0, thumb)).max() > 0.1
-    cal = Calibrator(rig, TrackerSettings(particles=16, generations=6, tile=32),
-                     CalibrationSettings(thumb_seen_share=0.0, **budget))
-    cal.fit(clip, seq.poses[0])
-    assert cal.groups == PARTS
+    cal = Calibrator(rig, TrackerSettings(particles=16, generations=6, tile=32), CalibrationSettings(**budget))
+    res = cal.fit(clip, seq.poses[0])
+    assert cal.groups == res.groups == PARTS and res.thumb_share is None
 
 
 def test_calibration_tile_is_its_own(cpu):
@@ -339,11 +339,12 @@ def test_shape_search_scores_what_the_tracker_scores_with_an_arm(cpu, model, cut
 
 
 def test_calibrating_from_one_camera_says_how_far_to_trust_it(tmp_path_factory, tmp_path, capsys):
-    """--calibrate on a rig of one camera fits and tracks as with more, says how much of the hand
-    the thumb was and whether it was fitted, then how far a one-camera fit is to be trusted."""
+    """--calibrate on a rig of one camera fits and tracks as with more (with --calibrate-thumb-seen
+    it says how much of the hand the thumb was and whether it was fitted), then says how far a
+    one-camera fit is to be trusted."""
     one = synth_dataset(tmp_path_factory, "hand1", "--views", "1", "--depth", "--hand", "random", "--seed", "3", frames=3)
     assert track_app.main([str(one), "--calibrate", "2", "--calibrate-every", "1", "--calibrate-rounds", "1",
-                           "--headless", "--out", str(tmp_path / "one.jsonl")] + TRACK) == 0
+                           "--calibrate-thumb-seen", "0.07", "--headless", "--out", str(tmp_path / "one.jsonl")] + TRACK) == 0
     captured = capsys.readouterr()
     assert "calibrated the hand on 2 multiframes" in captured.out
     assert re.search(r"the thumb is \d+\.\d % of the hand the camera shows", captured.out), captured.out
