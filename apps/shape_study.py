@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from apps.synth import RENDERERS
+from apps.track import CALIBRATION_PARTS
 
 
 TRACKS = ("default", "calibrated", "true", "refined", "calibrated_refined")
@@ -85,10 +86,8 @@ def main(argv=None) -> int:
     p.add_argument("--thumb-sweep", type=float, default=None, metavar="MM",
                    help="calibration: try the thumb's base on a 3 x 3 x 3 grid within +-MM first "
                         "(CalibrationSettings.thumb_sweep_mm; default: the library's)")
-    p.add_argument("--calibrate-groups", nargs="+", default=None, metavar="PART",
-                   choices=["palm", "thumb", "index", "middle", "ring", "little"],
-                   help="calibration: the parts fitted (CalibrationSettings.groups; default: the library's, by rig and "
-                        "by how much of the thumb one camera sees)")
+    p.add_argument("--calibrate-groups", nargs="+", default=None, metavar="PART", choices=CALIBRATION_PARTS,
+                   help="calibration: the parts fitted (CalibrationSettings.groups; default: every part)")
     p.add_argument("--depth", action="store_true", help="every camera RGB-D (the synthetic sensor model, "
                    "taichand.synth.DepthSensor): calibration and tracking use the depth views' objective")
     p.add_argument("--tracks", nargs="+", choices=TRACKS, default=list(TRACKS[:3]),

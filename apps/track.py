@@ -37,6 +37,11 @@ import numpy as np
 EXIT_BAD_INPUT = 2
 
 
+#: The parts --calibrate-groups accepts: taichand.calibrate.PARTS, spelled out so that --help
+#: needs no Taichi (tests/test_calibrate.py checks that they agree).
+CALIBRATION_PARTS = ("palm", "thumb", "index", "middle", "ring", "little")
+
+
 def build_parser() -> argparse.ArgumentParser:
     import rerun as rr
 
@@ -95,8 +100,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--calibrate-scale-sweep", type=float, default=0.0, metavar="F",
                    help="with --calibrate: first try the hand's global scale at 9 factors within 1 +- F (at most 0.4), "
                         "each with the poses re-fitted, and keep the best (default 0 = off)")
-    p.add_argument("--calibrate-groups", nargs="+", default=None, metavar="PART",
-                   choices=["palm", "thumb", "index", "middle", "ring", "little"],
+    p.add_argument("--calibrate-groups", nargs="+", default=None, metavar="PART", choices=CALIBRATION_PARTS,
                    help="with --calibrate / --refine: the parts whose dimensions are fitted, out of palm thumb index "
                         "middle ring little (default: all six; see --calibrate-thumb-seen)")
     p.add_argument("--calibrate-thumb-seen", type=float, default=0.0, metavar="SHARE",
@@ -265,6 +269,11 @@ def _main(args) -> int:
         return 130
 
 
+def groups_setting(args) -> dict:
+    """--calibrate-groups as CalibrationSettings keywords (none: the library's default)."""
+    return {} if args.calibrate_groups is None else {"groups": tuple(args.calibrate_groups)}
+
+
 def calibration_settings(args):
     """--calibrate-*'s CalibrationSettings, or the one-line error naming the bad option."""
     from taichand.calibrate import CalibrationSettings
@@ -272,8 +281,7 @@ def calibration_settings(args):
     try:
         return CalibrationSettings(rounds=args.calibrate_rounds, every=args.calibrate_every, seed=args.seed,
                                    scale_sweep=args.calibrate_scale_sweep,
-                                   thumb_seen_share=args.calibrate_thumb_seen,
-                                   **({} if args.calibrate_groups is None else {"groups": tuple(args.calibrate_groups)}),
+                                   thumb_seen_share=args.calibrate_thumb_seen, **groups_setting(args),
                                    **({} if args.calibrate_thumb_sweep is None else {"thumb_sweep_mm": args.calibrate_thumb_sweep}))
     except ValueError as e:  # e.g. a sweep beyond the search box
         fail(f"--calibrate-thumb-sweep / --calibrate-scale-sweep / --calibrate-groups / --calibrate-thumb-seen: {e}")
@@ -429,9 +437,7 @@ def run(args) -> int:
 
         try:
             refine = RefineSettings(every=args.refine_every, frames=args.refine_frames, interval=args.refine_interval,
-                                    calibration=CalibrationSettings(
-                                        rounds=1, seed=args.seed,
-                                        **({} if args.calibrate_groups is None else {"groups": tuple(args.calibrate_groups)})))
+                                    calibration=CalibrationSettings(rounds=1, seed=args.seed, **groups_setting(args)))
         except ValueError as e:
             fail(f"--refine: {e}")
         refiner = OnlineRefiner(tracker, refine)

@@ -399,7 +399,6 @@ class Calibrator:
         self.search = ShapeSearch(self.tracker.model, len(rig), tracker_settings.tile, settings.particles,
                                   tracker_settings, gens, settings.candidates, settings.pso)
         self._bounds = settings.bounds(shape)
-        #: The parts fitted (settings.groups, or the rig's default), in :data:`PARTS`' order.
         #: The parts fitted (settings.groups, or the rig's default), in :data:`PARTS`' order; with
         #: one camera and groups None, decided after the first pass by what it saw of the thumb
         #: (a thumb sweep asked for fits the thumb anyway).

@@ -90,6 +90,7 @@ def test_parts_fitted_and_what_one_camera_sees_of_the_thumb(cpu):
     from taichand.calibrate import PARTS, default_groups
     from taichand.shape import group_indices
 
+    assert track_app.CALIBRATION_PARTS == PARTS  # what --calibrate-groups accepts
     no_thumb = tuple(g for g in PARTS if g != "thumb")
     assert default_groups(1) == default_groups(2, 0.0, 0.07) == default_groups(1, 0.1, 0.07) == PARTS
     assert default_groups(1, None, 0.07) == default_groups(1, 0.01, 0.07) == no_thumb
