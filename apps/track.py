@@ -27,6 +27,7 @@ import contextlib
 import math
 import sys
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -258,6 +259,8 @@ def _main(args) -> int:
             fail(f"--{name.replace('_', '-')} must be >= 1")
     if args.frames is not None and args.frames < 1:
         fail("--frames must be >= 1")
+    if args.seed < 0:
+        fail(f"--seed must be >= 0, got {args.seed}")
     try:
         return run(args)
     except SystemExit:
@@ -343,7 +346,7 @@ def run(args) -> int:
     from taichand.io import PoseWriter
     from taichand.metrics import frame_point_errors, points_label
     from taichand.synth import SyntheticFrame
-    from taichand.tracker import Tracker, TrackerSettings
+    from taichand.tracker import LOST, Tracker, TrackerSettings
     from taichand.viz import FrameRecorder, RerunLogger, blueprint, prefer_file_batching
 
     try:
@@ -443,6 +446,8 @@ def run(args) -> int:
         refiner = OnlineRefiner(tracker, refine)
     fps_src = args.fps or src_fps or 30.0
     dropped, point_errors, point_names, done, first, no_skin = 0, [], None, 0, None, 0
+    statuses = Counter()
+    empty_depth = Counter()  # per camera, multiframes whose depth map had no measurement
     by_depth = tracker.by_depth
     offsets_unchecked = args.depth_offset is None  # look once, on the first frame with skin and depth
     scale_unchecked = args.depth_scale is None  # the same for the depth's unit
@@ -470,6 +475,12 @@ def run(args) -> int:
                 est = tracker.step(item.observations)
                 images = [o.skin * 255 for o in item.observations]
             else:
+                for c, z in zip(rig, item.depths or ()):
+                    if z is not None and not np.any(z):
+                        if not empty_depth[c.name]:
+                            tqdm.write(f"note: camera {c.name!r}: frame {n}'s depth map has no measurement (all 0); "
+                                       "such frames are tracked as colour views", file=sys.stderr)
+                        empty_depth[c.name] += 1
                 est = tracker.track(item.images, item.masks, item.edges, item.depths)
                 images = item.images if item.images is not None else item.masks
             if refiner is not None and refiner.update(tracker.last_observations, est) is not None:
@@ -502,6 +513,7 @@ def run(args) -> int:
             if point_err is not None:
                 point_errors.append(point_err)
             writer.write(est)
+            statuses[est.status] += 1
             depths = [o.depth for o in item.observations] if isinstance(item, SyntheticFrame) else item.depths
             recorder.log_frame(est, images, depths, truth_kp, err, 1.0 / dt if dt > 0 else None)
             done += 1
@@ -522,6 +534,10 @@ def run(args) -> int:
     if point_errors:
         per_point = ", ".join(f"{name} {e:.1f}" for name, e in zip(point_names, np.mean(point_errors, axis=0)))
         msg += f"; mean error {np.mean(point_errors):.2f} mm ({points_label(point_names)}: {per_point})"
+    if statuses[LOST]:
+        msg += f"; lost on {statuses[LOST]} of {done}" + (" (their error is the last pose's)" if point_errors else "")
+    if empty_depth:
+        msg += "; depth maps without a measurement: " + ", ".join(f"{k} {v}" for k, v in empty_depth.items())
     if args.realtime:
         msg += f"; dropped {dropped} frames"
     if refiner is not None:
@@ -529,6 +545,9 @@ def run(args) -> int:
         msg += (f"; shape refined {refiner.changes} of {refiner.steps} times ({refiner.seconds:.1f} s of it): "
                 f"{hand_out}")
     print(msg)
+    if done and statuses[LOST] == done:
+        print("warning: the hand was never found: every multiframe is lost (is the hand in view, do the cameras' "
+              "calibration and the images agree, and does the skin / depth segmentation see it?)", file=sys.stderr)
     print(f"poses: {out}" + (f"; recording: {args.save}" if args.save else ""))
     return 0
 

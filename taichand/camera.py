@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import reprlib
 from dataclasses import dataclass, field
 from typing import Iterable, Sequence
 
@@ -16,11 +17,26 @@ import numpy as np
 from .pose import check_finite
 
 
-def _as_array(value, shape, what: str) -> np.ndarray:
+#: How far R R^T may be from I for R to be taken as a rotation (and re-orthonormalized): an R
+#: printed with 4 decimals is off by up to about 3e-4; 1.01 R is off by 0.02.
+ROTATION_TOLERANCE = 1e-3
+
+
+def _numbers(value) -> np.ndarray | None:
+    """``value`` as a float array if it is a number or a rectangular nest of lists of numbers, else None."""
     try:
-        a = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise ValueError(f"{what} must be numeric with shape {shape}, got {value!r}") from None
+        a = np.asarray(value)
+    except ValueError:  # ragged lists
+        return None
+    # Not np.asarray(value, float): that reads "1.5" and True as numbers and raises numpy's own
+    # messages (no field named) for dicts and None.
+    return a.astype(np.float64) if a.dtype.kind in "iuf" else None
+
+
+def _as_array(value, shape, what: str) -> np.ndarray:
+    a = _numbers(value)
+    if a is None:
+        raise ValueError(f"{what} must be numeric with shape {shape}, got {reprlib.repr(value)}")
     if a.shape != shape:
         raise ValueError(f"{what} must have shape {shape}, got {a.shape}")
     return check_finite(a, what)
@@ -50,17 +66,26 @@ class Camera:
             raise ValueError(f"camera name must be a non-empty string, got {self.name!r}")
         for what in ("width", "height"):
             v = getattr(self, what)
-            if isinstance(v, bool) or not float(v).is_integer() or int(v) <= 0:
-                raise ValueError(f"camera {self.name!r}: {what} must be a positive integer, got {v!r}")
+            if (isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating))
+                    or not float(v).is_integer() or int(v) <= 0):
+                raise ValueError(f"camera {self.name!r}: {what} must be a positive integer, got {reprlib.repr(v)}")
             setattr(self, what, int(v))
         self.K = _as_array(self.K, (3, 3), f"camera {self.name!r}: K")
         if self.K[0, 0] <= 0 or self.K[1, 1] <= 0 or np.any(self.K[2] != [0, 0, 1]) or self.K[1, 0] != 0 or self.K[0, 1] != 0:
             raise ValueError(f"camera {self.name!r}: K must be [[fx,0,cx],[0,fy,cy],[0,0,1]] with fx, fy > 0")
         self.R = _as_array(self.R, (3, 3), f"camera {self.name!r}: R")
-        if not np.allclose(self.R @ self.R.T, np.eye(3), atol=1e-6) or np.linalg.det(self.R) < 0:
+        off = np.abs(self.R @ self.R.T - np.eye(3)).max()
+        if off > ROTATION_TOLERANCE or np.linalg.det(self.R) < 0:
             raise ValueError(f"camera {self.name!r}: R is not a rotation matrix (R R^T != I or det(R) < 0)")
+        if off > 1e-9:  # the nearest rotation; one already exact to rounding is kept bit for bit (save/load is lossless)
+            U, _, Vt = np.linalg.svd(self.R)
+            self.R = U @ Vt  # det +1: det(R) > 0 and R is near orthonormal
         self.t = _as_array(self.t, (3,), f"camera {self.name!r}: t")
-        d = np.asarray(self.dist, dtype=np.float64).ravel()
+        d = _numbers(self.dist)
+        if d is None:
+            raise ValueError(f"camera {self.name!r}: dist must be 4 or 5 numbers (k1,k2,p1,p2[,k3]), "
+                             f"got {reprlib.repr(self.dist)}")
+        d = d.ravel()
         if d.size not in (4, 5):
             raise ValueError(f"camera {self.name!r}: dist must have 4 or 5 coefficients (k1,k2,p1,p2[,k3]), got {d.size}")
         self.dist = check_finite(np.pad(d, (0, 5 - d.size)), f"camera {self.name!r}: dist")
@@ -230,7 +255,16 @@ class CameraRig:
             raise ValueError(f"{where}: units must be 'mm', got {d.get('units')!r}")
         if not isinstance(d["cameras"], list) or not d["cameras"]:
             raise ValueError(f"{where}: 'cameras' must be a non-empty list")
-        return cls([Camera.from_dict(c, f"{where}: cameras[{i}]") for i, c in enumerate(d["cameras"])])
+        rig = cls([Camera.from_dict(c, f"{where}: cameras[{i}]") for i, c in enumerate(d["cameras"])])
+        if "units" not in d and len(rig) > 1:
+            # Units are not guessed, but real cameras are never all within a centimetre of each
+            # other: that is a rig whose t is in metres, which would be read as millimetres.
+            c = np.array([cam.centre for cam in rig])
+            spread = np.linalg.norm(c[:, None] - c[None], axis=-1).max()
+            if spread < 10.0:
+                raise ValueError(f"{where}: the cameras' centres are all within {spread:.3g} mm of each other, which "
+                                 f"looks like t in metres: give t in millimetres and add \"units\": \"mm\"")
+        return rig
 
     def save(self, path: str | os.PathLike) -> None:
         """Write ``calibration.json`` (floats written with full precision: loading is lossless)."""

@@ -111,6 +111,10 @@ class Undistorter:
         return cv2.remap(image, *self.maps, cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR)
 
 
+#: A float depth map whose largest measurement is under this is taken for metres and refused.
+FLOAT_DEPTH_MIN_MM = 20.0
+
+
 def check_depth(depth: np.ndarray, camera: Camera | None, what: str = "depth map") -> np.ndarray:
     """A depth map (H, W), uint16 or float mm of z along the optical axis, 0 = no measurement ->
     float32 mm; raises ValueError naming ``what`` for a wrong shape, type or value."""
@@ -126,6 +130,12 @@ def check_depth(depth: np.ndarray, camera: Camera | None, what: str = "depth map
     a = a.astype(np.float32)
     if not np.isfinite(a).all() or (a < 0).any():
         raise ValueError(f"{what} must be finite and >= 0 mm (0 = no measurement)")
+    top = float(a.max(initial=0.0))
+    if 0.0 < top < FLOAT_DEPTH_MIN_MM:
+        # No camera measures a whole scene within 2 cm: these are metres (or another unit).
+        raise ValueError(f"{what} is float with every measurement under {FLOAT_DEPTH_MIN_MM:g} (the largest "
+                         f"{top:.3g}): depth must be millimetres; for metres multiply by 1000 "
+                         f"(taichand.cues.scale_depths, apps.track --depth-scale)")
     return a
 
 
@@ -138,7 +148,8 @@ def observe(camera: Camera, rgb: np.ndarray | None = None, mask: np.ndarray | No
     ``distance=False`` leaves ``dist`` None (computed per tile by :func:`make_tiles`). ``depth``:
     the view's depth map registered to ``rgb`` (:func:`check_depth`), resampled nearest when
     undistorted (no value mixes a measurement with a hole). ``edges_needed=False``: no Canny
-    when no edge map is given, ``edges`` all 0 (for a depth view whose D reads no edges)."""
+    when no edge map is given, ``edges`` all 0 (for a depth view whose D reads no edges). A depth
+    map with no measured pixel gives ``depth`` None (a colour view for this frame, edges found)."""
     if rgb is None and (mask is None or (edges is None and edges_needed)):
         raise ValueError(f"camera {camera.name!r}: need an RGB image unless both a mask and an edge map are given")
     if rgb is not None:
@@ -154,6 +165,13 @@ def observe(camera: Camera, rgb: np.ndarray | None = None, mask: np.ndarray | No
         s = s if und is None else und(s, nearest=True)
     else:
         s = skin_map(rgb, skin)
+    z = None if depth is None else check_depth(depth, camera, f"camera {camera.name!r}: depth map")
+    if z is not None and not (z > 0).any():
+        # A depth map without one measurement (a sensor that dropped out, a unit that rounded to
+        # 0) says nothing: the view is a colour view this frame, not one whose hand is nowhere.
+        z, edges_needed = None, rgb is not None or edges_needed
+    if und is not None and z is not None:
+        z = und(z, nearest=True)
     if edges is not None:
         e = (_check_image(edges, camera, f"camera {camera.name!r}: edge map", 1) > 0).astype(np.uint8)
         e = e if und is None else und(e, nearest=True)
@@ -161,9 +179,6 @@ def observe(camera: Camera, rgb: np.ndarray | None = None, mask: np.ndarray | No
         e = edge_map(rgb, edge) if edges_needed else np.zeros(s.shape, np.uint8)
         if und is not None:
             e = e & und.valid
-    z = None if depth is None else check_depth(depth, camera, f"camera {camera.name!r}: depth map")
-    if und is not None and z is not None:
-        z = und(z, nearest=True)
     return Observation(s, e, distance_transform(e) if distance else None, z)
 
 

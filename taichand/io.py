@@ -20,7 +20,9 @@ from __future__ import annotations
 
 import json
 import os
-from collections import deque
+import re
+import reprlib
+from collections import Counter, deque
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Iterator, NamedTuple, Sequence
@@ -29,7 +31,7 @@ import cv2
 import numpy as np
 
 from . import pose as P
-from .camera import CameraRig
+from .camera import CameraRig, _numbers
 
 
 class DatasetError(ValueError):
@@ -48,10 +50,54 @@ class Multiframe(NamedTuple):
     depths: list | None = None
 
 
-def _frames_in(folder: Path) -> list[Path]:
+#: The files a camera folder's frames may be (what cv2.imread reads).
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+
+#: What each camera folder must hold, for messages about one that holds something else.
+_NEEDS = {"rgb": "colour frames must be images (.png, .jpg, ...), or a video <camera>/rgb.mp4",
+          "mask": "masks must be images 0/255 (.png, ...)", "edges": "edge maps must be images 0/255 (.png, ...)",
+          "depth": "depth must be single-channel 16-bit PNGs of millimetres"}
+
+
+def _natural_key(path: Path) -> list:
+    """Sort key reading runs of digits as numbers: 2.png before 10.png, frame_9 before frame_10."""
+    # re.split keeps text at even places and digits at odd ones, so two keys never compare str to int.
+    return [int(part) if i % 2 else part for i, part in enumerate(re.split(r"([0-9]+)", path.name))]
+
+
+def _describe(files: list[Path]) -> str:
+    """What a folder holds, by extension: "6 .npy files", "1 .txt file, 2 without an extension"."""
+    counts = Counter(p.suffix.lower() for p in files)
+    return ", ".join(f"{n} {s + ' ' if s else ''}file{'s' if n > 1 else ''}{'' if s else ' without an extension'}"
+                     for s, n in counts.most_common())
+
+
+def _frames_in(folder: Path, camera: str, what: str, need_images: bool = True) -> list[Path]:
+    """The frame images in ``folder`` (``what`` of ``camera``) in frame order; [] when there is no
+    such folder. DatasetError for a folder holding files but no images (if ``need_images``), and,
+    where the frames are named by number, for an image that is not (it would be read as a frame)."""
     if not folder.is_dir():
         return []
-    return sorted(p for p in folder.iterdir() if p.suffix.lower() in (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff"))
+    # Hidden files (.DS_Store, editor droppings) are never frames.
+    files = [p for p in folder.iterdir() if p.is_file() and not p.name.startswith(".")]
+    frames = [p for p in files if p.suffix.lower() in IMAGE_SUFFIXES]
+    if files and not frames and need_images:
+        raise DatasetError(f"camera {camera!r}: {folder} holds {_describe(files)} but no "
+                           f"{'PNG' if what == 'depth' else 'image'}s: {_NEEDS[what]}")
+    numbered = [p for p in frames if re.fullmatch(r"[0-9]+", p.stem)]
+    if numbered and len(numbered) != len(frames):
+        stray = sorted(p.name for p in set(frames) - set(numbered))
+        raise DatasetError(f"camera {camera!r}: {folder} holds frames named by number ({min(numbered, key=_natural_key).name} "
+                           f"...) and {', '.join(stray[:3])}{' ...' if len(stray) > 3 else ''}, which would be read as "
+                           f"{'a frame' if len(stray) == 1 else 'frames'}: move {'it' if len(stray) == 1 else 'them'} out")
+    # Frame order is numeric (text order puts 10.png before 2.png); zero-padded names sort as before.
+    frames.sort(key=lambda p: (_natural_key(p), p.name))
+    seen = {}
+    for p in numbered:
+        n = int(p.stem)
+        if seen.setdefault(n, p) is not p:
+            raise DatasetError(f"camera {camera!r}: {seen[n].name} and {p.name} in {folder} are both frame {n}")
+    return frames
 
 
 def read_depth(path: Path) -> np.ndarray:
@@ -121,6 +167,10 @@ def read_ahead(items: Iterator, depth: int = 1) -> Iterator:
                 f.cancel()
 
 
+def _json_type(value) -> str:
+    return {dict: "object", list: "list", str: "string", bool: "boolean", type(None): "null"}.get(type(value), "number")
+
+
 class Dataset:
     """A dataset folder (see module docstring), read one multiframe at a time."""
 
@@ -141,10 +191,16 @@ class Dataset:
             d = self.root / cam.name
             if not d.is_dir():
                 raise DatasetError(f"camera {cam.name!r}: folder {d} is missing")
-            self.rgb[cam.name] = _frames_in(d / "rgb")
-            self.mask[cam.name] = _frames_in(d / "mask")
-            self.edges[cam.name] = _frames_in(d / "edges")
-            self.depth[cam.name] = _frames_in(d / "depth")
+            # Beside rgb.mp4, an rgb/ without images is not read: no need for images there.
+            self.rgb[cam.name] = _frames_in(d / "rgb", cam.name, "rgb", need_images=not (d / "rgb.mp4").is_file())
+            self.mask[cam.name] = _frames_in(d / "mask", cam.name, "mask")
+            self.edges[cam.name] = _frames_in(d / "edges", cam.name, "edges")
+            self.depth[cam.name] = _frames_in(d / "depth", cam.name, "depth")
+            # An empty rgb/, mask/ or edges/ is what DatasetWriter leaves for what it did not write;
+            # an empty depth/ is not (it makes one only for a depth camera): someone meant depth there.
+            if (d / "depth").is_dir() and not self.depth[cam.name]:
+                raise DatasetError(f"camera {cam.name!r}: {d / 'depth'} is empty: {_NEEDS['depth']} "
+                                   f"(remove the folder for a camera without depth)")
             if any(p.suffix.lower() != ".png" for p in self.depth[cam.name]):
                 raise DatasetError(f"camera {cam.name!r}: depth frames must be 16-bit PNGs ({d / 'depth'})")
             if not self.rgb[cam.name] and (d / "rgb.mp4").is_file():
@@ -187,9 +243,16 @@ class Dataset:
         d = self._read_json("init_pose.json")
         if d is None:
             return None
-        pose = np.asarray(d.get("pose", []) if isinstance(d, dict) else [], dtype=np.float64).ravel()
+        path = self.root / "init_pose.json"
+        if not isinstance(d, dict) or "pose" not in d:
+            got = "no 'pose'" if isinstance(d, dict) else f"a JSON {_json_type(d)}"
+            raise DatasetError(f"{path}: expected {{\"pose\": [{P.NUM_PARAMS} numbers]}}, got {got}")
+        pose = _numbers(d["pose"])
+        if pose is None:
+            raise DatasetError(f"{path}: 'pose' must be a list of {P.NUM_PARAMS} numbers, got {reprlib.repr(d['pose'])}")
+        pose = pose.ravel()
         if pose.shape != (P.NUM_PARAMS,):
-            raise DatasetError(f"{self.root / 'init_pose.json'}: 'pose' must have {P.NUM_PARAMS} numbers, got {pose.size}")
+            raise DatasetError(f"{path}: 'pose' must have {P.NUM_PARAMS} numbers, got {pose.size}")
         try:
             return P.check_poses(pose, "init_pose.json pose")
         except ValueError as e:
@@ -200,14 +263,15 @@ class Dataset:
         if d is None:
             return None
         path = self.root / "groundtruth.json"
+        if not isinstance(d, dict):
+            raise DatasetError(f"{path}: expected an object with 'poses' and / or 'keypoints', got a JSON {_json_type(d)}")
         out = {}
         for key, shape in (("poses", (self.num_frames, P.NUM_PARAMS)), ("keypoints", (self.num_frames, 21, 3)),
                            ("reference_points", (self.num_frames, 6, 3))):
             if key in d:
-                try:
-                    a = np.asarray(d[key], np.float64)
-                except (ValueError, TypeError):
-                    raise DatasetError(f"{path}: '{key}' is not an array of numbers") from None
+                a = _numbers(d[key])
+                if a is None:
+                    raise DatasetError(f"{path}: '{key}' is not an array of numbers")
                 if a.shape != shape or not np.isfinite(a).all():
                     raise DatasetError(f"{path}: '{key}' must be finite, {' x '.join(map(str, shape))}, got {a.shape}")
                 out[key] = a

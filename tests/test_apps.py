@@ -285,8 +285,10 @@ def test_colour_frames_without_skin_get_the_masks_hint(tmp_path_factory, tmp_pat
     poses = tmp_path / "p.jsonl"
     assert track_app.main([str(d), "--save", str(tmp_path / "r.rrd"), "--out", str(poses)] + TRACK) == 0
     assert {json.loads(l)["status"] for l in poses.read_text().splitlines()} == {"lost"}
-    err = capsys.readouterr().err
+    out, err = capsys.readouterr()
     assert err.count("outside the skin box") == 1 and "mask/ folders" in err and "--segment depth" not in err, err
+    # the summary counts the lost frames (their error is the held start pose's) and says the hand was never found
+    assert "lost on 3 of 3 (their error is the last pose's)" in out and "the hand was never found" in err, (out, err)
 
 
 def test_a_misregistered_depth_camera_is_reported_and_corrected(tmp_path_factory, tmp_path, capsys):
@@ -320,6 +322,22 @@ def test_a_misregistered_depth_camera_is_reported_and_corrected(tmp_path_factory
     assert poses == [json.loads(l)["pose"] for l in (tmp_path / "b.jsonl").read_text().splitlines()]
     summary = json.loads((tmp_path / "batch" / shifted.name / "summary.json").read_text())
     assert summary["settings"]["depth_offset"] == [3, 0] and "depth_erode" not in summary["settings"]
+
+
+def test_a_depth_frame_without_measurements_is_said_and_tracked_in_colour(tmp_path_factory, tmp_path, capsys):
+    """A depth PNG that is all 0 (the sensor dropped out): apps.track says so once, names the
+    camera, tracks that frame with the view as a colour view (not lost) and counts such frames
+    in its summary."""
+    d = synth_dataset(tmp_path_factory, "zerodepth", "--depth", "--depth-views", "1", "--rgb-only", frames=3)
+    (f,) = list(d.glob("*/depth/000001.png"))
+    cv2.imwrite(str(f), np.zeros((72, 96), np.uint16))
+    poses = tmp_path / "p.jsonl"
+    assert track_app.main([str(d), "--save", str(tmp_path / "r.rrd"), "--out", str(poses)] + TRACK) == 0
+    out, err = capsys.readouterr()
+    cam = f.parent.parent.name
+    assert err.count("has no measurement (all 0)") == 1 and f"camera {cam!r}: frame 1's" in err, err
+    assert f"depth maps without a measurement: {cam} 1" in out and "lost on" not in out, out
+    assert [json.loads(l)["status"] for l in poses.read_text().splitlines()][1] == "tracking"
 
 
 def test_depth_in_another_unit_is_reported_and_converted(tmp_path_factory, tmp_path, capsys):

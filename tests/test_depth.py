@@ -665,6 +665,26 @@ def test_depth_views_skip_canny_unless_their_D_reads_edges(cpu, model, rgbd_clip
     np.testing.assert_array_equal(tr.observe(images=[rgb], depths=[depth])[0].edges, canny)
 
 
+def test_a_depth_map_without_measurements_is_a_colour_view(cpu, model, rgbd_clip):
+    """A depth map that is all 0 (a sensor that dropped out) makes that frame's view a colour
+    view, with Canny's edges, instead of a depth view whose hand is nowhere; tracked so, the hand
+    stays found. A float map in metres is refused, naming the unit."""
+    from taichand.cues import check_depth
+
+    seq, _ = rgbd_clip
+    rgb, depth = seq.scene.rgb(seq.poses[3])[0], seq.frame(3).observations[0].depth
+    tr = Tracker(model, seq.rig, TrackerSettings(particles=8, generations=2), init_pose=seq.poses[3])
+    o = tr.observe(images=[rgb], depths=[np.zeros(depth.shape, np.uint16)])[0]
+    assert o.depth is None
+    np.testing.assert_array_equal(o.edges, edge_map(rgb))
+    assert tr.observe(images=[rgb], depths=[depth])[0].depth is not None
+    est = tr.track(images=[rgb], depths=[np.zeros(depth.shape, np.uint16)])
+    assert est.status == "tracking" and est.score is not None
+    with pytest.raises(ValueError, match="millimetres; for metres multiply by 1000"):
+        check_depth(depth / 1000.0, seq.rig[0])
+    assert check_depth(depth.astype(np.float32), seq.rig[0]).max() == pytest.approx(float(depth.max()))
+
+
 def test_forearm_cast_is_exact():
     """The synthetic forearm against its geometry: a camera 300 mm off the arm's side, looking
     along the thickness axis at a point 100 mm down the arm, sees its surface at 300 - t/2 along

@@ -1,5 +1,8 @@
 """Inputs: video files through the frame sources, undistortion of distorted cameras, and RGB frames
 (skin detection + Canny, no masks) through the tracker."""
+import json
+import re
+
 import cv2
 import numpy as np
 import pytest
@@ -151,6 +154,144 @@ def test_dataset_video_bad_input(tmp_path):
     ds = Dataset(tmp_path)
     with pytest.raises(DatasetError, match="camera 'cam1' frame 0: image is 96x64 but calibration says 64x48"):
         ds.frame(0)
+
+
+# ----------------------------------------------------------------------------- malformed datasets
+def dataset_error(root) -> str:
+    """The one-line DatasetError that reading ``root`` raises."""
+    with pytest.raises(DatasetError) as e:
+        Dataset(root)
+    msg = str(e.value)
+    assert "\n" not in msg, msg
+    return msg
+
+
+@pytest.mark.parametrize("folder, files, match", [
+    ("depth", [f"{n:06d}.npy" for n in range(6)],
+     r"cam1/depth holds 6 \.npy files but no PNGs: depth must be single-channel 16-bit PNGs of millimetres"),
+    ("depth", [], r"camera 'cam1': .*cam1/depth is empty: depth must be .*16-bit PNGs"),
+    ("depth", [".DS_Store"], r"cam1/depth is empty"),
+    ("mask", ["000000.gif", "000001.gif", "notes.txt"], r"cam1/mask holds 2 \.gif files, 1 \.txt file but no images"),
+    ("edges", ["000000", "000001"], r"cam1/edges holds 2 files without an extension but no images"),
+])
+def test_dataset_folder_without_usable_frames_is_an_error(tmp_path, folder, files, match):
+    """A depth/ (or mask/, edges/) that holds no frame the reader takes is not silently skipped."""
+    write_png_dataset(tmp_path, small_rig(2))
+    (tmp_path / "cam1" / folder).mkdir()
+    for name in files:
+        (tmp_path / "cam1" / folder / name).write_bytes(b"\0" * 16)
+    assert re.search(match, dataset_error(tmp_path))
+
+
+def test_dataset_accepts_empty_mask_folders_and_ignores_hidden_files(tmp_path):
+    rig = small_rig(2)
+    write_png_dataset(tmp_path, rig)
+    for cam in rig:  # what DatasetWriter leaves for frames without masks or edges
+        (tmp_path / cam.name / "mask").mkdir()
+        (tmp_path / cam.name / "edges").mkdir()
+    (tmp_path / "cam0" / "rgb" / ".DS_Store").write_bytes(b"\0")
+    ds = Dataset(tmp_path)
+    assert len(ds) == FRAMES and ds.frame(0).masks is None and ds.depth_cameras == []
+
+
+def test_dataset_frames_are_in_numeric_order(tmp_path):
+    rig = small_rig(1)
+    rig.save(tmp_path / "calibration.json")
+    (tmp_path / "cam0" / "rgb").mkdir(parents=True)
+    for n in range(12):  # unpadded: as text, 10.png and 11.png would come before 2.png
+        cv2.imwrite(str(tmp_path / "cam0" / "rgb" / f"{n}.png"), cv2.cvtColor(frame_rgb(0, n), cv2.COLOR_RGB2BGR))
+    ds = Dataset(tmp_path)
+    assert [p.name for p in ds.rgb["cam0"]] == [f"{n}.png" for n in range(12)]
+    assert np.array_equal(ds.frame(2).images[0], frame_rgb(0, 2))
+    # Names with text around the number: the same order.
+    for n in range(12):
+        (tmp_path / "cam0" / "rgb" / f"{n}.png").rename(tmp_path / "cam0" / "rgb" / f"frame_{n}.png")
+    assert [p.name for p in Dataset(tmp_path).rgb["cam0"]] == [f"frame_{n}.png" for n in range(12)]
+
+
+@pytest.mark.parametrize("extra, match", [
+    (["thumbnail.png"], r"cam0/rgb holds frames named by number \(000000.png \.\.\.\) and thumbnail.png, "
+                        r"which would be read as a frame: move it out"),
+    (["a.jpg", "b.png"], r"and a.jpg, b.png, which would be read as frames: move them out"),
+    (["1.png"], r"camera 'cam0': 000001.png and 1.png in .*cam0/rgb are both frame 1"),
+    (["000002.jpg"], r"000002.(png|jpg) and 000002.(png|jpg) in .* are both frame 2"),
+])
+def test_dataset_stray_file_among_numbered_frames_is_an_error(tmp_path, extra, match):
+    write_png_dataset(tmp_path, small_rig(1))
+    for name in extra:
+        cv2.imwrite(str(tmp_path / "cam0" / "rgb" / name), np.zeros((H, W, 3), np.uint8))
+    assert re.search(match, dataset_error(tmp_path))
+
+
+@pytest.mark.parametrize("field, value, match", [
+    ("width", None, r"camera 'cam0': width must be a positive integer, got None"),
+    ("width", [64], r"camera 'cam0': width must be a positive integer, got \[64\]"),
+    ("height", "48", r"camera 'cam0': height must be a positive integer, got '48'"),
+    ("height", 47.5, r"camera 'cam0': height must be a positive integer, got 47.5"),
+    ("dist", {"k1": 0.1}, r"camera 'cam0': dist must be 4 or 5 numbers \(k1,k2,p1,p2\[,k3\]\), got \{'k1': 0.1\}"),
+    ("dist", ["a", "b", "c", "d"], r"camera 'cam0': dist must be 4 or 5 numbers"),
+    ("dist", [[0, 0], [0]], r"camera 'cam0': dist must be 4 or 5 numbers"),
+    ("dist", None, r"camera 'cam0': dist must be 4 or 5 numbers"),
+    ("K", [[60, 0, "a"], [0, 60, 23.5], [0, 0, 1]], r"camera 'cam0': K must be numeric with shape \(3, 3\)"),
+    ("R", [["1", 0, 0], [0, 1, 0], [0, 0, 1]], r"camera 'cam0': R must be numeric with shape \(3, 3\)"),
+    ("t", ["0", "0", "500"], r"camera 'cam0': t must be numeric with shape \(3,\)"),
+])
+def test_calibration_field_of_the_wrong_type_is_a_one_line_error(tmp_path, field, value, match):
+    write_png_dataset(tmp_path, small_rig(2))
+    d = json.loads((tmp_path / "calibration.json").read_text())
+    d["cameras"][0][field] = value
+    (tmp_path / "calibration.json").write_text(json.dumps(d))
+    assert re.search(match, dataset_error(tmp_path))
+
+
+def test_rotation_printed_with_few_decimals_is_made_orthonormal():
+    cam = Camera.look_at("c", [300, -400, 200], [0, 0, 0], W, H)
+    assert np.abs(cam.R @ cam.R.T - np.eye(3)).max() < 1e-12
+    assert np.array_equal(Camera("c", W, H, cam.K, cam.R, cam.t).R, cam.R)  # an exact one is kept bit for bit
+    rounded = np.round(cam.R, 4)
+    assert np.abs(rounded @ rounded.T - np.eye(3)).max() > 1e-6  # what atol=1e-6 rejected
+    R = Camera("c", W, H, cam.K, rounded, cam.t).R
+    assert np.abs(R @ R.T - np.eye(3)).max() < 1e-12 and np.linalg.det(R) == pytest.approx(1.0, abs=1e-12)
+    assert np.abs(R - cam.R).max() < 1e-4
+    for bad in (1.1 * cam.R, np.diag([1.0, 1.0, -1.0]) @ cam.R, 1.001 * rounded):
+        with pytest.raises(ValueError, match="camera 'c': R is not a rotation matrix"):
+            Camera("c", W, H, cam.K, bad, cam.t)
+
+
+def test_calibration_in_metres_without_units_is_an_error(tmp_path):
+    write_png_dataset(tmp_path, small_rig(3))
+    metres = CameraRig([Camera.look_at(f"cam{i}", [0.6 * np.cos(a), 0.6 * np.sin(a), 0.2], [0, 0, 0], W, H)
+                        for i, a in enumerate((0.0, 2.0, 4.0))])
+    d = metres.to_dict()
+    del d["units"]
+    (tmp_path / "calibration.json").write_text(json.dumps(d))
+    assert re.search(r"calibration.json: the cameras' centres are all within 1.0\d mm of each other, which looks like "
+                     r"t in metres: give t in millimetres and add \"units\": \"mm\"", dataset_error(tmp_path))
+    d["units"] = "mm"  # said so: taken as given
+    (tmp_path / "calibration.json").write_text(json.dumps(d))
+    assert len(Dataset(tmp_path).rig) == 3
+    millimetres = CameraRig([Camera(c.name, W, H, c.K, c.R, 1000 * c.t) for c in metres]).to_dict()
+    del millimetres["units"]  # no units, but centres a metre apart: read as mm
+    (tmp_path / "calibration.json").write_text(json.dumps(millimetres))
+    assert len(Dataset(tmp_path).rig) == 3
+
+
+@pytest.mark.parametrize("name, content, match", [
+    ("init_pose.json", {"pose": {"a": 1}}, r"init_pose.json: 'pose' must be a list of 27 numbers, got \{'a': 1\}"),
+    ("init_pose.json", {"pose": "abc"}, r"init_pose.json: 'pose' must be a list of 27 numbers, got 'abc'"),
+    ("init_pose.json", {"pose": [[0.0] * 20, [0.0] * 7]}, r"init_pose.json: 'pose' must be a list of 27 numbers"),
+    ("init_pose.json", {"pose": [0.0] * 26 + [None]}, r"init_pose.json: 'pose' must be a list of 27 numbers"),
+    ("init_pose.json", [0.0] * 27, r"init_pose.json: expected \{\"pose\": \[27 numbers\]\}, got a JSON list"),
+    ("init_pose.json", {"Pose": [0.0] * 27}, r"init_pose.json: expected \{\"pose\": \[27 numbers\]\}, got no 'pose'"),
+    ("groundtruth.json", [[0.0] * 27] * FRAMES, r"groundtruth.json: expected an object with 'poses' .*, got a JSON list"),
+    ("groundtruth.json", 3, r"groundtruth.json: expected an object .*, got a JSON number"),
+    ("groundtruth.json", {"poses": {"a": 1}}, r"groundtruth.json: 'poses' is not an array of numbers"),
+    ("groundtruth.json", {"poses": [["0"] * 27] * FRAMES}, r"groundtruth.json: 'poses' is not an array of numbers"),
+])
+def test_malformed_pose_files_are_one_line_errors(tmp_path, name, content, match):
+    write_png_dataset(tmp_path, small_rig(1))
+    (tmp_path / name).write_text(json.dumps(content))
+    assert re.search(match, dataset_error(tmp_path))
 
 
 # ----------------------------------------------------------------------------- undistortion
