@@ -88,6 +88,9 @@ def main(argv=None) -> int:
                         "(CalibrationSettings.thumb_sweep_mm; default: the library's)")
     p.add_argument("--calibrate-groups", nargs="+", default=None, metavar="PART", choices=CALIBRATION_PARTS,
                    help="calibration: the parts fitted (CalibrationSettings.groups; default: every part)")
+    p.add_argument("--calibrate-prior", type=float, default=None, metavar="W",
+                   help="calibration: the prior toward the starting hand (CalibrationSettings.shape_prior; default: "
+                        "the library's, by rig)")
     p.add_argument("--depth", action="store_true", help="every camera RGB-D (the synthetic sensor model, "
                    "taichand.synth.DepthSensor): calibration and tracking use the depth views' objective")
     p.add_argument("--tracks", nargs="+", choices=TRACKS, default=list(TRACKS[:3]),
@@ -129,7 +132,8 @@ def main(argv=None) -> int:
                                     renderer=args.renderer)
             clip = [seq.frame(n).observations for n in range(n_render)]
             truth_ref = true_model.reference_points(seq.poses[:args.frames])
-            cs = CalibrationSettings(rounds=args.rounds, every=args.calib_every, search=args.search)
+            cs = CalibrationSettings(rounds=args.rounds, every=args.calib_every, search=args.search,
+                                     shape_prior=args.calibrate_prior)
             if args.candidates is not None:
                 cs = replace(cs, candidates=args.candidates)
             if args.wide_candidates is not None:

@@ -108,6 +108,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --calibrate and one camera: fit the thumb only if it makes at least this share of the "
                         "hand the camera shows (median over the calibration frames; 0.07 was tried, docs/design.md "
                         "section 10); default 0 = always fit it")
+    p.add_argument("--calibrate-prior", type=float, default=None, metavar="W",
+                   help="with --calibrate: a prior toward the starting hand; moving one dimension by its whole search "
+                        "margin costs W per frame and view in the summed E (default: 0.05 with one camera, where the "
+                        "frames leave the shape under-determined, 0 = none with more)")
     p.add_argument("--refine", action="store_true",
                    help="keep refining the hand's shape while tracking (taichand.calibrate.OnlineRefiner: a calibration "
                         "round on the last --refine-frames kept frames, every --refine-every-th tracked one, every "
@@ -284,10 +288,12 @@ def calibration_settings(args):
     try:
         return CalibrationSettings(rounds=args.calibrate_rounds, every=args.calibrate_every, seed=args.seed,
                                    scale_sweep=args.calibrate_scale_sweep,
-                                   thumb_seen_share=args.calibrate_thumb_seen, **groups_setting(args),
+                                   thumb_seen_share=args.calibrate_thumb_seen, shape_prior=args.calibrate_prior,
+                                   **groups_setting(args),
                                    **({} if args.calibrate_thumb_sweep is None else {"thumb_sweep_mm": args.calibrate_thumb_sweep}))
     except ValueError as e:  # e.g. a sweep beyond the search box
-        fail(f"--calibrate-thumb-sweep / --calibrate-scale-sweep / --calibrate-groups / --calibrate-thumb-seen: {e}")
+        fail(f"--calibrate-thumb-sweep / --calibrate-scale-sweep / --calibrate-groups / --calibrate-thumb-seen / "
+             f"--calibrate-prior: {e}")
 
 
 def calibrate_first(args, cal_settings, rig, frames_in, n_frames, tracker, settings, model, init_pose, logger, recorder,
@@ -329,12 +335,13 @@ def calibrate_first(args, cal_settings, rig, frames_in, n_frames, tracker, setti
     return itertools.chain(clip_items, frames_in), model
 
 
-#: Said after --calibrate with one camera (README, "Hand shape", "Calibrating only what the camera sees").
+#: Said after --calibrate with one camera (README, "Hand shape", "A prior toward the starting hand").
 ONE_CAMERA_CALIBRATION_NOTE = (
-    "note: calibrated from one camera, which sees little of the thumb and of the hand's far side: on twelve "
-    "Kinect-like hands of other proportions it tracked better than the average hand on ten and worse on two, by up "
-    "to 9 mm, and on an average-sized hand it can cost a little; compare with a run without --calibrate, or "
-    "calibrate from several views")
+    "note: calibrated from one camera, which sees little of the thumb and of the hand's far side, so the fit is held "
+    "toward the average hand where the frames leave it open (--calibrate-prior): on twelve Kinect-like hands of other "
+    "proportions it tracked better than the average hand on eleven and 0.3 mm worse on one, and on an average-sized "
+    "hand better with two tracker seeds of three; the thumb stays the least sure part; compare with a run without "
+    "--calibrate, or calibrate from several views")
 
 
 def run(args) -> int:

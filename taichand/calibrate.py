@@ -81,7 +81,11 @@ class CalibrationSettings:
     the thumb is fitted only where the first pass saw it, its median share of the estimate's
     rendered pixels over the kept frames at least thumb_seen_share. 0 (the default) = off: over
     26 paired one-camera runs it measured no better than fitting every part beyond one seed's
-    spread (the measurements are at :func:`default_groups`)."""
+    spread (the measurements are at :func:`default_groups`). shape_prior: a Gaussian prior
+    toward the starting shape in the shape steps: every shape's summed E gains shape_prior x
+    (frames) x (views) x sum_d ((x_d - start_d) / half-width of the search box in d)^2, so moving
+    one dimension across half its box costs shape_prior per frame and view (E per view is about
+    1-4); None (the default): :func:`default_shape_prior` (0.05 with one camera, 0 with more)."""
 
     rounds: int = 3
     particles: int = 24
@@ -106,6 +110,7 @@ class CalibrationSettings:
     scale_steps: int = 9
     groups: tuple | None = None
     thumb_seen_share: float = 0.0
+    shape_prior: float | None = None
     pso: PSOSettings = PSOSettings()
 
     def __post_init__(self):
@@ -142,6 +147,10 @@ class CalibrationSettings:
                              f"the thumb is not in groups {self.groups}")
         if not (isinstance(self.thumb_seen_share, (int, float, np.number)) and 0 <= self.thumb_seen_share <= 1):
             raise ValueError(f"CalibrationSettings.thumb_seen_share must be in [0, 1], got {self.thumb_seen_share!r}")
+        if self.shape_prior is not None and not (isinstance(self.shape_prior, (int, float, np.number))
+                                                 and np.isfinite(self.shape_prior) and self.shape_prior >= 0):
+            raise ValueError(f"CalibrationSettings.shape_prior must be None or a finite number >= 0, "
+                             f"got {self.shape_prior!r}")
         if not 0 < self.sigma_fraction <= 1:
             raise ValueError(f"CalibrationSettings.sigma_fraction must be in (0, 1], got {self.sigma_fraction!r}")
 
@@ -162,6 +171,25 @@ def default_thumb_sweep(num_views: int) -> float:
     on 5 of the 6; with two and eight colour views it was better on average (6.15 / 2.38 mm
     against 7.66 / 4.84)."""
     return THUMB_SWEEP_MM if int(num_views) >= 2 else 0.0
+
+
+#: The shape prior's weight with one camera: the CalibrationSettings.shape_prior=None default.
+SHAPE_PRIOR_ONE_CAMERA = 0.05
+
+
+def default_shape_prior(num_views: int) -> float:
+    """The shape prior's weight when CalibrationSettings.shape_prior is None:
+    ``SHAPE_PRIOR_ONE_CAMERA`` with one camera, 0 (none) with more.
+
+    Why: from one camera the shape is under-determined (a finger base that moves forward and a
+    phalanx that shortens draw the same tip; the thumb hides behind the palm), and a search
+    that lowers the summed E finds wrong shapes; the prior keeps what the frames do not decide
+    at the starting hand's. Measured on one Kinect-like RGB-D camera, 38 paired runs (README,
+    "Hand shape", "A prior toward the starting hand"): better on 22, 0.82 mm better on average,
+    the worst run 15.40 against 23.32 mm, the bones closer to the true ones in every set; no
+    better from the automatic start. With two colour views it cost (6.24 against 5.57 mm over
+    three hands), hence none there."""
+    return SHAPE_PRIOR_ONE_CAMERA if int(num_views) == 1 else 0.0
 
 
 def default_groups(num_views: int, thumb_share: float | None = None, seen_share: float = 0.0) -> tuple:
@@ -213,6 +241,17 @@ def _candidate_poses(candidates: F32_3D, n: ti.i32, out: F32_2D):
 
 
 @ti.kernel
+def _add_shape_prior(total: F32_1D, shapes: F32_2D, centre: F32_1D, inv_scale: F32_1D, weight: ti.f32):
+    """total[s] += weight x sum_d ((shapes[s, d] - centre[d]) x inv_scale[d])^2."""
+    for s in range(total.shape[0]):
+        acc = 0.0
+        for d in range(centre.shape[0]):
+            z = (shapes[s, d] - centre[d]) * inv_scale[d]
+            acc += z * z
+        total[s] += weight * acc
+
+
+@ti.kernel
 def _accumulate_min(total: F32_1D, E: F32_1D):
     """total[s] += min over the K candidates of E[k S + s]."""
     S = total.shape[0]
@@ -261,6 +300,21 @@ class ShapeSearch:
                            max_generations=max(int(max_generations), 1))
         self.frames: list[_FrameTiles] = []
         self._poses = None
+        self._prior = None  # (centre, inv_scale) device arrays and the weight per frame
+
+    def set_prior(self, centre, half_range, weight: float) -> None:
+        """A Gaussian prior on the shape: every shape's summed E gains ``weight`` x (frames) x
+        sum_d ((x_d - centre_d) / half_range_d)^2 over the dimensions with half_range_d > 0
+        (``weight`` <= 0: none)."""
+        if weight <= 0:
+            self._prior = None
+            return
+        h = np.asarray(half_range, np.float64)
+        inv = np.where(h > 0, 1.0 / np.where(h > 0, h, 1.0), 0.0).astype(np.float32)
+        c, i = ti.ndarray(ti.f32, (NUM_SHAPE,)), ti.ndarray(ti.f32, (NUM_SHAPE,))
+        c.from_numpy(np.asarray(centre, np.float32))
+        i.from_numpy(inv)
+        self._prior = (c, i, float(weight))
 
     def set_frame(self, i: int, tiles: tuple[ViewBuffers, ObservationBuffers]) -> None:
         """Copy frame i's tile cameras and observation tiles (device to device; i = the number of
@@ -326,6 +380,13 @@ class ShapeSearch:
         for n in range(len(self.frames)):
             self._evaluate_frame(n)
             _accumulate_min(self.total, self.objective.result.E)
+        if self._prior is not None:
+            c, inv, w = self._prior
+            if not isinstance(shapes, ti.Ndarray):
+                x = shapes
+                shapes = ti.ndarray(ti.f32, (self.P, NUM_SHAPE))
+                shapes.from_numpy(np.ascontiguousarray(x, np.float32))
+            _add_shape_prior(self.total, shapes, c, inv, w * len(self.frames))
 
     def _rows(self, shape: HandShape) -> np.ndarray:
         """(P, NUM_SHAPE) every particle set to ``shape``."""
@@ -399,6 +460,10 @@ class Calibrator:
         self.search = ShapeSearch(self.tracker.model, len(rig), tracker_settings.tile, settings.particles,
                                   tracker_settings, gens, settings.candidates, settings.pso)
         self._bounds = settings.bounds(shape)
+        #: The shape prior's weight in use (settings.shape_prior, or the rig's default), per frame
+        #: and view like E per view.
+        self.shape_prior = default_shape_prior(len(rig)) if settings.shape_prior is None else float(settings.shape_prior)
+        self.search.set_prior(shape.to_vector(), 0.5 * (self._bounds[1] - self._bounds[0]), self.shape_prior * len(rig))
         #: The parts fitted (settings.groups, or the rig's default), in :data:`PARTS`' order; with
         #: one camera and groups None, decided after the first pass by what it saw of the thumb
         #: (a thumb sweep asked for fits the thumb anyway).
@@ -616,7 +681,8 @@ class RefineSettings:
     12 % longer, ring of 4: one group per refinement left the bone error at 3.61 mm after 7
     refinements (default hand 3.38), a whole round per refinement 2.77 after 4).
     calibration: the shape swarms' budget, candidates and search box (around the shape
-    tracking started with, so refinement cannot wander off)."""
+    tracking started with, so refinement cannot wander off); its shape_prior None means no
+    prior here (the one-camera default was measured for a calibration, not for refinement)."""
 
     every: int = 3
     frames: int = 10
@@ -659,8 +725,10 @@ class OnlineRefiner:
     def __init__(self, tracker: Tracker, settings: RefineSettings = RefineSettings()):
         self.tracker, self.settings = tracker, settings
         self.start = self.shape = tracker.model.shape
-        self.calibrator = Calibrator(tracker.rig, tracker.settings, settings.calibration, shape=self.start,
-                                     side=tracker.model.side)
+        cal = settings.calibration
+        if cal.shape_prior is None:  # the one-camera default was measured for --calibrate, not while tracking
+            cal = replace(cal, shape_prior=0.0)
+        self.calibrator = Calibrator(tracker.rig, tracker.settings, cal, shape=self.start, side=tracker.model.side)
         self.ring: list = []  # observations of the kept frames, oldest first
         self.poses: list = []
         self.tracked = 0  # frames seen with status "tracking"

@@ -59,7 +59,8 @@ def test_calibration_recovers_longer_fingers(cpu):
     (dict(scale_sweep=0.5), "scale_sweep"), (dict(scale_steps=1), "scale_steps"),
     (dict(groups=("wrist",)), "groups"), (dict(groups=()), "groups"), (dict(groups=["palm"]), "groups"),
     (dict(groups=("palm", "palm")), "groups"), (dict(groups=("palm",), thumb_sweep_mm=5.0), "thumb_sweep_mm"),
-    (dict(thumb_seen_share=1.5), "thumb_seen_share"),
+    (dict(thumb_seen_share=1.5), "thumb_seen_share"), (dict(shape_prior=-0.1), "shape_prior"),
+    (dict(shape_prior=float("nan")), "shape_prior"),
 ])
 def test_calibration_settings_are_checked(bad, match):
     with pytest.raises(ValueError, match=match):
@@ -77,6 +78,25 @@ def test_thumb_sweep_default_follows_the_rig(cpu):
     assert Calibrator(default_rig(1), small).thumb_sweep_mm == 0.0
     assert Calibrator(default_rig(2), small).thumb_sweep_mm == THUMB_SWEEP_MM
     assert Calibrator(default_rig(1), small, CalibrationSettings(thumb_sweep_mm=5.0)).thumb_sweep_mm == 5.0
+
+
+def test_shape_prior_default_follows_the_rig(cpu):
+    """shape_prior=None (the default): the prior is on with one camera (measured better there,
+    README "Hand shape", "A prior toward the starting hand") and off with more (measured worse
+    with two views); a number overrides, 0 removes it from the shape search."""
+    from taichand.calibrate import SHAPE_PRIOR_ONE_CAMERA, Calibrator, default_shape_prior
+    from taichand.synth import default_rig
+
+    assert default_shape_prior(1) == SHAPE_PRIOR_ONE_CAMERA > 0 and default_shape_prior(2) == default_shape_prior(8) == 0
+    small = TrackerSettings(particles=8, generations=2, tile=16)
+    one = Calibrator(default_rig(1), small)
+    assert one.shape_prior == SHAPE_PRIOR_ONE_CAMERA and one.search._prior is not None
+    assert one.search._prior[2] == pytest.approx(SHAPE_PRIOR_ONE_CAMERA)  # x 1 view
+    two = Calibrator(default_rig(2), small)
+    assert two.shape_prior == 0 and two.search._prior is None
+    forced = Calibrator(default_rig(2), small, CalibrationSettings(shape_prior=0.1))
+    assert forced.search._prior[2] == pytest.approx(0.2)  # per frame and view: x 2 views
+    assert Calibrator(default_rig(1), small, CalibrationSettings(shape_prior=0.0)).search._prior is None
 
 
 def test_parts_fitted_and_what_one_camera_sees_of_the_thumb(cpu):
@@ -337,6 +357,49 @@ def test_shape_search_scores_what_the_tracker_scores_with_an_arm(cpu, model, cut
     uncut.set_poses(pose[None])
     if cut == "hypothesis":  # the arm is in the tiles: scoring it without the cut costs the true pose
         assert uncut.score(HandShape()) > e_tracker + 2.0
+
+
+def test_shape_prior_adds_its_reference_to_every_shapes_score(arch, model):
+    """CalibrationSettings.shape_prior: the shape search's summed E gains the numpy reference's
+    prior times the frames, per shape, for shapes sent as a device array (the swarm's) and as
+    host rows; the dimensions calibration keeps fixed add nothing; a weight of 0 removes it."""
+    import taichi as ti
+
+    from taichand.calibrate import ShapeSearch
+    from taichand.shape import NUM_SHAPE
+    from taichand.tracker import Tracker
+
+    from .reference.shape_ref import shape_prior
+
+    rig = default_rig(2)
+    seq = SyntheticSequence(model, rig, num_frames=2)
+    settings = TrackerSettings(particles=8, generations=2, tile=16)
+    tr = Tracker(model, rig, settings, init_pose=seq.poses[0])
+    search = ShapeSearch(model, 2, 16, particles=3, settings=settings, max_generations=1)
+    for n in range(2):
+        tr.step(seq.frame(n).observations)
+        search.set_frame(n, tr.tile_buffers())
+    search.set_poses(seq.poses[:2])
+    lo, hi = CalibrationSettings().bounds(HandShape())
+    rng = np.random.default_rng(3)
+    x = np.clip(HandShape().to_vector() + rng.normal(size=(3, NUM_SHAPE)) * 0.3 * (hi - lo), lo, hi).astype(np.float32)
+    x[:, 0] = 1.1  # the scale: fixed in the search box, so no prior term
+    dev = ti.ndarray(ti.f32, (3, NUM_SHAPE))
+    dev.from_numpy(x)
+    search.evaluate(dev)
+    plain = search.total.to_numpy().astype(np.float64)
+    centre, half = HandShape().to_vector(), 0.5 * (hi - lo)
+    assert half[0] == 0 and (half > 0).sum() > 40
+    search.set_prior(centre, half, 0.07)
+    search.evaluate(dev)
+    expected = plain + 2 * shape_prior(x, centre, half, 0.07)
+    assert np.all(expected > plain + 0.01)
+    np.testing.assert_allclose(search.total.to_numpy(), expected, rtol=1e-4)
+    search.evaluate(x)  # host rows
+    np.testing.assert_allclose(search.total.to_numpy(), expected, rtol=1e-4)
+    search.set_prior(centre, half, 0.0)
+    search.evaluate(dev)
+    np.testing.assert_allclose(search.total.to_numpy(), plain, rtol=1e-6)
 
 
 def test_calibrating_from_one_camera_says_how_far_to_trust_it(tmp_path_factory, tmp_path, capsys):

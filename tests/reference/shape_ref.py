@@ -84,3 +84,14 @@ def primitive_transforms(shape: HandShape, model, pose, side: str = "right"):
         local = jf[j] @ R("z", pose[a] if a >= 0 else 0.0) @ R("x", -pose[fl] if fl >= 0 else 0.0)
         M.append(M[model.joint_parent[j]] @ local)
     return np.array([M[model.primitive_joint[k]] @ C[k] for k in range(36)])
+
+
+def shape_prior(shapes, centre, half_range, weight):
+    """(S,) calibration's shape prior per shape: weight x sum over the dimensions whose
+    half_range > 0 of ((x - centre) / half_range)^2 (the others add nothing)."""
+    out = np.zeros(len(shapes))
+    for s, x in enumerate(np.asarray(shapes, np.float64)):
+        for d in range(len(centre)):
+            if half_range[d] > 0:
+                out[s] += ((x[d] - centre[d]) / half_range[d]) ** 2
+    return weight * out
