@@ -59,6 +59,12 @@ DEPTH_RANGE_MARGIN_MM = 40.0
 DEPTH_TILE_KINDS = ("observed", "rendered", "residual")
 
 
+def _part(name: str) -> str:
+    """A camera's name as one entity-path part: spaces, slashes and the like escaped, so that
+    "left cam" stays one entity and "a/b" does not nest."""
+    return rr.escape_entity_path_part(name)
+
+
 def blueprint(rig: CameraRig, depth_cameras: Sequence[str] = ()) -> rrb.Blueprint:
     """3D view + a grid of camera views + tiles + plots. Cameras named in ``depth_cameras`` get a
     depth view beside their image and, in the tiles grid, their observed / rendered / residual depth
@@ -66,13 +72,13 @@ def blueprint(rig: CameraRig, depth_cameras: Sequence[str] = ()) -> rrb.Blueprin
     depth = set(depth_cameras)
     cams, tiles = [], []
     for c in rig:
-        cams.append(rrb.Spatial2DView(origin=f"world/cameras/{c.name}/image", name=c.name))
+        cams.append(rrb.Spatial2DView(origin=f"world/cameras/{_part(c.name)}/image", name=c.name))
         if c.name in depth:
-            cams.append(rrb.Spatial2DView(origin=f"world/cameras/{c.name}/depth", name=f"{c.name} depth"))
-        tile = rrb.Spatial2DView(origin=f"tiles/{c.name}", contents=["$origin/observed", "$origin/rendered"],
+            cams.append(rrb.Spatial2DView(origin=f"world/cameras/{_part(c.name)}/depth", name=f"{c.name} depth"))
+        tile = rrb.Spatial2DView(origin=f"tiles/{_part(c.name)}", contents=["$origin/observed", "$origin/rendered"],
                                  name=f"tile {c.name}")
         if c.name in depth:
-            tiles.append(rrb.Horizontal(tile, *[rrb.Spatial2DView(origin=f"tiles/{c.name}/depth/{k}", name=f"{c.name} depth {k}")
+            tiles.append(rrb.Horizontal(tile, *[rrb.Spatial2DView(origin=f"tiles/{_part(c.name)}/depth/{k}", name=f"{c.name} depth {k}")
                                                for k in DEPTH_TILE_KINDS], name=f"tiles {c.name}"))
         else:
             tiles.append(tile)
@@ -209,11 +215,11 @@ class RerunLogger:
         """Cameras, once, as static data (so the 3D view shows them)."""
         self._log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         for c in self.rig:
-            self._log(f"world/cameras/{c.name}", rr.Transform3D(translation=c.centre, mat3x3=c.R.T), static=True)
-            self._log(f"world/cameras/{c.name}/image", rr.Pinhole(image_from_camera=c.K, resolution=[c.width, c.height],
+            self._log(f"world/cameras/{_part(c.name)}", rr.Transform3D(translation=c.centre, mat3x3=c.R.T), static=True)
+            self._log(f"world/cameras/{_part(c.name)}/image", rr.Pinhole(image_from_camera=c.K, resolution=[c.width, c.height],
                                                                  camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=120.0),
                       static=True)
-            self._log(f"world/cameras/{c.name}", rr.AnyValues(dist=c.dist.tolist()), static=True)
+            self._log(f"world/cameras/{_part(c.name)}", rr.AnyValues(dist=c.dist.tolist()), static=True)
 
     def _depth_step(self, width: int) -> int:
         """The full-frame depth maps' decimation: every k-th pixel (nearest, no mixing of holes and
@@ -234,7 +240,7 @@ class RerunLogger:
             # scaled to the logged map's decimation.
             k = self._depth_step(w)
             K = np.diag([1.0 / k, 1.0 / k, 1.0]) @ c.K
-            self._log(f"world/cameras/{c.name}/depth", rr.Pinhole(image_from_camera=K, resolution=[-(-w // k), -(-h // k)],
+            self._log(f"world/cameras/{_part(c.name)}/depth", rr.Pinhole(image_from_camera=K, resolution=[-(-w // k), -(-h // k)],
                                                                  camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=120.0),
                       static=True)
             self._depth_cameras.append(c.name)
@@ -310,11 +316,11 @@ class RerunLogger:
             rng = None
             if ref.size:
                 rng = [max(float(ref.min()) - DEPTH_RANGE_MARGIN_MM, 0.0), float(ref.max()) + DEPTH_RANGE_MARGIN_MM]
-            self._log(f"tiles/{name}/depth/observed", rr.DepthImage(depth_u16(o), meter=1000.0, depth_range=rng))
+            self._log(f"tiles/{_part(name)}/depth/observed", rr.DepthImage(depth_u16(o), meter=1000.0, depth_range=rng))
             if r is not None:
-                self._log(f"tiles/{name}/depth/rendered", rr.DepthImage(depth_u16(r), meter=1000.0, depth_range=rng))
+                self._log(f"tiles/{_part(name)}/depth/rendered", rr.DepthImage(depth_u16(r), meter=1000.0, depth_range=rng))
                 res = depth_residual(o, r, self.depth_clamp_mm)
-                self._log(f"tiles/{name}/depth/residual", self._tile(residual_colours(res, self.depth_clamp_mm)))
+                self._log(f"tiles/{_part(name)}/depth/residual", self._tile(residual_colours(res, self.depth_clamp_mm)))
 
     def log_frame(self, estimate, images: Sequence[np.ndarray] | None = None, observed_tiles: np.ndarray | None = None,
                   rendered_tiles: np.ndarray | None = None, truth_keypoints: np.ndarray | None = None,
@@ -340,21 +346,21 @@ class RerunLogger:
             depth_views = [v for v in range(len(self.rig)) if np.any(observed_depth_tiles[v] > 0)]
         self._note_depth_cameras(depth_views, {v: np.shape(depths[v])[:2] for v in depth_views} if depths is not None else {})
         for v, c in enumerate(self.rig):
-            base = f"world/cameras/{c.name}/image"
+            base = f"world/cameras/{_part(c.name)}/image"
             if images is not None and images[v] is not None:
                 self._log(base, camera_image(images[v], self.raw_images, self.jpeg_quality))
             if depths is not None and depths[v] is not None:
                 k = self._depth_step(np.shape(depths[v])[1])
-                self._log(f"world/cameras/{c.name}/depth", rr.DepthImage(depth_u16(depths[v])[::k, ::k], meter=1000.0))
+                self._log(f"world/cameras/{_part(c.name)}/depth", rr.DepthImage(depth_u16(depths[v])[::k, ::k], meter=1000.0))
             uv = c.project(estimate.keypoints)
             self._log(f"{base}/estimate", rr.LineStrips2D([uv[s] for s in SKELETON], colors=ESTIMATE_COLOUR, radii=1.0))
             if truth_keypoints is not None:
                 tv = c.project(truth_keypoints)
                 self._log(f"{base}/truth", rr.LineStrips2D([tv[s] for s in SKELETON], colors=TRUTH_COLOUR, radii=0.7))
             if observed_tiles is not None:
-                self._log(f"tiles/{c.name}/observed", self._tile(mask_u8(observed_tiles[v])))
+                self._log(f"tiles/{_part(c.name)}/observed", self._tile(mask_u8(observed_tiles[v])))
             if rendered_tiles is not None:
-                self._log(f"tiles/{c.name}/rendered", self._tile(rendered_tiles[v]))
+                self._log(f"tiles/{_part(c.name)}/rendered", self._tile(rendered_tiles[v]))
         if observed_depth_tiles is not None:
             self.log_depth_tiles(depth_views, observed_depth_tiles, rendered_depth_tiles)
             if observed_tiles is not None and tile_cameras is not None:

@@ -30,6 +30,25 @@ def entity_paths(rrd: Path) -> set:
     return set(re.findall(r" - (/\S+) - data columns", text))
 
 
+def test_camera_names_with_spaces_and_slashes_are_one_entity_each(tmp_path_factory, tmp_path):
+    """Camera names are escaped in the recording's entity paths: "left cam" and "rig/b" each stay
+    one camera entity (a raw "/" nested the second under a "rig" entity)."""
+    d = synth_dataset(tmp_path_factory, "names", frames=2)
+    calib = json.loads((d / "calibration.json").read_text())
+    for cam, new in zip(calib["cameras"], ("left cam", "rig/b")):
+        (d / cam["name"]).rename(d / new.replace("/", "_"))
+        cam["name"] = new
+    (d / "calibration.json").write_text(json.dumps(calib))
+    # the dataset reader looks for a camera's folder by name; "rig/b" is a folder rig/b
+    (d / "rig").mkdir()
+    (d / "rig_b").rename(d / "rig" / "b")
+    rrd = tmp_path / "r.rrd"
+    assert track_app.main([str(d), "--save", str(rrd), "--out", str(tmp_path / "p.jsonl")] + TRACK) == 0
+    text = subprocess.run([RERUN, "rrd", "print", str(rrd)], capture_output=True, text=True, check=True).stdout
+    assert "/world/cameras/left\\ cam/image" in text and "/world/cameras/rig\\/b/image" in text, text
+    assert "/world/cameras/rig/" not in text and "/world/cameras/left cam" not in text
+
+
 def test_synth_writes_the_format(dataset):
     assert (dataset / "calibration.json").is_file() and (dataset / "groundtruth.json").is_file()
     for cam in ("cam0", "cam5"):
