@@ -457,7 +457,7 @@ def run(args) -> int:
     empty_depth = Counter()  # per camera, multiframes whose depth map had no measurement
     by_depth = tracker.by_depth
     offsets_unchecked = args.depth_offset is None  # look once, on the first frame with skin and depth
-    scale_unchecked = args.depth_scale is None  # the same for the depth's unit
+    scale_unchecked = True  # the same for the depth's unit (after --depth-scale, if given)
     t_run = time.perf_counter()
     bar = tqdm(total=n_frames, unit="frame", disable=args.no_progress, dynamic_ncols=True, desc=f"tracking [{arch}]")
     writer = PoseWriter(out)
@@ -503,7 +503,7 @@ def run(args) -> int:
             if offsets_unchecked and not tracker.by_depth:
                 offsets_unchecked = not report_registration(tracker)
             if scale_unchecked and not tracker.by_depth:
-                scale_unchecked = not report_depth_scale(tracker)
+                scale_unchecked = not report_depth_scale(tracker, args.depth_scale)
             no_skin = no_skin + 1 if skinless(tracker) else 0
             if no_skin == NO_SKIN_HINT_FRAMES:
                 if any(o.depth is not None for o in tracker.last_observations):
@@ -594,11 +594,12 @@ def rescaled(frames, scale: float):
 DEPTH_SIZE_RATIO = 3.0
 
 
-def report_depth_scale(tracker) -> bool:
+def report_depth_scale(tracker, given: float | None = None) -> bool:
     """Looks, on the tracker's last multiframe, whether a depth view's skin blob has a hand's size
     at its measured depth (taichand.cues.depth_size_ratio); when it is DEPTH_SIZE_RATIO or more
-    times off, says so with the --depth-scale that would bring it to size. Returns whether a
-    depth view with skin was there to look at."""
+    times off, says so with the --depth-scale that would bring it to size (``given``: the
+    --depth-scale the maps were already multiplied by). Returns whether a depth view with skin was
+    there to look at."""
     from tqdm import tqdm
 
     from taichand.cues import depth_size_ratio
@@ -613,9 +614,10 @@ def report_depth_scale(tracker) -> bool:
             continue
         looked = True
         if not 1.0 / DEPTH_SIZE_RATIO < r < DEPTH_SIZE_RATIO:
-            scale = 10.0 ** -round(float(np.log10(r)))
+            scale = 10.0 ** -round(float(np.log10(r))) * (1.0 if given is None else given)
+            read = "read as millimetres" if given is None else f"read as millimetres after --depth-scale {given:g}"
             tqdm.write(f"note: camera {cam.name!r}: the skin blob measures {r:.1f} times a hand's size at the depth "
-                       f"its depth map gives (read as millimetres); if that depth is in another unit, --depth-scale "
+                       f"its depth map gives ({read}); if that depth is in another unit, --depth-scale "
                        f"{scale:g} converts it", file=sys.stderr)
     return looked
 

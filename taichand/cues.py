@@ -421,8 +421,19 @@ def scale_depths(depths, scale: float):
     (``apps.track --depth-scale``: 0.1 for tenths of a millimetre). None or 1 leaves them."""
     if depths is None or scale is None or scale == 1:
         return depths
-    return [None if d is None else np.clip(np.rint(np.asarray(d, np.float64) * scale), 0, 65535).astype(np.uint16)
-            for d in depths]
+    out = []
+    for v, d in enumerate(depths):
+        if d is None:
+            out.append(None)
+            continue
+        z = np.rint(np.asarray(d, np.float64) * scale)
+        measured = z > 0
+        if measured.any() and np.count_nonzero(z > 65535) * 2 > np.count_nonzero(measured):
+            # Most of the scene beyond 65 m: the scale is wrong for this data, not the scene that far.
+            raise ValueError(f"depth map {v} times {scale:g} puts most measurements beyond 65535 mm (median "
+                             f"{np.median(z[measured]):.0f}): that scale does not fit this depth's unit")
+        out.append(np.clip(z, 0, 65535).astype(np.uint16))
+    return out
 
 
 def shift_map(image: np.ndarray, dx: int, dy: int) -> np.ndarray:

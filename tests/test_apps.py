@@ -384,6 +384,13 @@ def test_depth_in_another_unit_is_reported_and_converted(tmp_path_factory, tmp_p
     assert 5 < ratio < 20 and "camera 'cam5'" in err and "--depth-scale 0.1 converts it" in err, err
     got, err = track(tenths, "converted", "--depth-scale", "0.1")
     assert got == want and "a hand's size" not in err, err
+    # a scale that does not fit is still reported, with the scale that would (the two combined) ...
+    _, err = track(mm, "wrong", "--depth-scale", "10")
+    assert "after --depth-scale 10" in err and "--depth-scale 1 converts it" in err, err
+    # ... and one that puts the scene beyond 16-bit millimetres is refused, naming it
+    with pytest.raises(SystemExit) as e:
+        track_app.main([str(mm), "--out", str(tmp_path / "far.jsonl"), "--depth-scale", "200"] + TRACK)
+    assert e.value.code == 2 and "times 200 puts most measurements beyond 65535 mm" in capsys.readouterr().err
     from apps import batch as batch_app
 
     assert batch_app.main([str(tenths), "--out", str(tmp_path / "batch"), "--log", "none", "--depth-scale", "0.1"]
