@@ -350,7 +350,7 @@ def run(args) -> int:
 
     import taichand
     from taichand.hand import HandModel
-    from taichand.io import PoseWriter
+    from taichand.io import PoseWriter, check_start_in_view
     from taichand.metrics import frame_point_errors, points_label
     from taichand.synth import SyntheticFrame
     from taichand.tracker import LOST, Tracker, TrackerSettings
@@ -373,6 +373,7 @@ def run(args) -> int:
     cal_settings = calibration_settings(args) if args.calibrate is not None else None
     rig, source, n_frames, truth, default_init, src_fps, name = open_source(args, model)
     init_pose = read_init(args.init, default_init, truth)
+    check_start_in_view(rig, init_pose, f"the start pose ({'init_pose.json' if args.init is None else '--init ' + args.init})")
     if args.frames is not None:
         n_frames = min(n_frames, args.frames) if n_frames else args.frames
 

@@ -867,7 +867,7 @@ def track_sequence(spec: SequenceSpec) -> dict:
     from . import backend
     from .cues import register_depths, scale_depths
     from .hand import HandModel
-    from .io import Dataset, PoseWriter
+    from .io import Dataset, PoseWriter, check_start_in_view
     from .metrics import frame_point_errors, points_label
     from .tracker import Tracker
 
@@ -887,6 +887,7 @@ def track_sequence(spec: SequenceSpec) -> dict:
         t0 = time.perf_counter()
         ds = Dataset(spec.dataset)
         init_pose = _resolve_init(s.init, ds)
+        check_start_in_view(ds.rig, init_pose)
         n_frames = len(ds) if s.frames is None else min(len(ds), s.frames)
         truth = ds.groundtruth
         timings["load_s"] = time.perf_counter() - t0

@@ -241,6 +241,20 @@ class CameraRig:
     def names(self) -> list[str]:
         return [c.name for c in self.cameras]
 
+    def cameras_seeing(self, point_in_world, margin: float = 0.25, min_depth_mm: float = 50.0) -> list[str]:
+        """The names of the cameras in front of which ``point_in_world`` (3,) mm lies (at least
+        ``min_depth_mm`` along the axis) and projects within the image grown by ``margin`` of its
+        size on each side."""
+        p = np.asarray(point_in_world, np.float64).reshape(3)
+        out = []
+        for c in self.cameras:
+            if (c.R @ p + c.t)[2] < min_depth_mm:
+                continue
+            u, v = c.project(p[None])[0]
+            if -margin * c.width <= u <= (1 + margin) * c.width and -margin * c.height <= v <= (1 + margin) * c.height:
+                out.append(c.name)
+        return out
+
     def subset(self, indices: Iterable[int]) -> "CameraRig":
         return CameraRig([self.cameras[i] for i in indices])
 

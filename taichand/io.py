@@ -482,6 +482,18 @@ def resolve_init(init: str | None, default=None, truth: dict | None = None, base
     return pose
 
 
+def check_start_in_view(rig: CameraRig, pose, what: str = "the start pose") -> None:
+    """ValueError when ``pose``'s palm centre (its translation, world mm) lies in front of no
+    camera's image: the calibration's R, t and the pose then disagree (a pose in another frame or
+    unit, cameras that look elsewhere), and tracking from it would report nonsense as a fit."""
+    if pose is None:
+        return
+    p = np.asarray(pose, np.float64)[:3]
+    if not rig.cameras_seeing(p):
+        raise ValueError(f"{what} puts the palm at {np.round(p, 1).tolist()} mm (world), in front of no camera's "
+                         f"image: check the calibration's R and t (camera from world, millimetres) against the pose")
+
+
 def read_poses(path: str | os.PathLike) -> list[dict]:
     """The records of a pose file that :class:`PoseWriter` wrote (``apps.track --out``), one dict
     per multiframe (frame, pose, score, keypoints, reference_points, status), in order."""

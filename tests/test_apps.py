@@ -49,6 +49,24 @@ def test_camera_names_with_spaces_and_slashes_are_one_entity_each(tmp_path_facto
     assert "/world/cameras/rig/" not in text and "/world/cameras/left cam" not in text
 
 
+def test_a_start_pose_no_camera_sees_is_refused(tmp_path_factory, tmp_path, capsys):
+    """Cameras turned to look away from the hand (each rotated 180 degrees about its own y axis,
+    centres kept): the dataset's start pose is in front of no camera, which apps.track refuses
+    with one line naming the pose and the calibration (it used to track nonsense as a fit)."""
+    d = synth_dataset(tmp_path_factory, "away", frames=2)
+    calib = json.loads((d / "calibration.json").read_text())
+    flip = np.diag([-1.0, 1.0, -1.0])
+    for cam in calib["cameras"]:
+        cam["R"] = (flip @ np.asarray(cam["R"])).tolist()
+        cam["t"] = (flip @ np.asarray(cam["t"])).tolist()
+    (d / "calibration.json").write_text(json.dumps(calib))
+    with pytest.raises(SystemExit) as e:
+        track_app.main([str(d), "--out", str(tmp_path / "p.jsonl")] + TRACK)
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "the start pose (init_pose.json) puts the palm at" in err and "R and t" in err, err
+    assert len(err.strip().splitlines()) == 1, err
+
+
 def test_synth_writes_the_format(dataset):
     assert (dataset / "calibration.json").is_file() and (dataset / "groundtruth.json").is_file()
     for cam in ("cam0", "cam5"):
