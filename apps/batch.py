@@ -113,6 +113,8 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     if args.workers is not None and args.workers < 1:
         fail("--workers must be >= 1")
+    if args.out.exists() and not args.out.is_dir():
+        fail(f"--out {args.out} is a file, not a folder for the results")
     from taichand import batch
 
     arch = (args.arch or os.environ.get("TAICHAND_ARCH") or "auto").lower()

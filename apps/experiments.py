@@ -455,6 +455,12 @@ def main(argv=None) -> int:
     if args.workers is not None and args.workers < 1:
         print("error: --workers must be >= 1", file=sys.stderr)
         return EXIT_BAD_INPUT
+    if any(s < 0 for s in (args.seeds or [args.seed])):
+        print("error: --seed / --seeds must be >= 0", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    if args.out.exists() and not args.out.is_dir():
+        print(f"error: --out {args.out} is a file, not a folder for the results", file=sys.stderr)
+        return EXIT_BAD_INPUT
     if args.noise_levels and not all(0 <= n < 100 for n in args.noise_levels):
         print("error: --noise-levels must lie in [0, 100) percent", file=sys.stderr)
         return EXIT_BAD_INPUT

@@ -79,6 +79,13 @@ def main(argv=None) -> int:
         if args.frames < 1:
             raise ValueError(f"--frames must be >= 1, got {args.frames}")
         overrides = parse_overrides(args.overrides)
+        if args.out.exists() and not args.out.is_dir():
+            raise ValueError(f"--out {args.out} is a file, not a folder")
+        from taichand.tracker import TrackerSettings
+
+        settings = TrackerSettings(particles=args.particles, generations=args.generations,
+                                   tile=TrackerSettings.tile if args.tile is None else args.tile, seed=args.seed,
+                                   **overrides)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -90,16 +97,13 @@ def main(argv=None) -> int:
     from taichand.hand import HandModel
     from taichand.metrics import point_errors
     from taichand.synth import DepthSensor, SceneRenderer, view_subset
-    from taichand.tracker import Tracker, TrackerSettings
+    from taichand.tracker import Tracker
 
     model = HandModel()
     cache = ObservationCache(model, args.frames)
     idx = view_subset(args.views)
     rig = cache.rig8.subset(idx)
     sensor = DepthSensor() if args.depth else None
-    tile = args.tile or TrackerSettings.tile
-    settings = TrackerSettings(particles=args.particles, generations=args.generations, tile=tile, seed=args.seed,
-                               **overrides)
     tracker = Tracker(model, rig, settings, init_pose=cache.seq.poses[0])
     scene = SceneRenderer(model, rig)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -123,7 +127,7 @@ def main(argv=None) -> int:
     swap = np.array([r[10:] for r in rows], np.int64)
     e_est, e_true = np.array([r[2] for r in rows], float), np.array([r[3] for r in rows], float)
     summary = {"views": idx, "depth": bool(args.depth), "particles": args.particles, "generations": args.generations,
-               "tile": tile, "seed": args.seed, "frames": args.frames, "overrides": overrides,
+               "tile": settings.tile, "seed": args.seed, "frames": args.frames, "overrides": overrides,
                "mean_error_mm": float(err.mean()),
                "share_true_scores_better": float(np.mean(e_true < e_est)),
                "mean_E_estimate": float(np.nanmean(e_est)), "mean_E_true": float(np.nanmean(e_true)), "fingers": {}}

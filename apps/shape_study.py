@@ -110,17 +110,30 @@ def main(argv=None) -> int:
             or args.rounds < 1):
         print("error: need --frames, --calib-frames >= 2, views in 1..8, --calib-every, --rounds >= 1", file=sys.stderr)
         return 2
+    if any(h < 0 for h in args.hands):
+        print(f"error: --hands are hand seeds, each >= 0, got {args.hands}", file=sys.stderr)
+        return 2
+    if args.out.exists() and not args.out.is_dir():
+        print(f"error: --out {args.out} is a file, not a folder for the results", file=sys.stderr)
+        return 2
+    from taichand.calibrate import CalibrationSettings, Calibrator, RefineSettings
+    from taichand.tracker import TrackerSettings
+
+    try:  # refused before any work: the tracker's and calibration's own checks
+        settings = TrackerSettings(particles=args.particles, generations=args.generations)
+        CalibrationSettings(tile=args.calib_tile, **({} if args.candidates is None else {"candidates": args.candidates}),
+                            **({} if args.wide_candidates is None else {"wide_candidates": args.wide_candidates}))
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
 
     import taichand
-    from taichand.calibrate import CalibrationSettings, Calibrator, RefineSettings
     from taichand.hand import HandModel
     from taichand.shape import HandShape
     from taichand.synth import DepthSensor, SyntheticSequence, default_rig
-    from taichand.tracker import TrackerSettings
 
     arch = taichand.init(args.arch)
     args.out.mkdir(parents=True, exist_ok=True)
-    settings = TrackerSettings(particles=args.particles, generations=args.generations)
     rows = []
     n_render = max(args.frames, args.calib_frames)
     for h in args.hands:

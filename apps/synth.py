@@ -145,6 +145,12 @@ def main(argv=None) -> int:
     if not (args.depth_noise >= 0 and args.wall >= 0):
         print("error: --depth-noise and --wall must be >= 0", file=sys.stderr)
         return 2
+    if args.seed < 0:
+        print(f"error: --seed must be >= 0, got {args.seed}", file=sys.stderr)
+        return 2
+    if args.out.exists() and not args.out.is_dir():
+        print(f"error: {args.out} is a file, not a dataset folder", file=sys.stderr)
+        return 2
     from tqdm import tqdm
 
     import taichand

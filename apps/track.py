@@ -14,7 +14,7 @@ depth views: they are scored with BMVC 2011's depth discrepancy (docs/design.md,
 One camera is a legal rig.
 
 Examples:
-  python -m apps.track                                    # synthetic demo -> recordings/track.rrd
+  python -m apps.track                                    # synthetic demo -> recordings/synthetic.rrd
   python -m apps.track --views 1 --depth --init auto      # one synthetic RGB-D camera, found automatically
   python -m apps.track data/seq1 --out poses.jsonl --save recordings/seq1.rrd
   python -m apps.track --live 0 1 --calibration calib.json --connect

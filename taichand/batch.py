@@ -571,8 +571,12 @@ class SequenceSettings:
                 continue
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int):
-            raise ValueError(f"seed must be an integer, got {self.seed!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ValueError(f"seed must be an integer >= 0, got {self.seed!r}")
+        from .tracker import MAX_TILE
+
+        if self.tile is not None and self.tile > MAX_TILE:
+            raise ValueError(f"tile must be at most {MAX_TILE}, got {self.tile!r}")
         if self.frames is not None and (isinstance(self.frames, bool) or not isinstance(self.frames, int) or self.frames < 1):
             raise ValueError(f"frames must be an integer >= 1, got {self.frames!r}")
         if self.log not in LOG_MODES:
@@ -740,8 +744,10 @@ def load_manifest(path: str | os.PathLike) -> list[DatasetEntry]:
     out = []
     for at, row in rows:
         p = row.pop("path", None)
-        if not isinstance(p, str) or not p.strip():
+        if p is None or (isinstance(p, str) and not p.strip()):
             raise BatchInputError(f"{at}: 'path' is missing")
+        if not isinstance(p, str):
+            raise BatchInputError(f"{at}: 'path' must be a folder name (a string), got {p!r}")
         folder = Path(p.strip()).expanduser()
         folder = folder if folder.is_absolute() else base / folder
         name = row.pop("name", None)

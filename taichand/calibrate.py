@@ -625,7 +625,7 @@ class Calibrator:
         frames, poses = self.first_pass(clip, init_pose)
         if len(frames) < 2:
             raise ValueError(f"calibration needs at least 2 tracked frames, got {len(frames)} of {len(clip)} "
-                             f"(every {s.every}-th frame of the clip is used)")
+                             f"(one frame in {s.every} of the clip is used)")
         obs_of = [clip[n] for n in frames]
         shape = self.start
         initial = self.search.score(shape)

@@ -58,6 +58,16 @@ def _check_image(image: np.ndarray, camera: Camera | None, what: str, channels: 
     if camera is not None and a.shape[:2] != (camera.height, camera.width):
         raise ValueError(f"{what} is {a.shape[1]}x{a.shape[0]} but camera {camera.name!r} is "
                          f"{camera.width}x{camera.height}")
+    if channels == 3 and a.dtype != np.uint8:
+        # Skin and edges read 8-bit colour: a cast would wrap 16-bit values and zero 0..1 floats.
+        if not (np.issubdtype(a.dtype, np.integer) or np.issubdtype(a.dtype, np.floating)):
+            raise ValueError(f"{what} must be 8-bit colour (uint8), got {a.dtype}")
+        top = float(a.max(initial=0))
+        if top > 255 or float(a.min(initial=0)) < 0:
+            raise ValueError(f"{what} is {a.dtype} with values up to {top:g}: colour must be 8-bit, 0..255 "
+                             f"(16-bit? divide by 257)")
+        if np.issubdtype(a.dtype, np.floating) and 0 < top <= 1.0:
+            raise ValueError(f"{what} is {a.dtype} within 0..1: colour must be 0..255 (multiply by 255)")
     return a
 
 

@@ -560,6 +560,8 @@ class SyntheticSequence:
             raise ValueError(f"renderer must be one of {', '.join(RENDERERS)}, got {self.renderer!r}")
         if not P.is_whole(self.speed, 1):
             raise ValueError(f"speed must be a whole number >= 1, got {self.speed!r}")
+        if not P.is_whole(self.seed, 0):
+            raise ValueError(f"seed must be a whole number >= 0, got {self.seed!r}")
         self.poses = motion(self.num_frames * int(self.speed), self.seed)[::int(self.speed)]
         if self.sweep is not None:
             amplitude, period = (float(x) for x in self.sweep)

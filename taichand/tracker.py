@@ -14,6 +14,7 @@ from typing import NamedTuple, Sequence
 
 import numpy as np
 
+from . import backend
 from . import pose as P
 from .camera import Camera, CameraRig
 from .buffers import S_OBS, S_RS, S_XOR, V_SKIN
@@ -37,6 +38,11 @@ TRACKING, INITIALIZED, REINITIALIZED, LOST = "tracking", "initialized", "reiniti
 #: at every camera placement tried, by about a third on the Kinect-like camera with an arm
 #: (README, "Tile size for one depth camera", which also has where 32 did better).
 TILE = 64
+
+
+#: The largest tile edge (pixels) a tracker takes: 128 was measured for calibration (slower, no
+#: better); beyond 256 the per-particle buffers only cost memory.
+MAX_TILE = 256
 
 
 def default_jumps(particles: int) -> int:
@@ -225,8 +231,18 @@ class TrackerSettings:
         if not (np.isfinite(self.hold_tolerance) and (self.hold_tolerance >= 0 or self.hold_tolerance == -1)):
             raise ValueError(f"TrackerSettings.hold_tolerance must be a finite number >= 0, or -1 (off), got "
                              f"{self.hold_tolerance!r}")
-        if len(self.sigma) != P.NUM_PARAMS or not np.all(np.isfinite(self.sigma)) or np.any(np.asarray(self.sigma) < 0):
-            raise ValueError("TrackerSettings.sigma must be 27 finite non-negative numbers")
+        try:
+            sigma = np.asarray(self.sigma, np.float64)
+        except (TypeError, ValueError):
+            sigma = None
+        if sigma is None or sigma.shape != (P.NUM_PARAMS,) or not np.all(np.isfinite(sigma)) or np.any(sigma < 0):
+            raise ValueError(f"TrackerSettings.sigma must be {P.NUM_PARAMS} finite non-negative numbers, "
+                             f"got {self.sigma!r}")
+        if self.tile > MAX_TILE:
+            # a tile's buffers grow with its square per particle and view: beyond this they only cost memory
+            raise ValueError(f"TrackerSettings.tile must be at most {MAX_TILE} pixels, got {self.tile!r}")
+        if not isinstance(self.seed, (int, np.integer)) or isinstance(self.seed, bool) or self.seed < 0:
+            raise ValueError(f"TrackerSettings.seed must be a whole number >= 0, got {self.seed!r}")
         if not all(isinstance(k, (int, np.integer)) and not isinstance(k, bool) and k >= 1 for k in self.flip_recheck):
             raise ValueError(f"TrackerSettings.flip_recheck must be whole numbers >= 1 (multiframes after a search), "
                              f"got {self.flip_recheck!r}")
@@ -414,6 +430,9 @@ class Tracker:
     """
 
     def __init__(self, model: HandModel, rig: CameraRig, settings: TrackerSettings = TrackerSettings(), init_pose=None):
+        if backend.current() is None:
+            raise RuntimeError("call taichand.init() before building a Tracker (it chooses the backend: "
+                               "taichand.init('auto'), 'cpu', 'vulkan' or 'cuda')")
         self.model, self.rig, self.settings = model, rig, settings
         # DepthSettings.segment: "depth" always, "auto" decides at the first frame and at every
         # (re)initialization (_decide_segment)
@@ -515,6 +534,9 @@ class Tracker:
         (the observations stay in ``last_observations`` until the next step)."""
         if len(observations) != len(self.rig):
             raise ValueError(f"expected {len(self.rig)} observations (one per camera), got {len(observations)}")
+        if not all(isinstance(o, Observation) for o in observations):
+            raise TypeError(f"expected Observations (Tracker.observe makes them from images), got "
+                            f"{[type(o).__name__ for o in observations]}; Tracker.track takes images")
         for c, o in zip(self.rig, observations):
             for name in ("skin", "edges", "depth"):
                 m = getattr(o, name)

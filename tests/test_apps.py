@@ -67,6 +67,44 @@ def test_a_start_pose_no_camera_sees_is_refused(tmp_path_factory, tmp_path, caps
     assert len(err.strip().splitlines()) == 1, err
 
 
+@pytest.mark.parametrize("app, argv", [
+    ("synth", lambda out: [out, "--frames", "1"]),
+    ("batch", lambda out: ["nowhere", "--out", out]),
+    ("experiments", lambda out: ["--quick", "--out", out]),
+    ("observability", lambda out: ["--out", out]),
+    ("shape_study", lambda out: ["--out", out]),
+])
+def test_an_output_path_that_is_a_file_is_refused(tmp_path, capsys, app, argv):
+    """Every app that writes a folder refuses an existing file there, with one line and exit
+    status 2, before any work (they used to fail with a traceback, some after minutes)."""
+    import importlib
+
+    f = tmp_path / "a_file"
+    f.write_text("keep me")
+    try:
+        code = importlib.import_module(f"apps.{app}").main(argv(str(f)))
+    except SystemExit as e:
+        code = e.code
+    err = capsys.readouterr().err
+    assert code == 2 and "is a file" in err and len(err.strip().splitlines()) == 1, err
+    assert f.read_text() == "keep me"
+
+
+def test_negative_seeds_are_refused(capsys):
+    """A negative seed is refused by every app with one line naming it (numpy's seeds must be
+    >= 0: it used to fail deep inside a run)."""
+    from apps import experiments as exp_app
+
+    for main, argv in ((synth_app.main, ["unused", "--seed", "-1"]), (exp_app.main, ["--quick", "--seed", "-2"]),
+                       (track_app.main, ["--seed", "-3"])):
+        try:
+            code = main(argv)
+        except SystemExit as e:
+            code = e.code
+        err = capsys.readouterr().err
+        assert code == 2 and "--seed" in err and ">= 0" in err, (argv, err)
+
+
 def test_synth_writes_the_format(dataset):
     assert (dataset / "calibration.json").is_file() and (dataset / "groundtruth.json").is_file()
     for cam in ("cam0", "cam5"):

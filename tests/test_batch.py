@@ -140,6 +140,9 @@ def test_manifests(tmp_path, data, capsys):
     (tmp_path / "bad.json").write_text(json.dumps([{"path": "a", "particls": 3}]))
     with pytest.raises(batch.BatchInputError, match="unknown setting 'particls'"):
         batch.find_datasets([tmp_path / "bad.json"])
+    (tmp_path / "badpath.json").write_text(json.dumps([{"path": 5}]))
+    with pytest.raises(batch.BatchInputError, match="'path' must be a folder name"):
+        batch.find_datasets([tmp_path / "badpath.json"])
     (tmp_path / "bad.csv").write_text("path,particles\na,many\n")
     with pytest.raises(batch.BatchInputError, match="particles must be an integer"):
         batch.find_datasets([tmp_path / "bad.csv"])

@@ -139,6 +139,31 @@ def test_bad_input(seq, model):
         Tracker(model, seq.rig, TrackerSettings(**SMALL), init_pose=np.zeros((2, 27)) + P.rest_pose())
     with pytest.raises(ValueError, match="particles must be a positive integer"):
         TrackerSettings(particles=0)
+    for bad, match in ((dict(seed=-1), "seed must be a whole number >= 0"), (dict(seed=1.5), "seed"),
+                       (dict(tile=4096), "tile must be at most 256"), (dict(sigma=None), "sigma must be 27"),
+                       (dict(sigma=(0.1,) * 5), "sigma must be 27")):
+        with pytest.raises(ValueError, match=match):
+            TrackerSettings(**bad)
+    # images instead of observations, and float colour in 0..1 / 16-bit colour, are named
+    with pytest.raises(TypeError, match="expected Observations"):
+        tr.step([np.zeros((120, 160, 3), np.uint8)] * 4)
+    rgb = [np.full((120, 160, 3), 128, np.uint8)] * 4
+    with pytest.raises(ValueError, match=r"within 0\.\.1: colour must be 0\.\.255"):
+        tr.track(images=[im / 255.0 for im in rgb])
+    with pytest.raises(ValueError, match="colour must be 8-bit"):
+        tr.track(images=[im.astype(np.uint16) << 8 for im in rgb])
+    assert tr.track(images=[im.astype(np.float32) for im in rgb]).status == "lost"  # 0..255 floats: read (no skin)
+
+
+def test_a_tracker_needs_taichand_init_first(model, monkeypatch):
+    """Building a tracker before taichand.init() says so, instead of Taichi's own error from deep
+    inside an allocation."""
+    from taichand import backend
+    from taichand.synth import default_rig
+
+    monkeypatch.setattr(backend, "_current", None)
+    with pytest.raises(RuntimeError, match=r"call taichand.init\(\) before building a Tracker"):
+        Tracker(model, default_rig(1), TrackerSettings(**SMALL))
 
 
 def test_blob_ends_lie_half_a_hand_inside_each_end_in_3d():
