@@ -227,11 +227,13 @@ def main(argv=None) -> int:
                             depth_views=depth_views or None, forearm=forearm, speed=args.speed,
                             sweep=None if args.sweep is None else tuple(args.sweep), renderer=args.renderer)
     bgs = backgrounds(ideal_rig, seed=args.seed)
+    seen = np.zeros(len(rig), int)  # per camera, frames whose hand mask is not empty
     for n in tqdm(range(args.frames), unit="frame", disable=args.no_progress, desc="synthesizing"):
         f = seq.frame(n)
         rgb = seq.scene.rgb(seq.poses[n], bgs, colour)
         depths = [None if o.depth is None else o.depth.astype(np.uint16) for o in f.observations] if sensor else None
         masks, edges = [o.skin for o in f.observations], [o.edges for o in f.observations]
+        seen += [bool(m.any()) for m in masks]
         if any(lenses):
             rgb = distorted(lenses, rgb)
             masks, edges = distorted(lenses, masks, nearest=True), distorted(lenses, edges, nearest=True)
@@ -250,6 +252,10 @@ def main(argv=None) -> int:
         writer.finish(poses=seq.poses, init_pose=seq.poses[0], keypoints=kp,
                       reference_points=model.reference_points(seq.poses, kp), hand_shape=shape)
     print(f"wrote {args.frames} multiframes x {len(rig)} views to {args.out}")
+    for c, k in zip(rig, seen):
+        if k == 0:
+            print(f"warning: camera {c.name!r} never shows the hand (its hand mask is empty on every frame): "
+                  "check --camera / --rig / --sweep", file=sys.stderr)
     return 0
 
 

@@ -90,6 +90,14 @@ def test_an_output_path_that_is_a_file_is_refused(tmp_path, capsys, app, argv):
     assert f.read_text() == "keep me"
 
 
+def test_synth_warns_of_a_camera_that_never_shows_the_hand(tmp_path, capsys):
+    """A Kinect-like camera placed 100 m away sees the hand as nothing: apps.synth still writes
+    the dataset, and says which camera never showed the hand."""
+    assert synth_app.main([str(tmp_path / "far"), "--rig", "kinect", "--camera", "100000", "0", "25", "--frames", "1",
+                           "--arch", "cpu", "--no-progress"]) == 0
+    assert "camera 'cam0' never shows the hand" in capsys.readouterr().err
+
+
 def test_negative_seeds_are_refused(capsys):
     """A negative seed is refused by every app with one line naming it (numpy's seeds must be
     >= 0: it used to fail deep inside a run)."""
