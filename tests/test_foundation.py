@@ -372,3 +372,12 @@ def test_ndarrays_of_a_replaced_program_never_free_the_next_programs(cpu):
     from taichi.lang._ndarray import ScalarNdarray
 
     assert getattr(ScalarNdarray.__del__, "_taichand_retire", False)
+
+
+def test_importing_without_home_does_not_abort():
+    """Taichi aborts the process at import when $HOME is unset; taichand gives it the account's
+    home first, so a service or a stripped environment can import and initialize it."""
+    env = {k: v for k, v in os.environ.items() if k != "HOME"}
+    r = subprocess.run([sys.executable, "-c", "import os, taichand; taichand.init('cpu'); print('HOME', os.environ['HOME'])"],
+                       env=env, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and "HOME /" in r.stdout, r.stderr[-2000:]
