@@ -459,6 +459,9 @@ def run(args) -> int:
     by_depth = tracker.by_depth
     offsets_unchecked = args.depth_offset is None  # look once, on the first frame with skin and depth
     scale_unchecked = True  # the same for the depth's unit (after --depth-scale, if given)
+    # A recorded source's first multiframe is also tracked with the other hand's model (not live:
+    # it costs a frame, or a search from the automatic start)
+    side_unchecked = bool(args.sources) and not args.realtime
     t_run = time.perf_counter()
     bar = tqdm(total=n_frames, unit="frame", disable=args.no_progress, dynamic_ncols=True, desc=f"tracking [{arch}]")
     writer = PoseWriter(out)
@@ -505,6 +508,9 @@ def run(args) -> int:
                 offsets_unchecked = not report_registration(tracker)
             if scale_unchecked and not tracker.by_depth:
                 scale_unchecked = not report_depth_scale(tracker, args.depth_scale)
+            if side_unchecked and est.score is not None:
+                side_unchecked = False
+                report_hand_side(tracker, est, init_pose)
             no_skin = no_skin + 1 if skinless(tracker) else 0
             if no_skin == NO_SKIN_HINT_FRAMES:
                 if any(o.depth is not None for o in tracker.last_observations):
@@ -621,6 +627,33 @@ def report_depth_scale(tracker, given: float | None = None) -> bool:
                        f"its depth map gives ({read}); if that depth is in another unit, --depth-scale "
                        f"{scale:g} converts it", file=sys.stderr)
     return looked
+
+
+#: The other hand's model fits the first multiframe with under this share of the model's E:
+#: apps.track says the data may show the other hand. Measured (one frame, 64 x 25): a left hand
+#: tracked as a right one, the right model / the left model's E per view, 13.74 / 2.58 on one
+#: Kinect-like RGB-D camera from the start pose (11.28 / 3.57 from the automatic start) and
+#: 4.27 / 2.96 on two colour views; on right hands the left model scored 1.5-4.2 times worse.
+HAND_SIDE_RATIO = 0.75
+
+
+def report_hand_side(tracker, est, init_pose) -> None:
+    """Tracks the tracker's last multiframe once more with the other hand's model (the same
+    shape and settings, from ``init_pose`` or the automatic start) and says so when that fits
+    with under HAND_SIDE_RATIO of ``est``'s E: the flag that would track that hand."""
+    from tqdm import tqdm
+
+    from taichand.hand import HandModel
+    from taichand.tracker import Tracker
+
+    model = tracker.model
+    other = "left" if model.side == "right" else "right"
+    probe = Tracker(HandModel(shape=model.shape, side=other), tracker.rig, tracker.settings, init_pose=init_pose)
+    e = probe.step(tracker.last_observations).score
+    if e is not None and e < HAND_SIDE_RATIO * est.score:
+        flag = "--left-hand" if other == "left" else "no --left-hand"
+        tqdm.write(f"note: the first multiframe fits a {other} hand better than the {model.side} one it is tracked as "
+                   f"(E {e:.2f} against {est.score:.2f}): if this is a {other} hand, run with {flag}", file=sys.stderr)
 
 
 #: A depth view's skin and depth overlap better by at least this much (intersection over union)

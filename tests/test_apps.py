@@ -678,15 +678,17 @@ def test_left_hand_dataset_is_tracked_with_the_left_model(tmp_path_factory, tmp_
     a right hand's); apps.track --left-hand tracks it with the mirrored model from the true first
     pose. Measured at this tiny budget (2 views, 96 x 72, 4 frames, 8 x 4): 1.58 mm with the
     left model, 61.35 with the right one; asserted: under 5 mm, and under a third of the right
-    model's."""
+    model's. Tracked as a right hand, apps.track says the first multiframe fits a left one better."""
     data = synth_dataset(tmp_path_factory, "left", "--left-hand")
     truth = json.loads((data / "groundtruth.json").read_text())
     assert {"poses", "keypoints", "reference_points"} <= set(truth)
     errs = {}
     for name, extra in (("left", ["--left-hand"]), ("right", [])):
         assert track_app.main([str(data), "--headless", "--out", str(tmp_path / f"{name}.jsonl")] + extra + TRACK) == 0
-        out = capsys.readouterr().out
+        out, err = capsys.readouterr()
         errs[name] = float(re.search(r"mean error ([0-9.]+) mm", out).group(1))
+        # tracked as a right hand, the first multiframe fits the left model better, which it says
+        assert ("fits a left hand better than the right one" in err and "run with --left-hand" in err) == (name == "right"), err
         # each point's own mean follows, and they average to the whole (to the printed digits)
         per_point = re.search(r"\(fingertips \+ palm centre: thumb ([0-9.]+), index ([0-9.]+), middle ([0-9.]+), "
                               r"ring ([0-9.]+), little ([0-9.]+), palm ([0-9.]+)\)", out)
