@@ -629,31 +629,19 @@ def report_depth_scale(tracker, given: float | None = None) -> bool:
     return looked
 
 
-#: The other hand's model fits the first multiframe with under this share of the model's E:
-#: apps.track says the data may show the other hand. Measured (one frame, 64 x 25): a left hand
-#: tracked as a right one, the right model / the left model's E per view, 13.74 / 2.58 on one
-#: Kinect-like RGB-D camera from the start pose (11.28 / 3.57 from the automatic start) and
-#: 4.27 / 2.96 on two colour views; on right hands the left model scored 1.5-4.2 times worse.
-HAND_SIDE_RATIO = 0.75
-
-
 def report_hand_side(tracker, est, init_pose) -> None:
-    """Tracks the tracker's last multiframe once more with the other hand's model (the same
-    shape and settings, from ``init_pose`` or the automatic start) and says so when that fits
-    with under HAND_SIDE_RATIO of ``est``'s E: the flag that would track that hand."""
+    """Says when the tracker's last multiframe fits the other hand's model better
+    (:func:`taichand.tracker.other_side_fits_better`), with the flag that would track that hand."""
     from tqdm import tqdm
 
-    from taichand.hand import HandModel
-    from taichand.tracker import Tracker
+    from taichand.tracker import other_side_fits_better
 
-    model = tracker.model
-    other = "left" if model.side == "right" else "right"
-    probe = Tracker(HandModel(shape=model.shape, side=other), tracker.rig, tracker.settings, init_pose=init_pose)
-    e = probe.step(tracker.last_observations).score
-    if e is not None and e < HAND_SIDE_RATIO * est.score:
+    other, e, better = other_side_fits_better(tracker, est.score, init_pose)
+    if better:
         flag = "--left-hand" if other == "left" else "no --left-hand"
-        tqdm.write(f"note: the first multiframe fits a {other} hand better than the {model.side} one it is tracked as "
-                   f"(E {e:.2f} against {est.score:.2f}): if this is a {other} hand, run with {flag}", file=sys.stderr)
+        tqdm.write(f"note: the first multiframe fits a {other} hand better than the {tracker.model.side} one it is "
+                   f"tracked as (E {e:.2f} against {est.score:.2f}): if this is a {other} hand, run with {flag}",
+                   file=sys.stderr)
 
 
 #: A depth view's skin and depth overlap better by at least this much (intersection over union)

@@ -875,7 +875,7 @@ def track_sequence(spec: SequenceSpec) -> dict:
     from .hand import HandModel
     from .io import Dataset, PoseWriter, check_start_in_view
     from .metrics import frame_point_errors, points_label
-    from .tracker import Tracker
+    from .tracker import Tracker, other_side_fits_better
 
     ensure_backend(spec.arch)
     out = Path(spec.out_dir)
@@ -922,6 +922,7 @@ def track_sequence(spec: SequenceSpec) -> dict:
         timings["build_s"] = time.perf_counter() - t0
 
         errors, scores, fps_list, statuses, step_s = [], [], [], [], []
+        hand_side = None  # the first scored multiframe tracked with the other hand's model too
         err_points, point_errs, point_names = None, [], None
         t_loop = time.perf_counter()
         with PoseWriter(poses_tmp) as writer, contextlib.closing(ds.frames()) as frames:
@@ -937,6 +938,13 @@ def track_sequence(spec: SequenceSpec) -> dict:
                     point_errs.append(point_err)
                     point_names, err_points = names, points_label(names)
                 writer.write(est)
+                if hand_side is None and est.score is not None:
+                    other, e, better = other_side_fits_better(tracker, est.score, init_pose)
+                    hand_side = {"other": other, "other_E": e, "E": est.score, "other_fits_better": better}
+                    if better:
+                        print(f"warning: {spec.name}: the first multiframe fits a {other} hand better than the "
+                              f"{model.side} one it is tracked as (E {e:.2f} against {est.score:.2f}): if it shows a "
+                              f"{other} hand, set side {other} (--side, or the manifest's side)", file=sys.stderr)
                 fps = 1.0 / dt if dt > 0 else None
                 if recording is not None:
                     recording.log_frame(est, item.images if item.images is not None else item.masks, depths,
@@ -975,7 +983,7 @@ def track_sequence(spec: SequenceSpec) -> dict:
             "mean_error_mm": float(np.mean(errs)) if errs else None, "error_points": err_points if errs else None,
             "mean_point_error_mm": (dict(zip(point_names, np.mean(point_errs, axis=0).tolist())) if point_errs
                                     else None),
-            "mean_E": float(np.mean(sc)) if sc else None, "statuses": counts,
+            "mean_E": float(np.mean(sc)) if sc else None, "statuses": counts, "hand_side": hand_side,
             "settings": spec.key(), "tile": settings.tile, "arch": backend.current(), "wall_s": timings["task_s"],
             "worker": {**ctx.get("worker", worker_info()), "first_task_in_process": ctx.get("worker", {}).get("tasks_before", 0) == 0},
             "timings": timings, "outputs": outputs,

@@ -40,6 +40,14 @@ TRACKING, INITIALIZED, REINITIALIZED, LOST = "tracking", "initialized", "reiniti
 TILE = 64
 
 
+#: The other hand's model fits a first multiframe with under this share of the tracked model's
+#: E: the data may show the other hand (:func:`other_side_fits_better`). Measured (one frame, 64 x
+#: 25): a left hand tracked as a right one, the right model / the left model's E per view, 13.74 /
+#: 2.58 on one Kinect-like RGB-D camera from the start pose (11.28 / 3.57 from the automatic
+#: start) and 4.27 / 2.96 on two colour views; on right hands the left model scored 1.5-4.2 times
+#: worse.
+HAND_SIDE_RATIO = 0.75
+
 #: The largest tile edge (pixels) a tracker takes: 128 was measured for calibration (slower, no
 #: better); beyond 256 the per-particle buffers only cost memory.
 MAX_TILE = 256
@@ -268,6 +276,17 @@ class Estimate(NamedTuple):
 def _per_view(result) -> float:
     """E per seeing view of a :meth:`Tracker._optimize` result."""
     return result[1] / max(float(result[4].sum()), 1.0)
+
+
+def other_side_fits_better(tracker: "Tracker", score: float, init_pose=None) -> tuple[str, float | None, bool]:
+    """The tracker's last multiframe tracked once more with the other hand's model (the same
+    shape and settings, from ``init_pose`` or the automatic start; a throwaway tracker, so
+    ``tracker`` is untouched). ``score``: the tracked model's E of that multiframe. Returns (the
+    other side, its E or None, whether that is under HAND_SIDE_RATIO x ``score``)."""
+    other = "left" if tracker.model.side == "right" else "right"
+    probe = Tracker(HandModel(shape=tracker.model.shape, side=other), tracker.rig, tracker.settings, init_pose=init_pose)
+    e = probe.step(tracker.last_observations).score
+    return other, e, e is not None and score is not None and e < HAND_SIDE_RATIO * score
 
 
 def flipped_about_long_axis(pose: np.ndarray) -> np.ndarray:

@@ -231,3 +231,28 @@ def test_ray_worker_killed_is_reported_and_others_finish(ray_local):
     assert os.getpid() not in pids
     for pid in pids:  # one init per worker process
         assert sum(g.timings["init_s"] > 0 for g in ti if g.worker["pid"] == pid) == 1
+
+
+def test_a_left_hand_batched_as_a_right_one_is_flagged(cpu, tmp_path, capsys):
+    """A left hand batched with the default side: the summary records that its first multiframe
+    fits the left model better (and the batch warns, naming the setting); with --side left it
+    does not, and the right hands of the other tests' batches record no such fit."""
+    data = tmp_path / "data" / "lefty"
+    assert synth_app.main([str(data), "--views", "2", "--frames", "2", "--image-size", "96", "72", "--arch", "cpu",
+                           "--left-hand", "--no-progress"]) == 0
+    got = {}
+    for side in ("right", "left"):
+        out = tmp_path / side
+        assert batch_app.main([str(data), "--out", str(out), "--log", "none", "--side", side] + TRACK) == 0
+        got[side] = json.loads((out / "lefty" / "summary.json").read_text())["hand_side"]
+    err = capsys.readouterr().err
+    assert got["right"]["other"] == "left" and got["right"]["other_fits_better"], got
+    assert got["left"]["other"] == "right" and not got["left"]["other_fits_better"], got
+    assert "lefty: the first multiframe fits a left hand better" in err and "set side left" in err, err
+
+
+def test_right_hands_are_not_flagged(inproc):
+    _, out = inproc
+    for name in GOOD:
+        side = json.loads((out / name / "summary.json").read_text())["hand_side"]
+        assert side["other"] == "left" and not side["other_fits_better"], side
