@@ -119,10 +119,13 @@ def main(argv=None) -> int:
     from taichand.calibrate import CalibrationSettings, Calibrator, RefineSettings
     from taichand.tracker import TrackerSettings
 
+    # The options given, the library's defaults for the rest.
+    given = {"candidates": args.candidates, "wide_candidates": args.wide_candidates, "thumb_sweep_mm": args.thumb_sweep,
+             "tile": args.calib_tile, "groups": None if args.calibrate_groups is None else tuple(args.calibrate_groups)}
     try:  # refused before any work: the tracker's and calibration's own checks
         settings = TrackerSettings(particles=args.particles, generations=args.generations)
-        CalibrationSettings(tile=args.calib_tile, **({} if args.candidates is None else {"candidates": args.candidates}),
-                            **({} if args.wide_candidates is None else {"wide_candidates": args.wide_candidates}))
+        cs = CalibrationSettings(rounds=args.rounds, every=args.calib_every, search=args.search,
+                                 shape_prior=args.calibrate_prior, **{k: v for k, v in given.items() if v is not None})
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -145,18 +148,6 @@ def main(argv=None) -> int:
                                     renderer=args.renderer)
             clip = [seq.frame(n).observations for n in range(n_render)]
             truth_ref = true_model.reference_points(seq.poses[:args.frames])
-            cs = CalibrationSettings(rounds=args.rounds, every=args.calib_every, search=args.search,
-                                     shape_prior=args.calibrate_prior)
-            if args.candidates is not None:
-                cs = replace(cs, candidates=args.candidates)
-            if args.wide_candidates is not None:
-                cs = replace(cs, wide_candidates=args.wide_candidates)
-            if args.thumb_sweep is not None:
-                cs = replace(cs, thumb_sweep_mm=args.thumb_sweep)
-            if args.calib_tile is not None:
-                cs = replace(cs, tile=args.calib_tile)
-            if args.calibrate_groups is not None:
-                cs = replace(cs, groups=tuple(args.calibrate_groups))
             row = {"hand": h, "views": V, "depth": bool(args.depth), "renderer": args.renderer, "arch": arch,
                    "frames": args.frames, "hand_length_mm": true.hand_length_mm(), "default": shape_errors(HandShape(), true)}
             models = {"default": HandModel(), "true": true_model}

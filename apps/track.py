@@ -486,14 +486,15 @@ def run(args) -> int:
                 est = tracker.step(item.observations)
                 images = [o.skin * 255 for o in item.observations]
             else:
-                for c, z in zip(rig, item.depths or ()):
-                    if z is not None and not np.any(z):
+                est = tracker.track(item.images, item.masks, item.edges, item.depths)
+                images = item.images if item.images is not None else item.masks
+                # a depth map the observation dropped had no measurement (cues.observe)
+                for c, z, o in zip(rig, item.depths or (), tracker.last_observations):
+                    if z is not None and o.depth is None:
                         if not empty_depth[c.name]:
                             tqdm.write(f"note: camera {c.name!r}: frame {n}'s depth map has no measurement (all 0); "
                                        "such frames are tracked as colour views", file=sys.stderr)
                         empty_depth[c.name] += 1
-                est = tracker.track(item.images, item.masks, item.edges, item.depths)
-                images = item.images if item.images is not None else item.masks
             if refiner is not None and refiner.update(tracker.last_observations, est) is not None:
                 model = tracker.model
                 recorder.set_model(model)

@@ -375,17 +375,13 @@ class ShapeSearch:
     def evaluate(self, shapes) -> None:
         """Summed E over the frames of every particle's shape (``shapes``: a (P, NUM_SHAPE)
         device array); the sums in ``self.total``."""
-        self.renderer.kin.set_shapes(shapes)
+        shapes = self.renderer.kin.set_shapes(shapes)  # on the device from here (host rows uploaded once)
         self.total.fill(0.0)
         for n in range(len(self.frames)):
             self._evaluate_frame(n)
             _accumulate_min(self.total, self.objective.result.E)
         if self._prior is not None:
             c, inv, w = self._prior
-            if not isinstance(shapes, ti.Ndarray):
-                x = shapes
-                shapes = ti.ndarray(ti.f32, (self.P, NUM_SHAPE))
-                shapes.from_numpy(np.ascontiguousarray(x, np.float32))
             _add_shape_prior(self.total, shapes, c, inv, w * len(self.frames))
 
     def _rows(self, shape: HandShape) -> np.ndarray:

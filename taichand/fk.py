@@ -248,9 +248,10 @@ class BatchedKinematics:
         self._recipe.from_numpy(model.primitive_recipe)
         self._radii.from_numpy(np.asarray(DEFAULT_RADII, np.float32))
 
-    def set_shapes(self, shapes) -> None:
+    def set_shapes(self, shapes) -> "ti.Ndarray":
         """Build every shape's tables on the device from ``shapes``: a (S, NUM_SHAPE) f32 ndarray
-        already there (a swarm's positions, say) or a host array; pose p gets shape p mod S."""
+        already there (a swarm's positions, say) or a host array; pose p gets shape p mod S.
+        Returns the device array the tables were built from (``shapes`` itself, or its upload)."""
         S = self.tables.num_shapes
         if isinstance(shapes, ti.Ndarray):
             if tuple(shapes.shape) != (S, NUM_SHAPE):
@@ -264,6 +265,7 @@ class BatchedKinematics:
             dev.from_numpy(x)
         shape_tables_kernel(dev, self._recipe, self._radii, self.tables.joint_fixed, self.tables.prim_shape,
                             self.model.mirror)
+        return dev
 
     def set_primitives(self, kinds, shapes, joints=None, capped=None) -> None:
         """Replace the primitive table (36 kinds, 4x4 shape matrices C, joint indices, whether a
