@@ -83,6 +83,11 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--log-every", type=int, default=1, help="with --log full: images and tiles every N frames")
     t.add_argument("--hand", type=Path, default=None, metavar="HAND_JSON",
                    help="track with this hand shape (a hand.json, e.g. from apps.track --calibrate; default: the average hand)")
+    t.add_argument("--calibrate", type=int, default=None, metavar="N",
+                   help="fit each sequence's hand shape to N of its first 3N multiframes first, write it to "
+                        "<out>/<name>/hand.json and track with it; 0 = never (default: as apps.track, N = 10 for a "
+                        "sequence of one or two cameras, all with depth, and no --hand, none otherwise; a manifest's "
+                        "'calibrate' sets it per sequence)")
     r = p.add_argument_group("running")
     r.add_argument("--workers", type=int, default=None,
                    help="worker processes: 1 = in this process (default; also without Ray); N > 1 = a local Ray "
@@ -128,7 +133,7 @@ def main(argv=None) -> int:
                                           depth_view_edges=args.depth_view_edges, log=args.log, log_every=args.log_every,
                                           segment=args.segment, side=args.side, depth_erode=args.depth_erode,
                                           depth_offset=None if args.depth_offset is None else tuple(args.depth_offset),
-                                          depth_scale=args.depth_scale,
+                                          depth_scale=args.depth_scale, calibrate=args.calibrate,
                                           hand=None if args.hand is None else str(Path(args.hand).resolve()))
         if settings.hand is not None:
             from taichand.shape import HandShape

@@ -83,13 +83,16 @@ def build_parser() -> argparse.ArgumentParser:
                         "ground truth). Default: the dataset's init_pose.json, the truth for the synthetic sequence, else auto")
     p.add_argument("--frames", type=int, default=None, help="process at most this many multiframes")
     p.add_argument("--hand", type=Path, default=None, metavar="HAND_JSON",
-                   help="track with this hand shape (a hand.json, e.g. from --calibrate; default: the average adult hand)")
+                   help="track with this hand shape (a hand.json, e.g. from --calibrate; default: the average adult hand, fitted to "
+                        "the data first with one or two depth cameras: --calibrate)")
     p.add_argument("--left-hand", action="store_true",
                    help="the hand is a left hand (the model mirrored; poses keep their meaning, docs/design.md section 3; "
                         "default: a right hand)")
     p.add_argument("--calibrate", type=int, default=None, metavar="N",
                    help="first fit the hand's shape to N multiframes of the source (every --calibrate-every-th of its "
-                        "first frames; any poses), write it to --hand-out, then track the whole source with it")
+                        "first frames; any poses), write it to --hand-out, then track the whole source with it; "
+                        "0 = off (default: 10 for a recorded source of one or two "
+                        "cameras, all with depth, and no --hand; off otherwise; README 'Hand shape')")
     p.add_argument("--calibrate-every", type=int, default=3, metavar="K",
                    help="with --calibrate: use every K-th multiframe of the first N x K (default 3)")
     p.add_argument("--calibrate-rounds", type=int, default=3, metavar="R",
@@ -296,11 +299,39 @@ def calibration_settings(args):
              f"--calibrate-prior: {e}")
 
 
-def calibrate_first(args, cal_settings, rig, frames_in, n_frames, tracker, settings, model, init_pose, logger, recorder,
-                    hand_out):
-    """--calibrate: read the first N x K multiframes, fit the hand's shape to every K-th, save it,
+def auto_calibrate(args, rig, source, n_frames) -> tuple[int, bool]:
+    """-> (N multiframes to calibrate on, 0 = none; whether a failed calibration ends the run).
+
+    ``--calibrate N`` is asked for and must work. Without it, a recorded source (a dataset, video
+    files, the synthetic sequence) gets :func:`taichand.calibrate.default_calibration_frames`: a
+    rig of one or two cameras, all with depth, and no ``--hand`` is calibrated, unless the source
+    is too short for N x K multiframes. A live camera (``--live``, ``--realsense``) is not."""
+    from taichand.calibrate import default_calibration_frames
+
+    if args.calibrate is not None:
+        return args.calibrate, True
+    if args.live or args.realsense is not None:
+        return 0, False
+    n = default_calibration_frames(len(rig), depth_views(args, source), args.hand is not None)
+    if not n:
+        return 0, False
+    want = n * args.calibrate_every
+    if n_frames is None or n_frames < want:
+        print(f"note: with depth cameras the hand's shape is calibrated by default, but the source has "
+              f"{n_frames or 'an unknown number of'} multiframe(s), fewer than the {want} it takes; tracking with the "
+              "average hand", file=sys.stderr)
+        return 0, False
+    print(f"depth cameras: first fitting the hand's shape to {n} of the first {want} multiframes (the default "
+          "here; --calibrate 0 tracks with the average hand, --hand FILE with a saved one)", file=sys.stderr)
+    return n, False
+
+
+def calibrate_first(n, required, args, cal_settings, frames_in, n_frames, tracker, settings, model, init_pose, logger,
+                    recorder, hand_out):
+    """--calibrate N: read the first N x K multiframes, fit the hand's shape to every K-th, save it,
     and switch the tracker, logger and recorder to it. Returns (the frames to track: those read
-    then the rest, the calibrated model)."""
+    then the rest, the calibrated model). Where the fit fails (too few frames tracked) it ends the
+    run if ``required``, else it says so and tracking goes on with the starting hand."""
     import itertools
 
     from tqdm import tqdm
@@ -309,7 +340,7 @@ def calibrate_first(args, cal_settings, rig, frames_in, n_frames, tracker, setti
     from taichand.hand import HandModel
     from taichand.synth import SyntheticFrame
 
-    want = args.calibrate * args.calibrate_every
+    want = n * args.calibrate_every
     if n_frames is not None:
         want = min(want, n_frames)
     clip_items = list(itertools.islice(frames_in, want))
@@ -317,11 +348,16 @@ def calibrate_first(args, cal_settings, rig, frames_in, n_frames, tracker, setti
         fail(f"--calibrate: the source has only {len(clip_items)} multiframe(s)")
     observations = [item.observations if isinstance(item, SyntheticFrame)
                     else tracker.observe(item.images, item.masks, item.edges, depths=item.depths) for item in clip_items]
-    calibrator = Calibrator(rig, settings, cal_settings, shape=model.shape, side=model.side)
+    calibrator = Calibrator(tracker.rig, settings, cal_settings, shape=model.shape, side=model.side)
     try:
         result = calibrator.fit(observations, init_pose, progress=tqdm.write)
     except ValueError as e:
-        fail(f"--calibrate: {e}")
+        if required:
+            fail(f"--calibrate: {e}")
+        print(f"warning: the hand's shape could not be calibrated ({e}); tracking with the starting hand",
+              file=sys.stderr)
+        tracker.reset(init_pose)
+        return itertools.chain(clip_items, frames_in), model
     result.shape.save(hand_out)
     model = HandModel(shape=result.shape, side=model.side)
     tracker.set_model(model)
@@ -330,7 +366,7 @@ def calibrate_first(args, cal_settings, rig, frames_in, n_frames, tracker, setti
     logger.log_calibration(result, model, Path(hand_out).read_text())
     print(f"calibrated the hand on {len(result.frames)} multiframes in {result.seconds:.1f} s "
           f"(summed E {result.initial_E:.1f} -> {result.history[-1]['E_after_poses']:.1f}): {hand_out}")
-    if len(rig) == 1:
+    if len(tracker.rig) == 1:
         tqdm.write(ONE_CAMERA_CALIBRATION_NOTE, file=sys.stderr)
     return itertools.chain(clip_items, frames_in), model
 
@@ -339,9 +375,9 @@ def calibrate_first(args, cal_settings, rig, frames_in, n_frames, tracker, setti
 ONE_CAMERA_CALIBRATION_NOTE = (
     "note: calibrated from one camera, which sees little of the thumb and of the hand's far side, so the fit is held "
     "toward the average hand where the frames leave it open (--calibrate-prior): on twelve Kinect-like hands of other "
-    "proportions it tracked better than the average hand on eleven and 0.3 mm worse on one, and on an average-sized "
-    "hand better with two tracker seeds of three; the thumb stays the least sure part; compare with a run without "
-    "--calibrate, or calibrate from several views")
+    "proportions it tracked better than the average hand on eleven and 0.3 mm worse on one, on average-sized hands "
+    "about as well (6.50 against 6.53 mm over nine runs); the thumb stays the least sure part; compare with "
+    "--calibrate 0, or calibrate from several views")
 
 
 def run(args) -> int:
@@ -367,15 +403,17 @@ def run(args) -> int:
         model = HandModel(side=side) if args.hand is None else HandModel(shape=HandShape.load(args.hand), side=side)
     except ValueError as e:
         fail(str(e))
-    if args.calibrate is not None and not (args.calibrate >= 2 and args.calibrate_every >= 1 and args.calibrate_rounds >= 1):
-        fail("--calibrate needs N >= 2 frames, --calibrate-every >= 1 and --calibrate-rounds >= 1")
+    if args.calibrate is not None and not ((args.calibrate == 0 or args.calibrate >= 2) and args.calibrate_every >= 1
+                                           and args.calibrate_rounds >= 1):
+        fail("--calibrate needs N >= 2 frames (or 0: off), --calibrate-every >= 1 and --calibrate-rounds >= 1")
     # checked before anything is opened or written
-    cal_settings = calibration_settings(args) if args.calibrate is not None else None
+    cal_settings = calibration_settings(args)
     rig, source, n_frames, truth, default_init, src_fps, name = open_source(args, model)
     init_pose = read_init(args.init, default_init, truth)
     check_start_in_view(rig, init_pose, f"the start pose ({'init_pose.json' if args.init is None else '--init ' + args.init})")
     if args.frames is not None:
         n_frames = min(n_frames, args.frames) if n_frames else args.frames
+    calibrate_n, calibrate_required = auto_calibrate(args, rig, source, n_frames)
 
     if not (args.save or args.connect or args.serve or getattr(args, "stdout", False) or args.headless):
         args.save = str(Path("recordings") / f"{name}.rrd")
@@ -438,9 +476,9 @@ def run(args) -> int:
     if args.depth_offset is not None:
         frames_in = registered(frames_in, *args.depth_offset)
     hand_out = args.hand_out or Path(out).with_suffix(".hand.json")  # --calibrate's and --refine's hand
-    if args.calibrate is not None:
-        frames_in, model = calibrate_first(args, cal_settings, rig, frames_in, n_frames, tracker, settings, model,
-                                           init_pose, logger, recorder, hand_out)
+    if calibrate_n:
+        frames_in, model = calibrate_first(calibrate_n, calibrate_required, args, cal_settings, frames_in, n_frames,
+                                           tracker, settings, model, init_pose, logger, recorder, hand_out)
 
     refiner = None
     if args.refine:

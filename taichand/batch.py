@@ -44,6 +44,8 @@ from typing import Any, Callable, Iterable, Iterator, Sequence
 from .pose import is_whole
 
 SUMMARY, POSES, RECORDING, ERROR = "summary.json", "poses.jsonl", "recording.rrd", "error.txt"
+HAND = "hand.json"  # the calibrated hand (SequenceSettings.calibrate)
+CALIBRATE_EVERY = 3  # every k-th of the first N x k multiframes is calibrated on (apps.track's default)
 PARTIAL = ".partial"  # suffix of an output being written; os.replace drops it when complete
 LOG_MODES = ("full", "scalars", "none")
 #: Statuses an estimate can have (taichand.tracker), in the order the summaries list them.
@@ -546,7 +548,13 @@ class SequenceSettings:
     depth-only mask is eroded by; 0 = none). depth_offset: None, or (dx, dy) whole pixels every
     depth map lies right / down of its colour image, moved back before tracking (what
     ``apps.track`` reports for a misregistered camera). depth_scale: every depth map times this
-    before tracking, for depth in another unit than mm (0.1 for tenths of a millimetre)."""
+    before tracking, for depth in another unit than mm (0.1 for tenths of a millimetre).
+    calibrate: fit the hand's shape to that many multiframes first (every third of the first 3N,
+    :class:`taichand.calibrate.Calibrator`), write it to ``hand.json`` beside the poses and track
+    with it; 0 = never; None = ``apps.track``'s default
+    (:func:`taichand.calibrate.default_calibration_frames`: a sequence of one or two cameras, all
+    with depth, no ``hand`` given and at least 30 multiframes; others are tracked with the
+    starting hand)."""
 
     particles: int = 32
     generations: int = 20
@@ -563,6 +571,7 @@ class SequenceSettings:
     depth_erode: int = 0
     depth_offset: tuple | None = None
     depth_scale: float = 1.0
+    calibrate: int | None = None
 
     def __post_init__(self):
         for name in ("particles", "generations", "tile", "log_every"):
@@ -607,6 +616,8 @@ class SequenceSettings:
                                                       and math.isfinite(self.depth_scale) and self.depth_scale > 0):
             raise ValueError(f"depth_scale must be a number > 0, got {self.depth_scale!r}")
         object.__setattr__(self, "depth_scale", float(self.depth_scale))
+        if self.calibrate is not None and (not is_whole(self.calibrate) or self.calibrate == 1):
+            raise ValueError(f"calibrate must be an integer >= 2 (or 0: never), got {self.calibrate!r}")
 
     def tracker_settings(self):
         """These settings as the tracker's TrackerSettings (``tile`` None: the tracker's default)."""
@@ -623,10 +634,10 @@ class SequenceSettings:
 
 
 SETTING_NAMES = tuple(f.name for f in dataclasses.fields(SequenceSettings))
-_INT_SETTINGS = ("particles", "generations", "tile", "seed", "frames", "log_every", "depth_erode")
+_INT_SETTINGS = ("particles", "generations", "tile", "seed", "frames", "log_every", "depth_erode", "calibrate")
 #: Settings a finished summary.json records only when they are not their default, so sequences
 #: tracked before the setting existed are still found finished.
-_KEY_ONLY_IF_SET = {"depth_erode": 0, "depth_offset": None, "depth_scale": 1.0}
+_KEY_ONLY_IF_SET = {"depth_erode": 0, "depth_offset": None, "depth_scale": 1.0, "calibrate": None}
 
 
 @dataclass(frozen=True)
@@ -705,7 +716,7 @@ def load_manifest(path: str | os.PathLike) -> list[DatasetEntry]:
     JSON: a list, or {"datasets": [...]}; each item a path string or an object {"path": ...,
     "name": ... (optional), and any SequenceSettings field: "particles", "generations", "tile",
     "seed", "init", "frames", "depth_view_edges", "log", "log_every", "hand", "segment", "side",
-    "depth_erode", "depth_offset" ([dx, dy]; in a CSV cell "DX DY"), "depth_scale"}.
+    "depth_erode", "depth_offset" ([dx, dy]; in a CSV cell "DX DY"), "depth_scale", "calibrate"}.
     CSV: a header row with a "path" column, optionally "name" and any of those settings; an
     empty cell keeps the command line's value."""
     path = Path(path)
@@ -907,6 +918,11 @@ def track_sequence(spec: SequenceSpec) -> dict:
             model = HandModel(shape=HandShape.load(s.hand), side=s.side)
         settings = s.tracker_settings()
         tracker = Tracker(model, ds.rig, settings, init_pose=init_pose)
+        timings["build_s"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        model, calibration = _calibrate(spec, ds, n_frames, tracker, model, init_pose, out)
+        timings["calibrate_s"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
         recording = None
         if s.log != "none":
             from .viz import FrameRecorder, RerunLogger, ScalarsLogger, open_recording
@@ -919,7 +935,7 @@ def track_sequence(spec: SequenceSpec) -> dict:
                 recording = FrameRecorder(logger, model, tracker, s.log_every)
             else:
                 recording = ScalarsLogger(rec)
-        timings["build_s"] = time.perf_counter() - t0
+        timings["build_s"] += time.perf_counter() - t0
 
         errors, scores, fps_list, statuses, step_s = [], [], [], [], []
         hand_side = None  # the first scored multiframe tracked with the other hand's model too
@@ -984,6 +1000,7 @@ def track_sequence(spec: SequenceSpec) -> dict:
             "mean_point_error_mm": (dict(zip(point_names, np.mean(point_errs, axis=0).tolist())) if point_errs
                                     else None),
             "mean_E": float(np.mean(sc)) if sc else None, "statuses": counts, "hand_side": hand_side,
+            "calibration": calibration,
             "settings": spec.key(), "tile": settings.tile, "arch": backend.current(), "wall_s": timings["task_s"],
             "worker": {**ctx.get("worker", worker_info()), "first_task_in_process": ctx.get("worker", {}).get("tasks_before", 0) == 0},
             "timings": timings, "outputs": outputs,
@@ -1005,6 +1022,47 @@ def track_sequence(spec: SequenceSpec) -> dict:
                 rec.disconnect()
             except Exception:
                 pass
+
+
+def _calibrate(spec: SequenceSpec, ds, n_frames: int, tracker, model, init_pose, out: Path):
+    """SequenceSettings.calibrate for one sequence: -> (the model to track with, the summary's
+    "calibration": None where none ran, else what it fitted on, in how long, and the hand file;
+    or why the default one did not run). A calibration asked for that fails raises; the default
+    one says so and the sequence is tracked with the starting hand."""
+    from .calibrate import CalibrationSettings, Calibrator, default_calibration_frames
+    from .cues import register_depths, scale_depths
+    from .hand import HandModel
+
+    s = spec.settings
+    asked = s.calibrate is not None
+    n = s.calibrate if asked else default_calibration_frames(len(ds.rig), len(ds.depth_cameras), s.hand is not None)
+    (out / HAND).unlink(missing_ok=True)
+    if not n:
+        return model, None
+    want = n * CALIBRATE_EVERY
+    if not asked and n_frames < want:
+        return model, {"skipped": f"{n_frames} multiframes, fewer than the {want} the default calibration takes"}
+    with contextlib.closing(ds.frames()) as frames:
+        clip = [tracker.observe(item.images, item.masks, item.edges,
+                                depths=register_depths(scale_depths(item.depths, s.depth_scale), s.depth_offset))
+                for _, item in zip(range(min(want, n_frames)), frames)]
+    cal = Calibrator(ds.rig, tracker.settings, CalibrationSettings(every=CALIBRATE_EVERY, seed=s.seed),
+                     shape=model.shape, side=model.side)
+    try:
+        result = cal.fit(clip, init_pose)
+    except ValueError as e:
+        if asked:
+            raise
+        print(f"warning: {spec.name}: the hand's shape could not be calibrated ({e}); tracked with the starting hand",
+              file=sys.stderr)
+        return model, {"skipped": str(e)}
+    result.shape.save(out / HAND)
+    model = HandModel(shape=result.shape, side=model.side)
+    tracker.set_model(model)
+    tracker.reset(init_pose)
+    return model, {"frames": [int(f) for f in result.frames], "seconds": result.seconds, "hand": HAND,
+                   "initial_E": result.initial_E, "E": result.history[-1]["E_after_poses"] if result.history else None,
+                   "asked": asked}
 
 
 def sequence_task(spec: SequenceSpec) -> Task:

@@ -177,6 +177,30 @@ def default_thumb_sweep(num_views: int) -> float:
 SHAPE_PRIOR_ONE_CAMERA = 0.05
 
 
+#: Multiframes a recorded source of one or two depth cameras is calibrated on when nobody said
+#: otherwise (apps.track and apps.batch without --calibrate; :func:`default_calibration_frames`).
+AUTO_CALIBRATE_FRAMES = 10
+#: The most cameras a rig calibrated by default has (every one with depth): as many as measured.
+AUTO_CALIBRATE_MAX_CAMERAS = 2
+
+
+def default_calibration_frames(num_cameras: int, num_depth_cameras: int, hand_given: bool) -> int:
+    """How many multiframes a recorded source is calibrated on when the caller did not say:
+    ``AUTO_CALIBRATE_FRAMES`` for a rig of one or two cameras that all have depth and no hand
+    shape given, 0 (track with the starting hand) otherwise. The caller still needs
+    ``AUTO_CALIBRATE_FRAMES x every`` multiframes of source, and a live camera is not calibrated
+    unasked (its first frames are a user getting ready).
+
+    Why there: depth makes the fit trustworthy enough to be a default. On one Kinect-like camera
+    calibration (with the one-camera shape prior) gained 4 mm on hands of other proportions and
+    about nothing on average-sized ones; on a short-baseline RGB-D pair it was better on the
+    average hand itself (README, "Hand shape", "Calibration by default with depth cameras").
+    Colour rigs and larger depth rigs stay asked for: not measured as a default, and there a
+    calibration takes minutes on a CPU."""
+    n, d = int(num_cameras), int(num_depth_cameras)
+    return AUTO_CALIBRATE_FRAMES if (1 <= n <= AUTO_CALIBRATE_MAX_CAMERAS and d == n and not hand_given) else 0
+
+
 def default_shape_prior(num_views: int) -> float:
     """The shape prior's weight when CalibrationSettings.shape_prior is None:
     ``SHAPE_PRIOR_ONE_CAMERA`` with one camera, 0 (none) with more.

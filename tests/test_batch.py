@@ -256,3 +256,29 @@ def test_right_hands_are_not_flagged(inproc):
     for name in GOOD:
         side = json.loads((out / name / "summary.json").read_text())["hand_side"]
         assert side["other"] == "left" and not side["other_fits_better"], side
+
+
+def test_one_depth_camera_calibrates_by_default_where_long_enough(cpu, tmp_path, capsys):
+    """A sequence of one depth camera: with calibrate asked for (--calibrate 2) the batch fits its
+    hand, writes hand.json beside the poses and records the fit in summary.json; by default a
+    sequence shorter than the default clip (3 x calibrate.AUTO_CALIBRATE_FRAMES) is tracked with
+    the average hand and the summary says why; calibrate 1 is refused before anything runs."""
+    from taichand.shape import HandShape
+
+    data = tmp_path / "data" / "one"
+    assert synth_app.main([str(data), "--views", "1", "--depth", "--frames", "4", "--image-size", "96", "72", "--arch",
+                           "cpu", "--hand", "random", "--seed", "3", "--no-progress"]) == 0
+    out = tmp_path / "out"
+    assert batch_app.main([str(data), "--out", str(out), "--log", "none"] + TRACK) == 0
+    s = json.loads((out / "one" / "summary.json").read_text())
+    assert "fewer than the 30 the default calibration takes" in s["calibration"]["skipped"], s["calibration"]
+    assert not (out / "one" / "hand.json").exists() and "calibrate" not in s["settings"]
+    assert batch_app.main([str(data), "--out", str(out), "--log", "none", "--calibrate", "2"] + TRACK) == 0
+    s = json.loads((out / "one" / "summary.json").read_text())
+    assert s["calibration"]["frames"] == [0, 3] and s["calibration"]["asked"] and s["settings"]["calibrate"] == 2
+    assert HandShape.load(out / "one" / "hand.json") != HandShape()
+    assert len((out / "one" / "poses.jsonl").read_text().splitlines()) == 4
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as e:
+        batch_app.main([str(data), "--out", str(out), "--calibrate", "1"] + TRACK)
+    assert e.value.code == 2 and "calibrate must be an integer >= 2 (or 0: never), got 1" in capsys.readouterr().err

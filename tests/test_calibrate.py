@@ -9,7 +9,7 @@ import pytest
 
 from apps import synth as synth_app
 from apps import track as track_app
-from taichand.calibrate import CalibrationSettings, Calibrator
+from taichand.calibrate import AUTO_CALIBRATE_FRAMES, CalibrationSettings, Calibrator
 from taichand.hand import HandModel
 from taichand.shape import HandShape
 from taichand.synth import SyntheticSequence, default_rig
@@ -402,15 +402,38 @@ def test_shape_prior_adds_its_reference_to_every_shapes_score(arch, model):
     np.testing.assert_allclose(search.total.to_numpy(), plain, rtol=1e-6)
 
 
-def test_calibrating_from_one_camera_says_how_far_to_trust_it(tmp_path_factory, tmp_path, capsys):
-    """--calibrate on a rig of one camera fits and tracks as with more (with --calibrate-thumb-seen
-    it says how much of the hand the thumb was and whether it was fitted), then says how far a
-    one-camera fit is to be trusted."""
-    one = synth_dataset(tmp_path_factory, "hand1", "--views", "1", "--depth", "--hand", "random", "--seed", "3", frames=3)
-    assert track_app.main([str(one), "--calibrate", "2", "--calibrate-every", "1", "--calibrate-rounds", "1",
+def test_which_rigs_are_calibrated_by_default():
+    """One or two cameras, all with depth, no hand given: calibrated; colour, mixed or larger
+    rigs and a given hand: not (README, "Calibration by default with depth cameras")."""
+    from taichand.calibrate import default_calibration_frames
+
+    n = AUTO_CALIBRATE_FRAMES
+    assert [default_calibration_frames(c, d, False) for c, d in ((1, 1), (2, 2), (1, 0), (2, 1), (2, 0), (3, 3), (8, 0))] \
+        == [n, n, 0, 0, 0, 0, 0]
+    assert default_calibration_frames(1, 1, True) == 0 and default_calibration_frames(2, 2, True) == 0
+
+
+def test_one_depth_camera_is_calibrated_by_default_and_says_how_far_to_trust_it(tmp_path_factory, tmp_path, capsys):
+    """A recorded source of one depth camera is calibrated without --calibrate (on
+    calibrate.AUTO_CALIBRATE_FRAMES multiframes, every --calibrate-every-th), fits and tracks as with more
+    cameras (with --calibrate-thumb-seen it says how much of the hand the thumb was and whether it
+    was fitted), then says how far a one-camera fit is to be trusted; --calibrate 0 and a source
+    shorter than the clip track with the average hand, saying why."""
+    n = AUTO_CALIBRATE_FRAMES
+    one = synth_dataset(tmp_path_factory, "hand1", "--views", "1", "--depth", "--hand", "random", "--seed", "3",
+                        frames=n + 1)
+    assert track_app.main([str(one), "--calibrate-every", "1", "--calibrate-rounds", "1",
                            "--calibrate-thumb-seen", "0.07", "--headless", "--out", str(tmp_path / "one.jsonl")] + TRACK) == 0
     captured = capsys.readouterr()
-    assert "calibrated the hand on 2 multiframes" in captured.out
+    assert f"first fitting the hand's shape to {n} of the first {n} multiframes" in captured.err, captured.err
+    assert re.search(r"calibrated the hand on \d+ multiframes", captured.out), captured.out
     assert re.search(r"the thumb is \d+\.\d % of the hand the camera shows", captured.out), captured.out
     assert track_app.ONE_CAMERA_CALIBRATION_NOTE in captured.err
-    assert len((tmp_path / "one.jsonl").read_text().splitlines()) == 3
+    assert HandShape.load(tmp_path / "one.hand.json") != HandShape()
+    assert len((tmp_path / "one.jsonl").read_text().splitlines()) == n + 1
+    for extra, said in ((["--calibrate", "0"], None), (["--frames", str(n - 1)], f"fewer than the {n} it takes")):
+        out = tmp_path / f"off{len(extra[1])}.jsonl"
+        assert track_app.main([str(one), "--calibrate-every", "1", "--headless", "--out", str(out)] + extra + TRACK) == 0
+        captured = capsys.readouterr()
+        assert "calibrated the hand" not in captured.out and not out.with_suffix(".hand.json").exists()
+        assert said is None or said in captured.err, captured.err
