@@ -1162,6 +1162,7 @@ def write_summaries(out: str | os.PathLike, report: BatchReport) -> tuple[Path, 
 
 
 TIME_COLUMNS = (("start_s", "task start"), ("init_s", "Taichi init"), ("setup_s", "dataset + tracker"),
+                ("calibrate_s", "calibration"),
                 ("first_frame_s", "first frame"), ("rest_s", "other frames"), ("log_s", "read + log"), ("write_s", "write"))
 
 
@@ -1171,10 +1172,12 @@ def task_times(summary: dict) -> dict:
     the worker's first task), setup_s (dataset opened, tracker built), first_frame_s (the first
     multiframe: in a fresh process it traces, and with a cold offline cache compiles, the
     kernels), rest_s (tracking the other multiframes), log_s (reading frames and logging them),
-    write_s (moving the outputs into place)."""
+    write_s (moving the outputs into place), calibrate_s (fitting the hand's shape first, 0 where
+    none was fitted)."""
     t = summary.get("timings", {})
     return {"start_s": t.get("queue_s", 0.0), "init_s": t.get("init_s", 0.0),
-            "setup_s": t.get("load_s", 0.0) + t.get("build_s", 0.0), "first_frame_s": t.get("first_frame_s", 0.0),
+            "setup_s": t.get("load_s", 0.0) + t.get("build_s", 0.0), "calibrate_s": t.get("calibrate_s", 0.0),
+            "first_frame_s": t.get("first_frame_s", 0.0),
             "rest_s": t.get("track_s", 0.0) - t.get("first_frame_s", 0.0),
             "log_s": t.get("loop_s", 0.0) - t.get("track_s", 0.0), "write_s": t.get("write_s", 0.0)}
 
