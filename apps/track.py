@@ -299,6 +299,14 @@ def calibration_settings(args):
              f"--calibrate-prior: {e}")
 
 
+#: Said for a recorded rig that is not calibrated by default (README, "Hand shape",
+#: "Calibration by default with depth cameras").
+COLOUR_CALIBRATION_HINT = (
+    "note: tracking with the average hand; a hand of other proportions tracks better with --calibrate 10 (five "
+    "random hands from 8 / 2 colour views: 2.38 / 6.15 mm against 9.93 / 12.72 uncalibrated), which first takes "
+    "minutes here (9-10 for four colour views on one CPU thread)")
+
+
 def auto_calibrate(args, rig, source, n_frames) -> tuple[int, bool]:
     """-> (N multiframes to calibrate on, 0 = none; whether a failed calibration ends the run).
 
@@ -306,7 +314,7 @@ def auto_calibrate(args, rig, source, n_frames) -> tuple[int, bool]:
     files, the synthetic sequence) gets :func:`taichand.calibrate.default_calibration_frames`: a
     rig of one or two cameras, all with depth, and no ``--hand`` is calibrated, unless the source
     is too short for N x K multiframes. A live camera (``--live``, ``--realsense``) is not."""
-    from taichand.calibrate import default_calibration_frames
+    from taichand.calibrate import AUTO_CALIBRATE_FRAMES, default_calibration_frames
 
     if args.calibrate is not None:
         return args.calibrate, True
@@ -314,6 +322,9 @@ def auto_calibrate(args, rig, source, n_frames) -> tuple[int, bool]:
         return 0, False
     n = default_calibration_frames(len(rig), depth_views(args, source), args.hand is not None)
     if not n:
+        # a user's recording (not the synthetic average hand), long enough for a calibration
+        if args.hand is None and args.sources and (n_frames or 0) >= AUTO_CALIBRATE_FRAMES * args.calibrate_every:
+            print(COLOUR_CALIBRATION_HINT, file=sys.stderr)
         return 0, False
     want = n * args.calibrate_every
     if n_frames is None or n_frames < want:

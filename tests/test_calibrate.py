@@ -413,6 +413,19 @@ def test_which_rigs_are_calibrated_by_default():
     assert default_calibration_frames(1, 1, True) == 0 and default_calibration_frames(2, 2, True) == 0
 
 
+def test_a_colour_recording_is_not_calibrated_by_default_but_says_how(tmp_path_factory, tmp_path, capsys):
+    """Two colour views, long enough for a calibration: tracked with the average hand, and
+    apps.track names --calibrate with what it measured; with --hand it says nothing of it."""
+    d = synth_dataset(tmp_path_factory, "colour30", frames=3 * AUTO_CALIBRATE_FRAMES)
+    for extra, said in (([], True), (["--hand", str(tmp_path / "avg.json")], False)):
+        HandShape().save(tmp_path / "avg.json")
+        out = tmp_path / f"c{len(extra)}.jsonl"
+        assert track_app.main([str(d), "--headless", "--out", str(out)] + extra + TRACK) == 0
+        captured = capsys.readouterr()
+        assert (track_app.COLOUR_CALIBRATION_HINT in captured.err) == said, captured.err
+        assert "calibrated the hand" not in captured.out and not out.with_suffix(".hand.json").exists()
+
+
 def test_one_depth_camera_is_calibrated_by_default_and_says_how_far_to_trust_it(tmp_path_factory, tmp_path, capsys):
     """A recorded source of one depth camera is calibrated without --calibrate (on
     calibrate.AUTO_CALIBRATE_FRAMES multiframes, every --calibrate-every-th), fits and tracks as with more
