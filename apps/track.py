@@ -328,9 +328,10 @@ def auto_calibrate(args, rig, source, n_frames) -> tuple[int, bool]:
         return 0, False
     want = n * args.calibrate_every
     if n_frames is None or n_frames < want:
-        print(f"note: with depth cameras the hand's shape is calibrated by default, but the source has "
-              f"{n_frames or 'an unknown number of'} multiframe(s), fewer than the {want} it takes; tracking with the "
-              "average hand", file=sys.stderr)
+        why = ("its number of multiframes is not known" if n_frames is None
+               else f"the source has {n_frames} multiframe(s), fewer than the {want} it takes")
+        print(f"note: with depth cameras the hand's shape is calibrated by default, but {why}; tracking with the "
+              f"average hand (--calibrate {n} asks for it anyway)", file=sys.stderr)
         return 0, False
     print(f"depth cameras: first fitting the hand's shape to {n} of the first {want} multiframes (the default "
           "here; --calibrate 0 tracks with the average hand, --hand FILE with a saved one)", file=sys.stderr)
