@@ -83,7 +83,7 @@ def main(argv=None) -> int:
 
     taichand.init(args.arch)
     hand = Path(args.dataset) / "hand_true.json"
-    model = HandModel()  # the default hand, as apps.track tracks without --hand
+    model = HandModel()  # the average hand, uncalibrated (apps.track --calibrate 0)
     base = TrackerSettings(particles=args.particles, generations=args.generations,
                            tile=args.tile if args.tile is not None else TrackerSettings.tile)
     try:
