@@ -338,8 +338,8 @@ def auto_calibrate(args, rig, source, n_frames) -> tuple[int, bool]:
     return n, False
 
 
-def calibrate_first(n, required, args, cal_settings, frames_in, n_frames, tracker, settings, model, init_pose, logger,
-                    recorder, hand_out):
+def calibrate_first(n, required, args, cal_settings, frames_in, n_frames, tracker, init_pose, logger, recorder,
+                    hand_out):
     """--calibrate N: read the first N x K multiframes, fit the hand's shape to every K-th, save it,
     and switch the tracker, logger and recorder to it. Returns (the frames to track: those read
     then the rest, the calibrated model). Where the fit fails (too few frames tracked) it ends the
@@ -348,8 +348,7 @@ def calibrate_first(n, required, args, cal_settings, frames_in, n_frames, tracke
 
     from tqdm import tqdm
 
-    from taichand.calibrate import Calibrator
-    from taichand.hand import HandModel
+    from taichand.calibrate import calibrate_tracker
     from taichand.synth import SyntheticFrame
 
     want = n * args.calibrate_every
@@ -360,20 +359,16 @@ def calibrate_first(n, required, args, cal_settings, frames_in, n_frames, tracke
         fail(f"--calibrate: the source has only {len(clip_items)} multiframe(s)")
     observations = [item.observations if isinstance(item, SyntheticFrame)
                     else tracker.observe(item.images, item.masks, item.edges, depths=item.depths) for item in clip_items]
-    calibrator = Calibrator(tracker.rig, settings, cal_settings, shape=model.shape, side=model.side)
     try:
-        result = calibrator.fit(observations, init_pose, progress=tqdm.write)
+        result = calibrate_tracker(tracker, observations, init_pose, cal_settings, progress=tqdm.write)
     except ValueError as e:
         if required:
             fail(f"--calibrate: {e}")
         print(f"warning: the hand's shape could not be calibrated ({e}); tracking with the starting hand",
               file=sys.stderr)
-        tracker.reset(init_pose)
-        return itertools.chain(clip_items, frames_in), model
+        return itertools.chain(clip_items, frames_in), tracker.model
     result.shape.save(hand_out)
-    model = HandModel(shape=result.shape, side=model.side)
-    tracker.set_model(model)
-    tracker.reset(init_pose)
+    model = tracker.model
     recorder.set_model(model)
     logger.log_calibration(result, model, Path(hand_out).read_text())
     print(f"calibrated the hand on {len(result.frames)} multiframes in {result.seconds:.1f} s "
@@ -490,7 +485,7 @@ def run(args) -> int:
     hand_out = args.hand_out or Path(out).with_suffix(".hand.json")  # --calibrate's and --refine's hand
     if calibrate_n:
         frames_in, model = calibrate_first(calibrate_n, calibrate_required, args, cal_settings, frames_in, n_frames,
-                                           tracker, settings, model, init_pose, logger, recorder, hand_out)
+                                           tracker, init_pose, logger, recorder, hand_out)
 
     refiner = None
     if args.refine:

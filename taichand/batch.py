@@ -1029,9 +1029,8 @@ def _calibrate(spec: SequenceSpec, ds, n_frames: int, tracker, model, init_pose,
     "calibration": None where none ran, else what it fitted on, in how long, and the hand file;
     or why the default one did not run). A calibration asked for that fails raises; the default
     one says so and the sequence is tracked with the starting hand."""
-    from .calibrate import CalibrationSettings, Calibrator, default_calibration_frames
+    from .calibrate import CalibrationSettings, calibrate_tracker, default_calibration_frames
     from .cues import register_depths, scale_depths
-    from .hand import HandModel
 
     s = spec.settings
     asked = s.calibrate is not None
@@ -1046,10 +1045,8 @@ def _calibrate(spec: SequenceSpec, ds, n_frames: int, tracker, model, init_pose,
         clip = [tracker.observe(item.images, item.masks, item.edges,
                                 depths=register_depths(scale_depths(item.depths, s.depth_scale), s.depth_offset))
                 for _, item in zip(range(min(want, n_frames)), frames)]
-    cal = Calibrator(ds.rig, tracker.settings, CalibrationSettings(every=CALIBRATE_EVERY, seed=s.seed),
-                     shape=model.shape, side=model.side)
     try:
-        result = cal.fit(clip, init_pose)
+        result = calibrate_tracker(tracker, clip, init_pose, CalibrationSettings(every=CALIBRATE_EVERY, seed=s.seed))
     except ValueError as e:
         if asked:
             raise
@@ -1057,10 +1054,7 @@ def _calibrate(spec: SequenceSpec, ds, n_frames: int, tracker, model, init_pose,
               file=sys.stderr)
         return model, {"skipped": str(e)}
     result.shape.save(out / HAND)
-    model = HandModel(shape=result.shape, side=model.side)
-    tracker.set_model(model)
-    tracker.reset(init_pose)
-    return model, {"frames": [int(f) for f in result.frames], "seconds": result.seconds, "hand": HAND,
+    return tracker.model, {"frames": [int(f) for f in result.frames], "seconds": result.seconds, "hand": HAND,
                    "initial_E": result.initial_E, "E": result.history[-1]["E_after_poses"] if result.history else None,
                    "asked": asked}
 

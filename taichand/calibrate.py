@@ -687,6 +687,19 @@ def calibrate(rig: CameraRig, clip: Sequence[Sequence[Observation]], init_pose=N
     return Calibrator(rig, tracker_settings, settings, shape, side).fit(clip, init_pose, progress)
 
 
+def calibrate_tracker(tracker: Tracker, clip: Sequence[Sequence[Observation]], init_pose=None,
+                      settings: CalibrationSettings = CalibrationSettings(), progress=None) -> CalibrationResult:
+    """Fit ``tracker``'s hand to ``clip`` (from its own shape, side, rig and settings), then switch
+    the tracker to the fitted hand and reset it to ``init_pose`` (None: find the hand again), so
+    that it tracks the clip's frames from the start. Raises ValueError, leaving the tracker as it
+    was, where too few of the clip's frames were tracked (:meth:`Calibrator.fit`)."""
+    model = tracker.model
+    result = Calibrator(tracker.rig, tracker.settings, settings, model.shape, model.side).fit(clip, init_pose, progress)
+    tracker.set_model(HandModel(shape=result.shape, side=model.side))
+    tracker.reset(init_pose)
+    return result
+
+
 @dataclass(frozen=True)
 class RefineSettings:
     """Online refinement of the shape during tracking (:class:`OnlineRefiner`).
