@@ -132,6 +132,13 @@ class TrackerSettings:
     init_retry_ratio of the best's, the wide search runs once more with other seeds and its
     results are judged with the rest (0: never; measured: a start on the forearm, the model's hand
     pointing at the elbow, won by 2 % over a hand 21 mm off, docs/design.md section 4).
+    init_end_quat_sigma: with one depth view, each end of the blob also gets a restart turned to
+    lie along the blob there (:func:`end_orientation`: the palm's long axis along the blob's
+    local principal axis, pointing at the end), its quaternion components drawn with this sigma
+    instead of 1.0; 0 = those two restarts do not run (measured: a random capsule hand on a
+    Kinect-like camera with the arm, started on the forearm at 179 mm off without them, 319 mm
+    over 360 frames uncalibrated, 29.46 with the default calibration, 13.67 with them; README,
+    "Orientation from the blob's end").
     init_min_hand: a depth view's blob starts the search only when it covers this share of the
     model's outline (:meth:`HandModel.outline_area_mm2`) at its median depth; a sliver of a hand
     entering the view waits for more of it (measured: started from 90-650 pixels at the border,
@@ -183,6 +190,7 @@ class TrackerSettings:
     init_generations: int = 40
     init_restarts: int = 3
     init_position_sigma_mm: float = 40.0
+    init_end_quat_sigma: float = 0.3
     init_flip: bool = True
     flip_recheck: tuple = (5, 15, 30, 60)
     flip_margin: float = 0.7
@@ -232,7 +240,7 @@ class TrackerSettings:
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"TrackerSettings.{name} must be in [0, 1], got {getattr(self, name)!r}")
         for name in ("predict", "refine_global_scale", "refine_finger_scale", "lost_score", "lost_ratio",
-                     "lost_min_hand", "init_retry_ratio", "init_retry_mm", "finger_prior"):
+                     "lost_min_hand", "init_retry_ratio", "init_retry_mm", "finger_prior", "init_end_quat_sigma"):
             v = getattr(self, name)
             if not np.isfinite(v) or v < 0:
                 raise ValueError(f"TrackerSettings.{name} must be a finite number >= 0, got {v!r}")
@@ -401,13 +409,14 @@ def triangulate(cameras: Sequence[Camera], points_px: Sequence[np.ndarray]) -> n
     return X[:3] / X[3]
 
 
-def blob_ends(points: np.ndarray, inward_mm: float, tail: float = 0.02) -> list:
+def blob_ends(points: np.ndarray, inward_mm: float, tail: float = 0.02, with_axis: bool = False) -> list:
     """Two start points, one at each end of a blob's measured surface ``points`` (N, 3), mm:
     along the points' principal axis, the mean of the outermost ``tail`` share of the points at
     each end, moved ``inward_mm`` back along the axis (never past the centroid). With the forearm
     in view the blob is arm and hand and the hand's centre lies about half a hand length inside
     one end. Taken in 3-D, not in the image: an arm that points at the camera is short in the
-    image and long in depth, and its image half nearer the hand lies at the arm's depth."""
+    image and long in depth, and its image half nearer the hand lies at the arm's depth.
+    ``with_axis``: (start, outward) pairs, outward the unit axis pointing towards that end."""
     pts = np.asarray(points, np.float64).reshape(-1, 3)
     if len(pts) < 10:
         return []
@@ -420,8 +429,34 @@ def blob_ends(points: np.ndarray, inward_mm: float, tail: float = 0.02) -> list:
     for sign in (1.0, -1.0):
         far = np.argpartition(-sign * t, k - 1)[:k]
         reach = float(np.mean(sign * t[far]))
-        out.append(pts[far].mean(axis=0) - sign * axis * min(inward_mm, max(reach, 0.0)))
+        start = pts[far].mean(axis=0) - sign * axis * min(inward_mm, max(reach, 0.0))
+        out.append((start, sign * axis) if with_axis else start)
     return out
+
+
+def end_orientation(points: np.ndarray, start: np.ndarray, outward: np.ndarray, radius_mm: float):
+    """A hand orientation (quaternion w, x, y, z) for a start at one end of a blob: the hand
+    frame's +y (the palm's long axis) along the principal axis of the blob's surface ``points``
+    (N, 3), mm, within ``radius_mm`` of ``start``, pointing along ``outward`` (towards that end),
+    and its +z (the palm's normal) along their thinnest direction; None where fewer than 10
+    points lie there or the axis is ill-defined. The normal's sign is arbitrary: the turn
+    about the long axis that swaps it is the mirror image every candidate is judged with
+    (``init_flip``). Why: the wide search, drawing orientations around the rest pose, missed the
+    hand at the right end of the blob (the truth scored E 9.8 on its tiles, the search's best
+    15.5) and a hand on the forearm won (README, "Orientation from the blob's end")."""
+    pts = np.asarray(points, np.float64).reshape(-1, 3)
+    sel = pts[np.linalg.norm(pts - np.asarray(start, np.float64), axis=1) < radius_mm]
+    if len(sel) < 10:
+        return None
+    d = sel - sel.mean(axis=0)
+    w, v = np.linalg.eigh(d.T @ d)
+    if not w[-1] > 1e-6 * len(sel) or not w[-1] > w[0]:  # all points within a micron: no axis
+        return None
+    y = v[:, -1] * (1.0 if float(v[:, -1] @ outward) >= 0 else -1.0)
+    z = v[:, 0] - float(v[:, 0] @ y) * y
+    z /= np.linalg.norm(z)
+    R = np.stack([np.cross(y, z), y, z], axis=1)  # columns: the hand frame's axes in the world
+    return P.matrix_to_quat(R)
 
 
 def blob_points(cam: Camera, depth: np.ndarray, mask: np.ndarray, band, max_points: int = 20000) -> np.ndarray:
@@ -940,7 +975,7 @@ class Tracker:
             bands.append(band)
         if not cams:
             return None
-        centres = None
+        centres, turns = None, None
         if len(cams) >= 2:
             position = triangulate(cams, cents)
         elif located:  # one view with depth: the blob's centre at its median measured depth
@@ -954,7 +989,11 @@ class Tracker:
             inward = 0.5 * float(np.linalg.norm(kp[12] - kp[0]))  # wrist to middle fingertip
             z = z_map[mask & (z_map > 0)]
             reach = (float(np.percentile(z, 1)), float(np.percentile(z, 99)))  # not a few flying pixels
-            centres = [position] + blob_ends(blob_points(cam, z_map, mask, reach), inward)
+            surface = blob_points(cam, z_map, mask, reach)
+            ends = blob_ends(surface, inward, with_axis=True)
+            centres = [position] + [e for e, _ in ends]
+            if s.init_end_quat_sigma > 0:
+                turns = [None] + [end_orientation(surface, e, out, 2.0 * inward) for e, out in ends]
         else:  # one view: depth from the blob's size against a typical hand extent
             cam, (u, v) = cams[0], cents[0]
             size = [b for b in boxes if b is not None][0][2]
@@ -963,23 +1002,30 @@ class Tracker:
             position = cam.R.T @ (ray * z - cam.t)
         shape = (self.engine.sampler.Hmax, self.engine.sampler.Wmax)
         maps = (self._skin_maps(observations, shape, bands), edges, depth, with_depth)
+        # The restarts: (start index, orientation or None for the rest pose's, drawn widely)
+        runs = [(0 if centres is None else r % len(centres), None) for r in range(s.init_restarts)]
+        if turns is not None:  # and one more at each end, turned to lie along the blob there
+            runs += [(c, q) for c, q in enumerate(turns) if q is not None]
         maps_at = {}  # one depth view: each start's maps, its band around the start's own depth
-        if centres is not None:
-            for c in range(1, min(len(centres), s.init_restarts)):  # the starts a restart uses
-                z_c = float((cam.R @ centres[c] + cam.t)[2])
-                bands_c = list(bands)
-                bands_c[dv] = (z_c - s.depth.init_band_mm, z_c + s.depth.init_band_mm)
-                maps_at[c] = (self._skin_maps(observations, shape, bands_c), edges, depth, with_depth)
+        for c in sorted({c for c, _ in runs if c > 0}):
+            z_c = float((cam.R @ centres[c] + cam.t)[2])
+            bands_c = list(bands)
+            bands_c[dv] = (z_c - s.depth.init_band_mm, z_c + s.depth.init_band_mm)
+            maps_at[c] = (self._skin_maps(observations, shape, bands_c), edges, depth, with_depth)
         if self._wide is None:
             self._wide = _Engine(self.model, self.ideal, s.init_particles, s.tile, s, s.init_generations)
         sigma = np.r_[[s.init_position_sigma_mm] * 3, [1.0] * 4, [0.6] * 20]
         found = []
-        for r in range(s.init_restarts):
-            c = 0 if centres is None else r % len(centres)
+        for r, (c, turn) in enumerate(runs):
             centre = position if centres is None else centres[c]
             # Views that see no blob still constrain the search (absence of skin), via the guess's box.
             guess = P.rest_pose(centre)
             guess[7:] = np.clip([0.3, 0.0, 0.3, 0.2] * 5, P.LOWER[7:], P.UPPER[7:])  # a relaxed hand
+            run_sigma = sigma
+            if turn is not None:
+                guess[3:7] = turn
+                run_sigma = sigma.copy()
+                run_sigma[3:7] = s.init_end_quat_sigma
             pts = self.model.surface_points(guess)
             run_boxes = [b if b is not None else wide for b, wide in zip(boxes, roi_boxes(self.ideal, pts, 0.5))]
             # A search window around the start: without it the swarm can escape to poses that
@@ -988,7 +1034,7 @@ class Tracker:
             lo[:3], hi[:3] = centre - 2.5 * s.init_position_sigma_mm, centre + 2.5 * s.init_position_sigma_mm
             self._wide.swarm.set_bounds(lo, hi)
             pose, score, _, _, _ = self._optimize(self._wide, guess, maps_at.get(c, maps), frame, timings,
-                                                  s.init_generations, sigma, boxes=run_boxes, salt=salt + r)
+                                                  s.init_generations, run_sigma, boxes=run_boxes, salt=salt + r)
             found.append((score, r, pose))
         timings["initialize"] = timings.get("initialize", 0.0) + time.perf_counter() - t0
         return [pose for _, _, pose in sorted(found, key=lambda f: (f[0], f[1]))]

@@ -749,3 +749,27 @@ def test_synth_lens_distortion_is_what_the_tracker_undistorts(tmp_path_factory, 
                       (["--lens-distortion", "-3", "0"], "fold")):
         assert synth_app.main([str(tmp_path / "bad"), "--frames", "1", "--arch", "cpu", "--no-progress"] + bad) == 2
         assert says in capsys.readouterr().err and not (tmp_path / "bad").exists()
+
+
+def test_init_study_scores_cold_starts_per_variant(cpu, tmp_path_factory, tmp_path, capsys):
+    """apps.init_study: each frame x seed x variant is one cold start (status initialized, errors
+    against the truth), the summary counts them, the JSON holds the rows; bad input is one line."""
+    from apps import init_study
+
+    d = synth_dataset(tmp_path_factory, "init1", "--views", "1", "--depth", frames=2)
+    out = tmp_path / "init.json"
+    small = '{"init_particles": 16, "init_generations": 4, "init_restarts": 1}'
+    assert init_study.main([str(d), "--frames", "0", "1", "--particles", "8", "--generations", "3", "--settings", small,
+                            "--variant", 'rest:{"init_end_quat_sigma": 0}', "--json", str(out), "--arch", "cpu"]) == 0
+    data = json.loads(out.read_text())
+    assert [(r["variant"], r["frame"]) for r in data["rows"]] == [("default", 0), ("rest", 0), ("default", 1), ("rest", 1)]
+    assert all(r["status"] in ("initialized", "lost") and np.isfinite(r["palm_mm"]) and r["mean_mm"] >= 0
+               for r in data["rows"])
+    assert {k: v["starts"] for k, v in data["summary"].items()} == {"default": 2, "rest": 2}
+    assert "of 2 starts more than 50 mm off" in capsys.readouterr().out
+    for argv, match in (([str(d), "--variant", "nojson"], "NAME:JSON"), ([str(d), "--frames", "7"], "out of range"),
+                        ([str(d), "--settings", '{"init_particles": 0}'], "settings"),
+                        ([str(tmp_path)], "no calibration")):
+        assert init_study.main(argv + ["--arch", "cpu"]) == 2
+        err = capsys.readouterr().err
+        assert match in err and len(err.strip().splitlines()) == 1, (argv, err)

@@ -5,6 +5,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from taichand import pose as P
 from taichand.buffers import KIND_DEPTH, KIND_RGB, V_HAND_DEPTH, V_KIND
 from taichand.camera import CameraRig
 from taichand.cues import (AUTO_HAND_AREA, AUTO_SKIN_SHARE, DepthSettings, edge_map, hand_mask, measured_pixels,
@@ -129,8 +130,6 @@ def test_depth_objective_and_recombination_match_reference(arch, model, depth_vi
 
 
 def model_bounds():
-    from taichand import pose as P
-
     return P.LOWER, P.UPPER
 
 
@@ -621,7 +620,6 @@ def test_thumb_recheck_brings_a_wrong_thumb_back(cpu, model, rgbd_clip):
     other 23 parameters): with 16 candidates the thumb tip is back on the first multiframe
     (measured 5.3 mm), without them it stays off (108 mm, 59 mm after four multiframes); bound
     15 mm against 40. Where no candidate wins, the frame's pose is the one it would have been."""
-    from taichand import pose as P
 
     seq, frames = rgbd_clip
     fs = P.finger_slice("thumb")
@@ -792,14 +790,56 @@ def test_forearm_in_the_scene_and_cut_from_the_first_frame(cpu, model):
     assert e_hyp < e_plain + 0.25 * (e_off - e_plain), (e_plain, e_hyp, e_off)
 
 
+def test_each_end_of_an_arm_blob_gets_a_turned_restart_too(cpu, model, monkeypatch):
+    """One depth camera, the hand on a 250 mm forearm: besides the three restarts drawn around the
+    rest pose's orientation (the blob's centre and its two ends), each end gets one more, turned
+    to lie along the blob there (end_orientation) with the quaternion drawn at
+    init_end_quat_sigma; the turn at the hand's end lays the palm's long axis within 25 degrees of
+    the true hand's (measured 4.4-4.5 degrees with sensor noise seeds 0-2; the arm's end 177). With
+    init_end_quat_sigma = 0 the three restarts alone run, as before."""
+    from taichand.synth import Forearm, kinect_rig
+
+    rig = kinect_rig()
+    pose = SyntheticSequence(model, rig, num_frames=1).poses[0]
+    scene = SceneRenderer(model, rig, forearm=Forearm())
+    o = scene.observations(pose)[0]
+    obs = [o._replace(depth=DepthSensor().measure(scene.last_z[0], np.random.default_rng(0)).astype(np.float32))]
+    runs = []
+    optimize = Tracker._optimize
+
+    def record(self, engine, centre, maps, frame, timings, generations, sigma, *a, **k):
+        if engine is self._wide:
+            runs.append((np.array(centre), float(sigma[3])))
+        return optimize(self, engine, centre, maps, frame, timings, generations, sigma, *a, **k)
+
+    monkeypatch.setattr(Tracker, "_optimize", record)
+    s = TrackerSettings(particles=8, generations=2, tile=32, init_particles=16, init_generations=2, seed=0)
+    true_long = P.quat_to_matrix(pose[3:7] / np.linalg.norm(pose[3:7]))[:, 1]
+    for sigma, expected in ((0.3, [1.0, 1.0, 1.0, 0.3, 0.3]), (0.0, [1.0, 1.0, 1.0])):
+        runs.clear()
+        Tracker(model, rig, replace(s, init_end_quat_sigma=sigma)).step(obs)
+        assert [r[1] for r in runs] == pytest.approx(expected), runs
+        assert all(np.allclose(r[0][3:7], P.rest_pose()[3:7]) for r in runs[:3])
+    runs.clear()
+    Tracker(model, rig, s).step(obs)
+    np.testing.assert_allclose([r[0][:3] for r in runs[3:]], [r[0][:3] for r in runs[1:3]])  # the same two ends
+    hand_end = int(np.argmin([np.linalg.norm(r[0][:3] - pose[:3]) for r in runs[3:]]))
+    long_axis = P.quat_to_matrix(runs[3 + hand_end][0][3:7])[:, 1]
+    assert long_axis @ true_long > np.cos(np.radians(25.0)), (long_axis, true_long)
+    with pytest.raises(ValueError, match="init_end_quat_sigma"):
+        TrackerSettings(init_end_quat_sigma=-0.1)
+
+
 def test_automatic_start_finds_the_hand_behind_an_arm_that_points_at_the_camera(cpu, model):
     """A Kinect-like camera on the elbow's side (azimuth 270 deg, 25 deg up): the forearm comes
     towards the camera, in front of the hand, so most of the skin blob is arm and its median
     depth lies on the arm, 100-150 mm nearer than the hand. Before the restarts took the blob's
     ends in 3-D, each with its own depth band, the hand was outside every restart's band and the
     start went onto the arm (measured at the full budget: 233.9 mm off, E 22.9, then 343 frames
-    of 'tracking' 200 mm off). At this small budget, tracker seeds 0-2: palm 17.4 / 19.6 / 9.8 mm
-    off on frame 0 (the old code 77.1 / 227.4 / 234.0); bound 40 mm, twice the worst."""
+    of 'tracking' 200 mm off). At this small budget, tracker seeds 0-2: palm 4.9 / 13.6 / 8.4 mm
+    off on frame 0 (2026-12-25; 14.0 / 19.5 / 8.4 without the turned end restarts,
+    init_end_quat_sigma = 0; the code before the 3-D ends 77.1 / 227.4 / 234.0); bound 40 mm,
+    twice the worst seen."""
     from taichand.synth import Forearm, kinect_rig
 
     rig = kinect_rig(azimuth_deg=270.0)

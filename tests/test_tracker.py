@@ -197,6 +197,33 @@ def test_blob_ends_lie_half_a_hand_inside_each_end_in_3d():
     assert u.min() > 29.5 and u.max() < 33.5
 
 
+def test_end_orientation_lays_the_hand_along_the_blob_at_its_end():
+    """A hand-like slab (90 x 180 mm, 20 mm thick) on the end of an arm, the whole turned 30
+    degrees about world z and 40 about x: the start at the slab's end gets the hand frame's +y
+    along the slab towards that end and +z through its thin side; (start, outward) pairs come
+    from blob_ends(with_axis=True); too few points or a degenerate patch give None."""
+    from taichand.tracker import blob_ends, end_orientation
+
+    rng = np.random.default_rng(0)
+    arm = np.c_[rng.uniform(-25, 25, 3000), rng.uniform(-300, 0, 3000), rng.uniform(-25, 25, 3000)]
+    slab = np.c_[rng.uniform(-45, 45, 3000), rng.uniform(0, 180, 3000), rng.uniform(-10, 10, 3000)]
+    turn = P.quat_to_matrix(P.quat_multiply(P.quat_from_axis_angle((0, 0, 1), np.radians(30)),
+                                            P.quat_from_axis_angle((1, 0, 0), np.radians(40))))
+    pts = np.r_[arm, slab] @ turn.T + (10.0, -20.0, 600.0)
+    (a, out_a), (b, out_b) = blob_ends(pts, inward_mm=90.0, with_axis=True)
+    start, out = (a, out_a) if (a - b) @ turn[:, 1] > 0 else (b, out_b)
+    np.testing.assert_allclose(start, blob_ends(pts, inward_mm=90.0)[0 if start is a else 1])
+    assert out @ turn[:, 1] > 0.99 and abs(np.linalg.norm(out) - 1) < 1e-9
+    q = end_orientation(pts, start, out, 180.0)
+    R = P.quat_to_matrix(q)
+    assert R[:, 1] @ turn[:, 1] > 0.98  # along the slab, towards its end
+    assert abs(R[:, 2] @ turn[:, 2]) > 0.95  # through its thin side (either sign: the mirror's job)
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-9)
+    assert np.linalg.det(R) > 0
+    assert end_orientation(pts, start + 5000.0, out, 180.0) is None  # no points near
+    assert end_orientation(np.repeat(start[None], 50, 0), start, out, 180.0) is None  # one point repeated
+
+
 def test_triangulate(model):
     rig = default_rig(3)
     X = np.array([12.0, -30.0, 45.0])
