@@ -44,6 +44,8 @@ import os
 import sys
 from pathlib import Path
 
+from apps import file_in_the_way
+
 EXIT_BAD_INPUT = 2
 
 
@@ -118,8 +120,8 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     if args.workers is not None and args.workers < 1:
         fail("--workers must be >= 1")
-    if args.out.exists() and not args.out.is_dir():
-        fail(f"--out {args.out} is a file, not a folder for the results")
+    if problem := file_in_the_way(args.out):
+        fail(problem)
     from taichand import batch
 
     arch = (args.arch or os.environ.get("TAICHAND_ARCH") or "auto").lower()

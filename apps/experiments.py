@@ -47,6 +47,7 @@ from pathlib import Path
 
 import numpy as np
 
+from apps import file_in_the_way
 from apps.synth import RENDERERS
 
 STUDIES = ("targets", "budget", "views", "noise", "table1", "depth", "stereo")
@@ -458,8 +459,8 @@ def main(argv=None) -> int:
     if any(s < 0 for s in (args.seeds or [args.seed])):
         print("error: --seed / --seeds must be >= 0", file=sys.stderr)
         return EXIT_BAD_INPUT
-    if args.out.exists() and not args.out.is_dir():
-        print(f"error: --out {args.out} is a file, not a folder for the results", file=sys.stderr)
+    if problem := file_in_the_way(args.out):
+        print(f"error: {problem}", file=sys.stderr)
         return EXIT_BAD_INPUT
     if args.noise_levels and not all(0 <= n < 100 for n in args.noise_levels):
         print("error: --noise-levels must lie in [0, 100) percent", file=sys.stderr)

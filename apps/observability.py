@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from apps import file_in_the_way
 from apps.experiments import DEPTH_CAMERAS, POINT_NAMES, ObservationCache, parse_overrides
 
 FINGERS = POINT_NAMES[:5]
@@ -79,8 +80,8 @@ def main(argv=None) -> int:
         if args.frames < 1:
             raise ValueError(f"--frames must be >= 1, got {args.frames}")
         overrides = parse_overrides(args.overrides)
-        if args.out.exists() and not args.out.is_dir():
-            raise ValueError(f"--out {args.out} is a file, not a folder")
+        if problem := file_in_the_way(args.out):
+            raise ValueError(problem)
         from taichand.tracker import TrackerSettings
 
         settings = TrackerSettings(particles=args.particles, generations=args.generations,

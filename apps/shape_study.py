@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from apps import file_in_the_way
 from apps.synth import RENDERERS
 from apps.track import CALIBRATION_PARTS
 
@@ -113,8 +114,8 @@ def main(argv=None) -> int:
     if any(h < 0 for h in args.hands):
         print(f"error: --hands are hand seeds, each >= 0, got {args.hands}", file=sys.stderr)
         return 2
-    if args.out.exists() and not args.out.is_dir():
-        print(f"error: --out {args.out} is a file, not a folder for the results", file=sys.stderr)
+    if problem := file_in_the_way(args.out):
+        print(f"error: {problem}", file=sys.stderr)
         return 2
     from taichand.calibrate import CalibrationSettings, Calibrator, RefineSettings
     from taichand.tracker import TrackerSettings

@@ -32,6 +32,8 @@ from pathlib import Path
 
 import numpy as np
 
+from apps import file_in_the_way
+
 #: taichand.synth.RENDERERS (kept here so --help does not import Taichi; a test checks they agree),
 #: for every app's --renderer.
 RENDERERS = ("quadrics", "capsules")
@@ -148,8 +150,8 @@ def main(argv=None) -> int:
     if args.seed < 0:
         print(f"error: --seed must be >= 0, got {args.seed}", file=sys.stderr)
         return 2
-    if args.out.exists() and not args.out.is_dir():
-        print(f"error: {args.out} is a file, not a dataset folder", file=sys.stderr)
+    if problem := file_in_the_way(args.out, option="", wanted="a dataset folder"):
+        print(f"error: {problem}", file=sys.stderr)
         return 2
     from tqdm import tqdm
 
