@@ -14,7 +14,7 @@ $(STAMP): $(BIN)/python pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/python -m apps.track --save recordings/demo.rrd --out recordings/demo_poses.jsonl
+	$(BIN)/python -m apps.track --particles 32 --generations 20 --save recordings/demo.rrd --out recordings/demo_poses.jsonl
 
 test: $(STAMP)
 	$(BIN)/python -m pytest

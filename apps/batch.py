@@ -56,8 +56,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=Path("recordings/batch"), help="output folder (default recordings/batch)")
     t = p.add_argument_group("tracking (as apps.track; every task, unless its manifest entry overrides)")
     t.add_argument("--arch", default=None, help="Taichi backend: auto, cpu, vulkan, cuda (default: $TAICHAND_ARCH or auto)")
-    t.add_argument("--particles", type=int, default=32, help="PSO particles per generation (default 32)")
-    t.add_argument("--generations", type=int, default=20, help="PSO generations per multiframe (default 20)")
+    t.add_argument("--particles", type=int, default=64,
+                   help="PSO particles per generation (default 64, apps.track's for a recorded source)")
+    t.add_argument("--generations", type=int, default=25, help="PSO generations per multiframe (default 25)")
     t.add_argument("--tile", type=int, default=None,
                    help="tile edge in pixels (default 64)")
     t.add_argument("--seed", type=int, default=0, help="random seed (default 0)")

@@ -58,8 +58,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--calibration", type=Path, help="calibration.json for video files or live cameras")
     p.add_argument("--out", type=Path, help="pose file: one JSON object per multiframe (default: beside the recording)")
     p.add_argument("--arch", default=None, help="Taichi backend: auto, cpu, vulkan, cuda (default: $TAICHAND_ARCH or auto)")
-    p.add_argument("--particles", type=int, default=32, help="PSO particles per generation (default 32)")
-    p.add_argument("--generations", type=int, default=20, help="PSO generations per multiframe (default 20)")
+    p.add_argument("--particles", type=int, default=None,
+                   help=f"PSO particles per generation (default {RECORDED_BUDGET[0]} for a recorded source, "
+                        f"{LIVE_BUDGET[0]} for live capture: --live, --realsense, --realtime; README, 'Search budget')")
+    p.add_argument("--generations", type=int, default=None,
+                   help=f"PSO generations per multiframe (default {RECORDED_BUDGET[1]} recorded, {LIVE_BUDGET[1]} live)")
     p.add_argument("--tile", type=int, default=None,
                    help="tile edge in pixels (default 64; 32 is about 1.5x faster with one depth camera and "
                         "less accurate on hands the model did not draw: README, \"Tile size for one depth camera\")")
@@ -307,6 +310,21 @@ COLOUR_CALIBRATION_HINT = (
     "minutes here (9-10 for four colour views on one CPU thread)")
 
 
+#: (particles, generations) when --particles / --generations are not given. A recorded source
+#: gets BMVC 2011's 64 x 25, the budget of every README figure; live capture 32 x 20, which
+#: keeps up better. Measured (README, "Search budget"): one Kinect-like depth camera with the
+#: arm, four hands, automatic start, 32 x 20 against 64 x 25: 16.11 against 10.10 mm.
+RECORDED_BUDGET = (64, 25)
+LIVE_BUDGET = (32, 20)
+
+
+def search_budget(args) -> tuple[int, int]:
+    """(particles, generations): those asked for, else the live or the recorded default."""
+    live = bool(args.live) or args.realsense is not None or args.realtime
+    p, g = LIVE_BUDGET if live else RECORDED_BUDGET
+    return (p if args.particles is None else args.particles, g if args.generations is None else args.generations)
+
+
 def auto_calibrate(args, rig, source, n_frames) -> tuple[int, bool]:
     """-> (N multiframes to calibrate on, 0 = none; whether a failed calibration ends the run).
 
@@ -432,6 +450,7 @@ def run(args) -> int:
 
     if args.tile is None:
         args.tile = TrackerSettings.tile
+    args.particles, args.generations = search_budget(args)
     settings = TrackerSettings(particles=args.particles, generations=args.generations, tile=args.tile, seed=args.seed)
     if args.roi_margin is not None:
         if not (math.isfinite(args.roi_margin) and 0 <= args.roi_margin <= 2):

@@ -556,8 +556,8 @@ class SequenceSettings:
     with depth, no ``hand`` given and at least 30 multiframes; others are tracked with the
     starting hand)."""
 
-    particles: int = 32
-    generations: int = 20
+    particles: int = 64  # apps.track's budget for a recorded source (BMVC 2011's; README, "Search budget")
+    generations: int = 25
     tile: int | None = None
     seed: int = 0
     init: str | None = None

@@ -773,3 +773,20 @@ def test_init_study_scores_cold_starts_per_variant(cpu, tmp_path_factory, tmp_pa
         assert init_study.main(argv + ["--arch", "cpu"]) == 2
         err = capsys.readouterr().err
         assert match in err and len(err.strip().splitlines()) == 1, (argv, err)
+
+
+def test_search_budget_by_source():
+    """Without --particles / --generations a recorded source gets BMVC 2011's 64 x 25 (the
+    TrackerSettings defaults, as apps.batch), live capture 32 x 20; what is asked for is kept."""
+    from taichand.batch import SequenceSettings
+    from taichand.tracker import TrackerSettings
+
+    parse = track_app.build_parser().parse_args
+    assert track_app.RECORDED_BUDGET == (TrackerSettings.particles, TrackerSettings.generations)
+    assert track_app.RECORDED_BUDGET == (SequenceSettings.particles, SequenceSettings.generations)
+    assert track_app.search_budget(parse(["data/seq"])) == (64, 25)
+    assert track_app.search_budget(parse([])) == (64, 25)  # the synthetic sequence
+    for live in (["--live", "0"], ["--realsense"], ["data/seq", "--realtime"]):
+        assert track_app.search_budget(parse(live)) == track_app.LIVE_BUDGET == (32, 20), live
+    assert track_app.search_budget(parse(["data/seq", "--particles", "16"])) == (16, 25)
+    assert track_app.search_budget(parse(["--live", "0", "--generations", "9"])) == (32, 9)
