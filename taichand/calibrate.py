@@ -690,13 +690,21 @@ def calibrate(rig: CameraRig, clip: Sequence[Sequence[Observation]], init_pose=N
 def calibrate_tracker(tracker: Tracker, clip: Sequence[Sequence[Observation]], init_pose=None,
                       settings: CalibrationSettings = CalibrationSettings(), progress=None) -> CalibrationResult:
     """Fit ``tracker``'s hand to ``clip`` (from its own shape, side, rig and settings), then switch
-    the tracker to the fitted hand and reset it to ``init_pose`` (None: find the hand again), so
-    that it tracks the clip's frames from the start. Raises ValueError, leaving the tracker as it
-    was, where too few of the clip's frames were tracked (:meth:`Calibrator.fit`)."""
+    the tracker to the fitted hand and reset it to ``init_pose``, so that it tracks the clip's
+    frames from the start. Without ``init_pose`` it starts from the calibration's own pose of the
+    clip's first frame (fitted with the shape), not from a new search: measured, a search with
+    the fitted hand on a Kinect-like camera 1 m away chose the hand's mirror image (palm and back
+    swapped, E 9.99 against 10.95 per view) where the calibration's pose was right, and tracked it
+    so for 360 frames, 71.88 mm (README, "Orientation from the blob's end"). Raises ValueError,
+    leaving the tracker as it was, where too few of the clip's frames were tracked
+    (:meth:`Calibrator.fit`)."""
     model = tracker.model
     result = Calibrator(tracker.rig, tracker.settings, settings, model.shape, model.side).fit(clip, init_pose, progress)
     tracker.set_model(HandModel(shape=result.shape, side=model.side))
-    tracker.reset(init_pose)
+    if init_pose is None and len(result.frames) and int(result.frames[0]) == 0:
+        tracker.reset(result.poses[0], found=True)  # its mirror is looked at again, as after a search
+    else:
+        tracker.reset(init_pose)
     return result
 
 

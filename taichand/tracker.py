@@ -505,8 +505,10 @@ class Tracker:
         self._roi_joints = None  # (poses (2, 27), their joint frames) for the next ROI
         self.reset(init_pose)
 
-    def reset(self, pose=None) -> None:
-        """Forget the past; start from ``pose`` (or search for the hand on the next frame)."""
+    def reset(self, pose=None, found: bool = False) -> None:
+        """Forget the past; start from ``pose`` (or search for the hand on the next frame).
+        ``found``: the pose came from a search (a calibration's, say), so the mirror rechecks that
+        follow a search (``flip_recheck``) follow it too."""
         if pose is not None:
             pose = P.check_poses(pose, "init pose")
             if pose.shape != (P.NUM_PARAMS,):
@@ -521,7 +523,8 @@ class Tracker:
         self._bad = 0
         self._segment_open = self._auto_segment  # segment = "auto": decide on the next frame
         self._segment_good = 0  # good frames tracked with the current choice (SEGMENT_SETTLED_FRAMES)
-        self._since_search = None  # multiframes tracked since a search found the hand (flip_recheck)
+        # multiframes tracked since a search found the hand (flip_recheck)
+        self._since_search = 0 if found and pose is not None else None
 
     @property
     def by_depth(self) -> bool:

@@ -52,6 +52,35 @@ def test_calibration_recovers_longer_fingers(cpu):
     assert np.abs(np.asarray(res.shape.lengths[0]) - L[0]).max() < 5.0
 
 
+def test_calibrate_tracker_starts_from_the_calibrations_own_first_pose(cpu):
+    """calibrate_tracker without a start pose: the tracker, switched to the fitted hand, starts
+    the clip from the calibration's pose of its first frame (fitted with that hand), with the
+    mirror rechecks of a search still to come, instead of searching again (measured: a new search
+    with the fitted hand chose the mirror image on a Kinect-like camera 1 m away and kept it,
+    71.88 mm); with a start pose it starts there, as before."""
+    from taichand.calibrate import calibrate_tracker
+    from taichand.tracker import Tracker, normalize_pose
+
+    rig = default_rig(2)
+    seq = SyntheticSequence(HandModel(), rig, num_frames=6)
+    clip = [seq.frame(n).observations for n in range(6)]
+    ts = TrackerSettings(particles=8, generations=3, tile=32, init_particles=16, init_generations=4, init_restarts=1)
+    cs = CalibrationSettings(rounds=1, particles=8, generations=2, candidates=1, wide_candidates=0, thumb_sweep_mm=0.0,
+                             every=3)
+    tracker = Tracker(HandModel(), rig, ts)
+    res = calibrate_tracker(tracker, clip, None, cs)
+    assert list(res.frames) == [0, 3] and tracker.model.shape == res.shape
+    np.testing.assert_allclose(tracker.pose, normalize_pose(res.poses[0]))
+    assert tracker._since_search == 0
+    est = tracker.step(clip[0])
+    assert est.status == "tracking" and tracker._since_search == 1
+
+    tracker = Tracker(HandModel(), rig, ts)
+    calibrate_tracker(tracker, clip, seq.poses[0], cs)
+    np.testing.assert_allclose(tracker.pose, normalize_pose(seq.poses[0]))
+    assert tracker._since_search is None
+
+
 @pytest.mark.parametrize("bad, match", [
     (dict(search="everything"), "search"), (dict(rounds=0), "rounds"), (dict(tile=0), "tile"),
     (dict(thumb_sweep_mm=20.0), "thumb_sweep_mm"),  # beyond the search box's thumb_base_mm = 15
