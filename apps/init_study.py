@@ -31,17 +31,22 @@ import numpy as np
 MISSED_MM = 50.0
 
 
+def parse_fields(body: str, what: str) -> dict:
+    """A JSON object of TrackerSettings fields; ValueError naming ``what`` otherwise."""
+    try:
+        over = json.loads(body)
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{what}: not JSON ({e})") from None
+    if not isinstance(over, dict):
+        raise ValueError(f"{what}: JSON must be an object of TrackerSettings fields")
+    return over
+
+
 def parse_variant(text: str) -> tuple[str, dict]:
     name, sep, body = text.partition(":")
     if not sep or not name:
         raise ValueError(f"--variant needs NAME:JSON, got {text!r}")
-    try:
-        over = json.loads(body)
-    except json.JSONDecodeError as e:
-        raise ValueError(f"--variant {name}: not JSON ({e})") from None
-    if not isinstance(over, dict):
-        raise ValueError(f"--variant {name}: JSON must be an object of TrackerSettings fields")
-    return name, over
+    return name, parse_fields(body, f"--variant {name}")
 
 
 def summarize_runs(rows: list) -> dict:
@@ -78,7 +83,7 @@ def main(argv=None) -> int:
         return 2
 
     try:
-        _, common = parse_variant("--settings:" + args.settings)
+        common = parse_fields(args.settings, "--settings")
         variants = [("default", {})] + [parse_variant(v) for v in args.variant]
     except ValueError as e:
         return fail(str(e))

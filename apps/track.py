@@ -318,10 +318,15 @@ RECORDED_BUDGET = (64, 25)
 LIVE_BUDGET = (32, 20)
 
 
+def live_capture(args) -> bool:
+    """Whether the source is a live camera (``--live``, ``--realsense``), not a recording."""
+    return bool(args.live) or args.realsense is not None
+
+
 def search_budget(args) -> tuple[int, int]:
-    """(particles, generations): those asked for, else the live or the recorded default."""
-    live = bool(args.live) or args.realsense is not None or args.realtime
-    p, g = LIVE_BUDGET if live else RECORDED_BUDGET
+    """(particles, generations): those asked for, else the live (live capture, or a recording
+    paced by --realtime) or the recorded default."""
+    p, g = LIVE_BUDGET if live_capture(args) or args.realtime else RECORDED_BUDGET
     return (p if args.particles is None else args.particles, g if args.generations is None else args.generations)
 
 
@@ -336,7 +341,7 @@ def auto_calibrate(args, rig, source, n_frames) -> tuple[int, bool]:
 
     if args.calibrate is not None:
         return args.calibrate, True
-    if args.live or args.realsense is not None:
+    if live_capture(args):
         return 0, False
     n = default_calibration_frames(len(rig), depth_views(args, source), args.hand is not None)
     if not n:

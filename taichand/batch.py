@@ -45,7 +45,6 @@ from .pose import is_whole
 
 SUMMARY, POSES, RECORDING, ERROR = "summary.json", "poses.jsonl", "recording.rrd", "error.txt"
 HAND = "hand.json"  # the calibrated hand (SequenceSettings.calibrate)
-CALIBRATE_EVERY = 3  # every k-th of the first N x k multiframes is calibrated on (apps.track's default)
 PARTIAL = ".partial"  # suffix of an output being written; os.replace drops it when complete
 LOG_MODES = ("full", "scalars", "none")
 #: Statuses an estimate can have (taichand.tracker), in the order the summaries list them.
@@ -1038,7 +1037,8 @@ def _calibrate(spec: SequenceSpec, ds, n_frames: int, tracker, model, init_pose,
     (out / HAND).unlink(missing_ok=True)
     if not n:
         return model, None
-    want = n * CALIBRATE_EVERY
+    cal = CalibrationSettings(seed=s.seed)  # every cal.every-th of the first N x every multiframes
+    want = n * cal.every
     if not asked and n_frames < want:
         return model, {"skipped": f"{n_frames} multiframes, fewer than the {want} the default calibration takes"}
     with contextlib.closing(ds.frames()) as frames:
@@ -1046,7 +1046,7 @@ def _calibrate(spec: SequenceSpec, ds, n_frames: int, tracker, model, init_pose,
                                 depths=register_depths(scale_depths(item.depths, s.depth_scale), s.depth_offset))
                 for _, item in zip(range(min(want, n_frames)), frames)]
     try:
-        result = calibrate_tracker(tracker, clip, init_pose, CalibrationSettings(every=CALIBRATE_EVERY, seed=s.seed))
+        result = calibrate_tracker(tracker, clip, init_pose, cal)
     except ValueError as e:
         if asked:
             raise
