@@ -119,7 +119,18 @@ class TrackerSettings:
     per view, and reported tracking for 16 frames 200-275 mm off; tracked frames put 0.92-0.98 of
     their pixels on the hand, the capsule hand with its forearm included). A (re)initialization
     whose result no view sees, or that fails this test, is reported lost and searches again on
-    the next frame. lost_frames: that many bad frames in a row = lost. init_*: the
+    the next frame. lost_frames: that many bad frames in a row = lost. lost_search_ratio,
+    lost_searches: the good frames' history outlives a re-initialization, and a search's result,
+    with the frames tracked from it until one is good, is bad above lost_search_ratio x that
+    history's median (a fit the search just found has earned less trust than one tracked for a
+    while); lost_frames such frames in a row search again, and the search's candidates include
+    the pose it replaces, so a better fit wins. Only after lost_searches bad searches in a row
+    is the history dropped and the last result taken as the new normal (0: every search drops
+    it, the rule before). Why: on a Kinect-like camera, hands that came back into view were
+    re-found 40-270 mm off at E 11-16 per view, against 4-6 for the good frames before the loss
+    and 3.4-4.9 for the truth tracked on the same frames, and the search's result became the
+    history's new normal, reported tracking (README, "A hand that leaves the view and comes
+    back"). init_*: the
     wide search (with one depth view its restarts start at the skin blob's centre and at its two
     ends: an arm in the blob drags the centre away from the hand); the frame that (re)initializes
     is then tracked from every restart's result and, with init_flip, from each one turned 180
@@ -184,6 +195,8 @@ class TrackerSettings:
     lost_window: int = 30
     lost_min_history: int = 10
     lost_frames: int = 3
+    lost_search_ratio: float = 2.0
+    lost_searches: int = 5
     lost_min_hand: float = 0.01
     lost_min_overlap: float = 0.25
     init_particles: int = 128
@@ -235,6 +248,14 @@ class TrackerSettings:
                 or self.thumb_recheck < 0:
             raise ValueError(f"TrackerSettings.thumb_recheck must be a whole number >= 0 (candidates per multiframe, "
                              f"0 = off), got {self.thumb_recheck!r}")
+        if not (np.isfinite(self.lost_search_ratio) and self.lost_search_ratio >= 1.0):
+            raise ValueError(f"TrackerSettings.lost_search_ratio must be a finite number >= 1 (a multiple of the good "
+                             f"frames' median E), got {self.lost_search_ratio!r}")
+        if not isinstance(self.lost_searches, (int, np.integer)) or isinstance(self.lost_searches, bool) \
+                or self.lost_searches < 0:
+            raise ValueError(f"TrackerSettings.lost_searches must be a whole number >= 0 (searches judged bad in a "
+                             f"row before the history of good frames is dropped; 0 = at every search), got "
+                             f"{self.lost_searches!r}")
         for name in ("refine_share", "lost_min_overlap", "init_min_hand", "init_edge_hand", "flip_margin",
                      "thumb_margin"):
             if not 0.0 <= getattr(self, name) <= 1.0:
@@ -521,6 +542,8 @@ class Tracker:
         self._keypoints = None if pose is None else self.model.keypoints(self.pose[None])[0]
         self._good_scores: list[float] = []  # E per seeing view of the last good frames
         self._bad = 0
+        self._bad_searches = 0  # searches in a row whose result was bad against _good_scores
+        self._on_probation = False  # since a search, no good frame yet (lost_search_ratio)
         self._segment_open = self._auto_segment  # segment = "auto": decide on the next frame
         self._segment_good = 0  # good frames tracked with the current choice (SEGMENT_SETTLED_FRAMES)
         # multiframes tracked since a search found the hand (flip_recheck)
@@ -811,18 +834,28 @@ class Tracker:
         return on_hand / rendered
 
     def _is_bad(self, per_view: float, status: str) -> bool:
-        """Whether a frame's E per seeing view says the fit failed (TrackerSettings.lost_*); good
-        frames feed the running history, which a (re)initialization restarts."""
+        """Whether a frame's E per seeing view says the fit failed (TrackerSettings.lost_*). Good
+        frames feed the running history; a search puts the track on probation (judged at
+        ``lost_search_ratio``) until a good frame, and drops the history only after
+        ``lost_searches`` bad searches in a row (every search when 0)."""
         s = self.settings
         if status != TRACKING:
-            self._good_scores.clear()
+            if self._bad_searches >= s.lost_searches:
+                self._good_scores.clear()
+                self._bad_searches = 0
+            self._on_probation = True
         hist = self._good_scores
+        ratio = s.lost_search_ratio if self._on_probation else s.lost_ratio
         bad = per_view > s.lost_score
         if s.lost_ratio > 0 and len(hist) >= s.lost_min_history:
-            bad = bad or per_view > s.lost_ratio * float(np.median(hist))
+            bad = bad or per_view > ratio * float(np.median(hist))
         if not bad:
             hist.append(per_view)
             del hist[:-s.lost_window]
+            self._bad_searches = 0
+            self._on_probation = False
+        elif status != TRACKING:
+            self._bad_searches += 1
         return bad
 
     def _predict(self):

@@ -300,6 +300,46 @@ def test_reinitialization_also_tracks_from_the_pose_before_the_loss(cpu, model, 
     assert e.status == "initialized" and np.linalg.norm(e.reference_points - truth, axis=-1).mean() > 50.0
 
 
+@pytest.mark.parametrize("searches", [0, 2])
+def test_a_search_is_judged_by_the_good_frames_before_it(cpu, model, monkeypatch, searches):
+    """The good frames' history outlives a re-initialization (TrackerSettings.lost_searches): a
+    search whose result scores above lost_search_ratio x the median of the good frames before
+    the loss, and the frames tracked from it, are bad, so the third such frame is lost and the
+    next searches again; the search after lost_searches such ones in a row drops the history
+    and takes its result (re-initialized, then tracking). With lost_searches=0, the rule
+    before, the first search's result is taken at once. The history is set here to a tenth of
+    what the good frames scored, so every result (each finds the hand: checked) is bad by it."""
+    rig = default_rig(2)
+    seq = SyntheticSequence(model, rig, num_frames=12)
+    s = TrackerSettings(particles=16, generations=8, tile=32, init_particles=32, init_generations=8, init_restarts=1,
+                        lost_searches=searches)
+    searched, initialize = [], Tracker._initialize
+
+    def counted(self, *args, **kwargs):
+        searched.append(self.frame - 1)
+        return initialize(self, *args, **kwargs)
+
+    monkeypatch.setattr(Tracker, "_initialize", counted)
+    tr = Tracker(model, rig, s, init_pose=seq.poses[0])
+    for frame in range(2):
+        assert tr.step(seq.frame(frame).observations).status == TRACKING
+    good = float(np.median(tr._good_scores))
+    tr._good_scores = [0.1 * good] * s.lost_min_history
+    tr._bad = s.lost_frames  # as after lost_frames bad frames in a row
+    statuses = []
+    for frame in range(2, 4 + s.lost_frames * searches):
+        e = tr.step(seq.frame(frame).observations)
+        statuses.append(e.status)
+        truth = model.reference_points(seq.poses[frame][None])[0]
+        assert np.linalg.norm(e.reference_points - truth, axis=-1).mean() < 25.0
+    assert statuses == [REINITIALIZED, TRACKING, LOST] * searches + [REINITIALIZED, TRACKING]
+    assert sorted(set(searched)) == [2 + s.lost_frames * k for k in range(searches + 1)]
+    assert len(tr._good_scores) == 2  # the last search's frame and the next: the old history went
+    for bad in ({"lost_searches": -1}, {"lost_searches": 1.5}, {"lost_search_ratio": 0.5}, {"lost_search_ratio": np.nan}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            TrackerSettings(**bad)
+
+
 def test_curl_jumps_by_swarm_size():
     """jump_particles=None: 10 jumps from 64 particles up, 2 below (default_jumps); an explicit
     count wins. Each jump is the base pose with one finger's three flexions redrawn, inside its
