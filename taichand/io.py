@@ -440,7 +440,8 @@ class PoseWriter:
     def write(self, estimate) -> None:
         rec = {"frame": int(estimate.frame), "pose": [float(v) for v in estimate.pose],
                "score": estimate.score, "keypoints": np.round(estimate.keypoints, 4).tolist(),
-               "reference_points": np.round(estimate.reference_points, 4).tolist(), "status": estimate.status}
+               "reference_points": np.round(estimate.reference_points, 4).tolist(), "status": estimate.status,
+               "part_pixels": None if estimate.part_pixels is None else [int(v) for v in estimate.part_pixels]}
         self.f.write(json.dumps(rec) + "\n")
         self.f.flush()
         os.fsync(self.f.fileno())
@@ -496,6 +497,6 @@ def check_start_in_view(rig: CameraRig, pose, what: str = "the start pose") -> N
 
 def read_poses(path: str | os.PathLike) -> list[dict]:
     """The records of a pose file that :class:`PoseWriter` wrote (``apps.track --out``), one dict
-    per multiframe (frame, pose, score, keypoints, reference_points, status), in order."""
+    per multiframe (frame, pose, score, keypoints, reference_points, status, part_pixels), in order."""
     with open(path) as f:
         return [json.loads(line) for line in f if line.strip()]

@@ -441,6 +441,19 @@ def _set_live_poses(dims: I32_1D, n: ti.i32):
 _SET_LIVE_POSES = PreparedKernel(_set_live_poses)  # twice per hold: Taichi's per-call path costs more than the kernel
 
 
+@ti.kernel
+def front_pixels_kernel(dims: I32_1D, prim_id: I32_1D, counts: I32_2D):
+    """counts (V, K): how many pixels of pose 0's tiles show primitive k in front, per view
+    (pose 0's V tiles open the atlas: :func:`pixel`)."""
+    V, H, W = dims[1], dims[2], dims[3]
+    for v, k in ti.ndrange(counts.shape[0], counts.shape[1]):
+        counts[v, k] = 0
+    for q in range(V * H * W):
+        k = prim_id[q]
+        if k >= 0:
+            ti.atomic_add(counts[q // (H * W), k], 1)
+
+
 def default_schedule() -> str:
     """The default schedule: "bins" on the CPU backend, "pixels" on GPUs (Taichi must be
     initialized). Read from Taichi's own configuration, so a program that calls ``ti.init``
@@ -487,6 +500,7 @@ class TileRenderer:
         self.raster = RasterBuffers.allocate(self.P, self.V, self.H, self.W)
         self.cameras: list[Camera] = []
         self._launches = PreparedLaunches(render_kernel)  # by (cull, bins)
+        self._front = ti.ndarray(ti.i32, (self.V, NUM_PRIMITIVES))  # front_pixels' counts
 
     # ------------------------------------------------------------------ host-side set-up
     def set_views(self, cameras: Sequence[Camera]) -> None:
@@ -533,6 +547,12 @@ class TileRenderer:
         pixel, for GPUs); default by backend. Both give bit-identical images."""
         self._launches(self.resolve(cull, schedule), *self.kin.tables, *self.kin.batch, *self.views, *self.raster,
                        float(self.settings.near))
+
+    def front_pixels(self) -> np.ndarray:
+        """(V, K) int: per view, the pixels of the first pose's tile that show each primitive in
+        front (the last render's), counted on the device; K x V numbers come back."""
+        front_pixels_kernel(self.raster.dims, self.raster.prim_id, self._front)
+        return self._front.to_numpy()
 
     def to_numpy(self) -> RenderOutput:
         shape = (self.P, self.V, self.H, self.W)

@@ -289,7 +289,11 @@ class Estimate(NamedTuple):
     """One multiframe's result. pose (27,), score (E of the pose; None when nothing was scored),
     keypoints (21, 3) and reference_points (6, 3) in mm (world), generation_scores (G,) best E
     after each generation, timings (stage -> seconds), status, boxes (per view ROI or None); the
-    observation tiles stay on the device (:meth:`Tracker.observation_tiles` reads them back)."""
+    observation tiles stay on the device (:meth:`Tracker.observation_tiles` reads them back).
+    part_pixels (6,): the tile pixels where the estimate shows its palm and each finger (thumb ..
+    little, :data:`PARTS`) in front, summed over the views that see it (None when nothing was
+    scored): a finger at or near 0 is one no camera sees, its angles the frames before's, held or
+    guessed (README, "What the cameras see of each finger")."""
 
     frame: int
     pose: np.ndarray
@@ -300,6 +304,11 @@ class Estimate(NamedTuple):
     timings: dict
     status: str
     boxes: list
+    part_pixels: np.ndarray | None = None
+
+
+#: The hand's parts in :attr:`Estimate.part_pixels` order (HandModel.primitive_part's 0..5).
+PARTS = ("palm",) + tuple(P.FINGERS)
 
 
 def _per_view(result) -> float:
@@ -675,7 +684,9 @@ class Tracker:
             self._since_search += 1
         pose, score, history, boxes, weights = result
         per_view = _per_view(result)
-        astray = not self._sees_hand() or self._overlap(pose) < self.settings.lost_min_overlap
+        sees = self._sees_hand()
+        astray = not sees or self._overlap(pose) < self.settings.lost_min_overlap
+        parts = self._part_pixels() if sees else np.zeros(len(PARTS))
         bad = True if astray else self._is_bad(per_view, status)
         if astray and status != TRACKING:
             # The search found nothing the views show: say so and search again next frame.
@@ -689,7 +700,7 @@ class Tracker:
             status = LOST
         self._previous = self.pose if status == TRACKING and not rechecked else None
         self.pose = pose
-        return self._estimate(frame, pose, score, history, timings, status, boxes, t_start)
+        return self._estimate(frame, pose, score, history, timings, status, boxes, t_start, parts)
 
     def _track_or_mirror(self, run):
         """A flip_recheck frame: the estimate's mirror image is tracked on the frame (as a
@@ -832,6 +843,18 @@ class Tracker:
             return 1.0
         on_hand = 0.5 * float((sums[:, S_OBS] + sums[:, S_RS] - sums[:, S_XOR]).sum())  # sum(o AND r)
         return on_hand / rendered
+
+    def _part_pixels(self) -> np.ndarray:
+        """(6,) front pixels of each part (:data:`PARTS`) of the pose :meth:`_overlap` just put in
+        the first particle, on the last optimization's tiles, summed over the views that see it.
+        That pose is rendered again, shaded: the generation's own pass leaves a depth view's
+        atlas unshaded (hits, not primitive ids) and its empty bins stale."""
+        engine, _, _, in_view = self._last_tiles
+        r = engine.renderer
+        with r.live_poses(1):
+            r.render()
+        counts = r.front_pixels()[np.asarray(in_view, bool)].sum(axis=0)
+        return np.bincount(self.model.primitive_part, weights=counts, minlength=len(PARTS))
 
     def _is_bad(self, per_view: float, status: str) -> bool:
         """Whether a frame's E per seeing view says the fit failed (TrackerSettings.lost_*). Good
@@ -1075,7 +1098,7 @@ class Tracker:
         timings["initialize"] = timings.get("initialize", 0.0) + time.perf_counter() - t0
         return [pose for _, _, pose in sorted(found, key=lambda f: (f[0], f[1]))]
 
-    def _estimate(self, frame, pose, score, history, timings, status, boxes, t_start) -> Estimate:
+    def _estimate(self, frame, pose, score, history, timings, status, boxes, t_start, parts=None) -> Estimate:
         t0 = time.perf_counter()
         if pose is None:
             pose = P.rest_pose()
@@ -1090,7 +1113,7 @@ class Tracker:
         timings["finish"] = time.perf_counter() - t0
         timings["total"] = time.perf_counter() - t_start
         return Estimate(frame, pose, None if score is None else float(score), kp, ref, np.asarray(history), timings, status,
-                        boxes)
+                        boxes, parts)
 
     def tile_buffers(self):
         """(ViewBuffers, ObservationBuffers) on the device of the last step's final optimization

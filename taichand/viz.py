@@ -18,6 +18,7 @@ Entity paths follow the physical hierarchy::
                                         colour image (turbo: 0 mm dark blue .. clamp dark red; black
                                         where either depth is missing)
     metrics/{E,error_mm,fps,E_per_generation}, timings/<stage>_ms
+    metrics/part_pixels/<part>           tile pixels where the estimate shows that part in front (palm, thumb .. little)
 
 Time lines: ``frame`` (multiframe index) and ``generation`` (global PSO generation count).
 
@@ -44,6 +45,7 @@ import rerun.blueprint as rrb
 
 from .camera import CameraRig, z_along_axis
 from .hand import CYLINDER, HandModel
+from .pose import FINGERS
 
 #: MediaPipe Hands skeleton as line strips.
 SKELETON = [[0, 1, 2, 3, 4], [0, 5, 6, 7, 8], [0, 9, 10, 11, 12], [0, 13, 14, 15, 16], [0, 17, 18, 19, 20], [5, 9, 13, 17]]
@@ -372,6 +374,9 @@ class RerunLogger:
             self._log("metrics/E", rr.Scalars(estimate.score))
         if error_mm is not None:
             self._log("metrics/error_mm", rr.Scalars(error_mm))
+        if estimate.part_pixels is not None:
+            for name, n in zip(("palm",) + FINGERS, estimate.part_pixels):
+                self._log(f"metrics/part_pixels/{name}", rr.Scalars(float(n)))
         if fps is not None:
             self._log("metrics/fps", rr.Scalars(fps))
         for k, t in estimate.timings.items():

@@ -147,14 +147,16 @@ def test_track_dataset_writes_poses_and_a_valid_recording(dataset, tmp_path):
     lines = read_poses(poses)
     assert [l["frame"] for l in lines] == [0, 1, 2, 3]
     for l in lines:
-        assert set(l) == {"frame", "pose", "score", "keypoints", "reference_points", "status"}
+        assert set(l) == {"frame", "pose", "score", "keypoints", "reference_points", "status", "part_pixels"}
         assert len(l["pose"]) == 27 and np.array(l["keypoints"]).shape == (21, 3) and np.array(l["reference_points"]).shape == (6, 3)
+        assert len(l["part_pixels"]) == 6 and l["part_pixels"][0] > 0  # palm first
     assert subprocess.run([RERUN, "rrd", "verify", str(rrd)], capture_output=True).returncode == 0
     paths = entity_paths(rrd)
     expected = {"/world/cameras/cam0", "/world/cameras/cam0/image", "/world/cameras/cam0/image/estimate",
                 "/world/hand/estimate/skeleton", "/world/hand/estimate/primitives", "/world/hand/truth/skeleton",
                 "/tiles/cam0/observed", "/tiles/cam0/rendered", "/metrics/E", "/metrics/error_mm", "/metrics/fps",
-                "/metrics/E_per_generation", "/timings/optimize_ms"}
+                "/metrics/E_per_generation", "/timings/optimize_ms", "/metrics/part_pixels/palm",
+                "/metrics/part_pixels/thumb"}
     assert expected <= paths, expected - paths
 
 

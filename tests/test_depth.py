@@ -380,6 +380,26 @@ def rgbd_clip(cpu, model):
     return seq, [seq.frame(n).observations for n in range(12)]
 
 
+def test_part_pixels_in_a_depth_view(model, rgbd_clip):
+    """Estimate.part_pixels where the view has depth (whose fused cast leaves the tracker's own
+    atlas unshaded): the counts of the estimate rendered afresh on the frame's tile camera, by
+    part (on the ring's camera 0 at apps.track's tile 64, frame 0, measured: the palm 224 tile
+    pixels, the thumb 0, behind the palm, the fingers 30-67)."""
+    from taichand.render import TileRenderer
+
+    seq, frames = rgbd_clip
+    tr = Tracker(model, seq.rig, TrackerSettings(particles=16, generations=5, tile=32), init_pose=seq.poses[0])
+    e = tr.step(frames[0])
+    r = TileRenderer(model, 1, 1, 32)
+    r.set_views(tr.observation_tiles().cameras)
+    r.set_poses(e.pose[None])
+    r.render()
+    prim = r.to_numpy().primitive[0]
+    expected = [int(np.isin(prim, np.flatnonzero(model.primitive_part == k)).sum()) for k in range(6)]
+    assert e.part_pixels.tolist() == expected
+    assert expected[0] > 0 and sum(expected) > 100, expected
+
+
 def test_no_finger_prior_while_the_starts_are_judged(model, rgbd_clip, monkeypatch):
     """The prior pulls toward the last estimate, per seeing depth view; a (re)initializing
     frame's candidates have none (measured: pulled toward each candidate's own start, the judge

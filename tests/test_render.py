@@ -8,7 +8,7 @@ from taichand.hand import CYLINDER, SPHERE, shape_matrix, translation, NUM_PRIMI
 from taichand.render import TileRenderer
 
 from .conftest import sample_poses, tile_cameras
-from .reference.render_ref import render_batch, render_tile
+from .reference.render_ref import front_pixels, render_batch, render_tile
 
 
 def boundary_band(prim):
@@ -58,6 +58,18 @@ def test_matches_reference(arch, model, scene):
     assert np.abs(out.normal[both] - normal[both]).max() < 1e-3
     # Disagreements are confined to the band and rare.
     assert (out.primitive != prim).mean() < 0.02
+
+
+def test_front_pixels_count_the_first_poses_visible_primitives(arch, model):
+    """TileRenderer.front_pixels against counting the read-back primitive ids of pose 0; other
+    poses do not count (pose 1 is moved so its tiles differ)."""
+    r = posed_renderer(model, 3, 2, 3, 32, 1.0)
+    r.render()
+    prim = r.to_numpy().primitive
+    assert not np.array_equal(prim[0], prim[1])
+    counts = r.front_pixels()
+    assert counts.shape == (3, NUM_PRIMITIVES) and counts.sum() > 300
+    assert np.array_equal(counts, front_pixels(prim, NUM_PRIMITIVES))
 
 
 def _single_primitive_scene(r, kind, C, z):

@@ -114,6 +114,29 @@ def test_automatic_initialization(seq, model):
     assert err < 25.0, err  # measured 7.9 mm at this budget
 
 
+def test_part_pixels_count_what_the_estimate_shows_of_each_part(seq, model):
+    """Estimate.part_pixels: per part (palm, thumb .. little), the tile pixels where the estimate
+    shows it in front, summed over the views: the same as rendering the estimate afresh on the
+    frame's tile cameras and counting its primitive ids by part; every part shows in some of the
+    four ring views; None where nothing was scored (no skin in any view)."""
+    from taichand.tracker import PARTS
+
+    tr = Tracker(model, seq.rig, TrackerSettings(**SMALL), init_pose=seq.poses[0])
+    e = tr.step(seq.frame(0).observations)
+    cams = tr.observation_tiles().cameras
+    r = TileRenderer(model, 1, len(cams), SMALL["tile"])
+    r.set_views(cams)
+    r.set_poses(e.pose[None])
+    r.render()
+    prim = r.to_numpy().primitive[0]
+    expected = [int(np.isin(prim, np.flatnonzero(model.primitive_part == k)).sum()) for k in range(len(PARTS))]
+    assert e.part_pixels.tolist() == expected
+    assert min(expected) > 0, expected
+    empty = [Observation(np.zeros_like(o.skin), np.zeros_like(o.edges), np.full(o.dist.shape, 300, np.float32))
+             for o in seq.frame(1).observations]
+    assert tr.step(empty).part_pixels is None
+
+
 def test_loss_and_reinitialization(seq, model):
     tr = Tracker(model, seq.rig, TrackerSettings(**SMALL), init_pose=seq.poses[0])
     tr.step(seq.frame(0).observations)

@@ -90,3 +90,14 @@ def render_batch(model, poses, cameras):
     normal = np.array([[o[1] for o in row] for row in out])
     prim = np.array([[o[2] for o in row] for row in out])
     return depth, normal, prim
+
+
+def front_pixels(prim, num_primitives):
+    """(V, K): per view, how many pixels of pose 0's tile show primitive k in front; ``prim``
+    (P, V, H, W) front primitive ids, -1 where empty."""
+    counts = np.zeros((prim.shape[1], num_primitives), np.int64)
+    for v in range(prim.shape[1]):
+        for k in prim[0, v].ravel():
+            if k >= 0:
+                counts[v, k] += 1
+    return counts
