@@ -417,7 +417,7 @@ def run(args) -> int:
     import taichand
     from taichand.hand import HandModel
     from taichand.io import PoseWriter, check_start_in_view
-    from taichand.metrics import frame_point_errors, points_label
+    from taichand.metrics import frame_point_errors, points_label, unseen_fingers_note
     from taichand.synth import SyntheticFrame
     from taichand.tracker import LOST, Tracker, TrackerSettings
     from taichand.viz import FrameRecorder, RerunLogger, blueprint, prefer_file_batching
@@ -524,6 +524,7 @@ def run(args) -> int:
     fps_src = args.fps or src_fps or 30.0
     dropped, point_errors, point_names, done, first, no_skin = 0, [], None, 0, None, 0
     statuses = Counter()
+    unseen, tip_errors = [], []  # per scored multiframe: fingers showing no tile pixel; their tips' errors
     empty_depth = Counter()  # per camera, multiframes whose depth map had no measurement
     by_depth = tracker.by_depth
     offsets_unchecked = args.depth_offset is None  # look once, on the first frame with skin and depth
@@ -598,6 +599,10 @@ def run(args) -> int:
                 point_errors.append(point_err)
             writer.write(est)
             statuses[est.status] += 1
+            if est.part_pixels is not None:
+                unseen.append(est.part_pixels[1:] == 0)
+                if point_err is not None:
+                    tip_errors.append(point_err[:5])
             depths = [o.depth for o in item.observations] if isinstance(item, SyntheticFrame) else item.depths
             recorder.log_frame(est, images, depths, truth_kp, err, 1.0 / dt if dt > 0 else None)
             done += 1
@@ -620,6 +625,9 @@ def run(args) -> int:
         msg += f"; mean error {np.mean(point_errors):.2f} mm ({points_label(point_names)}: {per_point})"
     if statuses[LOST]:
         msg += f"; lost on {statuses[LOST]} of {done}" + (" (their error is the last pose's)" if point_errors else "")
+    note = unseen_fingers_note(unseen, tip_errors if len(tip_errors) == len(unseen) else None) if unseen else None
+    if note:
+        msg += f"; {note}"
     if empty_depth:
         msg += "; depth maps without a measurement: " + ", ".join(f"{k} {v}" for k, v in empty_depth.items())
     if args.realtime:

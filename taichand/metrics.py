@@ -60,3 +60,28 @@ def frame_point_errors(model, estimate, truth: dict | None, n: int):
 def points_label(names) -> str:
     """What an error over these points is called: the paper's six, or the fingertips alone."""
     return "fingertips + palm centre" if "palm" in names else "fingertips"
+
+
+def unseen_fingers_note(unseen, tip_errors=None, min_share: float = 0.05) -> str | None:
+    """A run's closing line on the fingers no camera saw, or None. ``unseen`` (F, 5) bool, per
+    scored multiframe whether each finger (thumb .. little) showed no tile pixel
+    (``Estimate.part_pixels`` of it is 0); ``tip_errors`` (F, 5) mm, the fingertips' errors on
+    the same frames, or None. Lists the fingers unseen on at least ``min_share`` of the frames,
+    with their tip's mean error there and elsewhere where errors are given."""
+    unseen = np.asarray(unseen, bool).reshape(-1, len(POINT_NAMES) - 1)
+    F = len(unseen)
+    errors = None if tip_errors is None else np.asarray(tip_errors, np.float64).reshape(F, -1)
+    items = []
+    for f, name in enumerate(POINT_NAMES[:5]):
+        hidden = unseen[:, f]
+        count = int(hidden.sum())
+        if count == 0 or count < min_share * F:
+            continue
+        item = f"{name} on {count}"
+        if errors is not None:
+            item += f" (tip {errors[hidden, f].mean():.1f} mm off there"
+            item += f", {errors[~hidden, f].mean():.1f} elsewhere)" if (~hidden).any() else ")"
+        items.append(item)
+    if not items:
+        return None
+    return f"fingers no camera saw (their angles carried over): {', '.join(items)} of {F} scored multiframes"

@@ -466,3 +466,21 @@ def test_a_close_call_between_far_apart_starts_searches_again(cpu, model, monkey
     assert out["agree"][0] == [100] and out["agree"][1] < 10.0, out
     with pytest.raises(ValueError, match="init_retry_ratio"):
         TrackerSettings(init_retry_ratio=-1.0)
+
+
+def test_unseen_fingers_note_names_the_fingers_and_their_errors():
+    """apps.track's closing note: fingers unseen on at least 5 % of the scored frames, with their
+    tip's mean error there and elsewhere; None when every finger showed."""
+    from taichand.metrics import unseen_fingers_note
+
+    unseen = np.zeros((20, 5), bool)
+    assert unseen_fingers_note(unseen) is None
+    unseen[:4, 0] = True  # the thumb on 4 of 20
+    unseen[0, 4] = True  # the little finger on 1 of 20, 5 %: listed
+    errors = np.full((20, 5), 2.0)
+    errors[:4, 0] = 30.0
+    note = unseen_fingers_note(unseen, errors)
+    assert note == ("fingers no camera saw (their angles carried over): thumb on 4 (tip 30.0 mm off there, 2.0 "
+                    "elsewhere), little on 1 (tip 2.0 mm off there, 2.0 elsewhere) of 20 scored multiframes")
+    assert unseen_fingers_note(unseen, min_share=0.1) == ("fingers no camera saw (their angles carried over): "
+                                                          "thumb on 4 of 20 scored multiframes")
