@@ -41,7 +41,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator, Sequence
 
-from .pose import is_whole
+from .pose import FINGERS, is_whole
 
 SUMMARY, POSES, RECORDING, ERROR = "summary.json", "poses.jsonl", "recording.rrd", "error.txt"
 HAND = "hand.json"  # the calibrated hand (SequenceSettings.calibrate)
@@ -939,6 +939,7 @@ def track_sequence(spec: SequenceSpec) -> dict:
         errors, scores, fps_list, statuses, step_s = [], [], [], [], []
         hand_side = None  # the first scored multiframe tracked with the other hand's model too
         err_points, point_errs, point_names = None, [], None
+        unseen = np.zeros(len(FINGERS), int)  # per finger, scored multiframes it showed no tile pixel
         t_loop = time.perf_counter()
         with PoseWriter(poses_tmp) as writer, contextlib.closing(ds.frames()) as frames:
             for n, item in zip(range(n_frames), frames):  # read one ahead while tracking
@@ -968,6 +969,8 @@ def track_sequence(spec: SequenceSpec) -> dict:
                 scores.append(est.score)
                 fps_list.append(fps)
                 statuses.append(est.status)
+                if est.part_pixels is not None:
+                    unseen += est.part_pixels[1:] == 0
                 report_progress(1)
         loop_s = time.perf_counter() - t_loop
         timings["first_frame_s"] = step_s[0] if step_s else 0.0
@@ -999,6 +1002,7 @@ def track_sequence(spec: SequenceSpec) -> dict:
             "mean_point_error_mm": (dict(zip(point_names, np.mean(point_errs, axis=0).tolist())) if point_errs
                                     else None),
             "mean_E": float(np.mean(sc)) if sc else None, "statuses": counts, "hand_side": hand_side,
+            "unseen_frames": dict(zip(FINGERS, unseen.tolist())),
             "calibration": calibration,
             "settings": spec.key(), "tile": settings.tile, "arch": backend.current(), "wall_s": timings["task_s"],
             "worker": {**ctx.get("worker", worker_info()), "first_task_in_process": ctx.get("worker", {}).get("tasks_before", 0) == 0},

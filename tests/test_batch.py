@@ -66,6 +66,9 @@ def check_batch_outputs(out, log="full"):
         assert s["mean_error_mm"] is not None and 0 <= s["mean_error_mm"] < 30  # init from the true first pose
         assert list(s["mean_point_error_mm"]) == ["thumb", "index", "middle", "ring", "little", "palm"]
         assert abs(sum(s["mean_point_error_mm"].values()) / 6 - s["mean_error_mm"]) < 1e-6
+        assert list(s["unseen_frames"]) == ["thumb", "index", "middle", "ring", "little"]
+        written = [json.loads(line) for line in (d / "poses.jsonl").read_text().splitlines()]
+        assert list(s["unseen_frames"].values()) == [sum(r["part_pixels"][f + 1] == 0 for r in written) for f in range(5)]
         assert s["settings"]["particles"] == 8 and s["settings"]["log"] == log
         assert [p[0] for p in poses(d / "poses.jsonl")] == [0, 1, 2]
     # The corrupt one: reported with its one-line error; nothing of it looks complete.
