@@ -87,7 +87,9 @@ def blueprint(rig: CameraRig, depth_cameras: Sequence[str] = ()) -> rrb.Blueprin
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(rrb.Spatial3DView(origin="world", name="3D"),
-                         rrb.Horizontal(rrb.TimeSeriesView(origin="metrics", name="metrics"),
+                         rrb.Horizontal(rrb.TimeSeriesView(origin="metrics", name="metrics",
+                                                           contents=["$origin/**", "- $origin/part_pixels/**"]),
+                                        rrb.TimeSeriesView(origin="metrics/part_pixels", name="seen pixels per part"),
                                         rrb.TimeSeriesView(origin="timings", name="timings (ms)")),
                          row_shares=[3, 2]),
             rrb.Vertical(rrb.Grid(*cams, name="cameras"), rrb.Grid(*tiles, name="tiles"), row_shares=[3, 2]),
