@@ -550,7 +550,9 @@ class TileRenderer:
 
     def front_pixels(self) -> np.ndarray:
         """(V, K) int: per view, the pixels of the first pose's tile that show each primitive in
-        front (the last render's), counted on the device; K x V numbers come back."""
+        front after :meth:`render`, counted on the device; K x V numbers come back. (A tracker
+        generation's fused depth-view pass leaves hits unshaded and empty bins stale, so count
+        after a render of your own.)"""
         front_pixels_kernel(self.raster.dims, self.raster.prim_id, self._front)
         return self._front.to_numpy()
 
