@@ -127,10 +127,10 @@ class TrackerSettings:
     the pose it replaces, so a better fit wins. Only after lost_searches bad searches in a row
     is the history dropped and the last result taken as the new normal (0: every search drops
     it, the rule before). Why: on a Kinect-like camera, hands that came back into view were
-    re-found 40-270 mm off at E 11-16 per view, against 4-6 for the good frames before the loss
-    and 3.4-4.9 for the truth tracked on the same frames, and the search's result became the
-    history's new normal, reported tracking (README, "A hand that leaves the view and comes
-    back"). init_*: the
+    re-found 47-268 mm off at E 12.7-16.3 per view, against 4-6 for the good frames before the
+    loss (and 3.4-4.9 for the truth tracked once the hand was back in view), and the search's
+    result became the history's new normal, reported tracking (README, "A hand that leaves the
+    view and comes back"). init_*: the
     wide search (with one depth view its restarts start at the skin blob's centre and at its two
     ends: an arm in the blob drags the centre away from the hand); the frame that (re)initializes
     is then tracked from every restart's result and, with init_flip, from each one turned 180
