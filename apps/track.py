@@ -38,7 +38,7 @@ import numpy as np
 EXIT_BAD_INPUT = 2
 
 
-#: The parts --calibrate-groups accepts: taichand.calibrate.PARTS, spelled out so that --help
+#: The parts --calibrate-groups accepts: taichand.pose.PARTS, spelled out so that --help
 #: needs no Taichi (tests/test_calibrate.py checks that they agree).
 CALIBRATION_PARTS = ("palm", "thumb", "index", "middle", "ring", "little")
 

@@ -41,15 +41,13 @@ from .fk import BatchedKinematics
 from .hand import HandModel
 from .objective import Objective, evaluation_args, evaluation_kernel
 from . import pose as P
-from .pose import NUM_PARAMS
+from .pose import NUM_PARAMS, PARTS
 from .pso import PSOSettings, Swarm
 from .render import TileRenderer
 from .shape import FINGERS, NUM_SHAPE, SH_BASES, VALID, HandShape, group_indices, search_bounds
 from .tracker import LOST, TRACKING, Tracker, TrackerSettings
 
 SEARCHES = ("groups", "all")
-#: The parts calibration fits, in the order of a round's group steps.
-PARTS = ("palm",) + FINGERS
 
 
 @dataclass(frozen=True)

@@ -14,6 +14,8 @@ from __future__ import annotations
 import numpy as np
 
 FINGERS = ("thumb", "index", "middle", "ring", "little")
+#: The hand's parts: the palm, then the fingers (HandModel.primitive_part's 0..5, calibration's groups).
+PARTS = ("palm",) + FINGERS
 JOINT_PARAMS = ("base_flexion", "base_abduction", "middle_flexion", "distal_flexion")
 
 NAMES: tuple[str, ...] = ("tx", "ty", "tz", "qw", "qx", "qy", "qz") + tuple(

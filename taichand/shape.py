@@ -27,7 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
-FINGERS = ("thumb", "index", "middle", "ring", "little")
+from .pose import FINGERS, PARTS
+
 
 #: Average adult right hand, mm (thumb: metacarpal, proximal, distal; the others: proximal,
 #: middle, distal phalanx). See :mod:`taichand.hand` for the frame and the source.
@@ -263,7 +264,7 @@ def group_indices(name: str) -> np.ndarray:
     if name == "palm":
         return np.arange(SH_PALM, SH_PALM + 3)
     if name == "all":
-        return np.concatenate([group_indices(g) for g in ("palm",) + FINGERS])
+        return np.concatenate([group_indices(g) for g in PARTS])
     if name not in FINGERS:
         raise ValueError(f"unknown shape group {name!r}: expected 'palm', 'all' or one of {FINGERS}")
     i = FINGERS.index(name)

@@ -291,7 +291,7 @@ class Estimate(NamedTuple):
     after each generation, timings (stage -> seconds), status, boxes (per view ROI or None); the
     observation tiles stay on the device (:meth:`Tracker.observation_tiles` reads them back).
     part_pixels (6,): the tile pixels where the estimate shows its palm and each finger (thumb ..
-    little, :data:`PARTS`) in front, summed over the views that see it (None when nothing was
+    little, :data:`taichand.pose.PARTS`) in front, summed over the views that see it (None when nothing was
     scored): a finger at or near 0 is one no camera sees, its angles the frames before's, held or
     guessed (README, "What the cameras see of each finger")."""
 
@@ -306,9 +306,6 @@ class Estimate(NamedTuple):
     boxes: list
     part_pixels: np.ndarray | None = None
 
-
-#: The hand's parts in :attr:`Estimate.part_pixels` order (HandModel.primitive_part's 0..5).
-PARTS = ("palm",) + tuple(P.FINGERS)
 
 
 def _per_view(result) -> float:
@@ -439,14 +436,14 @@ def triangulate(cameras: Sequence[Camera], points_px: Sequence[np.ndarray]) -> n
     return X[:3] / X[3]
 
 
-def blob_ends(points: np.ndarray, inward_mm: float, tail: float = 0.02, with_axis: bool = False) -> list:
-    """Two start points, one at each end of a blob's measured surface ``points`` (N, 3), mm:
+def blob_ends(points: np.ndarray, inward_mm: float, tail: float = 0.02) -> list:
+    """Two (start, outward) pairs, one at each end of a blob's measured surface ``points`` (N, 3), mm:
     along the points' principal axis, the mean of the outermost ``tail`` share of the points at
     each end, moved ``inward_mm`` back along the axis (never past the centroid). With the forearm
     in view the blob is arm and hand and the hand's centre lies about half a hand length inside
     one end. Taken in 3-D, not in the image: an arm that points at the camera is short in the
     image and long in depth, and its image half nearer the hand lies at the arm's depth.
-    ``with_axis``: (start, outward) pairs, outward the unit axis pointing towards that end."""
+    outward: the unit axis pointing towards that end (:func:`end_orientation`)."""
     pts = np.asarray(points, np.float64).reshape(-1, 3)
     if len(pts) < 10:
         return []
@@ -460,7 +457,7 @@ def blob_ends(points: np.ndarray, inward_mm: float, tail: float = 0.02, with_axi
         far = np.argpartition(-sign * t, k - 1)[:k]
         reach = float(np.mean(sign * t[far]))
         start = pts[far].mean(axis=0) - sign * axis * min(inward_mm, max(reach, 0.0))
-        out.append((start, sign * axis) if with_axis else start)
+        out.append((start, sign * axis))
     return out
 
 
@@ -551,8 +548,8 @@ class Tracker:
         self._keypoints = None if pose is None else self.model.keypoints(self.pose[None])[0]
         self._good_scores: list[float] = []  # E per seeing view of the last good frames
         self._bad = 0
-        self._bad_searches = 0  # searches in a row whose result was bad against _good_scores
-        self._on_probation = False  # since a search, no good frame yet (lost_search_ratio)
+        # searches in a row whose result was bad, no good frame since (> 0: judged at lost_search_ratio)
+        self._bad_searches = 0
         self._segment_open = self._auto_segment  # segment = "auto": decide on the next frame
         self._segment_good = 0  # good frames tracked with the current choice (SEGMENT_SETTLED_FRAMES)
         # multiframes tracked since a search found the hand (flip_recheck)
@@ -686,7 +683,7 @@ class Tracker:
         per_view = _per_view(result)
         sees = self._sees_hand()
         astray = not sees or self._overlap(pose) < self.settings.lost_min_overlap
-        parts = self._part_pixels() if sees else np.zeros(len(PARTS))
+        parts = self._part_pixels() if sees else np.zeros(len(P.PARTS), np.int64)
         bad = True if astray else self._is_bad(per_view, status)
         if astray and status != TRACKING:
             # The search found nothing the views show: say so and search again next frame.
@@ -845,7 +842,7 @@ class Tracker:
         return on_hand / rendered
 
     def _part_pixels(self) -> np.ndarray:
-        """(6,) front pixels of each part (:data:`PARTS`) of the pose :meth:`_overlap` just put in
+        """(6,) front pixels of each part (:data:`taichand.pose.PARTS`) of the pose :meth:`_overlap` just put in
         the first particle, on the last optimization's tiles, summed over the views that see it.
         That pose is rendered again, shaded: the generation's own pass leaves a depth view's
         atlas unshaded (hits, not primitive ids) and its empty bins stale."""
@@ -854,7 +851,7 @@ class Tracker:
         with r.live_poses(1):
             r.render()
         counts = r.front_pixels()[np.asarray(in_view, bool)].sum(axis=0)
-        return np.bincount(self.model.primitive_part, weights=counts, minlength=len(PARTS))
+        return np.bincount(self.model.primitive_part, weights=counts, minlength=len(P.PARTS)).astype(np.int64)
 
     def _is_bad(self, per_view: float, status: str) -> bool:
         """Whether a frame's E per seeing view says the fit failed (TrackerSettings.lost_*). Good
@@ -862,13 +859,11 @@ class Tracker:
         ``lost_search_ratio``) until a good frame, and drops the history only after
         ``lost_searches`` bad searches in a row (every search when 0)."""
         s = self.settings
-        if status != TRACKING:
-            if self._bad_searches >= s.lost_searches:
-                self._good_scores.clear()
-                self._bad_searches = 0
-            self._on_probation = True
+        if status != TRACKING and self._bad_searches >= s.lost_searches:
+            self._good_scores.clear()
+            self._bad_searches = 0
         hist = self._good_scores
-        ratio = s.lost_search_ratio if self._on_probation else s.lost_ratio
+        ratio = s.lost_search_ratio if status != TRACKING or self._bad_searches > 0 else s.lost_ratio
         bad = per_view > s.lost_score
         if s.lost_ratio > 0 and len(hist) >= s.lost_min_history:
             bad = bad or per_view > ratio * float(np.median(hist))
@@ -876,7 +871,6 @@ class Tracker:
             hist.append(per_view)
             del hist[:-s.lost_window]
             self._bad_searches = 0
-            self._on_probation = False
         elif status != TRACKING:
             self._bad_searches += 1
         return bad
@@ -1049,7 +1043,7 @@ class Tracker:
             z = z_map[mask & (z_map > 0)]
             reach = (float(np.percentile(z, 1)), float(np.percentile(z, 99)))  # not a few flying pixels
             surface = blob_points(cam, z_map, mask, reach)
-            ends = blob_ends(surface, inward, with_axis=True)
+            ends = blob_ends(surface, inward)
             centres = [position] + [e for e, _ in ends]
             if s.init_end_quat_sigma > 0:
                 turns = [None] + [end_orientation(surface, e, out, 2.0 * inward) for e, out in ends]

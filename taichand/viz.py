@@ -45,7 +45,7 @@ import rerun.blueprint as rrb
 
 from .camera import CameraRig, z_along_axis
 from .hand import CYLINDER, HandModel
-from .pose import FINGERS
+from .pose import PARTS
 
 #: MediaPipe Hands skeleton as line strips.
 SKELETON = [[0, 1, 2, 3, 4], [0, 5, 6, 7, 8], [0, 9, 10, 11, 12], [0, 13, 14, 15, 16], [0, 17, 18, 19, 20], [5, 9, 13, 17]]
@@ -377,7 +377,7 @@ class RerunLogger:
         if error_mm is not None:
             self._log("metrics/error_mm", rr.Scalars(error_mm))
         if estimate.part_pixels is not None:
-            for name, n in zip(("palm",) + FINGERS, estimate.part_pixels):
+            for name, n in zip(PARTS, estimate.part_pixels):
                 self._log(f"metrics/part_pixels/{name}", rr.Scalars(float(n)))
         if fps is not None:
             self._log("metrics/fps", rr.Scalars(fps))

@@ -119,7 +119,7 @@ def test_part_pixels_count_what_the_estimate_shows_of_each_part(seq, model):
     shows it in front, summed over the views: the same as rendering the estimate afresh on the
     frame's tile cameras and counting its primitive ids by part; every part shows in some of the
     four ring views; None where nothing was scored (no skin in any view)."""
-    from taichand.tracker import PARTS
+    from taichand.pose import PARTS
 
     tr = Tracker(model, seq.rig, TrackerSettings(**SMALL), init_pose=seq.poses[0])
     e = tr.step(seq.frame(0).observations)
@@ -199,12 +199,12 @@ def test_blob_ends_lie_half_a_hand_inside_each_end_in_3d():
 
     arm = np.stack([np.zeros(300), np.linspace(-300.0, 0.0, 300), np.zeros(300)], 1)
     hand = np.stack([np.repeat(np.linspace(-40, 40, 9), 9), np.tile(np.linspace(0, 100, 9), 9), np.zeros(81)], 1)
-    a, b = blob_ends(np.r_[arm, hand], inward_mm=80.0)
+    (a, _), (b, _) = blob_ends(np.r_[arm, hand], inward_mm=80.0)
     far, near = (a, b) if a[1] > b[1] else (b, a)
     assert abs(far[1] - (100.0 - 80.0)) < 6 and abs(near[1] - (-300.0 + 80.0)) < 6
     assert abs(far[0]) < 45 and abs(near[0]) < 1
     small = np.stack([np.linspace(-20, 20, 50), np.zeros(50), np.zeros(50)], 1)  # shorter than 2 x inward
-    assert all(np.linalg.norm(e) < 1e-6 for e in blob_ends(small, inward_mm=80.0))
+    assert all(np.linalg.norm(e) < 1e-6 for e, _ in blob_ends(small, inward_mm=80.0))
     assert blob_ends(np.zeros((5, 3)), 80.0) == []
 
     cam = Camera.look_at("c", (0.0, -600.0, 300.0), (0.0, 0.0, 0.0), 64, 48)
@@ -224,7 +224,7 @@ def test_end_orientation_lays_the_hand_along_the_blob_at_its_end():
     """A hand-like slab (90 x 180 mm, 20 mm thick) on the end of an arm, the whole turned 30
     degrees about world z and 40 about x: the start at the slab's end gets the hand frame's +y
     along the slab towards that end and +z through its thin side; (start, outward) pairs come
-    from blob_ends(with_axis=True); too few points or a degenerate patch give None."""
+    from blob_ends; too few points or a degenerate patch give None."""
     from taichand.tracker import blob_ends, end_orientation
 
     rng = np.random.default_rng(0)
@@ -233,9 +233,8 @@ def test_end_orientation_lays_the_hand_along_the_blob_at_its_end():
     turn = P.quat_to_matrix(P.quat_multiply(P.quat_from_axis_angle((0, 0, 1), np.radians(30)),
                                             P.quat_from_axis_angle((1, 0, 0), np.radians(40))))
     pts = np.r_[arm, slab] @ turn.T + (10.0, -20.0, 600.0)
-    (a, out_a), (b, out_b) = blob_ends(pts, inward_mm=90.0, with_axis=True)
+    (a, out_a), (b, out_b) = blob_ends(pts, inward_mm=90.0)
     start, out = (a, out_a) if (a - b) @ turn[:, 1] > 0 else (b, out_b)
-    np.testing.assert_allclose(start, blob_ends(pts, inward_mm=90.0)[0 if start is a else 1])
     assert out @ turn[:, 1] > 0.99 and abs(np.linalg.norm(out) - 1) < 1e-9
     q = end_orientation(pts, start, out, 180.0)
     R = P.quat_to_matrix(q)
