@@ -7,7 +7,8 @@ Inputs (any mix, in order):
                       (or {"datasets": [...]}); paths relative to the manifest's folder
   MANIFEST.csv        a header row with path[,name] and any settings columns; empty cell = default
 A manifest entry may override particles, generations, tile, seed, init, frames,
-depth_view_edges, log, log_every, segment, side, depth_erode, depth_offset and depth_scale; the command line's options are
+depth_view_edges, log, log_every, segment, side, depth_erode, depth_offset, depth_scale, calibrate,
+smooth and smooth_lag; the command line's options are
 everyone else's defaults.
 
 Outputs, per sequence, in --out DIR:
@@ -81,6 +82,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "as apps.track --depth-scale; a manifest's depth_scale sets it per sequence)")
     t.add_argument("--side", choices=("right", "left"), default="right",
                    help="the hand tracked (default right; a manifest's 'side' sets it per sequence)")
+    t.add_argument("--smooth", type=float, default=1.5, metavar="SIGMA",
+                   help="smooth the written poses over time, as apps.track --smooth (a Gaussian window of SIGMA "
+                        "multiframes; default 1.5; 0 = off, the poses as tracked)")
+    t.add_argument("--smooth-lag", type=int, default=4, metavar="N",
+                   help="later multiframes a smoothed pose's window reads (default 4)")
     t.add_argument("--log", choices=("full", "scalars", "none"), default="full",
                    help="each recording.rrd: full (as apps.track), scalars (E, error, fps, timings, status), none")
     t.add_argument("--log-every", type=int, default=1, help="with --log full: images and tiles every N frames")
@@ -137,6 +143,7 @@ def main(argv=None) -> int:
                                           segment=args.segment, side=args.side, depth_erode=args.depth_erode,
                                           depth_offset=None if args.depth_offset is None else tuple(args.depth_offset),
                                           depth_scale=args.depth_scale, calibrate=args.calibrate,
+                                          smooth=args.smooth, smooth_lag=args.smooth_lag,
                                           hand=None if args.hand is None else str(Path(args.hand).resolve()))
         if settings.hand is not None:
             from taichand.shape import HandShape

@@ -127,6 +127,11 @@ class ObservationCache:
         return out
 
 
+def smoothed_cell(row) -> str:
+    """A row's smoothed error for the tables ('-' for runs saved before it was measured)."""
+    return "-" if row.get("smoothed_error_mm") is None else f"{row['smoothed_error_mm']:.2f}"
+
+
 def run_sequence(cache, model, views: int, particles: int, generations: int, noise: float = 0.0, tile: int = 64,
                  seed: int = 0, label: str = "", depth=None, objective=None, init: str = "true",
                  tracker: dict | None = None, segment: str = "auto") -> dict:
@@ -135,6 +140,7 @@ def run_sequence(cache, model, views: int, particles: int, generations: int, noi
     from taichand.batch import report_progress
     from taichand.cues import DepthSettings
     from taichand.metrics import summarize
+    from taichand.smoothing import PoseSmoother
     from taichand.synth import view_subset
     from taichand.tracker import Tracker, TrackerSettings
 
@@ -145,18 +151,23 @@ def run_sequence(cache, model, views: int, particles: int, generations: int, noi
     extra["depth"] = DepthSettings(segment=segment)
     tr = Tracker(model, rig, TrackerSettings(particles=particles, generations=generations, tile=tile, seed=seed, **extra),
                  init_pose=cache.seq.poses[0] if init == "true" else None)
-    est, scores, statuses = [], [], []
+    smoother = PoseSmoother(model)  # what apps.track writes for a recorded source
+    est, smoothed, scores, statuses = [], [], [], []
     t0 = time.perf_counter()
     for n in tqdm(range(cache.frames), desc=label, unit="frame", leave=False):
         e = tr.step(cache.observations(n, idx, noise, seed, depth))
         est.append(e.reference_points)
+        smoothed += [r.reference_points for r in smoother.push(e)]
         scores.append(e.score if e.score is not None else np.nan)
         statuses.append(e.status)
         report_progress(1)  # the Runner's bar counts frames (a no-op outside a task)
     wall = time.perf_counter() - t0
-    s = summarize(np.array(est), model.reference_points(cache.seq.poses[:cache.frames]))
+    smoothed += [r.reference_points for r in smoother.flush()]
+    truth = model.reference_points(cache.seq.poses[:cache.frames])
+    s = summarize(np.array(est), truth)
     return {"seed": seed, "views": len(idx), "particles": particles, "generations": generations, "noise": noise, "tile": tile,
-            "frames": cache.frames, "mean_error_mm": s.mean_mm, "mean_E": float(np.nanmean(scores)),
+            "frames": cache.frames, "mean_error_mm": s.mean_mm, "smoothed_error_mm": summarize(np.array(smoothed), truth).mean_mm,
+            "mean_E": float(np.nanmean(scores)),
             "share_under_10mm": s.share_under_10mm, "share_under_20mm": s.share_under_20mm,
             "fps": cache.frames / wall, "per_frame_error_mm": s.per_frame_mm.tolist(), "per_frame_E": scores,
             **{f"{name}_mm": float(e) for name, e in zip(POINT_NAMES, s.per_point_mm.mean(axis=0))},
@@ -511,7 +522,8 @@ def main(argv=None) -> int:
 
     def write():
         keys = ["study", "arch", "seed", "views", "particles", "generations", "noise", "tile", "frames", "depth",
-                "depth_view_edges", "init", "hold_tolerance", "overrides", "mean_error_mm", "mean_E", "share_under_10mm",
+                "depth_view_edges", "init", "hold_tolerance", "overrides", "mean_error_mm", "smoothed_error_mm", "mean_E",
+                "share_under_10mm",
                 "share_under_20mm", "lost_frames", "fps", *(f"{name}_mm" for name in POINT_NAMES)]
         with open(args.out / "results.csv", "w", newline="") as f:
             w = csv.DictWriter(f, fieldnames=keys, extrasaction="ignore")
@@ -610,23 +622,28 @@ def main(argv=None) -> int:
 
     md = [f"# taichand experiments ({arch}, {frames} frames of the synthetic sequence)\n",
           "| study | seed | views | particles | generations | noise | depth | depth-view edges | init | mean error (mm) "
-          "| mean E | lost frames | fps |",
-          "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+          "| smoothed (mm) | mean E | lost frames | fps |",
+          "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     md += [f"| {r['study']} | {r['seed']} | {r['views']} | {r['particles']} | {r['generations']} | {100 * r['noise']:.0f} % | "
            f"{r['depth']} | {r['depth_view_edges'] if r['depth'] != 'none' else '-'} | {r['init']} | "
-           f"{r['mean_error_mm']:.2f} | {r['mean_E']:.2f} | {r['lost_frames']} | {r['fps']:.2f} |" for r in rows]
+           f"{r['mean_error_mm']:.2f} | {smoothed_cell(r)} | {r['mean_E']:.2f} | {r['lost_frames']} | {r['fps']:.2f} |"
+           for r in rows]
     groups = {}
     for r in rows:
         key = (r["study"], r["views"], r["particles"], r["generations"], r["noise"])
         if r["study"] in ("depth", "stereo"):
             key += (r["depth"], r["depth_view_edges"], r["init"])
-        groups.setdefault(key, []).append(r["mean_error_mm"])
+        groups.setdefault(key, []).append(r)
     multi = {k: v for k, v in groups.items() if len(v) > 1}
     if multi:
-        md += ["\nOver seeds:\n", "| study | views | particles | generations | noise | seeds | mean error (mm) | min | max |",
-               "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
-        md += [f"| {k[0]}{' (' + ', '.join(str(x) for x in k[5:]) + ')' if len(k) > 5 else ''} | {k[1]} | {k[2]} | {k[3]} | "
-               f"{100 * k[4]:.0f} % | {len(v)} | {np.mean(v):.2f} | {min(v):.2f} | {max(v):.2f} |" for k, v in multi.items()]
+        md += ["\nOver seeds:\n", "| study | views | particles | generations | noise | seeds | mean error (mm) | min | max "
+               "| smoothed (mm) |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+        for k, v in multi.items():
+            e = [r["mean_error_mm"] for r in v]
+            sm = [r.get("smoothed_error_mm") for r in v]
+            md.append(f"| {k[0]}{' (' + ', '.join(str(x) for x in k[5:]) + ')' if len(k) > 5 else ''} | {k[1]} | {k[2]} | "
+                      f"{k[3]} | {100 * k[4]:.0f} % | {len(v)} | {np.mean(e):.2f} | {min(e):.2f} | {max(e):.2f} | "
+                      f"{f'{np.mean(sm):.2f}' if None not in sm else '-'} |")
     if table:
         md.append(table1(table))
     if failed:

@@ -173,6 +173,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--depth-preview-width", type=int, default=160, metavar="PX",
                    help="full-frame depth maps are logged decimated to at most this width (default 160: they show the "
                    "scene; the hand's depth is in the depth tiles and the point cloud at full detail)")
+    p.add_argument("--smooth", type=float, default=None, metavar="SIGMA",
+                   help="smooth the reported poses over time: local polynomial fits over a Gaussian window of SIGMA "
+                        "multiframes, each pose written --smooth-lag frames late (default: 1.5 for a recorded source, "
+                        "0 = off for live cameras; README 'Smoothed output'); the recording shows the poses as tracked")
+    p.add_argument("--smooth-lag", type=int, default=None, metavar="N",
+                   help="how many later multiframes a smoothed pose waits for (default: SmoothingSettings.lag_frames, 4)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     rr.script_add_args(p)
     return p
@@ -323,6 +329,20 @@ def live_capture(args) -> bool:
     return bool(args.live) or args.realsense is not None
 
 
+def smoothing_settings(args):
+    """The reported poses' smoothing: --smooth / --smooth-lag, else on for a recorded source and
+    off for a live camera (it reports each pose lag_frames late)."""
+    from taichand.smoothing import SmoothingSettings
+
+    default = SmoothingSettings()
+    sigma = args.smooth if args.smooth is not None else (0.0 if live_capture(args) else default.sigma_frames)
+    lag = args.smooth_lag if args.smooth_lag is not None else default.lag_frames
+    try:
+        return SmoothingSettings(sigma_frames=sigma, lag_frames=lag)
+    except ValueError as e:
+        fail(f"--smooth / --smooth-lag: {e}")
+
+
 def search_budget(args) -> tuple[int, int]:
     """(particles, generations): those asked for, else the live (live capture, or a recording
     paced by --realtime) or the recorded default."""
@@ -418,6 +438,7 @@ def run(args) -> int:
     from taichand.hand import HandModel
     from taichand.io import PoseWriter, check_start_in_view
     from taichand.metrics import frame_point_errors, points_label, unseen_fingers_note
+    from taichand.smoothing import PoseSmoother
     from taichand.synth import SyntheticFrame
     from taichand.tracker import LOST, Tracker, TrackerSettings
     from taichand.viz import FrameRecorder, RerunLogger, blueprint, prefer_file_batching
@@ -490,6 +511,7 @@ def run(args) -> int:
     if cut:
         settings = replace(settings, depth=replace(settings.depth, **cut))
     tracker = Tracker(model, rig, settings, init_pose=init_pose)
+    smoothing = smoothing_settings(args)
 
     if args.save and not (args.connect or args.serve or getattr(args, "stdout", False)):
         prefer_file_batching()
@@ -535,6 +557,15 @@ def run(args) -> int:
     t_run = time.perf_counter()
     bar = tqdm(total=n_frames, unit="frame", disable=args.no_progress, dynamic_ncols=True, desc=f"tracking [{arch}]")
     writer = PoseWriter(out)
+    smoother = PoseSmoother(model, smoothing)
+    source_index, reported_errors = {}, []  # tracker frame -> source frame; errors of the poses written
+
+    def report(estimates) -> None:
+        for r in estimates:
+            writer.write(r)
+            _, err_r, _ = frame_point_errors(smoother.model, r, truth, source_index.pop(r.frame))
+            if err_r is not None:
+                reported_errors.append(err_r)
     try:
         for item in frames_in:
             n = item.index
@@ -567,6 +598,7 @@ def run(args) -> int:
                         empty_depth[c.name] += 1
             if refiner is not None and refiner.update(tracker.last_observations, est) is not None:
                 model = tracker.model
+                smoother.set_model(model)
                 recorder.set_model(model)
                 model.shape.save(hand_out)  # the latest, should the run fail
             dt = time.perf_counter() - t0
@@ -597,7 +629,8 @@ def run(args) -> int:
             err = None if point_err is None else float(point_err.mean())
             if point_err is not None:
                 point_errors.append(point_err)
-            writer.write(est)
+            source_index[est.frame] = n
+            report(smoother.push(est))
             statuses[est.status] += 1
             if est.part_pixels is not None:
                 unseen.append(est.part_pixels[1:] == 0)
@@ -611,7 +644,10 @@ def run(args) -> int:
                 post["err_mm"] = f"{err:.1f}"
             bar.set_postfix(post)
             bar.update(1)
+        report(smoother.flush())
     finally:
+        for r in smoother.flush():  # a run that failed still writes every pose it tracked
+            writer.write(r)
         bar.close()
         writer.close()
         rr.script_teardown(args)
@@ -620,9 +656,11 @@ def run(args) -> int:
         rec.disconnect()
     wall = time.perf_counter() - t_run
     msg = f"{done} multiframes in {wall:.1f} s ({done / wall:.2f} fps) on {arch}"
-    if point_errors:
-        per_point = ", ".join(f"{name} {e:.1f}" for name, e in zip(point_names, np.mean(point_errors, axis=0)))
-        msg += f"; mean error {np.mean(point_errors):.2f} mm ({points_label(point_names)}: {per_point})"
+    if reported_errors:
+        per_point = ", ".join(f"{name} {e:.1f}" for name, e in zip(point_names, np.mean(reported_errors, axis=0)))
+        msg += (f"; mean error {np.mean(reported_errors):.2f} mm"
+                + (f" smoothed ({np.mean(point_errors):.2f} as tracked)" if smoothing.on else "")
+                + f" ({points_label(point_names)}: {per_point})")
     if statuses[LOST]:
         msg += f"; lost on {statuses[LOST]} of {done}" + (" (their error is the last pose's)" if point_errors else "")
     note = unseen_fingers_note(unseen, tip_errors if len(tip_errors) == len(unseen) else None) if unseen else None

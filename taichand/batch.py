@@ -553,7 +553,8 @@ class SequenceSettings:
     with it; 0 = never; None = ``apps.track``'s default
     (:func:`taichand.calibrate.default_calibration_frames`: a sequence of one or two cameras, all
     with depth, no ``hand`` given and at least 30 multiframes; others are tracked with the
-    starting hand)."""
+    starting hand). smooth / smooth_lag: the written poses' smoothing over time
+    (:class:`taichand.smoothing.SmoothingSettings`' sigma_frames and lag_frames; smooth 0 = off)."""
 
     particles: int = 64  # apps.track's budget for a recorded source (BMVC 2011's; README, "Search budget")
     generations: int = 25
@@ -571,6 +572,8 @@ class SequenceSettings:
     depth_offset: tuple | None = None
     depth_scale: float = 1.0
     calibrate: int | None = None
+    smooth: float = 1.5  # SmoothingSettings' defaults
+    smooth_lag: int = 4
 
     def __post_init__(self):
         for name in ("particles", "generations", "tile", "log_every"):
@@ -617,6 +620,18 @@ class SequenceSettings:
         object.__setattr__(self, "depth_scale", float(self.depth_scale))
         if self.calibrate is not None and (not is_whole(self.calibrate) or self.calibrate == 1):
             raise ValueError(f"calibrate must be an integer >= 2 (or 0: never), got {self.calibrate!r}")
+        self.smoothing_settings()  # raises on a bad smooth / smooth_lag
+        object.__setattr__(self, "smooth", float(self.smooth))
+
+    def smoothing_settings(self):
+        """The written poses' :class:`~taichand.smoothing.SmoothingSettings`."""
+        from .smoothing import SmoothingSettings
+
+        try:
+            return SmoothingSettings(sigma_frames=self.smooth, lag_frames=self.smooth_lag)
+        except ValueError as e:
+            raise ValueError(str(e).replace("smoothing sigma_frames", "smooth").replace("smoothing lag_frames",
+                                                                                        "smooth_lag")) from None
 
     def tracker_settings(self):
         """These settings as the tracker's TrackerSettings (``tile`` None: the tracker's default)."""
@@ -633,7 +648,8 @@ class SequenceSettings:
 
 
 SETTING_NAMES = tuple(f.name for f in dataclasses.fields(SequenceSettings))
-_INT_SETTINGS = ("particles", "generations", "tile", "seed", "frames", "log_every", "depth_erode", "calibrate")
+_INT_SETTINGS = ("particles", "generations", "tile", "seed", "frames", "log_every", "depth_erode", "calibrate",
+                 "smooth_lag")
 #: Settings a finished summary.json records only when they are not their default, so sequences
 #: tracked before the setting existed are still found finished.
 _KEY_ONLY_IF_SET = {"depth_erode": 0, "depth_offset": None, "depth_scale": 1.0, "calibrate": None}
@@ -693,7 +709,7 @@ def _convert(key: str, value, where: str):
                 return int(value)
             except ValueError:
                 raise BatchInputError(f"{where}: {key} must be an integer, got {value!r}") from None
-        if key in ("depth_view_edges", "depth_scale"):
+        if key in ("depth_view_edges", "depth_scale", "smooth"):
             try:
                 return float(value)
             except ValueError:
@@ -715,7 +731,8 @@ def load_manifest(path: str | os.PathLike) -> list[DatasetEntry]:
     JSON: a list, or {"datasets": [...]}; each item a path string or an object {"path": ...,
     "name": ... (optional), and any SequenceSettings field: "particles", "generations", "tile",
     "seed", "init", "frames", "depth_view_edges", "log", "log_every", "hand", "segment", "side",
-    "depth_erode", "depth_offset" ([dx, dy]; in a CSV cell "DX DY"), "depth_scale", "calibrate"}.
+    "depth_erode", "depth_offset" ([dx, dy]; in a CSV cell "DX DY"), "depth_scale", "calibrate", "smooth",
+    "smooth_lag"}.
     CSV: a header row with a "path" column, optionally "name" and any of those settings; an
     empty cell keeps the command line's value."""
     path = Path(path)
@@ -885,6 +902,7 @@ def track_sequence(spec: SequenceSpec) -> dict:
     from .hand import HandModel
     from .io import Dataset, PoseWriter, check_start_in_view
     from .metrics import frame_point_errors, points_label
+    from .smoothing import PoseSmoother
     from .tracker import Tracker, other_side_fits_better
 
     ensure_backend(spec.arch)
@@ -937,6 +955,18 @@ def track_sequence(spec: SequenceSpec) -> dict:
         timings["build_s"] += time.perf_counter() - t0
 
         errors, scores, fps_list, statuses, step_s = [], [], [], [], []
+        tracked_errs = []  # per point, as tracked (errors, point_errs: of the poses written, smoothed)
+        smoother = PoseSmoother(model, s.smoothing_settings())
+        source_index = {}  # tracker frame -> source frame
+
+        def report(estimates) -> None:
+            for r in estimates:
+                writer.write(r)
+                _, err_r, _ = frame_point_errors(model, r, truth, source_index.pop(r.frame))
+                errors.append(None if err_r is None else float(err_r.mean()))
+                if err_r is not None:
+                    point_errs.append(err_r)
+
         hand_side = None  # the first scored multiframe tracked with the other hand's model too
         err_points, point_errs, point_names = None, [], None
         unseen = np.zeros(len(FINGERS), int)  # per finger, scored multiframes it showed no tile pixel
@@ -951,9 +981,10 @@ def track_sequence(spec: SequenceSpec) -> dict:
                 truth_kp, point_err, names = frame_point_errors(model, est, truth, n)
                 err = None if point_err is None else float(point_err.mean())
                 if point_err is not None:
-                    point_errs.append(point_err)
+                    tracked_errs.append(point_err)
                     point_names, err_points = names, points_label(names)
-                writer.write(est)
+                source_index[est.frame] = n
+                report(smoother.push(est))
                 if hand_side is None and est.score is not None:
                     other, e, better = other_side_fits_better(tracker, est.score, init_pose)
                     hand_side = {"other": other, "other_E": e, "E": est.score, "other_fits_better": better}
@@ -965,13 +996,17 @@ def track_sequence(spec: SequenceSpec) -> dict:
                 if recording is not None:
                     recording.log_frame(est, item.images if item.images is not None else item.masks, depths,
                                         truth_kp, err, fps)
-                errors.append(err)
                 scores.append(est.score)
                 fps_list.append(fps)
                 statuses.append(est.status)
                 if est.part_pixels is not None:
                     unseen += est.part_pixels[1:] == 0
                 report_progress(1)
+            try:
+                report(smoother.flush())
+            finally:  # what failed to be reported is still written
+                for r in smoother.flush():
+                    writer.write(r)
         loop_s = time.perf_counter() - t_loop
         timings["first_frame_s"] = step_s[0] if step_s else 0.0
         timings["track_s"] = float(sum(step_s))
@@ -999,6 +1034,7 @@ def track_sequence(spec: SequenceSpec) -> dict:
             "fps": len(statuses) / loop_s if loop_s > 0 else None,
             "tracker_fps": len(statuses) / timings["track_s"] if timings["track_s"] > 0 else None,
             "mean_error_mm": float(np.mean(errs)) if errs else None, "error_points": err_points if errs else None,
+            "mean_error_tracked_mm": float(np.mean(tracked_errs)) if tracked_errs else None,
             "mean_point_error_mm": (dict(zip(point_names, np.mean(point_errs, axis=0).tolist())) if point_errs
                                     else None),
             "mean_E": float(np.mean(sc)) if sc else None, "statuses": counts, "hand_side": hand_side,

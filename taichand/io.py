@@ -441,7 +441,8 @@ class PoseWriter:
         rec = {"frame": int(estimate.frame), "pose": [float(v) for v in estimate.pose],
                "score": estimate.score, "keypoints": np.round(estimate.keypoints, 4).tolist(),
                "reference_points": np.round(estimate.reference_points, 4).tolist(), "status": estimate.status,
-               "part_pixels": None if estimate.part_pixels is None else [int(v) for v in estimate.part_pixels]}
+               "part_pixels": None if estimate.part_pixels is None else [int(v) for v in estimate.part_pixels],
+               "smoothed": bool(estimate.smoothed)}
         self.f.write(json.dumps(rec) + "\n")
         self.f.flush()
         os.fsync(self.f.fileno())

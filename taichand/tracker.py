@@ -293,7 +293,8 @@ class Estimate(NamedTuple):
     part_pixels (6,): the tile pixels where the estimate shows its palm and each finger (thumb ..
     little, :data:`taichand.pose.PARTS`) in front, summed over the views that see it (None when nothing was
     scored): a finger at or near 0 is one no camera sees, its angles the frames before's, held or
-    guessed (README, "What the cameras see of each finger")."""
+    guessed (README, "What the cameras see of each finger"). smoothed: whether pose, keypoints and
+    reference points were smoothed over time after tracking (:mod:`taichand.smoothing`)."""
 
     frame: int
     pose: np.ndarray
@@ -305,6 +306,7 @@ class Estimate(NamedTuple):
     status: str
     boxes: list
     part_pixels: np.ndarray | None = None
+    smoothed: bool = False  # pose, keypoints and reference points from taichand.smoothing, not as tracked
 
 
 

@@ -147,7 +147,8 @@ def test_track_dataset_writes_poses_and_a_valid_recording(dataset, tmp_path):
     lines = read_poses(poses)
     assert [l["frame"] for l in lines] == [0, 1, 2, 3]
     for l in lines:
-        assert set(l) == {"frame", "pose", "score", "keypoints", "reference_points", "status", "part_pixels"}
+        assert set(l) == {"frame", "pose", "score", "keypoints", "reference_points", "status", "part_pixels", "smoothed"}
+        assert l["smoothed"]  # a recorded source's poses are smoothed by default
         assert len(l["pose"]) == 27 and np.array(l["keypoints"]).shape == (21, 3) and np.array(l["reference_points"]).shape == (6, 3)
         assert len(l["part_pixels"]) == 6 and l["part_pixels"][0] > 0  # palm first
     assert subprocess.run([RERUN, "rrd", "verify", str(rrd)], capture_output=True).returncode == 0
@@ -158,6 +159,14 @@ def test_track_dataset_writes_poses_and_a_valid_recording(dataset, tmp_path):
                 "/metrics/E_per_generation", "/timings/optimize_ms", "/metrics/part_pixels/palm",
                 "/metrics/part_pixels/thumb"}
     assert expected <= paths, expected - paths
+    # --smooth 0 writes the poses as tracked: the same run, and the smoothed ones lie close to them
+    raw = tmp_path / "raw.jsonl"
+    assert track_app.main([str(dataset), "--headless", "--smooth", "0", "--out", str(raw)] + TRACK) == 0
+    tracked = read_poses(raw)
+    assert not any(l["smoothed"] for l in tracked)
+    assert [(l["frame"], l["status"], l["score"]) for l in tracked] == [(l["frame"], l["status"], l["score"]) for l in lines]
+    moved = np.array([np.subtract(a["reference_points"], b["reference_points"]) for a, b in zip(lines, tracked)])
+    assert np.abs(moved).max() > 0 and np.linalg.norm(moved, axis=-1).max() < 20.0
 
 
 @pytest.mark.parametrize("case, match", [
@@ -173,6 +182,8 @@ def test_track_dataset_writes_poses_and_a_valid_recording(dataset, tmp_path):
     ("bad_roi_margin", "--roi-margin must be a number in"),
     ("bad_finger_prior", "--finger-prior must be a finite number >= 0, got -0.5"),
     ("bad_depth_erode", "--depth-erode must be a whole number >= 0, got -1"),
+    ("bad_smooth", "--smooth / --smooth-lag: smoothing sigma_frames must be a number >= 0, got -1"),
+    ("bad_smooth_lag", "--smooth / --smooth-lag: smoothing lag_frames must be an integer >= 0, got -2"),
 ])
 def test_bad_input_is_one_line_and_nonzero(dataset, tmp_path, capsys, case, match):
     d = tmp_path / "ds"
@@ -205,6 +216,10 @@ def test_bad_input_is_one_line_and_nonzero(dataset, tmp_path, capsys, case, matc
         extra = ["--finger-prior", "-0.5"]
     elif case == "bad_depth_erode":
         extra = ["--depth-erode", "-1"]
+    elif case == "bad_smooth":
+        extra = ["--smooth", "-1"]
+    elif case == "bad_smooth_lag":
+        extra = ["--smooth-lag", "-2"]
     with pytest.raises(SystemExit) as e:
         track_app.main([str(d), "--save", str(tmp_path / "r.rrd")] + TRACK + extra)
     assert e.value.code == 2
@@ -288,8 +303,10 @@ def test_track_live_over_a_stand_in_capture(dataset, tmp_path, monkeypatch):
     rgb_only = tmp_path / "rgb_only"
     shutil.copytree(dataset, rgb_only, ignore=shutil.ignore_patterns("mask", "edges"))
     files = tmp_path / "files.jsonl"
-    assert track_app.main([str(rgb_only), "--frames", str(live), "--save", str(tmp_path / "files.rrd"), "--out", str(files)]
-                          + TRACK) == 0
+    # (a recorded source's poses are smoothed by default, live ones are not: compared as tracked)
+    assert track_app.main([str(rgb_only), "--frames", str(live), "--save", str(tmp_path / "files.rrd"), "--out", str(files),
+                           "--smooth", "0"] + TRACK) == 0
+    assert not any(l["smoothed"] for l in lines)
     assert [l["pose"] for l in lines] == [json.loads(l)["pose"] for l in files.read_text().splitlines()]
 
 

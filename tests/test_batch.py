@@ -105,7 +105,10 @@ def test_rerun_skips_finished_and_redoes_changed_settings(inproc, data, tmp_path
     assert batch_app.main([str(data / "a"), "--out", str(out), "--frames", "2", "--log", "none"] + TRACK) == 0
     s = json.loads((out / "a" / "summary.json").read_text())
     assert s["frames"] == 2 and s["settings"]["frames"] == 2 and not (out / "a" / "recording.rrd").exists()
-    assert poses(out / "a" / "poses.jsonl") == poses(first / "a" / "poses.jsonl")[:2]
+    assert s["settings"]["smooth"] == 1.5 and s["settings"]["smooth_lag"] == 4  # the written poses' smoothing
+    # the same tracking of the first two (the smoothed poses differ: their windows end sooner)
+    tracked = [(f, e, st) for f, _, e, st in poses(out / "a" / "poses.jsonl")]
+    assert tracked == [(f, e, st) for f, _, e, st in poses(first / "a" / "poses.jsonl")[:2]]
 
 
 def test_workers_without_ray_fall_back_to_in_process(monkeypatch, capsys):
