@@ -566,6 +566,8 @@ def run(args) -> int:
             _, err_r, _ = frame_point_errors(smoother.model, r, truth, source_index.pop(r.frame))
             if err_r is not None:
                 reported_errors.append(err_r)
+            if r.smoothed:
+                recorder.log_smoothed(r, None if err_r is None else float(err_r.mean()))
     try:
         for item in frames_in:
             n = item.index

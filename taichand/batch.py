@@ -966,6 +966,8 @@ def track_sequence(spec: SequenceSpec) -> dict:
                 errors.append(None if err_r is None else float(err_r.mean()))
                 if err_r is not None:
                     point_errs.append(err_r)
+                if r.smoothed and recording is not None:
+                    recording.log_smoothed(r, errors[-1])
 
         hand_side = None  # the first scored multiframe tracked with the other hand's model too
         err_points, point_errs, point_names = None, [], None

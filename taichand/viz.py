@@ -8,6 +8,8 @@ Entity paths follow the physical hierarchy::
                                         map arrives) + its depth map (DepthImage, uint16 mm, meter 1000)
     world/hand/estimate/{skeleton,keypoints,primitives}
     world/hand/truth/{skeleton,keypoints}
+    world/hand/smoothed/{skeleton,keypoints}   the pose as written, smoothed over time
+                                        (taichand.smoothing), logged at its own frame once known
     world/hand/observed_points          the depth views' observed hand pixels back-projected (mm, world)
     tiles/<cam>/{observed,rendered}     observation tile / best hypothesis over it (a depth view's
                                         observed tile, like the point cloud, keeps the forearm:
@@ -17,7 +19,8 @@ Entity paths follow the physical hierarchy::
     tiles/<cam>/depth/residual          min(|observed - rendered|, depth clamp) where both exist, as a
                                         colour image (turbo: 0 mm dark blue .. clamp dark red; black
                                         where either depth is missing)
-    metrics/{E,error_mm,fps,E_per_generation}, timings/<stage>_ms
+    metrics/{E,error_mm,fps,E_per_generation}, timings/<stage>_ms (error_mm: the pose as tracked)
+    metrics/error_smoothed_mm           the error of the pose as written, where it was smoothed
     metrics/part_pixels/<part>           tile pixels where the estimate shows that part in front (palm, thumb .. little)
 
 Time lines: ``frame`` (multiframe index) and ``generation`` (global PSO generation count).
@@ -51,6 +54,7 @@ from .pose import PARTS
 SKELETON = [[0, 1, 2, 3, 4], [0, 5, 6, 7, 8], [0, 9, 10, 11, 12], [0, 13, 14, 15, 16], [0, 17, 18, 19, 20], [5, 9, 13, 17]]
 ESTIMATE_COLOUR = (255, 140, 40)
 TRUTH_COLOUR = (60, 200, 90)
+SMOOTHED_COLOUR = (200, 90, 220)
 OBSERVED_POINTS_COLOUR = (70, 160, 255)
 #: JPEG quality of compressed colour frames: PSNR about 43 dB on the synthetic 640 x 480 frames,
 #: ~15-25 KiB each against 830 KiB raw (LZ4); 90 costs ~1.25x and 95 ~2x the bytes for no
@@ -391,6 +395,16 @@ class RerunLogger:
         rr.reset_time(recording=self.rec)
 
 
+    def log_smoothed(self, estimate, error_mm: float | None = None) -> None:
+        """A pose as written after smoothing over time (:mod:`taichand.smoothing`), at its own
+        frame: its hand in ``world/hand/smoothed`` and, where ground truth exists, its error."""
+        self.set_frame(estimate.frame)
+        self.log_hand("world/hand/smoothed", estimate.keypoints, SMOOTHED_COLOUR)
+        if error_mm is not None:
+            self._log("metrics/error_smoothed_mm", rr.Scalars(error_mm))
+        rr.reset_time(recording=self.rec)
+
+
 def tile_overlay(observed_skin: np.ndarray, silhouette: np.ndarray, edges: np.ndarray) -> np.ndarray:
     """(V, S, S) maps -> (V, S, S, 3) uint8: observed skin grey, rendered silhouette orange, edges white."""
     out = np.zeros(observed_skin.shape + (3,), np.uint8)
@@ -421,6 +435,10 @@ class FrameRecorder:
         """Render and draw the estimate with another model from now on."""
         self.preview.kin.set_model(model)
         self.logger.set_model(model)
+
+    def log_smoothed(self, estimate, error_mm=None) -> None:
+        """:meth:`RerunLogger.log_smoothed`."""
+        self.logger.log_smoothed(estimate, error_mm)
 
     def log_frame(self, estimate, images=None, depths=None, truth_keypoints=None, error_mm=None, fps=None) -> None:
         """One multiframe: ``images`` / ``depths`` per camera (None entries allowed), the true
@@ -484,6 +502,13 @@ class ScalarsLogger:
 
     def __init__(self, rec):
         self.rr, self.rec = rr, rec
+
+    def log_smoothed(self, est, err=None) -> None:
+        """:meth:`FrameRecorder.log_smoothed`'s signature; only the error is logged."""
+        if err is not None:
+            self.rr.set_time("frame", sequence=int(est.frame), recording=self.rec)
+            self.rr.log("metrics/error_smoothed_mm", self.rr.Scalars(err), recording=self.rec)
+            self.rr.reset_time(recording=self.rec)
 
     def log_frame(self, est, images=None, depths=None, truth_keypoints=None, err=None, fps=None):
         """:meth:`FrameRecorder.log_frame`'s signature; only the scalars are logged."""

@@ -157,7 +157,7 @@ def test_track_dataset_writes_poses_and_a_valid_recording(dataset, tmp_path):
                 "/world/hand/estimate/skeleton", "/world/hand/estimate/primitives", "/world/hand/truth/skeleton",
                 "/tiles/cam0/observed", "/tiles/cam0/rendered", "/metrics/E", "/metrics/error_mm", "/metrics/fps",
                 "/metrics/E_per_generation", "/timings/optimize_ms", "/metrics/part_pixels/palm",
-                "/metrics/part_pixels/thumb"}
+                "/metrics/part_pixels/thumb", "/world/hand/smoothed/skeleton", "/metrics/error_smoothed_mm"}
     assert expected <= paths, expected - paths
     # --smooth 0 writes the poses as tracked: the same run, and the smoothed ones lie close to them
     raw = tmp_path / "raw.jsonl"
