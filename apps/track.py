@@ -176,7 +176,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--smooth", type=float, default=None, metavar="SIGMA",
                    help="smooth the reported poses over time: local polynomial fits over a Gaussian window of SIGMA "
                         "multiframes, each pose written --smooth-lag frames late (default: 1.5 for a recorded source, "
-                        "0 = off for live cameras; README 'Smoothed output'); the recording shows the poses as tracked")
+                        "0 = off for live cameras; README 'Smoothed output'); the recording shows both")
     p.add_argument("--smooth-lag", type=int, default=None, metavar="N",
                    help="how many later multiframes a smoothed pose waits for (default: SmoothingSettings.lag_frames, 4)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")

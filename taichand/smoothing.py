@@ -12,7 +12,8 @@ the error as well as the jitter. The cost is latency: a frame is reported once `
 more have been tracked.
 
 Only what is reported is smoothed. The tracker searches each frame from its own raw estimate,
-and the recording shows the raw estimate with the frame it was tracked on.
+and the recording shows the raw estimate with the frame it was tracked on (the smoothed one
+beside it: ``world/hand/smoothed``).
 
 A window never crosses a (re)initialization (the pose jumps there on purpose) or a lost or
 unscored multiframe (whose pose is the last one carried over); such multiframes are reported
