@@ -68,7 +68,7 @@ def test_trends_of_the_fitted_degrees_pass_unchanged():
 
 
 def test_noise_is_reduced_and_keypoints_follow_the_smoothed_pose():
-    """Measured over noise seeds 0-4: the angles' error 0.41-0.44 of the noisy input's, the
+    """Measured over noise seeds 0-4: the angles' error 0.54-0.57 of the noisy input's, the
     translation's 0.52-0.61; asserted at 0.7 and 0.8."""
     rng = np.random.default_rng(0)
     truth = moving_poses(120)
