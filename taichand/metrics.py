@@ -1,6 +1,7 @@
 """3D errors in mm (paper Sec. 3.1): mean distance of the five fingertips and the palm centre."""
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import numpy as np
@@ -38,13 +39,22 @@ FINGERTIPS = [4, 8, 12, 16, 20]
 POINT_NAMES = ("thumb", "index", "middle", "ring", "little", "palm")
 
 
+@functools.lru_cache(maxsize=2)
+def average_hand(side: str):
+    """The average hand's model of ``side``: what pose-only ground truth is a pose of."""
+    from .hand import HandModel
+
+    return HandModel(side=side)
+
+
 def frame_point_errors(model, estimate, truth: dict | None, n: int):
     """(true keypoints (21, 3) or None, per-point errors (N,) mm or None, the points' short names)
     of multiframe ``n`` against a source's ground truth (``poses`` (F, 27), ``keypoints`` (F, 21,
     3), ``reference_points`` (F, 6, 3)): the paper's fingertips + palm centre from the true
-    reference points where given (a hand of another shape than ``model``'s), else from the true
-    poses through ``model``; from keypoints alone only the fingertips (the palm centre is not
-    among them)."""
+    reference points where given (a hand of another shape than the average one), else from the
+    true poses through the average hand of ``model``'s side (the dataset format: poses alone are
+    the average hand's; ``model`` itself may be calibrated to another shape); from keypoints
+    alone only the fingertips (the palm centre is not among them)."""
     if truth is None:
         return None, None, None
     if "reference_points" in truth:
@@ -52,7 +62,8 @@ def frame_point_errors(model, estimate, truth: dict | None, n: int):
         return kp, point_errors(estimate.reference_points, truth["reference_points"][n]), POINT_NAMES
     if "poses" in truth:
         pose = truth["poses"][n]
-        return model.keypoints(pose), point_errors(estimate.reference_points, model.reference_points(pose)), POINT_NAMES
+        hand = average_hand(model.side)
+        return hand.keypoints(pose), point_errors(estimate.reference_points, hand.reference_points(pose)), POINT_NAMES
     kp = truth["keypoints"][n]
     return kp, point_errors(estimate.keypoints[FINGERTIPS], kp[FINGERTIPS]), POINT_NAMES[:5]
 

@@ -1,5 +1,6 @@
 """The tracker end to end on short synthetic excerpts (small budgets; full runs live in apps/)."""
 from dataclasses import replace
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -483,3 +484,25 @@ def test_unseen_fingers_note_names_the_fingers_and_their_errors():
                     "elsewhere), little on 1 (tip 2.0 mm off there, 2.0 elsewhere) of 20 scored multiframes")
     assert unseen_fingers_note(unseen, min_share=0.1) == ("fingers no camera saw (their angles carried over): "
                                                           "thumb on 4 of 20 scored multiframes")
+
+
+def test_pose_only_ground_truth_is_the_average_hands_whatever_model_tracks():
+    """A dataset's poses without reference points are the average hand's (the dataset format), so
+    a run tracked with a calibrated model is scored against the average hand's points, not its
+    own model's: once found by comparing a calibrated run's closing line with its pose file."""
+    from taichand.hand import HandModel
+    from taichand.metrics import frame_point_errors
+    from taichand.pose import rest_pose
+    from taichand.shape import HandShape
+
+    pose = rest_pose((10.0, -20.0, 500.0))
+    pose[7 + 4:] = 0.3
+    truth = {"poses": np.array([pose])}
+    avg, big = HandModel(), HandModel(shape=HandShape(scale=1.15))
+    as_avg = SimpleNamespace(reference_points=avg.reference_points(pose))
+    as_big = SimpleNamespace(reference_points=big.reference_points(pose))
+    kp, err, names = frame_point_errors(big, as_avg, truth, 0)
+    assert np.abs(err).max() < 1e-9 and len(names) == 6
+    np.testing.assert_allclose(kp, avg.keypoints(pose))
+    _, err_big, _ = frame_point_errors(big, as_big, truth, 0)
+    assert err_big[:5].min() > 5.0  # a 15 % larger hand's fingertips lie centimetres away
