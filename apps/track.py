@@ -632,7 +632,7 @@ def run(args) -> int:
             if point_err is not None:
                 point_errors.append(point_err)
             source_index[est.frame] = n
-            report(smoother.push(est))
+            report(smoother.push(est, n))
             statuses[est.status] += 1
             if est.part_pixels is not None:
                 unseen.append(est.part_pixels[1:] == 0)

@@ -986,7 +986,7 @@ def track_sequence(spec: SequenceSpec) -> dict:
                     tracked_errs.append(point_err)
                     point_names, err_points = names, points_label(names)
                 source_index[est.frame] = n
-                report(smoother.push(est))
+                report(smoother.push(est, n))
                 if hand_side is None and est.score is not None:
                     other, e, better = other_side_fits_better(tracker, est.score, init_pose)
                     hand_side = {"other": other, "other_E": e, "E": est.score, "other_fits_better": better}

@@ -113,20 +113,22 @@ class PoseSmoother:
     off every estimate comes back at once, unchanged.
 
     ``model``: the :class:`~taichand.hand.HandModel` the tracker uses (:meth:`set_model` after
-    it changes: the estimates still to come out are recomputed with the new one)."""
+    it changes: the estimates still to come out are recomputed with the new one). Each pushed
+    estimate's time is its source frame number (``time``; by default ``est.frame``, the tracker's
+    count), so that frames a real-time run dropped count in the window's offsets."""
 
     def __init__(self, model, settings: SmoothingSettings = SmoothingSettings()):
         self.model = model
         self.settings = settings
         self._segment = 0
-        self._entries = deque()  # (estimate, segment) of the window's reach, oldest first
+        self._entries = deque()  # (estimate, segment, index, time) of the window's reach, oldest first
         self._pending = deque()  # indices into the stream of the estimates not yet reported
         self._count = 0  # estimates pushed
 
     def set_model(self, model) -> None:
         self.model = model
 
-    def push(self, est: Estimate) -> list[Estimate]:
+    def push(self, est: Estimate, time: int | None = None) -> list[Estimate]:
         if not self.settings.on:
             return [est]
         if est.status in (INITIALIZED, REINITIALIZED) or breaks_window(est):
@@ -134,7 +136,7 @@ class PoseSmoother:
         seg = -1 if breaks_window(est) else self._segment
         if breaks_window(est):
             self._segment += 1  # nothing after it shares a window with what came before
-        self._entries.append((est, seg, self._count))
+        self._entries.append((est, seg, self._count, est.frame if time is None else int(time)))
         self._pending.append(self._count)
         self._count += 1
         out = []
@@ -155,18 +157,17 @@ class PoseSmoother:
             self._entries.popleft()
 
     def _report(self, i: int) -> Estimate:
-        entries = {k: (e, s) for e, s, k in self._entries}
-        est, seg = entries[i]
+        entries = {k: (e, sg, t) for e, sg, k, t in self._entries}
+        est, seg, t0 = entries[i]
         if seg < 0:
             return est
         s = self.settings
-        near = [(k, e) for k, (e, sk) in entries.items()
-                if sk == seg and -s.behind <= e.frame - est.frame <= s.lag_frames]
+        near = [(k, e, t - t0) for k, (e, sk, t) in entries.items() if sk == seg and -s.behind <= t - t0 <= s.lag_frames]
         if len(near) == 1:
             return est
-        ks = [k for k, _ in near]
-        poses = np.stack([e.pose for _, e in near])
-        offsets = np.array([e.frame - est.frame for _, e in near], np.float64)
+        ks = [k for k, _, _ in near]
+        poses = np.stack([e.pose for _, e, _ in near])
+        offsets = np.array([dt for _, _, dt in near], np.float64)
         pose = smooth_pose(poses, offsets, ks.index(i), s).astype(np.asarray(est.pose).dtype)
         kp = self.model.keypoints(pose)
         return est._replace(pose=pose, keypoints=kp, reference_points=self.model.reference_points(pose, kp),

@@ -66,6 +66,10 @@ def check_batch_outputs(out, log="full"):
         assert s["mean_error_mm"] is not None and 0 <= s["mean_error_mm"] < 30  # init from the true first pose
         assert list(s["mean_point_error_mm"]) == ["thumb", "index", "middle", "ring", "little", "palm"]
         assert abs(sum(s["mean_point_error_mm"].values()) / 6 - s["mean_error_mm"]) < 1e-6
+        # the written poses' error is the mean of the per-frame ones; the tracked poses' beside it is
+        # the same here: with 3 frames every window's parabola passes through its three poses
+        assert s["mean_error_mm"] == pytest.approx(sum(s["per_frame"]["error_mm"]) / 3)
+        assert s["mean_error_tracked_mm"] == pytest.approx(s["mean_error_mm"], abs=1e-6)
         assert list(s["unseen_frames"]) == ["thumb", "index", "middle", "ring", "little"]
         written = [json.loads(line) for line in (d / "poses.jsonl").read_text().splitlines()]
         assert list(s["unseen_frames"].values()) == [sum(r["part_pixels"][f + 1] == 0 for r in written) for f in range(5)]

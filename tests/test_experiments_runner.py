@@ -42,6 +42,9 @@ def test_cells_run_in_process_and_are_saved(first):
     assert [(r["study"], r["seed"], r["views"], r["particles"], r["generations"], r["frames"]) for r in rows] == \
         [("targets", "0", "2", "16", "20", "3"), ("targets", "1", "2", "16", "20", "3")]
     assert all(0 <= float(r["mean_error_mm"]) < 30 for r in rows)  # from the true first pose
+    # the poses as apps.track writes them, scored beside: with 3 frames every window's parabola
+    # passes through its three poses, so they are the tracked ones
+    assert all(float(r["smoothed_error_mm"]) == pytest.approx(float(r["mean_error_mm"]), abs=1e-4) for r in rows)
     files = saved(out)
     assert sorted(files) == CELLS
     for name, row in zip(CELLS, rows):

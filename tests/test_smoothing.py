@@ -139,3 +139,19 @@ def test_the_model_can_change_mid_run():
 def test_bad_settings_are_refused_by_name(kwargs, name):
     with pytest.raises(ValueError, match=name):
         SmoothingSettings(**kwargs)
+
+
+def test_window_offsets_are_source_frames():
+    """A real-time run drops frames: the window weighs each pose by its source frame's distance.
+    A linear trend sampled at uneven source frames still passes unchanged; numbered as if
+    consecutive it would not."""
+    frames = [0, 1, 2, 5, 6, 9, 10, 11, 14, 15]
+    t = np.array(frames, np.float64)
+    poses = np.tile(rest_pose(), (len(t), 1))
+    poses[:, 0] = 0.2 * t * t  # a parabola in source time
+    ests = [estimate(k, p) for k, p in enumerate(poses)]  # the tracker's count: 0..9
+    sm = PoseSmoother(MODEL)
+    out = [o for e, f in zip(ests, frames) for o in sm.push(e, f)] + sm.flush()
+    np.testing.assert_allclose([o.pose[0] for o in out], poses[:, 0], atol=1e-6)
+    naive = run(PoseSmoother(MODEL), ests)
+    assert np.abs(np.array([o.pose[0] for o in naive]) - poses[:, 0]).max() > 0.5
