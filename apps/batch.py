@@ -82,11 +82,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "as apps.track --depth-scale; a manifest's depth_scale sets it per sequence)")
     t.add_argument("--side", choices=("right", "left"), default="right",
                    help="the hand tracked (default right; a manifest's 'side' sets it per sequence)")
-    t.add_argument("--smooth", type=float, default=1.5, metavar="SIGMA",
+    t.add_argument("--smooth", type=float, default=1.0, metavar="SIGMA",
                    help="smooth the written poses over time, as apps.track --smooth (a Gaussian window of SIGMA "
-                        "multiframes; default 1.5; 0 = off, the poses as tracked)")
-    t.add_argument("--smooth-lag", type=int, default=4, metavar="N",
-                   help="later multiframes a smoothed pose's window reads (default 4)")
+                        "multiframes; default 1.0; 0 = off, the poses as tracked)")
+    t.add_argument("--smooth-lag", type=int, default=3, metavar="N",
+                   help="later multiframes a smoothed pose's window reads (default 3)")
     t.add_argument("--log", choices=("full", "scalars", "none"), default="full",
                    help="each recording.rrd: full (as apps.track), scalars (E, error, fps, timings, status), none")
     t.add_argument("--log-every", type=int, default=1, help="with --log full: images and tiles every N frames")

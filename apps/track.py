@@ -175,10 +175,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "scene; the hand's depth is in the depth tiles and the point cloud at full detail)")
     p.add_argument("--smooth", type=float, default=None, metavar="SIGMA",
                    help="smooth the reported poses over time: local polynomial fits over a Gaussian window of SIGMA "
-                        "multiframes, each pose written --smooth-lag frames late (default: 1.5 for a recorded source, "
+                        "multiframes, each pose written --smooth-lag frames late (default: 1.0 for a recorded source, "
                         "0 = off for live cameras; README 'Smoothed output'); the recording shows both")
     p.add_argument("--smooth-lag", type=int, default=None, metavar="N",
-                   help="how many later multiframes a smoothed pose waits for (default: SmoothingSettings.lag_frames, 4)")
+                   help="how many later multiframes a smoothed pose waits for (default: SmoothingSettings.lag_frames, 3)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     rr.script_add_args(p)
     return p

@@ -572,8 +572,8 @@ class SequenceSettings:
     depth_offset: tuple | None = None
     depth_scale: float = 1.0
     calibrate: int | None = None
-    smooth: float = 1.5  # SmoothingSettings' defaults
-    smooth_lag: int = 4
+    smooth: float = 1.0  # SmoothingSettings' defaults (tests/test_batch.py checks)
+    smooth_lag: int = 3
 
     def __post_init__(self):
         for name in ("particles", "generations", "tile", "log_every"):

@@ -6,8 +6,8 @@ more than a hand moves: on the synthetic sequence the fingertips' second differe
 output"). Each reported pose is the value at its frame of a Gaussian-weighted least-squares
 parabola through its neighbours' poses, for the 20 joint angles as for the hand's position and
 rotation (a plain weighted mean rounds off a hand sweeping 100 mm to and fro in 30 frames by
-3 mm, and a straight line for the angles, though 0.2 mm better on the slow synthetic motion,
-was up to 17 % worse than no smoothing where the fingers move six times as fast). A window
+3 mm; a straight line for the angles, or a wider window, is better on the slow synthetic
+motion and worse than no smoothing where the hand moves six or ten times as fast). A window
 centred on the frame (not only the frames before it, which lags behind a moving hand) lowers
 the error as well as the jitter. The cost is latency: a frame is reported once ``lag_frames``
 more have been tracked.
@@ -41,11 +41,11 @@ class SmoothingSettings:
     estimate is reported as tracked, at once). lag_frames: how many later multiframes the window
     reads, so how many frames late each estimate is reported; the window reaches ceil(3 sigma)
     frames back. angle_degree / global_degree: the polynomial's degree for the joint angles and
-    for the position and rotation (0 = a weighted mean). Defaults measured on eight synthetic
+    for the position and rotation (0 = a weighted mean). Defaults measured on ten synthetic
     sequences (README, "Smoothed output")."""
 
-    sigma_frames: float = 1.5
-    lag_frames: int = 4
+    sigma_frames: float = 1.0
+    lag_frames: int = 3
     angle_degree: int = 2
     global_degree: int = 2
 

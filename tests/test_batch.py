@@ -109,7 +109,10 @@ def test_rerun_skips_finished_and_redoes_changed_settings(inproc, data, tmp_path
     assert batch_app.main([str(data / "a"), "--out", str(out), "--frames", "2", "--log", "none"] + TRACK) == 0
     s = json.loads((out / "a" / "summary.json").read_text())
     assert s["frames"] == 2 and s["settings"]["frames"] == 2 and not (out / "a" / "recording.rrd").exists()
-    assert s["settings"]["smooth"] == 1.5 and s["settings"]["smooth_lag"] == 4  # the written poses' smoothing
+    from taichand.smoothing import SmoothingSettings  # the written poses' smoothing, the library's defaults
+
+    assert (s["settings"]["smooth"], s["settings"]["smooth_lag"]) == (SmoothingSettings().sigma_frames,
+                                                                     SmoothingSettings().lag_frames)
     # the same tracking of the first two (the smoothed poses differ: their windows end sooner)
     tracked = [(f, e, st) for f, _, e, st in poses(out / "a" / "poses.jsonl")]
     assert tracked == [(f, e, st) for f, _, e, st in poses(first / "a" / "poses.jsonl")[:2]]
@@ -292,3 +295,16 @@ def test_one_depth_camera_calibrates_by_default_where_long_enough(cpu, tmp_path,
     with pytest.raises(SystemExit) as e:
         batch_app.main([str(data), "--out", str(out), "--calibrate", "1"] + TRACK)
     assert e.value.code == 2 and "calibrate must be an integer >= 2 (or 0: never), got 1" in capsys.readouterr().err
+
+
+def test_sequence_settings_smooth_as_the_library():
+    """SequenceSettings spells the smoothing defaults out (taichand.batch avoids importing Taichi):
+    they must be SmoothingSettings' own."""
+    from taichand.smoothing import SmoothingSettings
+
+    s = batch.SequenceSettings()
+    assert (s.smooth, s.smooth_lag) == (SmoothingSettings().sigma_frames, SmoothingSettings().lag_frames)
+    with pytest.raises(ValueError, match="smooth_lag"):
+        batch.SequenceSettings(smooth_lag=-1)
+    with pytest.raises(ValueError, match="smooth "):
+        batch.SequenceSettings(smooth=-1.0)

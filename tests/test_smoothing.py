@@ -68,8 +68,8 @@ def test_trends_of_the_fitted_degrees_pass_unchanged():
 
 
 def test_noise_is_reduced_and_keypoints_follow_the_smoothed_pose():
-    """Measured over noise seeds 0-4: the angles' error 0.54-0.57 of the noisy input's, the
-    translation's 0.52-0.61; asserted at 0.7 and 0.8."""
+    """Measured over noise seeds 0-4 with the defaults: the angles' error 0.66-0.69 of the noisy
+    input's, the translation's 0.65-0.73; asserted at 0.8 and 0.85."""
     rng = np.random.default_rng(0)
     truth = moving_poses(120)
     noisy = truth.copy()
@@ -78,8 +78,8 @@ def test_noise_is_reduced_and_keypoints_follow_the_smoothed_pose():
     out = run(PoseSmoother(MODEL), [estimate(n, p) for n, p in enumerate(noisy)])
     got = np.stack([o.pose for o in out])
     raw_err = np.abs(noisy[:, 7:] - truth[:, 7:]).mean()
-    assert np.abs(got[:, 7:] - truth[:, 7:]).mean() < 0.7 * raw_err
-    assert np.abs(got[:, :3] - truth[:, :3]).mean() < 0.8 * np.abs(noisy[:, :3] - truth[:, :3]).mean()
+    assert np.abs(got[:, 7:] - truth[:, 7:]).mean() < 0.8 * raw_err
+    assert np.abs(got[:, :3] - truth[:, :3]).mean() < 0.85 * np.abs(noisy[:, :3] - truth[:, :3]).mean()
     o = out[60]
     np.testing.assert_allclose(o.keypoints, MODEL.keypoints(o.pose))
     np.testing.assert_allclose(o.reference_points, MODEL.reference_points(o.pose))
