@@ -131,11 +131,13 @@ class PoseSmoother:
     def push(self, est: Estimate, time: int | None = None) -> list[Estimate]:
         if not self.settings.on:
             return [est]
-        if est.status in (INITIALIZED, REINITIALIZED) or breaks_window(est):
+        if breaks_window(est):  # reported as tracked; nothing after it shares a window with what came before
+            seg = -1
             self._segment += 1
-        seg = -1 if breaks_window(est) else self._segment
-        if breaks_window(est):
-            self._segment += 1  # nothing after it shares a window with what came before
+        else:
+            if est.status in (INITIALIZED, REINITIALIZED):
+                self._segment += 1
+            seg = self._segment
         self._entries.append((est, seg, self._count, est.frame if time is None else int(time)))
         self._pending.append(self._count)
         self._count += 1
@@ -157,18 +159,17 @@ class PoseSmoother:
             self._entries.popleft()
 
     def _report(self, i: int) -> Estimate:
-        entries = {k: (e, sg, t) for e, sg, k, t in self._entries}
-        est, seg, t0 = entries[i]
+        est, seg, _, t0 = next(entry for entry in self._entries if entry[2] == i)
         if seg < 0:
             return est
         s = self.settings
-        near = [(k, e, t - t0) for k, (e, sk, t) in entries.items() if sk == seg and -s.behind <= t - t0 <= s.lag_frames]
+        near = [(k, e, t - t0) for e, sk, k, t in self._entries if sk == seg and -s.behind <= t - t0 <= s.lag_frames]
         if len(near) == 1:
             return est
-        ks = [k for k, _, _ in near]
         poses = np.stack([e.pose for _, e, _ in near])
         offsets = np.array([dt for _, _, dt in near], np.float64)
-        pose = smooth_pose(poses, offsets, ks.index(i), s).astype(np.asarray(est.pose).dtype)
+        centre = [k for k, _, _ in near].index(i)
+        pose = smooth_pose(poses, offsets, centre, s).astype(np.asarray(est.pose).dtype)
         kp = self.model.keypoints(pose)
         return est._replace(pose=pose, keypoints=kp, reference_points=self.model.reference_points(pose, kp),
                             smoothed=True)

@@ -309,7 +309,6 @@ class Estimate(NamedTuple):
     smoothed: bool = False  # pose, keypoints and reference points from taichand.smoothing, not as tracked
 
 
-
 def _per_view(result) -> float:
     """E per seeing view of a :meth:`Tracker._optimize` result."""
     return result[1] / max(float(result[4].sum()), 1.0)

@@ -394,7 +394,6 @@ class RerunLogger:
         self._generation += len(estimate.generation_scores)
         rr.reset_time(recording=self.rec)
 
-
     def log_smoothed(self, estimate, error_mm: float | None = None) -> None:
         """A pose as written after smoothing over time (:mod:`taichand.smoothing`), at its own
         frame: its hand in ``world/hand/smoothed`` and, where ground truth exists, its error."""
