@@ -13,8 +13,9 @@ Dataset layout::
                                                 # {"reference_points": [[[x,y,z] x 6] ...]} (fingertips + palm centre)
     <dataset>/hand_true.json                    # optional: the true hand shape (synthetic data; HandShape.save format)
 
-A camera needs rgb or mask; every camera must have the same number of frames. A rig may mix
-cameras with and without depth.
+A camera needs rgb or mask; every camera must have the same number of frames, and where frames
+are named by number every folder of every camera the same numbers (multiframes are paired by
+them). A rig may mix cameras with and without depth.
 """
 from __future__ import annotations
 
@@ -98,6 +99,26 @@ def _frames_in(folder: Path, camera: str, what: str, need_images: bool = True) -
         if seen.setdefault(n, p) is not p:
             raise DatasetError(f"camera {camera!r}: {seen[n].name} and {p.name} in {folder} are both frame {n}")
     return frames
+
+
+def _check_paired(lists: list[tuple[str, list[Path]]]) -> None:
+    """DatasetError unless every list of frames named by number holds the same numbers as the
+    first: ``lists`` is (label, frames) per camera folder (``cam0/rgb``, ...), lists of
+    unnumbered names (``frame_a.png``) are paired by order and not checked."""
+    numbered = [(label, frames, [int(p.stem) for p in frames]) for label, frames in lists
+                if frames and all(re.fullmatch(r"[0-9]+", p.stem) for p in frames)]
+    if not numbered:
+        return
+    ref_label, ref_frames, ref = numbered[0]
+    for label, frames, numbers in numbered[1:]:
+        if numbers == ref:
+            continue
+        i = next((i for i, (a, b) in enumerate(zip(numbers, ref)) if a != b), min(len(numbers), len(ref)))
+        if i >= len(numbers) or i >= len(ref):  # one list is longer: the frame counts' own check says so
+            continue
+        raise DatasetError(f"{label}/{frames[i].name} is frame {numbers[i]} where {ref_label}/{ref_frames[i].name} "
+                           f"is frame {ref[i]}: multiframes are paired by frame number, so every camera's rgb/, "
+                           f"mask/, edges/ and depth/ must hold the same numbers (a dropped frame, or another numbering?)")
 
 
 def read_depth(path: Path) -> np.ndarray:
@@ -219,6 +240,8 @@ class Dataset:
             lo = min(counts, key=counts.get)
             raise DatasetError(f"camera {lo!r} has {counts[lo]} frames, others have {max(counts.values())}: "
                                f"every camera needs the same frame count ({counts})")
+        _check_paired([(f"{c.name}/{what}", getattr(self, what)[c.name]) for c in self.rig
+                       for what in ("rgb", "mask", "edges", "depth")])
         self.num_frames = next(iter(counts.values()))
         self.has_rgb = all(self.rgb[c.name] or c.name in self.videos for c in self.rig)
         #: Names of the cameras with depth frames.

@@ -223,6 +223,30 @@ def test_dataset_stray_file_among_numbered_frames_is_an_error(tmp_path, extra, m
     assert re.search(match, dataset_error(tmp_path))
 
 
+def test_dataset_frames_are_paired_by_number(tmp_path):
+    """A frame dropped in one folder, or a camera numbered from elsewhere, is named, not silently
+    paired with the next frame by position; unnumbered names are paired by order."""
+    rig = small_rig(2)
+    write_png_dataset(tmp_path, rig)
+    masks = tmp_path / "cam0" / "mask"
+    masks.mkdir()
+    numbers = [n for n in range(FRAMES + 1) if n != 3]  # frame 3's mask dropped: the counts agree
+    for n in numbers:
+        cv2.imwrite(str(masks / f"{n:06d}.png"), np.zeros((H, W), np.uint8))
+    assert re.search(r"cam0/mask/000004.png is frame 4 where cam0/rgb/000003.png is frame 3: multiframes are "
+                     r"paired by frame number", dataset_error(tmp_path))
+    for n in numbers:
+        (masks / f"{n:06d}.png").unlink()
+    cam1 = tmp_path / "cam1" / "rgb"
+    for n in reversed(range(FRAMES)):
+        (cam1 / f"{n:06d}.png").rename(cam1 / f"{n + 100:06d}.png")
+    assert re.search(r"cam1/rgb/000100.png is frame 100 where cam0/rgb/000000.png is frame 0", dataset_error(tmp_path))
+    for n in range(FRAMES):
+        (cam1 / f"{n + 100:06d}.png").rename(cam1 / f"frame_{chr(97 + n)}.png")
+    ds = Dataset(tmp_path)
+    assert len(ds) == FRAMES and np.array_equal(ds.frame(2).images[1], frame_rgb(1, 2))
+
+
 @pytest.mark.parametrize("field, value, match", [
     ("width", None, r"camera 'cam0': width must be a positive integer, got None"),
     ("width", [64], r"camera 'cam0': width must be a positive integer, got \[64\]"),
