@@ -734,16 +734,22 @@ def load_manifest(path: str | os.PathLike) -> list[DatasetEntry]:
     "depth_erode", "depth_offset" ([dx, dy]; in a CSV cell "DX DY"), "depth_scale", "calibrate", "smooth",
     "smooth_lag"}.
     CSV: a header row with a "path" column, optionally "name" and any of those settings; an
-    empty cell keeps the command line's value."""
+    empty cell keeps the command line's value. Cells are separated by the first of ``,``, ``;``
+    or a tab that the header holds; UTF-8, with or without a byte-order mark."""
     path = Path(path)
     base = path.parent
     where = str(path)
     if not path.is_file():
         raise BatchInputError(f"manifest not found: {path}")
-    text = path.read_text()
+    try:  # utf-8-sig: spreadsheets save "CSV UTF-8" with a byte-order mark
+        text = path.read_text(encoding="utf-8-sig")
+    except UnicodeDecodeError as e:
+        raise BatchInputError(f"{where}: not UTF-8 text ({e.reason} at byte {e.start}): save it as UTF-8") from None
     rows: list[tuple[str, dict]] = []
     if path.suffix.lower() == ".csv":
-        reader = csv.DictReader(io.StringIO(text))
+        # Spreadsheets in locales with a decimal comma separate cells by ';'; some export tabs.
+        header = text.lstrip().split("\n", 1)[0]
+        reader = csv.DictReader(io.StringIO(text), delimiter=next((d for d in ",;\t" if d in header), ","))
         if not reader.fieldnames or "path" not in [f.strip() for f in reader.fieldnames]:
             raise BatchInputError(f"{where}: a CSV manifest needs a header row with a 'path' column")
         for i, row in enumerate(reader, start=2):

@@ -156,6 +156,17 @@ def test_manifests(tmp_path, data, capsys):
     (tmp_path / "badpath.json").write_text(json.dumps([{"path": 5}]))
     with pytest.raises(batch.BatchInputError, match="'path' must be a folder name"):
         batch.find_datasets([tmp_path / "badpath.json"])
+    # What spreadsheets save: a byte-order mark ("CSV UTF-8"), ';' between cells (a decimal-comma
+    # locale), tabs; and a file that is not UTF-8 is named.
+    for name, text in (("bom.csv", f"\ufeffpath,generations\n{data / 'a'},7\n"),
+                       ("semi.csv", f"path;generations\n{data / 'a'};7\n"),
+                       ("tab.csv", f"path\tgenerations\n{data / 'a'}\t7\n"),
+                       ("bom.json", "\ufeff" + json.dumps([{"path": str(data / "a"), "generations": 7}]))):
+        (tmp_path / name).write_text(text, encoding="utf-8")
+        assert [(x.name, x.overrides) for x in batch.find_datasets([tmp_path / name])] == [("a", {"generations": 7})]
+    (tmp_path / "latin1.csv").write_bytes("path,name\na,Jos\xe9\n".encode("latin-1"))
+    with pytest.raises(batch.BatchInputError, match="latin1.csv: not UTF-8 text .*: save it as UTF-8"):
+        batch.find_datasets([tmp_path / "latin1.csv"])
     (tmp_path / "bad.csv").write_text("path,particles\na,many\n")
     with pytest.raises(batch.BatchInputError, match="particles must be an integer"):
         batch.find_datasets([tmp_path / "bad.csv"])
