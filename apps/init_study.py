@@ -10,7 +10,7 @@ end, per settings: how many starts put the palm more than 50 mm off (on the fore
 median and the mean of the runs' mean errors, and the seconds per start.
 
 Each --variant NAME:JSON (repeatable) runs the same starts again with those TrackerSettings
-fields overridden: an A/B in one process (README, "Orientation from the blob's end").
+fields overridden: an A/B in one process (docs/results.md, "Orientation from the blob's end").
 
 Example:
   python -m apps.synth data/kinect --rig kinect --depth --forearm --renderer capsules --hand random --seed 2

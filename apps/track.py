@@ -60,12 +60,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--arch", default=None, help="Taichi backend: auto, cpu, vulkan, cuda (default: $TAICHAND_ARCH or auto)")
     p.add_argument("--particles", type=int, default=None,
                    help=f"PSO particles per generation (default {RECORDED_BUDGET[0]} for a recorded source, "
-                        f"{LIVE_BUDGET[0]} for live capture: --live, --realsense, --realtime; README, 'Search budget')")
+                        f"{LIVE_BUDGET[0]} for live capture: --live, --realsense, --realtime; docs/results.md, 'Search budget')")
     p.add_argument("--generations", type=int, default=None,
                    help=f"PSO generations per multiframe (default {RECORDED_BUDGET[1]} recorded, {LIVE_BUDGET[1]} live)")
     p.add_argument("--tile", type=int, default=None,
                    help="tile edge in pixels (default 64; 32 is about 1.5x faster with one depth camera and "
-                        "less accurate on hands the model did not draw: README, \"Tile size for one depth camera\")")
+                        "less accurate on hands the model did not draw: docs/results.md, \"Tile size for one depth camera\")")
     p.add_argument("--roi-margin", type=float, default=None, metavar="F",
                    help="padding of each view's region of interest around the hand, as a fraction of its box "
                         "(default: TrackerSettings.roi_margin)")
@@ -74,7 +74,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "rad^2 (colour views do not count): what keeps a finger no camera sees where it was last "
                         "seen (default: TrackerSettings.finger_prior; 0 = off, the paper's objective; 0.1 helped "
                         "the ring's depth camera and a Kinect-like camera's automatic starts, and hurt that camera "
-                        "from its true first pose and short clips: README)")
+                        "from its true first pose and short clips: docs/results.md)")
     p.add_argument("--thumb-recheck", type=int, default=None, metavar="N",
                    help="per tracked multiframe a depth view sees, N estimates with the thumb redrawn at random are "
                         "scored and the best replaces the estimate where it fits clearly better: what brings back a "
@@ -95,7 +95,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="first fit the hand's shape to N multiframes of the source (every --calibrate-every-th of its "
                         "first frames; any poses), write it to --hand-out, then track the whole source with it; "
                         "0 = off (default: 10 for a recorded source of one or two "
-                        "cameras, all with depth, and no --hand; off otherwise; README 'Hand shape')")
+                        "cameras, all with depth, and no --hand; off otherwise; docs/results.md 'Hand shape')")
     p.add_argument("--calibrate-every", type=int, default=3, metavar="K",
                    help="with --calibrate: use every K-th multiframe of the first N x K (default 3)")
     p.add_argument("--calibrate-rounds", type=int, default=3, metavar="R",
@@ -162,7 +162,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "first frame's hand looks the wrong size at its depth")
     p.add_argument("--depth-erode", type=int, default=None, metavar="PX",
                    help="while depth views find the hand by depth alone, erode its mask by PX pixels: for a stereo "
-                   "camera whose depth edges spread outwards (default 0; README 'Depth artefacts of real sensors')")
+                   "camera whose depth edges spread outwards (default 0; docs/results.md 'Depth artefacts of real sensors')")
     p.add_argument("--image-size", type=int, nargs=2, default=(320, 240), metavar=("W", "H"), help="synthetic image size")
     p.add_argument("--realtime", action="store_true", help="pace to the source frame rate; frames that arrive while "
                    "the tracker is busy are dropped (and counted)")
@@ -176,7 +176,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--smooth", type=float, default=None, metavar="SIGMA",
                    help="smooth the reported poses over time: local polynomial fits over a Gaussian window of SIGMA "
                         "multiframes, each pose written --smooth-lag frames late (default: 1.0 for a recorded source, "
-                        "0 = off for live cameras; README 'Smoothed output'); the recording shows both")
+                        "0 = off for live cameras; docs/results.md 'Smoothed output'); the recording shows both")
     p.add_argument("--smooth-lag", type=int, default=None, metavar="N",
                    help="how many later multiframes a smoothed pose waits for (default: SmoothingSettings.lag_frames, 3)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -308,7 +308,7 @@ def calibration_settings(args):
              f"--calibrate-prior: {e}")
 
 
-#: Said for a recorded rig that is not calibrated by default (README, "Hand shape",
+#: Said for a recorded rig that is not calibrated by default (docs/results.md, "Hand shape",
 #: "Calibration by default with depth cameras").
 COLOUR_CALIBRATION_HINT = (
     "note: tracking with the average hand; a hand of other proportions tracks better with --calibrate 10 (five "
@@ -317,8 +317,8 @@ COLOUR_CALIBRATION_HINT = (
 
 
 #: (particles, generations) when --particles / --generations are not given. A recorded source
-#: gets BMVC 2011's 64 x 25, the budget of every README figure; live capture 32 x 20, which
-#: keeps up better. Measured (README, "Search budget"): one Kinect-like depth camera with the
+#: gets BMVC 2011's 64 x 25, the budget of every figure in docs/results.md; live capture 32 x 20, which
+#: keeps up better. Measured (docs/results.md, "Search budget"): one Kinect-like depth camera with the
 #: arm, four hands, automatic start, 32 x 20 against 64 x 25: 16.11 against 10.10 mm.
 RECORDED_BUDGET = (64, 25)
 LIVE_BUDGET = (32, 20)
@@ -421,7 +421,7 @@ def calibrate_first(n, required, args, cal_settings, frames_in, n_frames, tracke
     return itertools.chain(clip_items, frames_in), model
 
 
-#: Said after --calibrate with one camera (README, "Hand shape", "A prior toward the starting hand").
+#: Said after --calibrate with one camera (docs/results.md, "Hand shape", "A prior toward the starting hand").
 ONE_CAMERA_CALIBRATION_NOTE = (
     "note: calibrated from one camera, which sees little of the thumb and of the hand's far side, so the fit is held "
     "toward the average hand where the frames leave it open (--calibrate-prior): on twelve Kinect-like hands of other "

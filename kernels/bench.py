@@ -648,7 +648,7 @@ def main(argv=None) -> int:
                    help="tile edge(s) of the whole-tracker benchmarks (Table 1 and the RGB-D tracker)")
     p.add_argument("--frames", type=int, default=10000, help="memory run length")
     p.add_argument("--quick", action="store_true", help="a reduced grid (P 16 64, V 2 8, S 64; Table 1 at 15 and 40 generations)")
-    p.add_argument("--json", type=Path, default=None, help="output file (default kernels/results/<what>-<arch>.json; the README cites these)")
+    p.add_argument("--json", type=Path, default=None, help="output file (default kernels/results/<what>-<arch>.json; docs/results.md cites these)")
     args = p.parse_args(argv)
     if args.quick:
         args.particles, args.views, args.tiles = [16, 64], [2, 8], [64]

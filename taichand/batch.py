@@ -556,7 +556,7 @@ class SequenceSettings:
     starting hand). smooth / smooth_lag: the written poses' smoothing over time
     (:class:`taichand.smoothing.SmoothingSettings`' sigma_frames and lag_frames; smooth 0 = off)."""
 
-    particles: int = 64  # apps.track's budget for a recorded source (BMVC 2011's; README, "Search budget")
+    particles: int = 64  # apps.track's budget for a recorded source (BMVC 2011's; docs/results.md, "Search budget")
     generations: int = 25
     tile: int | None = None
     seed: int = 0

@@ -71,7 +71,7 @@ class CalibrationSettings:
     scale_sweep: before the thumb sweep and the rounds, the hand's global scale is tried at
     scale_steps factors within 1 +- scale_sweep, every frame's pose re-fitted twice for each
     (:meth:`Calibrator.scale_sweep`); 0 (the default) = off. Measured on one Kinect-like RGB-D
-    camera with the arm in view (README, "Hand shape"): a hand at 0.85 of the default's size
+    camera with the arm in view (docs/results.md, "Hand shape"): a hand at 0.85 of the default's size
     calibrated to 0.85, where the group steps alone made it worse; off by default until it has
     been measured on more hands and rigs. groups: the parts whose dimensions are fitted, out of
     "palm" and the five fingers (the others keep the starting shape's); None (the default):
@@ -165,7 +165,7 @@ def default_thumb_sweep(num_views: int) -> float:
     """The thumb sweep's half-width (mm) for a rig of ``num_views`` cameras when
     CalibrationSettings.thumb_sweep_mm is None: ``THUMB_SWEEP_MM`` from two cameras up, 0 (off)
     with one. One Kinect-like RGB-D camera with the forearm in view, six random hands, 360 frames
-    tracked with the result (README, "Hand shape"): 13.03 mm with the sweep, 11.29 without, worse
+    tracked with the result (docs/results.md, "Hand shape"): 13.03 mm with the sweep, 11.29 without, worse
     on 5 of the 6; with two and eight colour views it was better on average (6.15 / 2.38 mm
     against 7.66 / 4.84)."""
     return THUMB_SWEEP_MM if int(num_views) >= 2 else 0.0
@@ -192,7 +192,7 @@ def default_calibration_frames(num_cameras: int, num_depth_cameras: int, hand_gi
     Why there: depth makes the fit trustworthy enough to be a default. On one Kinect-like camera
     calibration (with the one-camera shape prior) gained 4 mm on hands of other proportions and
     about nothing on average-sized ones; on a short-baseline RGB-D pair it was better on the
-    average hand itself (README, "Hand shape", "Calibration by default with depth cameras").
+    average hand itself (docs/results.md, "Hand shape", "Calibration by default with depth cameras").
     Colour rigs and larger depth rigs stay asked for: not measured as a default, and there a
     calibration takes minutes on a CPU."""
     n, d = int(num_cameras), int(num_depth_cameras)
@@ -206,7 +206,7 @@ def default_shape_prior(num_views: int) -> float:
     Why: from one camera the shape is under-determined (a finger base that moves forward and a
     phalanx that shortens draw the same tip; the thumb hides behind the palm), and a search
     that lowers the summed E finds wrong shapes; the prior keeps what the frames do not decide
-    at the starting hand's. Measured on one Kinect-like RGB-D camera, 38 paired runs (README,
+    at the starting hand's. Measured on one Kinect-like RGB-D camera, 38 paired runs (docs/results.md,
     "Hand shape", "A prior toward the starting hand"): better on 22, 0.82 mm better on average,
     the worst run 15.40 against 23.32 mm, the bones closer to the true ones in every set; no
     better from the automatic start. With two colour views it cost (6.24 against 5.57 mm over
@@ -223,7 +223,7 @@ def default_groups(num_views: int, thumb_share: float | None = None, seen_share:
     Why it exists, and why it is off by default: from one camera on the little finger's side the
     thumb hides behind the palm, and a thumb fitted to frames that barely show it can come out
     wrong. Measured on one Kinect-like RGB-D camera with the forearm in view, 360 frames tracked
-    with the result (README, "Hand shape", "Calibrating only what the camera sees"), with
+    with the result (docs/results.md, "Hand shape", "Calibrating only what the camera sees"), with
     ``seen_share`` 0.07 against 0: six random hands from the little finger's side (thumb share
     0.000-0.055), tracker seed 0, 8.78 against 11.62 mm; the same with seed 1, 10.16 against
     8.86; from the automatic start 9.25 against 8.54; three from the fingertips' side (share
@@ -693,7 +693,7 @@ def calibrate_tracker(tracker: Tracker, clip: Sequence[Sequence[Observation]], i
     clip's first frame (fitted with the shape), not from a new search: measured, a search with
     the fitted hand on a Kinect-like camera 1 m away chose the hand's mirror image (palm and back
     swapped, E 9.99 against 10.95 per view) where the calibration's pose was right, and tracked it
-    so for 360 frames, 71.88 mm (README, "Orientation from the blob's end"). Raises ValueError,
+    so for 360 frames, 71.88 mm (docs/results.md, "Orientation from the blob's end"). Raises ValueError,
     leaving the tracker as it was, where too few of the clip's frames were tracked
     (:meth:`Calibrator.fit`)."""
     model = tracker.model
@@ -754,7 +754,7 @@ class OnlineRefiner:
     :meth:`Tracker.set_model` (an upload, no compile). Lost and re-initialized frames never
     join the ring. One refinement costs ``frames`` tracking steps plus ``groups`` swarms: with
     the defaults about one calibration round every 30 frames, which slows tracking several
-    times over (off by default; README "Hand shape" has the measurement).
+    times over (off by default; docs/results.md "Hand shape" has the measurement).
 
     Args:
         tracker: the tracker to refine (its rig, budget and objective settings are used).

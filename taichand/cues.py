@@ -168,7 +168,7 @@ def observe(camera: Camera, rgb: np.ndarray | None = None, mask: np.ndarray | No
     if und is not None and rgb is not None and (mask is None or edges is None):
         # The image is undistorted before skin and edges are found in it: an edge map undistorted
         # pixel by pixel breaks its lines where the lens stretches the image and doubles them
-        # where it squeezes (measured: README, "Lens distortion").
+        # where it squeezes (measured: docs/results.md, "Lens distortion").
         rgb = und(rgb)
     if mask is not None:
         s = (_check_image(mask, camera, f"camera {camera.name!r}: mask", 1) > 0).astype(np.uint8)
@@ -244,7 +244,7 @@ class DepthSettings:
     depth_erode_px: while the hand is segmented by depth alone, its mask is eroded by this many
     pixels (0, the default; :func:`hand_mask`'s ``erode_px``): a stereo camera's depth edges
     spread the hand outwards, which colour does not, and by depth alone the model follows them
-    (README, "Depth artefacts of real sensors", has the measurement)."""
+    (docs/results.md, "Depth artefacts of real sensors", has the measurement)."""
 
     band_margin_mm: float | None = None
     init_band_mm: float = 150.0

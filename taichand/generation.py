@@ -116,7 +116,7 @@ def graphs_enabled() -> bool:
     unrelated kernel launch after a backend switch). The same error later came once with graphs
     off; its likely cause, ndarrays of a replaced program freeing the next one's arrays, is fixed
     in :func:`taichand.backend._retire_ndarrays`, but graphs were not re-validated since. Prepared
-    launches (:mod:`taichand.launch`) measured as fast as the graph (README, "Kernel throughput")."""
+    launches (:mod:`taichand.launch`) measured as fast as the graph (docs/results.md, "Kernel throughput")."""
     return os.environ.get("TAICHAND_GRAPHS", "0") == "1"
 
 

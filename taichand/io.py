@@ -165,7 +165,7 @@ _END = object()
 def read_ahead(items: Iterator, depth: int = 1) -> Iterator:
     """``items`` in order, with the next ``depth`` of them drawn on one worker thread while the
     caller works on the current one: OpenCV's PNG and video decoders release the GIL, so reading
-    overlaps tracking (README, "Reading ahead"). An error drawing item n is raised where item
+    overlaps tracking (docs/results.md, "Reading ahead"). An error drawing item n is raised where item
     n would be yielded, after items 0..n-1; a caller that stops early leaves nothing queued.
     ``depth=0``: ``items`` itself, drawn on the caller's thread."""
     if depth < 0:

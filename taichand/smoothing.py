@@ -2,7 +2,7 @@
 
 Each multiframe's estimate is the best of one PSO run, so it jitters from frame to frame by far
 more than a hand moves: on the synthetic sequence the fingertips' second difference averages
-2.6-3.9 mm per frame^2 in the tracker's output against 0.3 in the truth (README, "Smoothed
+2.6-3.9 mm per frame^2 in the tracker's output against 0.3 in the truth (docs/results.md, "Smoothed
 output"). Each reported pose is the value at its frame of a Gaussian-weighted least-squares
 parabola through its neighbours' poses, for the 20 joint angles as for the hand's position and
 rotation (a plain weighted mean rounds off a hand sweeping 100 mm to and fro in 30 frames by
@@ -42,7 +42,7 @@ class SmoothingSettings:
     reads, so how many frames late each estimate is reported; the window reaches ceil(3 sigma)
     frames back. angle_degree / global_degree: the polynomial's degree for the joint angles and
     for the position and rotation (0 = a weighted mean). Defaults measured on ten synthetic
-    sequences (README, "Smoothed output")."""
+    sequences (docs/results.md, "Smoothed output")."""
 
     sigma_frames: float = 1.0
     lag_frames: int = 3

@@ -234,7 +234,7 @@ class DepthSensor:
     ``border_dropout``; elsewhere small holes cover ``random_dropout`` of the image. Beyond
     ``max_range_mm`` nothing is measured. Dropouts follow ``noise_scale`` (off when it is 0).
 
-    Artefacts of real sensors, all off by default (so the datasets of the README stay as they
+    Artefacts of real sensors, all off by default (so the datasets of docs/results.md stay as they
     were), each on whatever ``noise_scale`` is: ``fattening_px``: the nearer side of every depth
     jump grows outwards by that many pixels (a stereo matcher's window straddling the jump, as a
     RealSense's depth does); ``flying``: the probability that a pixel beside a jump, not dropped,

@@ -36,7 +36,7 @@ TRACKING, INITIALIZED, REINITIALIZED, LOST = "tracking", "initialized", "reiniti
 #: 32 by default until 2026-12-20: as accurate as 64 on the tracker's own quadric hand at about
 #: 1.5x the speed, but on hands another renderer drew (``taichand.capsules``) 64 measured better
 #: at every camera placement tried, by about a third on the Kinect-like camera with an arm
-#: (README, "Tile size for one depth camera", which also has where 32 did better).
+#: (docs/results.md, "Tile size for one depth camera", which also has where 32 did better).
 TILE = 64
 
 
@@ -57,7 +57,7 @@ def default_jumps(particles: int) -> int:
     """Curl jumps per frame (``TrackerSettings.jump_particles = None``): 10 for a swarm of 64
     particles or more, else 2.
 
-    Measured at 64 x 25 on the 360-frame sequence (README, "Curl jumps"): ten jumps against two,
+    Measured at 64 x 25 on the 360-frame sequence (docs/results.md, "Curl jumps"): ten jumps against two,
     one RGB-D view 5.76 against 6.82 mm from the true first pose and 6.77 against 7.48 from the
     automatic start (6 seeds each, tile 32), two RGB-D views and eight colour views better too.
     Small swarms lose by it: the 24-particle excerpt of tests/test_depth.py went from 1.50 to
@@ -73,7 +73,7 @@ class TrackerSettings:
     sigma: per-parameter perturbation std (27,), the paper's sampling (docs/design.md).
 
     Three additions to the paper's per-frame search, all inside the same budget (measured on the
-    synthetic sequence, README "Accuracy"):
+    synthetic sequence, docs/results.md "Accuracy"):
     predict: the swarm spreads around x_t + predict (x_t - x_(t-1)) (constant velocity; 0 = the
     paper's x_t); particle 0 stays the previous solution x_t, particle 1 is the prediction.
     refine_share: the fraction of the swarm (the last particles) drawn with smaller steps,
@@ -101,7 +101,7 @@ class TrackerSettings:
     (the default, the paper's E): 0.1 measured better on the ring protocol's one RGB-D camera
     (6.59 -> 5.40 mm from the true first pose, 5.91 -> 5.72 from automatic starts) and from
     automatic starts on a Kinect-like camera with an arm (12.84 -> 11.49), worse from its true
-    first pose and on short clips at 24 x 12 (README, "A prior for what the camera cannot see").
+    first pose and on short clips at 24 x 12 (docs/results.md, "A prior for what the camera cannot see").
     lost_score: E per seeing view above which a frame counts as bad; lost_ratio: a frame is bad
     too when its E per seeing view exceeds lost_ratio x the median of the last lost_window good
     frames' (once lost_min_history of them exist; 0 disables): a fixed threshold alone misses a
@@ -129,7 +129,7 @@ class TrackerSettings:
     it, the rule before). Why: on a Kinect-like camera, hands that came back into view were
     re-found 47-268 mm off at E 12.7-16.3 per view, against 4-6 for the good frames before the
     loss (and 3.4-4.9 for the truth tracked once the hand was back in view), and the search's
-    result became the history's new normal, reported tracking (README, "A hand that leaves the
+    result became the history's new normal, reported tracking (docs/results.md, "A hand that leaves the
     view and comes back"). init_*: the
     wide search (with one depth view its restarts start at the skin blob's centre and at its two
     ends: an arm in the blob drags the centre away from the hand); the frame that (re)initializes
@@ -148,7 +148,7 @@ class TrackerSettings:
     local principal axis, pointing at the end), its quaternion components drawn with this sigma
     instead of 1.0; 0 = those two restarts do not run (measured: a random capsule hand on a
     Kinect-like camera with the arm, started on the forearm at 179 mm off without them, 319 mm
-    over 360 frames uncalibrated, 29.46 with the default calibration, 13.67 with them; README,
+    over 360 frames uncalibrated, 29.46 with the default calibration, 13.67 with them; docs/results.md,
     "Orientation from the blob's end").
     init_min_hand: a depth view's blob starts the search only when it covers this share of the
     model's outline (:meth:`HandModel.outline_area_mm2`) at its median depth; a sliver of a hand
@@ -162,7 +162,7 @@ class TrackerSettings:
     (:meth:`Tracker._track_or_mirror`: the mirror tracked on the frame beside the frame's usual
     run): a hand found curled or edge-on, where palm and back look alike, is looked at again as
     it turns or opens (measured: a hand re-found as a fist turned over stayed turned over, 90-106
-    mm off, at E 13-21 per view for the remaining 55 frames; README, "A hand that leaves the view
+    mm off, at E 13-21 per view for the remaining 55 frames; docs/results.md, "A hand that leaves the view
     and comes back"). () = never. flip_margin: the mirror image wins a recheck only with an E per
     seeing view under this share of the estimate's (a hand half in view, where both fit as
     badly, was turned over by a recheck without it).
@@ -172,14 +172,14 @@ class TrackerSettings:
     of its E (:meth:`Tracker._thumb_recheck`). Why: from one depth camera the thumb, once lost
     behind the palm, stayed lost after it came back into view (one-off diagnosis of a 360-frame
     run: on 116 of the 181 frames with its tip over 20 mm off, the true pose scored lower than
-    the estimate, so the search, not the objective, failed there; README, "A second look at the
+    the estimate, so the search, not the objective, failed there; docs/results.md, "A second look at the
     thumb"). Colour-only frames are left out: on two colour views it never won in six runs, and
     cost a sixth of their frame rate.
     init_judge_passes: each of those candidates is tracked on the frame that many times, each
     pass from the one before's result, and judged by the last pass's E: each pass scores
     against tiles cut around its own start, so a first pass's E flatters a start whose tiles
     miss part of the hand (measured: a start 74 mm off won at E 8.8 per view, 16.1 when tracked
-    again; README, "The judge's second pass"). depth: how depth views cut the hand mask.
+    again; docs/results.md, "The judge's second pass"). depth: how depth views cut the hand mask.
     """
 
     particles: int = 64
@@ -293,7 +293,7 @@ class Estimate(NamedTuple):
     part_pixels (6,): the tile pixels where the estimate shows its palm and each finger (thumb ..
     little, :data:`taichand.pose.PARTS`) in front, summed over the views that see it (None when nothing was
     scored): a finger at or near 0 is one no camera sees, its angles the frames before's, held or
-    guessed (README, "What the cameras see of each finger"). smoothed: whether pose, keypoints and
+    guessed (docs/results.md, "What the cameras see of each finger"). smoothed: whether pose, keypoints and
     reference points were smoothed over time after tracking (:mod:`taichand.smoothing`)."""
 
     frame: int
@@ -471,7 +471,7 @@ def end_orientation(points: np.ndarray, start: np.ndarray, outward: np.ndarray, 
     about the long axis that swaps it is the mirror image every candidate is judged with
     (``init_flip``). Why: the wide search, drawing orientations around the rest pose, missed the
     hand at the right end of the blob (the truth scored E 9.8 on its tiles, the search's best
-    15.5) and a hand on the forearm won (README, "Orientation from the blob's end")."""
+    15.5) and a hand on the forearm won (docs/results.md, "Orientation from the blob's end")."""
     pts = np.asarray(points, np.float64).reshape(-1, 3)
     sel = pts[np.linalg.norm(pts - np.asarray(start, np.float64), axis=1) < radius_mm]
     if len(sel) < 10:
@@ -706,7 +706,7 @@ class Tracker:
         (last, so its tiles stay on the device, and the very run a frame without a recheck
         makes); the mirror wins, tracked again, only with an E per seeing view under
         ``flip_margin`` of that run's. The mirror's runs predict no motion: the last frame's was
-        the un-mirrored hand's (measured: README, "A hand that leaves the view and comes back").
+        the un-mirrored hand's (measured: docs/results.md, "A hand that leaves the view and comes back").
         Returns (result, whether the mirror won)."""
         start, previous = self.pose, self._previous
         self._previous = None  # the last frame's motion predicts nothing for the mirror image

@@ -29,7 +29,7 @@ Image encoding (``RerunLogger(raw_images=False)``, the default): colour frames a
 (``jpeg_quality`` 85), masks and tiles as lossless PNG, depth as raw uint16 mm (lossless values),
 the full frames decimated to at most ``depth_preview_width`` (160) pixels wide: they show the
 scene around the hand, whose depth is logged at full detail in the depth tiles and the point
-cloud. Sizes measured on 60 multiframes of four 640 x 480 depth cameras (README, "Recording
+cloud. Sizes measured on 60 multiframes of four 640 x 480 depth cameras (docs/results.md, "Recording
 size"): the full-frame depth maps take 69.9 MB raw at 640 wide, 19.1 MB at 320 wide (the file
 sink's LZ4), 5.4 MB at 160 wide; PNG-16 through rerun's EncodedDepthImage gains 1.8x at the
 same width but that type is marked unstable, so recordings kept for later stay on the stable
@@ -468,7 +468,7 @@ class FrameRecorder:
 #: Chunk batching of recordings written to files: a chunk closes after 2 s or 16 MB (rerun's
 #: defaults: 200 ms, 2 MiB). The file sink compresses chunk by chunk, so larger chunks make
 #: smaller files: 60 multiframes of four 640 x 480 RGB-D views, 16.2 MB against 25.2 MB with the
-#: defaults (README, "Recording size"). A killed process loses at most the last 2 s; a live
+#: defaults (docs/results.md, "Recording size"). A killed process loses at most the last 2 s; a live
 #: viewer (--connect, --serve) keeps rerun's defaults, since the tick is its latency.
 FILE_FLUSH_TICK_S, FILE_FLUSH_BYTES = 2.0, 16_000_000
 

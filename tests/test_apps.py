@@ -532,7 +532,7 @@ def test_bad_depth_is_one_line_and_nonzero(depth_dataset, tmp_path, capsys, case
 
 
 def test_depth_views_counts_the_sources_depth_cameras(depth_dataset):
-    """No --tile means the tracker's 64 for every rig (README, "Tile size for one depth camera");
+    """No --tile means the tracker's 64 for every rig (docs/results.md, "Tile size for one depth camera");
     the count of depth cameras (what --segment depth needs) comes from the source: dataset
     folders, the synthetic sequence's --depth, a RealSense."""
     from taichand.io import Dataset

@@ -98,7 +98,7 @@ def test_calibration_settings_are_checked(bad, match):
 
 def test_thumb_sweep_default_follows_the_rig(cpu):
     """thumb_sweep_mm=None (the default): the sweep runs with two cameras or more and is off
-    with one (measured worse from one RGB-D camera, README "Hand shape"); a number overrides."""
+    with one (measured worse from one RGB-D camera, docs/results.md "Hand shape"); a number overrides."""
     from taichand.calibrate import THUMB_SWEEP_MM, Calibrator, default_thumb_sweep
     from taichand.synth import default_rig
 
@@ -111,7 +111,7 @@ def test_thumb_sweep_default_follows_the_rig(cpu):
 
 def test_shape_prior_default_follows_the_rig(cpu):
     """shape_prior=None (the default): the prior is on with one camera (measured better there,
-    README "Hand shape", "A prior toward the starting hand") and off with more (measured worse
+    docs/results.md "Hand shape", "A prior toward the starting hand") and off with more (measured worse
     with two views); a number overrides, 0 removes it from the shape search."""
     from taichand.calibrate import SHAPE_PRIOR_ONE_CAMERA, Calibrator, default_shape_prior
     from taichand.synth import default_rig
@@ -433,7 +433,7 @@ def test_shape_prior_adds_its_reference_to_every_shapes_score(arch, model):
 
 def test_which_rigs_are_calibrated_by_default():
     """One or two cameras, all with depth, no hand given: calibrated; colour, mixed or larger
-    rigs and a given hand: not (README, "Calibration by default with depth cameras")."""
+    rigs and a given hand: not (docs/results.md, "Calibration by default with depth cameras")."""
     from taichand.calibrate import default_calibration_frames
 
     n = AUTO_CALIBRATE_FRAMES
