@@ -147,10 +147,10 @@ def run_sequence(cache, model, views: int, particles: int, generations: int, noi
     idx = view_subset(views) if isinstance(views, int) else list(views)
     rig = cache.rig8.subset(idx)
     extra = {} if objective is None else {"objective": objective}
-    extra.update(tracker or {})
     extra["depth"] = DepthSettings(segment=segment)
-    tr = Tracker(model, rig, TrackerSettings(particles=particles, generations=generations, tile=tile, seed=seed, **extra),
-                 init_pose=cache.seq.poses[0] if init == "true" else None)
+    settings = apply_overrides(TrackerSettings(particles=particles, generations=generations, tile=tile, seed=seed, **extra),
+                               tracker or {})
+    tr = Tracker(model, rig, settings, init_pose=cache.seq.poses[0] if init == "true" else None)
     smoother = PoseSmoother(model)  # what apps.track writes for a recorded source
     est, smoothed, scores, statuses = [], [], [], []
     t0 = time.perf_counter()
@@ -300,17 +300,25 @@ def cell_name(study: str, spec: dict, depth_name: str | None = None) -> str:
 
 
 def parse_overrides(items) -> dict:
-    """``["NAME=VALUE", ...]`` -> {NAME: number} for numeric TrackerSettings fields; ValueError
-    naming the item otherwise."""
+    """``["NAME=VALUE", ...]`` -> {NAME: number} for numeric TrackerSettings fields, and
+    ``objective.NAME`` / ``depth.NAME`` for numeric fields of its ObjectiveSettings /
+    DepthSettings (``--set objective.occlusion_margin_mm=0``); ValueError naming the item
+    otherwise. :func:`apply_overrides` puts them into a TrackerSettings."""
     import dataclasses
 
+    from taichand.cues import DepthSettings
+    from taichand.objective import ObjectiveSettings
     from taichand.tracker import TrackerSettings
 
     cell_fields = {"particles", "generations", "tile", "seed"}  # each study's cells set these
     # Field annotations are strings (postponed evaluation); "int | None" fields take whole numbers.
-    kinds = {"int": int, "int | None": int, "float": float}
-    numeric = {f.name: kinds[f.type] for f in dataclasses.fields(TrackerSettings)
-               if f.name not in cell_fields and f.type in kinds}
+    kinds = {"int": int, "int | None": int, "float": float, "float | None": float}
+    numeric = {}
+    for prefix, cls in (("", TrackerSettings), ("objective.", ObjectiveSettings), ("depth.", DepthSettings)):
+        for f in dataclasses.fields(cls):  # annotations are strings or types, by module
+            kind = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type))
+            if f.name not in cell_fields and kind in kinds:
+                numeric[prefix + f.name] = kinds[kind]
     out = {}
     for item in items:
         name, sep, value = item.partition("=")
@@ -323,6 +331,21 @@ def parse_overrides(items) -> dict:
         if numeric[name] is int and number != int(number):
             raise ValueError(f"{item!r}: {name} takes a whole number")
         out[name] = numeric[name](number)
+    return out
+
+
+def apply_overrides(settings, overrides: dict):
+    """``settings`` (a TrackerSettings) with :func:`parse_overrides`' result applied: NAME to its
+    own fields, GROUP.NAME to those of its ``objective`` / ``depth`` settings."""
+    from dataclasses import replace
+
+    nested = {}
+    for key, value in overrides.items():
+        group, _, name = key.rpartition(".")
+        nested.setdefault(group, {})[name] = value
+    out = replace(settings, **nested.pop("", {}))
+    for group, fields in nested.items():
+        out = replace(out, **{group: replace(getattr(out, group), **fields)})
     return out
 
 
@@ -430,7 +453,8 @@ def main(argv=None) -> int:
     p.add_argument("--hold-tolerance", type=float, default=None, metavar="T",
                    help="every run: TrackerSettings.hold_tolerance (default: the tracker's; -1 = fingers never held)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="NAME=VALUE",
-                   help="every run: a numeric TrackerSettings field (repeatable), e.g. --set jump_particles=6; "
+                   help="every run: a numeric TrackerSettings field, or objective.NAME / depth.NAME of its "
+                        "ObjectiveSettings / DepthSettings (repeatable), e.g. --set jump_particles=6; "
                         "stored in each cell's spec, name and results.csv")
     p.add_argument("--segment", choices=("auto", "skin", "depth"), default="auto",
                    help="every run: what depth views find the hand in (DepthSettings.segment): skin colour within "
@@ -484,8 +508,8 @@ def main(argv=None) -> int:
     from taichand.tracker import TrackerSettings
 
     try:  # every cell's tracker takes these: refused here, before any folder or run exists
-        TrackerSettings(**{k: v for k, v in (("tile", args.tile), ("hold_tolerance", args.hold_tolerance)) if v is not None},
-                        **args.tracker_overrides)
+        apply_overrides(TrackerSettings(**{k: v for k, v in (("tile", args.tile), ("hold_tolerance", args.hold_tolerance))
+                                           if v is not None}), args.tracker_overrides)
     except ValueError as e:
         print(f"error: --tile / --hold-tolerance / --set: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from apps import file_in_the_way
-from apps.experiments import DEPTH_CAMERAS, POINT_NAMES, ObservationCache, parse_overrides
+from apps.experiments import DEPTH_CAMERAS, POINT_NAMES, ObservationCache, apply_overrides, parse_overrides
 
 FINGERS = POINT_NAMES[:5]
 
@@ -84,9 +84,9 @@ def main(argv=None) -> int:
             raise ValueError(problem)
         from taichand.tracker import TrackerSettings
 
-        settings = TrackerSettings(particles=args.particles, generations=args.generations,
-                                   tile=TrackerSettings.tile if args.tile is None else args.tile, seed=args.seed,
-                                   **overrides)
+        settings = apply_overrides(TrackerSettings(particles=args.particles, generations=args.generations,
+                                                   tile=TrackerSettings.tile if args.tile is None else args.tile,
+                                                   seed=args.seed), overrides)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

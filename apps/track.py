@@ -138,6 +138,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "sensor's noise and dropouts (default 1; 0 = exact)")
     p.add_argument("--depth-view-edges", type=float, default=None, metavar="W",
                    help="weight of Eq. 4's edge term in depth views (default: ObjectiveSettings'; 0 drops it)")
+    p.add_argument("--occlusion-margin", type=float, default=None, metavar="MM",
+                   help="depth views: a rendered pixel behind observed non-hand nearer by more than MM (the "
+                        "forearm in front of the hand, a held object) counts as hidden, not as a miss (default: "
+                        "ObjectiveSettings.occlusion_margin_mm; 0 = off, BMVC 2011's D)")
     p.add_argument("--forearm-cut", choices=("hypothesis", "estimate", "off"), default=None,
                    help="how depth views keep the forearm out of the hand mask: 'hypothesis' (default): each "
                    "hypothesis drops the skin behind its own wrist; 'estimate': the skin behind the previous "
@@ -494,6 +498,10 @@ def run(args) -> int:
         if not args.depth_view_edges >= 0:
             fail(f"--depth-view-edges must be >= 0, got {args.depth_view_edges}")
         settings = replace(settings, objective=replace(settings.objective, depth_view_edges=args.depth_view_edges))
+    if args.occlusion_margin is not None:
+        if not (math.isfinite(args.occlusion_margin) and args.occlusion_margin >= 0):
+            fail(f"--occlusion-margin must be a number >= 0, got {args.occlusion_margin}")
+        settings = replace(settings, objective=replace(settings.objective, occlusion_margin_mm=args.occlusion_margin))
     if args.forearm_margin is not None and not (math.isfinite(args.forearm_margin) and args.forearm_margin >= 0):
         fail(f"--forearm-margin must be a number >= 0, got {args.forearm_margin}")
     if args.band_margin is not None and not (math.isfinite(args.band_margin) and args.band_margin >= 0):

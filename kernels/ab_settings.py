@@ -47,7 +47,7 @@ def main(argv=None) -> int:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("dataset", help="a dataset folder with groundtruth.json (apps.synth writes one)")
     p.add_argument("--set", dest="b", action="append", default=[], metavar="NAME=VALUE",
-                   help="side b: a numeric TrackerSettings field (repeatable)")
+                   help="side b: a numeric TrackerSettings field, or objective.NAME / depth.NAME (repeatable)")
     p.add_argument("--a", dest="a", action="append", default=[], metavar="NAME=VALUE",
                    help="side a: the same, applied to the defaults (default: none)")
     p.add_argument("--seeds", type=int, nargs="+", default=[0], help="tracker seeds (default 0)")
@@ -63,7 +63,7 @@ def main(argv=None) -> int:
     p.add_argument("--json", type=Path, help="also write every run's figures here")
     args = p.parse_args(argv)
 
-    from apps.experiments import parse_overrides
+    from apps.experiments import apply_overrides, parse_overrides
     from taichand.io import Dataset, DatasetError
 
     try:
@@ -87,7 +87,7 @@ def main(argv=None) -> int:
     base = TrackerSettings(particles=args.particles, generations=args.generations,
                            tile=args.tile if args.tile is not None else TrackerSettings.tile)
     try:
-        sides = {k: replace(base, **v) for k, v in over.items()}
+        sides = {k: apply_overrides(base, v) for k, v in over.items()}
     except ValueError as e:
         p.exit(2, f"{p.prog}: {e}\n")
     start = None if args.init == "auto" else np.asarray(truth["poses"][0], np.float64)

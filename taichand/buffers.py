@@ -63,9 +63,9 @@ K_JOINT, K_KIND, K_CAPPED, K_PART = 0, 1, 2, 3
 
 # Entries of ObjectiveBuffers.params (objective settings as data: no recompile when they change).
 (O_EPS, O_LAM, O_LAM_K, O_CLAMP, O_COS_EDGE, O_DEPTH_EDGE, O_NEAR, O_DEPTH_CLAMP, O_LAM_D,
- O_DEPTH_VIEW_EDGES, O_FOREARM_CUT, O_FOREARM_MARGIN, O_LAM_PRIOR) = range(13)
+ O_DEPTH_VIEW_EDGES, O_FOREARM_CUT, O_FOREARM_MARGIN, O_LAM_PRIOR, O_OCCLUSION_MARGIN) = range(14)
 #: The 20 finger angles (pose entries 7..26) the prior term pulls toward (Objective.set_prior).
-O_PRIOR = 13
+O_PRIOR = 14
 NUM_OBJECTIVE_PARAMS = O_PRIOR + 20
 
 # Columns of ObservationBuffers.view_stats.

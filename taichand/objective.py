@@ -22,7 +22,7 @@ import taichi as ti
 from .buffers import (BIN, F32_1D, F32_2D, F32_3D, F32_4D, I32_1D, I32_2D, I32_4D, I32_5D, IVEC4_3D, K_PART,
                       KIND_DEPTH, KIND_RGB, MAT4_1D, MAT4_2D, MAT4_3D, ModelBuffers, NUM_OBJECTIVE_PARAMS, NUM_PARTS,
                       NUM_RENDER_SUMS, NUM_SUMS, O_CLAMP, O_COS_EDGE, O_DEPTH_CLAMP, O_DEPTH_EDGE, O_DEPTH_VIEW_EDGES,
-                      O_EPS, O_FOREARM_CUT, O_FOREARM_MARGIN, O_LAM, O_LAM_D, O_LAM_K, O_LAM_PRIOR, O_NEAR, O_PRIOR,
+                      O_EPS, O_FOREARM_CUT, O_FOREARM_MARGIN, O_LAM, O_LAM_D, O_LAM_K, O_LAM_PRIOR, O_NEAR, O_OCCLUSION_MARGIN, O_PRIOR,
                       ObservationBuffers,
                       HB_DEPTH, HB_NO_DEPTH, HB_Z_MAX, HB_Z_MIN, PoseBuffers, RasterBuffers, S_CH, S_DBOTH, S_DSUM,
                       S_DVALID, S_OBS, S_OBS_DEPTH, S_RE, S_RS,
@@ -128,6 +128,15 @@ class ObjectiveSettings:
     to its palm's long axis) is forearm, not hand, for that hypothesis: each hypothesis cuts the
     arm where it puts the wrist, so a pose that slides down the arm must explain the arm it
     uncovers (docs/design.md section 9). Pixels without a measurement stay hand.
+    occlusion_margin_mm: in a depth view, a rendered pixel whose observed point is not hand (for
+    that hypothesis: after the forearm cut) and lies more than this nearer the camera than the
+    rendered surface is hidden by something the model does not draw (the forearm in front of the
+    hand when the camera looks from the elbow's side, a held object): it counts as not rendered,
+    neither a depth difference nor a miss of the masks. 0 = off (BMVC 2011's D, where such a
+    pixel costs the clamp and a Dice miss). Observed hand in front (a finger before the palm)
+    still counts: only pixels that are not hand are taken as occluders. The default, 40 mm, is
+    the depth clamp d_M: measured on one depth camera with and without an arm in front of the
+    hand, 20 mm was worse where nothing occludes (docs/design.md section 9, "Occluders").
 
     A hypothesis that renders no edge in a view that observes skin is charged the clamp as its
     chamfer mean: Eq. 4's ratio is 0/eps there, which made "render nothing" (E = 1 per view) beat
@@ -145,10 +154,11 @@ class ObjectiveSettings:
     depth_view_edges: float = 0.0
     forearm_cut: bool = False
     forearm_margin_mm: float = 0.0
+    occlusion_margin_mm: float = 40.0
 
     def __post_init__(self):
         for name in ("lam", "lam_k", "eps", "edge_depth_mm", "dist_clamp", "depth_clamp_mm", "lam_d", "depth_view_edges",
-                     "forearm_margin_mm"):
+                     "forearm_margin_mm", "occlusion_margin_mm"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float, np.floating, np.integer)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"ObjectiveSettings.{name} must be a finite number >= 0, got {v!r}")
@@ -157,10 +167,10 @@ class ObjectiveSettings:
         """The settings as the kernels read them (:data:`taichand.buffers.O_EPS` ...)."""
         out = np.zeros(NUM_OBJECTIVE_PARAMS, np.float32)
         out[[O_EPS, O_LAM, O_LAM_K, O_CLAMP, O_COS_EDGE, O_DEPTH_EDGE, O_NEAR, O_DEPTH_CLAMP, O_LAM_D,
-             O_DEPTH_VIEW_EDGES, O_FOREARM_CUT, O_FOREARM_MARGIN]] = (
+             O_DEPTH_VIEW_EDGES, O_FOREARM_CUT, O_FOREARM_MARGIN, O_OCCLUSION_MARGIN]] = (
             self.eps, self.lam, self.lam_k, self.dist_clamp, math.cos(math.radians(self.edge_angle_deg)),
             self.edge_depth_mm, near, self.depth_clamp_mm, self.lam_d, self.depth_view_edges,
-            1.0 if self.forearm_cut else 0.0, self.forearm_margin_mm)
+            1.0 if self.forearm_cut else 0.0, self.forearm_margin_mm, self.occlusion_margin_mm)
         return out
 
 
@@ -473,6 +483,7 @@ def reduce_depth_bin(model: ti.template(), pose: ti.template(), views: ti.templa
     observed pixels behind pose p's wrist plane (the test :func:`add_forearm_bin` counts with)."""
     V, H, W = r.dims[1], r.dims[2], r.dims[3]
     cos_t, depth_t, d_max = params[O_COS_EDGE], params[O_DEPTH_EDGE], params[O_DEPTH_CLAMP]
+    occ_margin = params[O_OCCLUSION_MARGIN]
     with_depth = obs.view_stats[v, V_KIND] == KIND_DEPTH
     # A depth view's D leaves Eq. 4's edge term out by default: its edge sums would go
     # unread, and the edge test is most of a pixel's work here.
@@ -508,26 +519,33 @@ def reduce_depth_bin(model: ti.template(), pose: ti.template(), views: ti.templa
                     if cut and o_s > 0.0 and oz > 0.0:
                         if forearm_pixel(a, c, oz, dx, dy):
                             o_s = 0.0
-                x[S_RS] = 1.0
-                x[S_XOR] = 1.0 - 2.0 * o_s
-                if ti.static(not from_hits):
-                    if with_edges and is_edge(r, H, W, q, i, j, cos_t, depth_t):
-                        x[S_RE] = 1.0
-                        x[S_CH] = obs.dist[o]
-                if with_depth:
-                    if oz > 0.0:
-                        along = r.depth[q]
-                        if ti.static(from_hits):  # shade_pixel's depth along the ray, from the ray parameter
-                            along = along * ti.sqrt(dx * dx + dy * dy + 1.0)
-                        rz = along * ti.rsqrt(1.0 + dx * dx + dy * dy)
+                rz = 0.0
+                if with_depth and oz > 0.0:
+                    along = r.depth[q]
+                    if ti.static(from_hits):  # shade_pixel's depth along the ray, from the ray parameter
+                        along = along * ti.sqrt(dx * dx + dy * dy + 1.0)
+                    rz = along * ti.rsqrt(1.0 + dx * dx + dy * dy)
+                # Hidden behind observed non-hand nearer than the margin: not rendered (occlusion_margin_mm).
+                seen = 1
+                if occ_margin > 0.0 and oz > 0.0 and o_s < 0.5:
+                    if oz < rz - occ_margin:
+                        seen = 0
+                if seen:
+                    x[S_RS] = 1.0
+                    x[S_XOR] = 1.0 - 2.0 * o_s
+                    if ti.static(not from_hits):
+                        if with_edges and is_edge(r, H, W, q, i, j, cos_t, depth_t):
+                            x[S_RE] = 1.0
+                            x[S_CH] = obs.dist[o]
+                    if with_depth and oz > 0.0:
                         x[S_DSUM] = ti.min(ti.abs(oz - rz), d_max)
                         x[S_DBOTH] = o_s
                         x[S_DVALID] = 1.0
-                acc += x
-                if ti.static(parts):
-                    g = model.prim_table[k, K_PART]
-                    for m in ti.static(range(NUM_RENDER_SUMS)):
-                        part_acc[g, m] += x[m]
+                    acc += x
+                    if ti.static(parts):
+                        g = model.prim_table[k, K_PART]
+                        for m in ti.static(range(NUM_RENDER_SUMS)):
+                            part_acc[g, m] += x[m]
     if ti.static(parts):
         for g in ti.static(range(NUM_PARTS)):
             for m in ti.static(range(NUM_RENDER_SUMS)):

@@ -178,6 +178,7 @@ def test_track_dataset_writes_poses_and_a_valid_recording(dataset, tmp_path):
     ("bad_init", "need 27"),
     ("bad_forearm_margin", "--forearm-margin must be a number >= 0"),
     ("bad_band_margin", "--band-margin must be a number >= 0"),
+    ("bad_occlusion_margin", "--occlusion-margin must be a number >= 0, got -3"),
     ("segment_depth_without_depth", "--segment depth needs a camera with depth"),
     ("bad_roi_margin", "--roi-margin must be a number in"),
     ("bad_finger_prior", "--finger-prior must be a finite number >= 0, got -0.5"),
@@ -208,6 +209,8 @@ def test_bad_input_is_one_line_and_nonzero(dataset, tmp_path, capsys, case, matc
         extra = ["--forearm-cut", "estimate", "--forearm-margin", "-5"]
     elif case == "bad_band_margin":
         extra = ["--band-margin", "inf"]
+    elif case == "bad_occlusion_margin":
+        extra = ["--occlusion-margin", "-3"]
     elif case == "segment_depth_without_depth":
         extra = ["--segment", "depth"]
     elif case == "bad_roi_margin":

@@ -154,7 +154,15 @@ def test_tracker_overrides_reach_the_cells_and_bad_ones_are_refused(tmp_path, ca
     ns.renderer = "capsules"
     (_, name, spec), = experiments.grid_cells(ns, 3)
     assert spec["renderer"] == "capsules" and name == "targets-V2-16x20-T48-jump_particles6-predict0.5-capsules-s0"
+    # A field of the objective's or the depth views' settings, by GROUP.NAME, lands in that group.
+    from taichand.tracker import TrackerSettings
+
+    nested = experiments.parse_overrides(["objective.occlusion_margin_mm=0", "depth.forearm_margin_mm=25", "predict=0.5"])
+    s = experiments.apply_overrides(TrackerSettings(), nested)
+    assert (s.objective.occlusion_margin_mm, s.depth.forearm_margin_mm, s.predict) == (0.0, 25.0, 0.5)
+    assert s.objective.lam_d == TrackerSettings().objective.lam_d and s.objective_settings(False).occlusion_margin_mm == 0.0
     for bad, says in ((["--set", "jump_particles=1.5"], "whole number"), (["--set", "sigma=3"], "NAME=VALUE"),
+                      (["--set", "objective.lam_x=3"], "NAME=VALUE"), (["--set", "depth.forearm_margin_mm=-4"], "forearm_margin_mm"),
                       (["--set", "predict=fast"], "not a number"), (["--set", "particles=8"], "NAME=VALUE"),
                       (["--tile", "0"], "tile must be a positive integer"),
                       (["--hold-tolerance", "-5"], "hold_tolerance must be"),

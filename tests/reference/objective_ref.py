@@ -118,10 +118,21 @@ def forearm_cut(os_, oz, camera, plane):
     return np.where((oz > 0) & (along < c), 0.0, os_)
 
 
+def seen(prim, depth, os_, oz, camera, settings):
+    """(H, W) the rendered pixels of one tile that count: all of them, except in a depth view
+    with ObjectiveSettings.occlusion_margin_mm > 0 those whose observed point is not hand and
+    lies more than the margin nearer than the rendered z (hidden by an occluder)."""
+    rs = prim >= 0
+    m = settings.occlusion_margin_mm
+    if oz is None or m <= 0:
+        return rs
+    return rs & ~((oz > 0) & (os_ == 0) & (oz < rendered_z(depth, camera) - m))
+
+
 def _pixel_sums(prim, normal, depth, os_, od, oz, camera, settings):
     """Per-pixel contributions (H, W, 9) of one tile to the kernels' sums (the observed sums,
-    the last two, are per tile: 0 here)."""
-    rs = prim >= 0
+    the last two, are per tile: 0 here); a pixel that is not :func:`seen` adds nothing."""
+    rs = seen(prim, depth, os_, oz, camera, settings)
     re = rendered_edges(prim, normal, depth, settings).astype(np.float64) * rs
     if oz is not None and settings.depth_view_edges == 0:
         re[:] = 0.0  # a depth view without the edge term takes no edge sums
@@ -169,7 +180,7 @@ def objective(prim, normal, depth, obs_skin, obs_dist, poses, settings, view_wei
             o, oz = _observed(os_, obs_depth, v, cameras, planes, p)
             px = _pixel_sums(prim[p, v], normal[p, v], depth[p, v], o, od[v], oz,
                              None if cameras is None else cameras[v], settings)
-            rs = prim[p, v] >= 0
+            rs = seen(prim[p, v], depth[p, v], o, oz, None if cameras is None else cameras[v], settings)
             sums[p, v] = px.reshape(-1, 9).sum(axis=0)
             sums[p, v, 1] = np.logical_xor(rs, o > 0).sum()
             sums[p, v, 7] = o.sum()
