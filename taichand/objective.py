@@ -128,15 +128,13 @@ class ObjectiveSettings:
     to its palm's long axis) is forearm, not hand, for that hypothesis: each hypothesis cuts the
     arm where it puts the wrist, so a pose that slides down the arm must explain the arm it
     uncovers (docs/design.md section 9). Pixels without a measurement stay hand.
-    occlusion_margin_mm: in a depth view, a rendered pixel whose observed point is not hand (for
-    that hypothesis: after the forearm cut) and lies more than this nearer the camera than the
-    rendered surface is hidden by something the model does not draw (the forearm in front of the
-    hand when the camera looks from the elbow's side, a held object): it counts as not rendered,
-    neither a depth difference nor a miss of the masks. 0 = off (BMVC 2011's D, where such a
-    pixel costs the clamp and a Dice miss). Observed hand in front (a finger before the palm)
-    still counts: only pixels that are not hand are taken as occluders. The default, 40 mm, is
-    the depth clamp d_M: measured on one depth camera with and without an arm in front of the
-    hand, 20 mm was worse where nothing occludes (docs/design.md section 9, "Occluders").
+    occlusion_margin_mm: in a depth view with the forearm cut, a rendered pixel whose observed
+    point the hypothesis takes for forearm (observed hand behind its wrist plane) and which lies
+    more than this nearer the camera than the rendered surface is hidden by the arm, which the
+    model does not draw (a camera on the elbow's side): it counts as not rendered, neither a
+    depth difference nor a miss of the masks. 0 = off (BMVC 2011's D, where such a pixel costs
+    the clamp and a Dice miss). Other observed surfaces in front (a finger before the palm, a
+    wall) still count. docs/design.md section 9, "Occluders", has the measurements.
 
     A hypothesis that renders no edge in a view that observes skin is charged the clamp as its
     chamfer mean: Eq. 4's ratio is 0/eps there, which made "render nothing" (E = 1 per view) beat
@@ -513,21 +511,23 @@ def reduce_depth_bin(model: ti.template(), pose: ti.template(), views: ti.templa
                 o_s = obs.skin[o]
                 oz = 0.0
                 dx = 0.0
+                arm = 0  # observed hand that this hypothesis takes for forearm
                 if with_depth:
                     oz = obs.depth[o]
                     dx = (ti.f32(j) - cx) * ifx
                     if cut and o_s > 0.0 and oz > 0.0:
                         if forearm_pixel(a, c, oz, dx, dy):
                             o_s = 0.0
+                            arm = 1
                 rz = 0.0
                 if with_depth and oz > 0.0:
                     along = r.depth[q]
                     if ti.static(from_hits):  # shade_pixel's depth along the ray, from the ray parameter
                         along = along * ti.sqrt(dx * dx + dy * dy + 1.0)
                     rz = along * ti.rsqrt(1.0 + dx * dx + dy * dy)
-                # Hidden behind observed non-hand nearer than the margin: not rendered (occlusion_margin_mm).
+                # Hidden behind the forearm, nearer than the margin: not rendered (occlusion_margin_mm).
                 seen = 1
-                if occ_margin > 0.0 and oz > 0.0 and o_s < 0.5:
+                if occ_margin > 0.0 and arm == 1:
                     if oz < rz - occ_margin:
                         seen = 0
                 if seen:

@@ -77,26 +77,26 @@ def test_depth_tiles_match_reference(arch, model, depth_view_edges):
 
 
 @pytest.mark.parametrize("depth_view_edges,forearm_cut,occlusion", [(0.0, False, 0.0), (1.0, False, 0.0), (0.0, True, 0.0),
-                                                                    (1.0, True, 0.0), (0.0, True, 20.0), (1.0, False, 20.0)])
+                                                                    (1.0, True, 0.0), (0.0, True, 20.0), (1.0, True, 20.0)])
 def test_depth_objective_and_recombination_match_reference(arch, model, depth_view_edges, forearm_cut, occlusion):
     """The fused evaluation on a mixed rig (view 0 colour, view 1 depth) against the per-pixel
     numpy objective, the part sums against theirs, and the recombination proposal against the
     numpy greedy search on the same sums; with ``forearm_cut``, each pose's own wrist plane
     cutting view 1's observed hand, which then shows an arm (the proposal keeps its base
-    particle's cut); with ``occlusion`` (ObjectiveSettings.occlusion_margin_mm), a bar in front
-    of the hand in view 1 (depth, no skin) hides the pixels behind it."""
+    particle's cut); with ``occlusion`` (ObjectiveSettings.occlusion_margin_mm), the hand turned
+    away from view 1 so that the arm hides its palm there, and the pixels behind the arm drop out."""
     from taichand.synth import Forearm
 
     rng = np.random.default_rng(5)
     true = sample_poses(rng, 1)[0]
     rig = CameraRig.ring(2, width=160, height=120)
+    if occlusion:  # the fingers point away from camera 1, 15 degrees off its axis: the arm hides the palm
+        away = rig[1].R[2] + 0.27 * rig[1].R[0]
+        y = away / np.linalg.norm(away)
+        zh = np.cross(y, rig[1].R[1])
+        zh /= np.linalg.norm(zh)
+        true[3:7] = P.matrix_to_quat(np.stack([np.cross(y, zh), y, zh], axis=1))
     obs, z = _scene(model, rig, true, rng, Forearm() if forearm_cut else None)
-    if occlusion:  # a bar 250 mm in front of the camera across the hand's middle rows
-        ys, xs = np.nonzero(obs[1].skin)
-        rows = slice(int(np.percentile(ys, 30)), int(np.percentile(ys, 70)) + 1)
-        z[rows, :] = 250.0
-        obs[1] = obs[1]._replace(skin=obs[1].skin.copy())
-        obs[1].skin[rows, :] = 0
     tile, P_ = 24, 6
     settings = ObjectiveSettings(part_sums=True, depth_view_edges=depth_view_edges, forearm_cut=forearm_cut,
                                  occlusion_margin_mm=occlusion)
@@ -121,12 +121,9 @@ def test_depth_objective_and_recombination_match_reference(arch, model, depth_vi
     E_ref, sums_ref = objective_ref(buf.primitive, buf.normal, buf.depth, skin, dist, poses, settings, obs_depth=obs_depth,
                                     cameras=r.cameras, planes=planes)
     assert sums_ref[:, 1, 6].min() > 30 and sums_ref[:, 1, 4].max() > 0  # depth compared in view 1
-    if occlusion:  # every pose has pixels behind the bar, which count as not rendered
-        from tests.reference.objective_ref import seen
-
-        hidden = [(buf.primitive[p, 1] >= 0).sum() - seen(buf.primitive[p, 1], buf.depth[p, 1], skin[1] > 0.5,
-                                                          obs_depth[1], r.cameras[1], settings).sum() for p in range(P_)]
-        assert min(hidden) > 5, hidden
+    if occlusion:  # pixels behind the arm count as not rendered: fewer than the poses render
+        hidden = sums_ref[:, 1, 0] - (buf.primitive[:, 1] >= 0).sum(axis=(1, 2))
+        assert (hidden < 0).sum() >= 3 and hidden.min() < -10, hidden
     if forearm_cut:  # the perturbed poses' wrists cut into the observed hand, each its own amount
         assert sums_ref[:, 1, 7].min() < skin[1].sum() and len(set(sums_ref[:, 1, 7])) > 2
     np.testing.assert_allclose(obj.result.sums.to_numpy(), sums_ref, rtol=1e-4, atol=2e-2)

@@ -118,21 +118,22 @@ def forearm_cut(os_, oz, camera, plane):
     return np.where((oz > 0) & (along < c), 0.0, os_)
 
 
-def seen(prim, depth, os_, oz, camera, settings):
+def seen(prim, depth, oz, camera, settings, arm=None):
     """(H, W) the rendered pixels of one tile that count: all of them, except in a depth view
-    with ObjectiveSettings.occlusion_margin_mm > 0 those whose observed point is not hand and
-    lies more than the margin nearer than the rendered z (hidden by an occluder)."""
+    with ObjectiveSettings.occlusion_margin_mm > 0 those whose observed point the pose takes for
+    forearm (``arm``: observed hand the forearm cut removed) and that lie more than the margin
+    nearer than the rendered z (hidden by the arm)."""
     rs = prim >= 0
     m = settings.occlusion_margin_mm
-    if oz is None or m <= 0:
+    if oz is None or arm is None or m <= 0:
         return rs
-    return rs & ~((oz > 0) & (os_ == 0) & (oz < rendered_z(depth, camera) - m))
+    return rs & ~(arm & (oz < rendered_z(depth, camera) - m))
 
 
-def _pixel_sums(prim, normal, depth, os_, od, oz, camera, settings):
+def _pixel_sums(prim, normal, depth, os_, od, oz, camera, settings, arm=None):
     """Per-pixel contributions (H, W, 9) of one tile to the kernels' sums (the observed sums,
     the last two, are per tile: 0 here); a pixel that is not :func:`seen` adds nothing."""
-    rs = seen(prim, depth, os_, oz, camera, settings)
+    rs = seen(prim, depth, oz, camera, settings, arm)
     re = rendered_edges(prim, normal, depth, settings).astype(np.float64) * rs
     if oz is not None and settings.depth_view_edges == 0:
         re[:] = 0.0  # a depth view without the edge term takes no edge sums
@@ -150,14 +151,16 @@ def _pixel_sums(prim, normal, depth, os_, od, oz, camera, settings):
 
 
 def _observed(os_, obs_depth, v, cameras, planes, p):
-    """View v's observed hand (H, W) as pose p sees it, and its depth tile (None without depth)."""
-    oz = None
+    """View v's observed hand (H, W) as pose p sees it, its depth tile (None without depth) and
+    the observed hand that pose p takes for forearm (None without the cut)."""
+    oz = arm = None
     o = os_[v]
     if obs_depth is not None and not np.isnan(obs_depth[v]).all():
         oz = np.asarray(obs_depth[v], np.float64)
         if planes is not None:
             o = forearm_cut(o, oz, cameras[v], planes[p][v])
-    return o, oz
+            arm = (os_[v] > 0) & (o == 0)
+    return o, oz, arm
 
 
 def objective(prim, normal, depth, obs_skin, obs_dist, poses, settings, view_weight=None, obs_depth=None, cameras=None,
@@ -177,10 +180,10 @@ def objective(prim, normal, depth, obs_skin, obs_dist, poses, settings, view_wei
     E = np.zeros(P)
     for p in range(P):
         for v in range(V):
-            o, oz = _observed(os_, obs_depth, v, cameras, planes, p)
+            o, oz, arm = _observed(os_, obs_depth, v, cameras, planes, p)
             px = _pixel_sums(prim[p, v], normal[p, v], depth[p, v], o, od[v], oz,
-                             None if cameras is None else cameras[v], settings)
-            rs = seen(prim[p, v], depth[p, v], o, oz, None if cameras is None else cameras[v], settings)
+                             None if cameras is None else cameras[v], settings, arm)
+            rs = seen(prim[p, v], depth[p, v], oz, None if cameras is None else cameras[v], settings, arm)
             sums[p, v] = px.reshape(-1, 9).sum(axis=0)
             sums[p, v, 1] = np.logical_xor(rs, o > 0).sum()
             sums[p, v, 7] = o.sum()
@@ -207,9 +210,9 @@ def part_sums(prim, normal, depth, obs_skin, obs_dist, part_of, settings, obs_de
     out = np.zeros((P, V, 6, 9))
     for p in range(P):
         for v in range(V):
-            o, oz = _observed(os_, obs_depth, v, cameras, planes, p)
+            o, oz, arm = _observed(os_, obs_depth, v, cameras, planes, p)
             px = _pixel_sums(prim[p, v], normal[p, v], depth[p, v], o, od[v], oz,
-                             None if cameras is None else cameras[v], settings)
+                             None if cameras is None else cameras[v], settings, arm)
             for i, j in zip(*np.nonzero(prim[p, v] >= 0)):
                 out[p, v, part_of[prim[p, v, i, j]]] += px[i, j]
     return out
