@@ -139,9 +139,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--depth-view-edges", type=float, default=None, metavar="W",
                    help="weight of Eq. 4's edge term in depth views (default: ObjectiveSettings'; 0 drops it)")
     p.add_argument("--occlusion-margin", type=float, default=None, metavar="MM",
-                   help="depth views: a rendered pixel behind observed non-hand nearer by more than MM (the "
-                        "forearm in front of the hand, a held object) counts as hidden, not as a miss (default: "
-                        "ObjectiveSettings.occlusion_margin_mm; 0 = off, BMVC 2011's D)")
+                   help="depth views: a rendered pixel behind the forearm (observed hand behind the hypothesis' "
+                        "wrist) nearer by more than MM counts as hidden, not as a miss: a camera on the elbow's side "
+                        "(default: ObjectiveSettings.occlusion_margin_mm, 40; 0 = off, BMVC 2011's D)")
     p.add_argument("--forearm-cut", choices=("hypothesis", "estimate", "off"), default=None,
                    help="how depth views keep the forearm out of the hand mask: 'hypothesis' (default): each "
                    "hypothesis drops the skin behind its own wrist; 'estimate': the skin behind the previous "

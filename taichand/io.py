@@ -113,9 +113,8 @@ def _check_paired(lists: list[tuple[str, list[Path]]]) -> None:
     for label, frames, numbers in numbered[1:]:
         if numbers == ref:
             continue
-        i = next((i for i, (a, b) in enumerate(zip(numbers, ref)) if a != b), min(len(numbers), len(ref)))
-        if i >= len(numbers) or i >= len(ref):  # one list is longer: the frame counts' own check says so
-            continue
+        # The frame counts are checked first, so the lists are as long: they differ at some i.
+        i = next(i for i, (a, b) in enumerate(zip(numbers, ref)) if a != b)
         raise DatasetError(f"{label}/{frames[i].name} is frame {numbers[i]} where {ref_label}/{ref_frames[i].name} "
                            f"is frame {ref[i]}: multiframes are paired by frame number, so every camera's rgb/, "
                            f"mask/, edges/ and depth/ must hold the same numbers (a dropped frame, or another numbering?)")

@@ -183,7 +183,7 @@ def objective(prim, normal, depth, obs_skin, obs_dist, poses, settings, view_wei
             o, oz, arm = _observed(os_, obs_depth, v, cameras, planes, p)
             px = _pixel_sums(prim[p, v], normal[p, v], depth[p, v], o, od[v], oz,
                              None if cameras is None else cameras[v], settings, arm)
-            rs = seen(prim[p, v], depth[p, v], oz, None if cameras is None else cameras[v], settings, arm)
+            rs = px[..., 0] > 0  # the rendered pixels that count (seen)
             sums[p, v] = px.reshape(-1, 9).sum(axis=0)
             sums[p, v, 1] = np.logical_xor(rs, o > 0).sum()
             sums[p, v, 7] = o.sum()
